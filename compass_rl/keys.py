@@ -1,0 +1,28 @@
+"""TensorDict keys used across compass_rl, defined once.
+
+Per-robot entries live under the ``"agents"`` group, shaped ``[B, N, ...]`` for a
+batch of ``B`` fleets of ``N`` robots (TorchRL's multi-agent convention).
+"""
+
+AGENTS = "agents"
+
+#: Local observation ``[v_i (2), mu_Ni (1), v_e (2)]`` computed from neighbours only.
+OBSERVATION = (AGENTS, "observation")
+#: Absolute position ``[B, N, 2]`` (m, x east / y north). Policies may use only differences.
+POSITION = (AGENTS, "position")
+#: Velocity ``[B, N, 2]`` (m/s).
+VELOCITY = (AGENTS, "velocity")
+#: Commanded heading ``[B, N, 1]`` in degrees, aeronautical convention (North 0, East 90).
+TARGET_HEADING = (AGENTS, "target_heading")
+#: Commanded speed ``[B, N, 1]`` (m/s); 0 means stop.
+TARGET_SPEED = (AGENTS, "target_speed")
+#: Index of each robot's prompt in the command corpus ``[B, N]`` (-1: none).
+PROMPT_INDEX = (AGENTS, "prompt_index")
+#: Executed action: acceleration ``[B, N, 2]`` (m/s^2).
+ACTION = (AGENTS, "action")
+#: The centralised expert's label for the visited state (DAgger relabelling).
+EXPERT_ACTION = (AGENTS, "expert_action")
+#: Diagnostic per-robot reward ``[B, N, 1]`` (training is behaviour cloning).
+REWARD = (AGENTS, "reward")
+#: Simulation time ``[B, 1]`` (s) of the state.
+TIME = "time"

@@ -1,0 +1,170 @@
+"""The vectorised language-flocking environment (TorchRL ``EnvBase``).
+
+A batch of ``B`` fleets of ``N`` double-integrator robots under a schedule of operator
+commands. Per-robot entries live under the ``"agents"`` group with shape ``[B, N, ...]``;
+``done`` / ``terminated`` / ``truncated`` sit at the root with shape ``[B, 1]``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from compass_rl import keys
+from compass_rl.config import CommandSchedule, EnvConfig
+from compass_rl.headings import heading_to_velocity
+from compass_rl.envs.dynamics import (OBS_DIM, clip_norm, fleet_generator, integrate, local_observation,
+                           sample_initial_state, tracking_reward)
+
+
+class LanguageFlockingEnv(EnvBase):
+    """Fleets of robots flying a schedule of language commands.
+
+    Keyword Args:
+        config: physical and communication parameters (:class:`EnvConfig`).
+        schedule: the commands and when each starts (:class:`CommandSchedule`).
+
+    Observation (per robot, under ``"agents"``): ``observation`` ``[v_i, mu_Ni, v_e]``
+    from neighbours within ``r_c`` only; ``position`` and ``velocity`` (the policy may use
+    only relative geometry); ``target_heading`` / ``target_speed`` (the ground truth the
+    expert tracks) and ``prompt_index`` (which corpus prompt each robot was given). The
+    root ``time`` is the simulation time of the state in seconds.
+
+    Action: ``("agents", "action")``, accelerations ``[B, N, 2]`` norm-clipped to ``a_max``.
+
+    Examples:
+        >>> from compass_rl.config import Command, CommandSchedule, EnvConfig
+        >>> env = LanguageFlockingEnv(
+        ...     config=EnvConfig(n_agents=8, batch_size=2, max_steps=10),
+        ...     schedule=CommandSchedule.constant(Command.from_text("go east")))
+        >>> env.rollout(5)["next", "agents", "position"].shape
+        torch.Size([2, 5, 8, 2])
+    """
+
+    batch_locked = True
+
+    def __init__(self, *, config: EnvConfig, schedule: CommandSchedule):
+        if not isinstance(config, EnvConfig):
+            raise TypeError(f"config must be an EnvConfig, got {type(config).__name__}")
+        if not isinstance(schedule, CommandSchedule):
+            raise TypeError(f"schedule must be a CommandSchedule, got {type(schedule).__name__}")
+        super().__init__(device=config.device, batch_size=torch.Size([config.batch_size]))
+        self.config = config
+        self.schedule = schedule
+        B, N = config.batch_size, config.n_agents
+        self._tables = self._command_tables(schedule, N)
+        self._episode = torch.zeros(B, dtype=torch.long)
+        self._steps = torch.zeros(B, dtype=torch.long, device=self.device)
+        self._pos = torch.zeros(B, N, 2, device=self.device)
+        self._vel = torch.zeros(B, N, 2, device=self.device)
+        self._seed = config.seed
+        self._make_specs()
+
+    @property
+    def n_agents(self) -> int:
+        """Robots per fleet."""
+        return self.config.n_agents
+
+    def _make_specs(self) -> None:
+        B, N, dev = self.config.batch_size, self.config.n_agents, self.device
+        agents = Composite(
+            observation=Unbounded((B, N, OBS_DIM), device=dev),
+            position=Unbounded((B, N, 2), device=dev),
+            velocity=Unbounded((B, N, 2), device=dev),
+            target_heading=Unbounded((B, N, 1), device=dev),
+            target_speed=Unbounded((B, N, 1), device=dev),
+            prompt_index=Unbounded((B, N), dtype=torch.long, device=dev),
+            shape=(B, N), device=dev)
+        self.observation_spec = Composite(
+            agents=agents, time=Unbounded((B, 1), device=dev), shape=(B,), device=dev)
+        a = self.config.a_max
+        self.action_spec = Composite(
+            agents=Composite(action=Bounded(-a, a, (B, N, 2), device=dev), shape=(B, N),
+                             device=dev), shape=(B,), device=dev)
+        self.reward_spec = Composite(
+            agents=Composite(reward=Unbounded((B, N, 1), device=dev), shape=(B, N),
+                             device=dev), shape=(B,), device=dev)
+        flag = Categorical(2, (B, 1), dtype=torch.bool, device=dev)
+        self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(),
+                                   shape=(B,), device=dev)
+
+    def _command_tables(self, schedule: CommandSchedule, N: int) -> dict[str, torch.Tensor]:
+        """Per-command per-robot targets, indexed by the step at which each command starts."""
+        heads, speeds, prompts = [], [], []
+        for cmd in schedule.commands:
+            heads.append(torch.full((N,), cmd.heading_or_zero))
+            speeds.append(torch.full((N,), float(cmd.speed)))
+            index = cmd.prompt_index
+            if isinstance(index, int):
+                prompts.append(torch.full((N,), index, dtype=torch.long))
+            else:
+                prompts.append(torch.tensor(index, dtype=torch.long).repeat(N // len(index) + 1)[:N])
+        starts = torch.tensor([round(s / self.config.dt) for s in schedule.starts])
+        dev = self.device
+        return {"start": starts.to(dev), "heading": torch.stack(heads).to(dev),
+                "speed": torch.stack(speeds).to(dev), "prompt": torch.stack(prompts).to(dev)}
+
+    def _targets(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        idx = torch.searchsorted(self._tables["start"], self._steps, right=True) - 1
+        return (self._tables["heading"][idx].unsqueeze(-1), self._tables["speed"][idx].unsqueeze(-1),
+                self._tables["prompt"][idx])
+
+    def _observe(self) -> TensorDict:
+        cfg = self.config
+        heading, speed, prompt = self._targets()
+        agents = TensorDict({
+            "observation": local_observation(self._pos, self._vel, r_c=cfg.r_c,
+                                             sparse=cfg.use_sparse),
+            "position": self._pos.clone(), "velocity": self._vel.clone(),
+            "target_heading": heading, "target_speed": speed, "prompt_index": prompt,
+        }, batch_size=(cfg.batch_size, cfg.n_agents), device=self.device)
+        time = (self._steps.float() * cfg.dt).unsqueeze(-1)
+        return TensorDict({keys.AGENTS: agents, keys.TIME: time},
+                          batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        cfg = self.config
+        B = cfg.batch_size
+        mask = None if tensordict is None else tensordict.get("_reset", None)
+        fleets = range(B) if mask is None else mask.reshape(B).nonzero().flatten().tolist()
+        for b in fleets:
+            gen = fleet_generator(self._seed, b, int(self._episode[b]))
+            self._episode[b] += 1
+            pos, vel = sample_initial_state(n_agents=cfg.n_agents, density=cfg.density,
+                                            init_speed=cfg.init_speed, generator=gen)
+            self._pos[b] = pos.to(self.device)
+            self._vel[b] = vel.to(self.device)
+            self._steps[b] = 0
+        out = self._observe()
+        false = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+        out.update({"done": false, "terminated": false.clone(), "truncated": false.clone()})
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        cfg = self.config
+        u = tensordict.get(keys.ACTION)
+        bad = ~torch.isfinite(u).all(dim=-1)
+        if bad.any():
+            where = bad.nonzero().tolist()[:8]
+            raise ValueError(f"non-finite action for (fleet, robot) {where}: the policy must "
+                             "output finite accelerations")
+        u = clip_norm(u.to(self._vel.dtype), cfg.a_max)
+        self._pos, self._vel = integrate(self._pos, self._vel, u, cfg.dt)
+        self._steps = self._steps + 1
+        out = self._observe()
+        target = heading_to_velocity(out[keys.TARGET_HEADING].squeeze(-1),
+                                     out[keys.TARGET_SPEED].squeeze(-1))
+        out.set(keys.REWARD, tracking_reward(self._vel, target))
+        truncated = torch.zeros(cfg.batch_size, 1, dtype=torch.bool, device=self.device)
+        if cfg.max_steps is not None:
+            truncated = (self._steps >= cfg.max_steps).unsqueeze(-1)
+        out.update({"done": truncated.clone(), "terminated": torch.zeros_like(truncated),
+                    "truncated": truncated})
+        return out
+
+    def _set_seed(self, seed: int | None) -> None:
+        """Reseed: the next reset of fleet ``b`` draws episode 0 of ``(seed, b)``."""
+        self._seed = 0 if seed is None else int(seed)
+        self._episode.zero_()
