@@ -2,8 +2,8 @@
 
 Robots ``i != j`` of one fleet are neighbours iff ``||p_j - p_i|| <= radius``. The
 dense form costs ``O(B N^2)`` memory; the sparse form bins robots into square cells of
-side ``radius`` and only compares robots in adjacent cells, so its memory is
-``O(B N k)`` for ``k`` robots per neighbourhood. Both expose the same reductions, so
+side ``radius`` and only compares robots in adjacent cells (padded neighbour lists), so
+its memory is ``O(B N k)`` for ``k`` candidates per robot. Both expose the same reductions, so
 callers never branch on the representation.
 """
 
@@ -15,50 +15,39 @@ import torch
 
 EdgeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
-# Cell offsets of a 3 x 3 stencil.
-_STENCIL = torch.tensor([(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1)])
+def neighbor_candidates(pos: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Candidate neighbours of every robot by cell lists, padded to a common width ``K``.
 
-
-def radius_edges(pos: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Directed edges ``(i, j)``, ``i != j``, with ``||p_j - p_i|| <= radius``, by cell lists.
+    Robots are binned into square cells of side ``radius`` and sorted by (fleet, cell x,
+    cell y). The 3 x 3 cells around a robot form three strips of consecutive keys, i.e.
+    three contiguous ranges of the sorted order, so the candidates are gathered without
+    any per-cell Python loop. Every true neighbour is among the candidates.
 
     Args:
         pos: positions ``[B, N, 2]``.
-        radius: neighbourhood radius (>= 0).
+        radius: cell side (> 0).
 
     Returns:
-        ``(src, dst)``: flat indices into ``B * N`` robots (``b * N + i``); edges never
-        cross fleets. Each unordered pair appears in both directions.
+        ``(cand, valid)``, both ``[B * N, K]``: flat indices ``b * N + j`` of candidates
+        (never of another fleet) and which of the ``K`` slots hold one.
     """
     B, N, _ = pos.shape
     device = pos.device
-    empty = torch.empty(0, dtype=torch.long, device=device)
-    if radius <= 0 or N < 2:
-        return empty, empty
     flat = pos.reshape(B * N, 2).detach()
     cell = torch.floor(flat / radius).long()
-    cell = cell - cell.min(dim=0).values + 1  # >= 1 so the stencil stays non-negative
+    cell = cell - cell.min(dim=0).values + 1  # >= 1 so the stencil never goes negative
     width = int(cell.max()) + 2
     fleet = torch.arange(B, device=device).repeat_interleave(N)
     key = (fleet * width + cell[:, 0]) * width + cell[:, 1]
-    order = torch.argsort(key)
-    sorted_key = key[order]
-    stencil = _STENCIL.to(device)
-    nb_cell = cell.unsqueeze(1) + stencil  # [BN, 9, 2]
-    nb_key = (fleet.unsqueeze(1) * width + nb_cell[..., 0]) * width + nb_cell[..., 1]
-    start = torch.searchsorted(sorted_key, nb_key.reshape(-1), right=False)
-    stop = torch.searchsorted(sorted_key, nb_key.reshape(-1), right=True)
-    counts = stop - start
-    total = int(counts.sum())
-    if total == 0:
-        return empty, empty
-    src = torch.arange(B * N, device=device).repeat_interleave(9).repeat_interleave(counts)
-    first = torch.cumsum(counts, 0) - counts
-    within = torch.arange(total, device=device) - first.repeat_interleave(counts)
-    dst = order[start.repeat_interleave(counts) + within]
-    dist2 = (flat[dst] - flat[src]).pow(2).sum(-1)
-    keep = (dist2 <= radius * radius) & (src != dst)
-    return src[keep], dst[keep]
+    sorted_key, order = torch.sort(key)
+    strips = key.unsqueeze(1) + torch.tensor([-width, 0, width], device=device)  # [BN, 3]
+    lo = torch.searchsorted(sorted_key, strips - 1)
+    hi = torch.searchsorted(sorted_key, strips + 2)
+    length = int((hi - lo).max())
+    slot = lo.unsqueeze(-1) + torch.arange(length, device=device)  # [BN, 3, L]
+    valid = slot < hi.unsqueeze(-1)
+    cand = order[slot.clamp_max(B * N - 1)]
+    return cand.reshape(B * N, 3 * length), valid.reshape(B * N, 3 * length)
 
 
 class RadiusGraph:
@@ -78,11 +67,19 @@ class RadiusGraph:
         self.radius = float(radius)
         self.sparse = sparse
         B, N = self.shape
-        if sparse:
-            self.src, self.dst = radius_edges(pos, radius)
+        if sparse and radius > 0:
+            self.cand, valid = neighbor_candidates(pos, radius)
             flat = pos.reshape(B * N, 2)
-            self.disp = flat[self.dst] - flat[self.src]  # p_j - p_i, [E, 2]
+            self.disp = flat.index_select(0, self.cand.reshape(-1)).reshape(
+                *self.cand.shape, 2) - flat.unsqueeze(1)  # p_j - p_i, [BN, K, 2]
             self.dist = self.disp.norm(dim=-1)
+            own = torch.arange(B * N, device=pos.device).unsqueeze(1)
+            self.mask = valid & (self.dist <= radius) & (self.cand != own)
+        elif sparse:  # r = 0: nobody communicates
+            self.cand = torch.zeros(B * N, 0, dtype=torch.long, device=pos.device)
+            self.disp = pos.new_zeros(B * N, 0, 2)
+            self.dist = pos.new_zeros(B * N, 0)
+            self.mask = torch.zeros(B * N, 0, dtype=torch.bool, device=pos.device)
         else:
             self.disp = pos.unsqueeze(-3) - pos.unsqueeze(-2)  # [B, i, j, 2] = p_j - p_i
             self.dist = self.disp.norm(dim=-1)
@@ -100,31 +97,24 @@ class RadiusGraph:
 
         Args:
             fn: maps displacements ``[..., 2]`` and distances ``[...]`` to per-edge values
-                ``[..., C]``; it sees ``[E, ...]`` (sparse) or ``[B, N, N, ...]`` (dense).
+                ``[..., C]``; it sees ``[B*N, K, ...]`` (sparse) or ``[B, N, N, ...]``
+                (dense); values in unused slots are discarded.
 
         Returns:
             ``[B, N, C]``.
         """
-        values = fn(self.disp, self.dist)
-        B, N = self.shape
-        if self.sparse:
-            out = values.new_zeros(B * N, values.shape[-1])
-            return out.index_add_(0, self.src, values).reshape(B, N, -1)
-        return (values * self.mask.unsqueeze(-1)).sum(dim=-2)
+        values = fn(self.disp, self.dist) * self.mask.unsqueeze(-1)
+        return values.sum(dim=-2).reshape(*self.shape, -1)
 
     def sum_neighbors(self, x: torch.Tensor) -> torch.Tensor:
         """``sum_j x_j`` over each robot's neighbours, for ``x`` of shape ``[B, N, C]``."""
         B, N = self.shape
         if self.sparse:
             flat = x.reshape(B * N, -1)
-            out = flat.new_zeros(flat.shape)
-            return out.index_add_(0, self.src, flat[self.dst]).reshape(B, N, -1)
+            gathered = flat.index_select(0, self.cand.reshape(-1)).reshape(*self.cand.shape, -1)
+            return (gathered * self.mask.unsqueeze(-1)).sum(dim=1).reshape(B, N, -1)
         return self.mask.to(x.dtype) @ x
 
     def count(self) -> torch.Tensor:
         """Number of neighbours of each robot ``[B, N]`` (float)."""
-        B, N = self.shape
-        if self.sparse:
-            out = torch.zeros(B * N, device=self.dist.device)
-            return out.index_add_(0, self.src, torch.ones_like(self.dist)).reshape(B, N)
-        return self.mask.sum(-1).float()
+        return self.mask.sum(-1).float().reshape(self.shape)

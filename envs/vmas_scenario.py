@@ -86,7 +86,8 @@ class LanguageFlockingScenario(BaseScenario):
     def observation(self, agent: Agent) -> torch.Tensor:
         if self._obs_cache is None:  # VMAS asks agent by agent; compute the fleet once
             pos, vel = self._stacked()
-            self._obs_cache = local_observation(pos, vel, r_c=self.config.r_c, sparse=False)
+            self._obs_cache = local_observation(pos, vel, r_c=self.config.r_c,
+                                                sparse=self.config.use_sparse)
         return self._obs_cache[:, self.world.agents.index(agent)]
 
     def reward(self, agent: Agent) -> torch.Tensor:

@@ -1,0 +1,97 @@
+"""Flying a policy in the env and scoring the flight; the policy registry of ``fly.py``."""
+
+from __future__ import annotations
+
+from dataclasses import fields
+from typing import Callable
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.expert import CentralizedExpert
+from compass_rl.metrics import Trajectory, flock_metrics
+
+
+def make_expert(*, config: ExpertConfig, env_config: EnvConfig, relabel: bool = False
+                ) -> CentralizedExpert:
+    """The expert for an env: same ``a_max``, same neighbour search.
+
+    Args:
+        config: gains.
+        env_config: the env it flies in.
+        relabel: write ``("agents", "expert_action")`` instead of the executed action.
+    """
+    from compass_rl import keys
+
+    return CentralizedExpert(config=config, a_max=env_config.a_max, sparse=env_config.use_sparse,
+                             out_key=keys.EXPERT_ACTION if relabel else keys.ACTION)
+
+
+#: Policies ``fly.py`` can fly: name -> builder(expert_config, env_config).
+POLICY_BUILDERS: dict[str, Callable[[ExpertConfig, EnvConfig], TensorDictModuleBase]] = {
+    "expert": lambda expert_config, env_config: make_expert(config=expert_config,
+                                                            env_config=env_config),
+}
+
+
+def make_flight_policy(name: str, *, expert_config: ExpertConfig, env_config: EnvConfig
+                       ) -> TensorDictModuleBase:
+    """Build a registered flight policy by name.
+
+    Raises:
+        ValueError: unknown name (the message lists the registered ones).
+    """
+    if name not in POLICY_BUILDERS:
+        raise ValueError(f"policy={name!r} is unknown: choose one of {sorted(POLICY_BUILDERS)}")
+    return POLICY_BUILDERS[name](expert_config, env_config)
+
+
+def fly(env, policy, *, duration: float, progress: bool = False):
+    """Roll ``policy`` out in ``env`` for ``duration`` seconds from a fresh reset.
+
+    Returns:
+        The rollout tensordict ``[B, T]``.
+    """
+    steps = int(round(duration / env.config.dt))
+    if steps < 1:
+        raise ValueError(f"duration={duration!r} is invalid: fly for at least one step "
+                         f"({env.config.dt} s)")
+    bar = tqdm(total=steps, desc="flying", unit="step", disable=not progress)
+    with torch.no_grad():
+        rollout = env.rollout(steps, policy, break_when_any_done=False,
+                              callback=lambda *_: bar.update(1))
+    bar.update(steps - bar.n)  # rollout's callback skips the last step
+    bar.close()
+    return rollout
+
+
+def score_rollout(rollout, *, env_config: EnvConfig, settle_window: float) -> list[dict]:
+    """:func:`flock_metrics` of every fleet of a rollout."""
+    return [flock_metrics(Trajectory.from_rollout(rollout, dt=env_config.dt, fleet=b),
+                          r_c=env_config.r_c, settle_window=settle_window)
+            for b in range(rollout.shape[0])]
+
+
+def summarise(per_fleet: list[dict]) -> dict:
+    """One flat dict over fleets: the median of every numeric metric (``None`` kept)."""
+    out = {}
+    for key in per_fleet[0]:
+        values = [m[key] for m in per_fleet]
+        if any(v is None for v in values):
+            out[key] = None
+        else:
+            median = float(np.median(values))
+            out[key] = int(median) if isinstance(values[0], int) and median.is_integer() else median
+    return out
+
+
+def dataclass_from_mapping(cls, mapping) -> object:
+    """Build dataclass ``cls`` from a mapping (e.g. a hydra node), rejecting unknown keys."""
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(mapping) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {unknown}: allowed are {sorted(names)}")
+    return cls(**dict(mapping))

@@ -1,0 +1,85 @@
+"""matplotlib figures of flights (paper: the headline figure)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless: figures are written to files
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+from scipy.spatial import cKDTree  # noqa: E402
+
+from compass_rl.metrics import Trajectory, nn_cv_series  # noqa: E402
+
+
+def _graph_segments(pos: np.ndarray, r_c: float) -> np.ndarray:
+    if r_c <= 0:
+        return np.empty((0, 2, 2))
+    pairs = cKDTree(pos).query_pairs(r_c, output_type="ndarray")
+    return pos[pairs]
+
+
+def headline_figure(traj: Trajectory, *, r_c: float = 4.0, title: str = "",
+                    snapshots: tuple[float, ...] | None = None):
+    """The fleet at three times with its communication graph and the centre-of-mass path
+    (red), every robot's speed over time, and the NN-distance CV over time.
+
+    Args:
+        traj: the flight.
+        r_c: radius of the drawn communication graph.
+        title: figure title (e.g. the command).
+        snapshots: times in seconds to draw (default: start, middle, end).
+
+    Returns:
+        The matplotlib ``Figure``.
+    """
+    times = traj.times
+    if snapshots is None:
+        snapshots = (0.0, times[-1] / 2, times[-1])
+    idx = [int(np.argmin(np.abs(times - t))) for t in snapshots]
+    fig = plt.figure(figsize=(12, 5.5), constrained_layout=True)
+    grid = fig.add_gridspec(2, 2, width_ratios=(1.3, 1))
+    ax = fig.add_subplot(grid[:, 0])
+    n = traj.pos.shape[1]
+    size = max(1.0, 30.0 / np.sqrt(n))
+    for k in idx:
+        p = traj.pos[k]
+        ax.add_collection(LineCollection(_graph_segments(p, r_c), colors="0.6", linewidths=0.3))
+        ax.scatter(p[:, 0], p[:, 1], s=size, c="k", zorder=3)
+        ax.annotate(f"{times[k]:.0f} s", (p[:, 0].mean(), p[:, 1].max() + 1.0), fontsize=9,
+                    color="0.3", ha="center", va="bottom")
+    com = traj.pos.mean(axis=1)
+    ax.plot(com[:, 0], com[:, 1], color="red", linewidth=1.5, zorder=4, label="centre of mass")
+    ax.plot(com[idx, 0], com[idx, 1], "x", color="red", zorder=5)
+    ax.set_aspect("equal")
+    ax.autoscale()
+    ax.margins(0.05, 0.12)
+    ax.set_xlabel("x, east [m]")
+    ax.set_ylabel("y, north [m]")
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title(title or f"N = {n}")
+    speed = np.linalg.norm(traj.vel, axis=-1)
+    ax_s = fig.add_subplot(grid[0, 1])
+    ax_s.plot(times, speed, color="k", alpha=min(1.0, 8.0 / n + 0.02), linewidth=0.5)
+    ax_s.plot(times, traj.target_speed, "--", color="tab:green", label="commanded")
+    ax_s.set_ylabel("speed [m/s]")
+    ax_s.legend(loc="best", fontsize=8)
+    ax_c = fig.add_subplot(grid[1, 1], sharex=ax_s)
+    ax_c.plot(times, nn_cv_series(traj), color="tab:blue")
+    ax_c.set_ylabel("NN-distance CV")
+    ax_c.set_xlabel("time [s]")
+    return fig
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Write ``fig`` atomically (temp file, then rename) and close it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=120)
+    tmp.replace(path)
+    plt.close(fig)
+    return path

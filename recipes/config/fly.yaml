@@ -1,0 +1,68 @@
+# Fly one policy under a language command, score it and draw the headline figure.
+# Every key can be overridden on the command line: python recipes/fly.py n_agents=1024 command="go east"
+
+# controller that flies: expert (the centralised oracle); trained checkpoints arrive with training
+policy: expert
+# operator command; its ground-truth heading is looked up from the words
+command: go east
+# ground-truth heading [deg, North 0, East 90, clockwise] for free text; null: look it up
+heading: null
+# target speed [m/s]; null: 5 for directions, 0 for stop
+speed: null
+# optional second command, e.g. stop; null: none
+switch_to: null
+# time [s] at which switch_to takes over
+switch_at: null
+# robots per fleet
+n_agents: 64
+# flight length [s]
+duration: 30
+# metrics are computed over the last settle_window seconds
+settle_window: 15
+# fleets flown in parallel, each from its own seed (seed, fleet)
+fleets: 1
+# base seed of the initial conditions
+seed: 0
+# folder for metrics.json and headline.png
+out_dir: outputs/fly/${now:%Y-%m-%d_%H-%M-%S}
+# show a progress bar
+progress: true
+
+env:
+  # control period [s] (paper: 0.1)
+  dt: 0.1
+  # acceleration limit [m/s^2]; actions are norm-clipped to it
+  a_max: 5.0
+  # communication radius [m] (paper: 4)
+  r_c: 4.0
+  # initial density [robots per m^2] (paper: 0.25)
+  density: 0.25
+  # initial velocity components uniform in [-init_speed, init_speed] [m/s]
+  init_speed: 5.0
+  # neighbour search: auto | dense | sparse (cell lists, O(N k) memory)
+  neighbor_mode: auto
+  # N from which auto uses cell lists
+  sparse_from: 256
+  # torch device of the simulation
+  device: cpu
+
+expert:
+  # alignment gain toward the fleet mean velocity [1/s]
+  k_align: 1.0
+  # tracking gain toward the commanded velocity [1/s]
+  k_track: 1.0
+  # cohesion pull toward the centroid at the nominal rim [m/s^2]
+  k_cohesion: 0.25
+  # peak repulsion between close robots [m/s^2]
+  k_repulsion: 6.0
+  # repulsion range [m]
+  d_repulsion: 3.0
+  # density that sets the nominal fleet radius [robots per m^2]
+  density: 0.25
+
+hydra:
+  run:
+    # hydra's own files go to the output folder, not ./outputs/<date>
+    dir: ${out_dir}
+  job:
+    chdir: false
