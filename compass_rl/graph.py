@@ -111,7 +111,8 @@ class RadiusGraph:
         B, N = self.shape
         if self.sparse:
             flat = x.reshape(B * N, -1)
-            gathered = flat.index_select(0, self.cand.reshape(-1)).reshape(*self.cand.shape, -1)
+            gathered = flat.index_select(0, self.cand.reshape(-1)).reshape(
+                *self.cand.shape, flat.shape[-1])
             return (gathered * self.mask.unsqueeze(-1)).sum(dim=1).reshape(B, N, -1)
         return self.mask.to(x.dtype) @ x
 

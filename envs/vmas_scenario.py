@@ -30,7 +30,8 @@ class LanguageFlockingScenario(BaseScenario):
     """Language flocking in VMAS under one constant command.
 
     Scenario kwargs: ``n_agents``, ``dt``, ``a_max``, ``r_c``, ``density``,
-    ``init_speed``, ``seed``, ``heading`` (deg) and ``speed`` (m/s); defaults as
+    ``init_speed``, ``init_seed`` (the native env's ``seed``: same initial states; VmasEnv's
+    own ``seed`` only seeds torch), ``heading`` (deg) and ``speed`` (m/s); defaults as
     :class:`compass_rl.config.EnvConfig`. Invalid values raise the same errors.
     """
 
@@ -41,7 +42,7 @@ class LanguageFlockingScenario(BaseScenario):
             a_max=kwargs.pop("a_max", defaults.a_max), r_c=kwargs.pop("r_c", defaults.r_c),
             density=kwargs.pop("density", defaults.density),
             init_speed=kwargs.pop("init_speed", defaults.init_speed),
-            seed=kwargs.pop("seed", defaults.seed))
+            seed=kwargs.pop("init_seed", defaults.seed))
         heading = float(kwargs.pop("heading", 90.0))
         speed = float(kwargs.pop("speed", CRUISE_SPEED))
         ScenarioUtils.check_kwargs_consumed(kwargs)

@@ -1,0 +1,96 @@
+"""Flock metrics on constructed cases, and heading conventions."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from compass_rl.headings import heading_to_velocity, lookup_command, velocity_to_heading
+from compass_rl.metrics import (Trajectory, com_heading_deg, flock_metrics, fragments,
+                                heading_error_deg, nn_cv, velocity_variance)
+
+
+def _lattice(n_side, spacing=2.0):
+    xs, ys = np.meshgrid(np.arange(n_side) * spacing, np.arange(n_side) * spacing)
+    return np.stack([xs.ravel(), ys.ravel()], axis=-1).astype(float)
+
+
+def test_two_separated_clusters_are_two_fragments():
+    a = _lattice(3)
+    b = _lattice(3) + 100.0
+    assert fragments(np.concatenate([a, b]), r_c=4.0) == 2
+    assert fragments(a, r_c=4.0) == 1
+    assert fragments(a, r_c=1.0) == 9  # spacing 2 > r_c: all isolated
+
+
+def test_perfect_lattice_has_zero_cv_and_clumps_do_not():
+    assert nn_cv(_lattice(5)) == pytest.approx(0.0, abs=1e-12)
+    clumped = np.concatenate([_lattice(3, spacing=0.5), _lattice(3, spacing=3.0) + 20])
+    assert nn_cv(clumped) > 0.5
+
+
+@pytest.mark.parametrize("offset", [0.0, 3.0, -10.0, 45.0, 179.0])
+def test_known_heading_offsets(offset):
+    target = 350.0
+    heading = (target + offset) % 360
+    vel = heading_to_velocity(torch.full((20,), heading), torch.full((20,), 5.0)).numpy()
+    traj = Trajectory(pos=np.tile(_lattice(2)[None], (20, 1, 1)),
+                      vel=np.tile(vel[:, None, :], (1, 4, 1)),
+                      target_heading=np.full(20, target), target_speed=np.full(20, 5.0), dt=0.1)
+    m = flock_metrics(traj, settle_window=1.0)
+    assert m["heading_error_deg"] == pytest.approx(abs(offset), abs=1e-3)
+    assert m["mean_speed"] == pytest.approx(5.0)
+    assert m["velocity_variance"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_heading_error_formula_wraps():
+    assert heading_error_deg(359.0, 1.0) == pytest.approx(2.0)
+    assert heading_error_deg(90.0, 270.0) == pytest.approx(180.0)
+    assert heading_error_deg(10.0, 350.0) == pytest.approx(20.0)
+
+
+def test_velocity_variance_and_com_heading():
+    vel = np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 2.0], [0.0, 2.0]])
+    assert velocity_variance(vel) == pytest.approx((2.0 + 2.0 + 1.0 + 1.0) / 4)  # mean (0, 1)
+    assert com_heading_deg(vel) == pytest.approx(0.0)  # mean (0, 1): north
+
+
+def test_stop_window_has_no_heading_error():
+    traj = Trajectory(pos=np.tile(_lattice(2)[None], (5, 1, 1)), vel=np.zeros((5, 4, 2)),
+                      target_heading=np.zeros(5), target_speed=np.zeros(5), dt=0.1)
+    m = flock_metrics(traj, settle_window=0.2)
+    assert m["heading_error_deg"] is None and m["mean_speed"] == 0.0
+
+
+def test_aeronautical_convention():
+    v = heading_to_velocity(torch.tensor([0.0, 90.0, 180.0, 270.0]), torch.tensor(2.0))
+    torch.testing.assert_close(v, torch.tensor([[0.0, 2.0], [2.0, 0.0], [0.0, -2.0], [-2.0, 0.0]]),
+                               atol=1e-6, rtol=0)
+    torch.testing.assert_close(velocity_to_heading(v), torch.tensor([0.0, 90.0, 180.0, 270.0]))
+
+
+@pytest.mark.parametrize("text, heading, speed", [
+    ("go east", 90.0, 5.0), ("head North-East", 45.0, 5.0), ("go NE", 45.0, 5.0),
+    ("navigate North-northeast", 22.5, 5.0), ("toward three o'clock", 90.0, 5.0),
+    ("fly toward twelve o'clock", 0.0, 5.0), ("travel 135.5", 135.5, 5.0),
+    ("stop.", None, 0.0), ("Hold position", None, 0.0), ("steer south west", 225.0, 5.0),
+])
+def test_lookup_command(text, heading, speed):
+    assert lookup_command(text) == (heading, speed)
+
+
+def test_metrics_on_real_expert_flight_match_settled_state():
+    from compass_rl.config import EnvConfig, ExpertConfig
+    from compass_rl.envs import make_env
+    from compass_rl.envs.builders import make_schedule
+    from compass_rl.flight import fly, make_expert
+
+    cfg = EnvConfig(n_agents=16, batch_size=2)
+    env = make_env(config=cfg, schedule=make_schedule(command="go north"))
+    ro = fly(env, make_expert(config=ExpertConfig(), env_config=cfg), duration=20)
+    traj = Trajectory.from_rollout(ro, dt=cfg.dt, fleet=1)
+    assert traj.pos.shape == (201, 16, 2)
+    assert math.isclose(traj.times[-1], 20.0)
+    m = flock_metrics(traj, settle_window=5)
+    assert m["target_heading"] == 0.0 and m["heading_error_deg"] < 0.5

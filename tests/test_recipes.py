@@ -1,0 +1,99 @@
+"""Entry points run as a user runs them: fly.py, the benchmark, the README's commands."""
+
+import json
+import re
+import shlex
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(args, **kwargs):
+    return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600, **kwargs)
+
+
+def test_fly_writes_metrics_and_figure(tmp_path):
+    out = tmp_path / "fly"
+    proc = _run(["recipes/fly.py", "policy=expert", "n_agents=32", "command=go east",
+                 "duration=20", "settle_window=5", "progress=false", f"out_dir={out}"])
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["n_agents"] == 32 and summary["target_heading"] == 90.0
+    assert summary["heading_error_deg"] < 0.5 and summary["fragments"] == 1
+    saved = json.loads((out / "metrics.json").read_text())
+    assert saved["summary"] == summary and len(saved["per_fleet"]) == 1
+    assert (out / "headline.png").stat().st_size > 10_000
+
+
+def test_fly_free_text_with_heading_and_stop_switch(tmp_path):
+    proc = _run(["recipes/fly.py", "n_agents=16", "command=head for the hills", "heading=200",
+                 "switch_to=stop", "switch_at=5", "duration=10", "fleets=2", "progress=false",
+                 f"out_dir={tmp_path}"])
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["target_speed"] == 0.0 and summary["heading_error_deg"] is None
+
+
+@pytest.mark.parametrize("override, message", [
+    ("command=do a barrel roll", "unknown command 'do a barrel roll'"),
+    ("n_agents=0", "n_agents=0 is invalid"),
+    ("env.r_c=-1", "r_c=-1"),
+    ("env.dt=0", "dt=0"),
+    ("policy=nope", "policy='nope' is unknown"),
+])
+def test_fly_bad_input_fails_before_flying(tmp_path, override, message):
+    proc = _run(["recipes/fly.py", override, "progress=false", f"out_dir={tmp_path}"])
+    assert proc.returncode != 0
+    assert message in proc.stderr
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_env_step_benchmark_runs():
+    proc = _run(["benchmarks/env_step.py", "--sizes", "16", "1024", "--fleets", "1",
+                 "--native-steps", "2", "--vmas-steps", "1"])
+    assert proc.returncode == 0, proc.stderr
+    last = proc.stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"env_speedup_vs_vmas_N1024=\d+(\.\d+)?", last)
+
+
+def test_wheel_maps_envs_and_modules_into_the_package(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps",
+                           "--no-build-isolation", "-q", "-w", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    names = zipfile.ZipFile(next(tmp_path.glob("compass_rl-*.whl"))).namelist()
+    for path in ("compass_rl/envs/flocking.py", "compass_rl/envs/vmas_scenario.py",
+                 "compass_rl/modules/__init__.py", "compass_rl/expert.py"):
+        assert path in names
+    assert not any(n.startswith(("envs/", "modules/", "tests/")) for n in names)
+
+
+def test_readme_quick_start_is_two_make_targets():
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"## Quick start\n.*?```(?:bash)?\n(.*?)```", readme, re.S).group(1)
+    commands = [line for line in block.splitlines() if line.strip()]
+    assert commands == ["make demo", "make test"]
+    makefile = (ROOT / "Makefile").read_text()
+    assert re.search(r"^demo:", makefile, re.M) and re.search(r"^test:", makefile, re.M)
+    assert "bash" in (ROOT / ".ci" / "run").read_text() and "make test" in (ROOT / ".ci" / "run").read_text()
+
+
+@pytest.mark.slow
+def test_readme_fly_command_at_1024(tmp_path):
+    """The README's own example, run by the shell verbatim (plus an output folder)."""
+    readme = (ROOT / "README.md").read_text()
+    line = next(l for l in readme.splitlines()
+                if l.startswith("python recipes/fly.py policy=expert n_agents=1024"))
+    command = f"{shlex.quote(sys.executable)} {line[len('python '):]} progress=false out_dir={tmp_path}"
+    proc = subprocess.run(["bash", "-c", command], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["n_agents"] == 1024 and summary["fragments"] == 1
+    assert summary["heading_error_deg"] < 0.5 and summary["duration"] == 30.0
