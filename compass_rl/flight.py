@@ -10,6 +10,7 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
+from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.expert import CentralizedExpert
 from compass_rl.metrics import Trajectory, flock_metrics
@@ -24,8 +25,6 @@ def make_expert(*, config: ExpertConfig, env_config: EnvConfig, relabel: bool = 
         env_config: the env it flies in.
         relabel: write ``("agents", "expert_action")`` instead of the executed action.
     """
-    from compass_rl import keys
-
     return CentralizedExpert(config=config, a_max=env_config.a_max, sparse=env_config.use_sparse,
                              out_key=keys.EXPERT_ACTION if relabel else keys.ACTION)
 

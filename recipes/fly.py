@@ -26,8 +26,9 @@ from compass_rl.plots import headline_figure, save_figure
 @hydra.main(version_base="1.3", config_path="config", config_name="fly")
 def main(cfg: DictConfig) -> None:
     # config
-    env_config = EnvConfig(n_agents=int(cfg.n_agents), batch_size=int(cfg.fleets),
-                           seed=int(cfg.seed), **OmegaConf.to_container(cfg.env))
+    env_config = dataclass_from_mapping(EnvConfig, {
+        **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": cfg.fleets,
+        "seed": cfg.seed})
     expert_config = dataclass_from_mapping(ExpertConfig, OmegaConf.to_container(cfg.expert))
     schedule = make_schedule(command=str(cfg.command), heading=cfg.heading, speed=cfg.speed,
                              switch_to=cfg.switch_to, switch_at=cfg.switch_at)

@@ -97,3 +97,17 @@ def test_readme_fly_command_at_1024(tmp_path):
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["n_agents"] == 1024 and summary["fragments"] == 1
     assert summary["heading_error_deg"] < 0.5 and summary["duration"] == 30.0
+
+
+def test_normal_install_imports_from_site_packages(tmp_path):
+    target = tmp_path / "site"
+    proc = subprocess.run([sys.executable, "-m", "pip", "install", str(ROOT), "--no-deps",
+                           "--no-build-isolation", "-q", "--target", str(target)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    code = ("import compass_rl.envs, compass_rl.modules; from compass_rl.envs import make_env; "
+            "print(compass_rl.envs.__file__)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120, env={"PYTHONPATH": str(target), "PATH": ""})
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().startswith(str(target))
