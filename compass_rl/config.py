@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
+from compass_rl.corpus import build_corpus
 from compass_rl.headings import CRUISE_SPEED, lookup_command
 
 
@@ -119,10 +120,18 @@ class Command:
                   prompt_index: int | Sequence[int] = -1) -> "Command":
         """Build a command, reading its ground truth from ``text`` unless ``heading`` is given.
 
+        A corpus prompt (exact text) takes its human-decoded heading, speed and corpus
+        index; other text is read by :func:`compass_rl.headings.lookup_command`.
+
         Raises:
             ValueError: when ``text`` has no known heading and ``heading`` is ``None``.
         """
-        if heading is None:
+        prompt = build_corpus().find(text)
+        if prompt is not None and prompt_index == -1:
+            prompt_index = prompt.index
+        if heading is None and prompt is not None:
+            heading, default_speed = prompt.heading, prompt.speed
+        elif heading is None:
             heading, default_speed = lookup_command(text)
         else:
             default_speed = CRUISE_SPEED

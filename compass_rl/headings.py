@@ -66,9 +66,10 @@ def lookup_command(text: str) -> tuple[float | None, float]:
     """Ground-truth (heading, speed) of a plain operator command.
 
     Understands stop phrasings, the 16-point rose written out or abbreviated
-    ("go east", "head NE", "navigate North-northeast"), clock positions with twelve at
-    the top ("toward three o'clock") and numeric bearings ("travel 135.5"). The full
-    command corpus of the language layer supersedes this for corpus prompts.
+    ("go east", "head NE", "navigate North-northeast"), its opposites ("the opposite of
+    South"), clock positions with twelve at the top ("toward three o'clock") and numeric
+    bearings ("travel 135.5"). :meth:`compass_rl.config.Command.from_text` asks the
+    command corpus first, so corpus prompts get their human-decoded ground truth.
 
     Args:
         text: the operator's command.
@@ -83,9 +84,10 @@ def lookup_command(text: str) -> tuple[float | None, float]:
     words = re.findall(r"[a-z]+(?:-[a-z]+)*", norm)
     if any(w in norm for w in _STOP_WORDS if " " in w) or any(w in _STOP_WORDS for w in words):
         return None, 0.0
+    flip = 180.0 if re.search(r"\b(opposite|reverse of|away from)\b", norm) else 0.0
     for word in words:
         if word in _ROSE16:
-            return _ROSE16[word], CRUISE_SPEED
+            return (_ROSE16[word] + flip) % 360.0, CRUISE_SPEED
     for word in re.findall(r"\b[a-zA-Z]{1,3}\b", text):
         if word.isupper() and word.lower() in _ABBREV:
             return _ROSE16[_ABBREV[word.lower()]], CRUISE_SPEED

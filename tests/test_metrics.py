@@ -75,6 +75,7 @@ def test_aeronautical_convention():
     ("navigate North-northeast", 22.5, 5.0), ("toward three o'clock", 90.0, 5.0),
     ("fly toward twelve o'clock", 0.0, 5.0), ("travel 135.5", 135.5, 5.0),
     ("stop.", None, 0.0), ("Hold position", None, 0.0), ("steer south west", 225.0, 5.0),
+    ("the opposite of south", 0.0, 5.0), ("away from the West", 90.0, 5.0),
 ])
 def test_lookup_command(text, heading, speed):
     assert lookup_command(text) == (heading, speed)
