@@ -21,6 +21,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from compass_rl import keys
 from compass_rl.config import ExpertConfig
+from compass_rl.envs.dynamics import clip_norm
 from compass_rl.graph import RadiusGraph
 from compass_rl.headings import heading_to_velocity
 
@@ -40,9 +41,7 @@ def expert_acceleration(pos: torch.Tensor, vel: torch.Tensor, target_vel: torch.
         return -disp * w.unsqueeze(-1)
 
     repulsion = config.k_repulsion * RadiusGraph.build(pos, radius=d_r, sparse=sparse).sum_edges(push)
-    u = align + track + cohesion + repulsion
-    norm = u.norm(dim=-1, keepdim=True)
-    return u * torch.clamp(a_max / norm.clamp_min(1e-12), max=1.0)
+    return clip_norm(align + track + cohesion + repulsion, a_max)
 
 
 class CentralizedExpert(TensorDictModuleBase):
