@@ -3,8 +3,8 @@
 Robots ``i != j`` of one fleet are neighbours iff ``||p_j - p_i|| <= radius``. The
 dense form costs ``O(B N^2)`` memory; the sparse form bins robots into square cells of
 side ``radius`` and only compares robots in adjacent cells (padded neighbour lists), so
-its memory is ``O(B N k)`` for ``k`` candidates per robot. Both expose the same reductions, so
-callers never branch on the representation.
+its memory is ``O(B N k)`` for ``k`` candidates per robot. Both expose the same
+reductions, so callers never branch on the representation.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ from typing import Callable
 import torch
 
 EdgeFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
 
 def neighbor_candidates(pos: torch.Tensor, radius: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Candidate neighbours of every robot by cell lists, padded to a common width ``K``.

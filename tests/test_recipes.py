@@ -96,8 +96,9 @@ def test_readme_fly_command_at_1024(tmp_path):
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["n_agents"] == 1024 and summary["fragments"] == 1
-    flight_seconds = summary["duration"]  # simulated time, not wall-clock
-    assert summary["heading_error_deg"] < 0.5 and flight_seconds == 30.0
+    simulated = summary["duration"]  # simulated flight length, not wall-clock
+    assert summary["heading_error_deg"] < 0.5
+    assert simulated == 30.0
 
 
 def test_normal_install_imports_from_site_packages(tmp_path):
