@@ -26,3 +26,11 @@ EXPERT_ACTION = (AGENTS, "expert_action")
 REWARD = (AGENTS, "reward")
 #: Simulation time ``[B, 1]`` (s) of the state.
 TIME = "time"
+#: Index of each robot's program (prompt + trace) in the reasoner's prefix cache ``[B, N]``.
+PROGRAM_INDEX = (AGENTS, "program_index")
+#: Feedback token ``f_i`` in the LM's embedding space ``[B, N, d_LM]`` (zeros before the first π).
+FEEDBACK = (AGENTS, "feedback")
+#: Reasoning state ``z_i``: the goal token's hidden state after ``ell`` layers ``[B, N, d_LM]``.
+Z = (AGENTS, "z")
+#: The backbone's output token ``π_i`` ``[B, N, d_backbone]`` (read by action head and ψ).
+PI = (AGENTS, "pi")

@@ -1,0 +1,65 @@
+"""FeedbackAdapter ψ: the backbone's output token π_i → the feedback token f_i (LM space)."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from compass_rl.keys import FEEDBACK, PI
+
+
+class FeedbackAdapter(TensorDictModuleBase):
+    """ψ: an MLP from π (``[*, in_features]``) to the LM's embedding space (``[*, d_LM]``).
+
+    The input is layer-normalised, so the initial feedback does not depend on the
+    backbone's scale; the output layer is then scaled at construction so that the feedback
+    token's mean norm equals ``token_norm`` (pass the engine's
+    :meth:`~compass_rl.engines.Engine.embedding_norm`): a feedback token starts on the
+    scale of the LM's own tokens.
+
+    Args:
+        in_features: width of π.
+        embedding_dim: ``d_LM`` of the engine.
+        token_norm: target mean norm of the feedback tokens at initialisation.
+        hidden: width of the hidden layer.
+        in_key: where π is read.
+        out_key: where f is written.
+        seed: initialisation seed.
+
+    Examples:
+        >>> psi = FeedbackAdapter(in_features=256, embedding_dim=576, token_norm=3.2)
+        >>> psi.adapt(torch.randn(64, 256)).norm(dim=-1).mean().item()  # doctest: +SKIP
+        3.2
+    """
+
+    def __init__(self, *, in_features: int, embedding_dim: int, token_norm: float,
+                 hidden: int = 256, in_key=PI, out_key=FEEDBACK, seed: int = 0):
+        super().__init__()
+        for name, value in (("in_features", in_features), ("embedding_dim", embedding_dim),
+                            ("hidden", hidden)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} is invalid: it must be a positive integer")
+        if not token_norm > 0:
+            raise ValueError(f"token_norm={token_norm!r} is invalid: pass the engine's "
+                             "embedding_norm() (> 0)")
+        self.in_keys = [in_key]
+        self.out_keys = [out_key]
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            self.net = nn.Sequential(nn.LayerNorm(in_features), nn.Linear(in_features, hidden),
+                                     nn.GELU(), nn.Linear(hidden, embedding_dim))
+            with torch.no_grad():
+                probe = self.net(torch.randn(4096, in_features)).norm(dim=-1).mean()
+                scale = token_norm / float(probe)
+                self.net[-1].weight.mul_(scale)
+                self.net[-1].bias.mul_(scale)
+
+    def adapt(self, pi: torch.Tensor) -> torch.Tensor:
+        """f = ψ(π)."""
+        return self.net(pi)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], self.adapt(tensordict.get(self.in_keys[0])))
+        return tensordict

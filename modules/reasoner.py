@@ -1,0 +1,327 @@
+"""LMReasoner: the latent reasoning update z_i = φ_{1:ℓ}(P_i ‖ T_i ‖ f_i ‖ g).
+
+The prefix P ‖ T (wrapped prompt and thinking trace) runs once through the first ℓ layers
+and its keys and values are kept (:class:`PrefixCache`, one entry per distinct program,
+shared by every robot that reads it). At every reasoning step only the two loop tokens run,
+as input embeddings, against a fresh cache built from those stored tensors (a transformers
+cache object is mutated by every call, so it is never reused across steps). Because of
+causal masking no language token attends to f or g, so the cached step equals a full
+forward of the whole program.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+from transformers import Cache, DynamicCache
+from transformers.cache_utils import DynamicLayer
+
+from compass_rl.engines import Engine
+from compass_rl.keys import FEEDBACK, PROGRAM_INDEX, Z
+
+#: f and g.
+LOOP_TOKENS = 2
+
+
+@dataclass
+class PrefixCache:
+    """Keys and values of distinct programs after the first ℓ layers (left-padded).
+
+    Each buffer ends with ``LOOP_TOKENS`` free slots, where a step writes the loop tokens'
+    keys and values instead of concatenating them onto a copy of the prefix.
+
+    Attributes:
+        keys: per layer ``[U, kv_heads, T + LOOP_TOKENS, head_dim]``.
+        values: per layer, as ``keys``.
+        mask: ``[U, T]`` 1 on real tokens, 0 on left padding.
+        lengths: ``[U]`` real tokens per program.
+    """
+
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
+    mask: torch.Tensor
+    lengths: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.lengths.numel())
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the stored keys and values."""
+        return sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
+
+
+def unique_programs(programs: list[list[int]]) -> tuple[list[list[int]], torch.Tensor]:
+    """Distinct programs and, per input, the index of its distinct program.
+
+    Examples:
+        >>> unique_programs([[1, 2], [3], [1, 2]])
+        ([[1, 2], [3]], tensor([0, 1, 0]))
+    """
+    seen: dict[tuple[int, ...], int] = {}
+    index = [seen.setdefault(tuple(p), len(seen)) for p in programs]
+    return [list(p) for p in seen], torch.tensor(index, dtype=torch.long)
+
+
+class LMReasoner(TensorDictModuleBase):
+    """Maps each robot's program and feedback token to its reasoning state ``z``.
+
+    The LM stays frozen and outside this module's parameters (checkpoints hold only the
+    goal token and the standardisation statistics); gradients reach ``goal`` and, through
+    the ``feedback`` input, the adapter ψ and the backbone.
+
+    Reads ``("agents", "feedback")`` ``[*, d_LM]`` and ``("agents", "program_index")``
+    ``[*]`` (row of :attr:`prefix`); writes ``("agents", "z")`` ``[*, d_LM]``, standardised
+    per dimension with the statistics set by :meth:`calibrate` (identity until then).
+
+    Args:
+        engine: the reasoning engine (its ``ell`` is the extraction depth).
+        seed: initialisation seed of the goal token.
+        chunk_size: programs encoded per batch when the prefix cache is built.
+
+    Examples:
+        >>> from compass_rl.engines import engine_config, make_engine
+        >>> engine = make_engine(engine_config("tiny"))
+        >>> reasoner = LMReasoner(engine=engine)
+        >>> reasoner.set_programs([engine.prompt_ids("go east")])
+        >>> td = TensorDict({"agents": {"feedback": torch.zeros(1, 3, 64),
+        ...                             "program_index": torch.zeros(1, 3, dtype=torch.long)}},
+        ...                 batch_size=[1])
+        >>> reasoner(td)["agents", "z"].shape
+        torch.Size([1, 3, 64])
+    """
+
+    def __init__(self, *, engine: Engine, seed: int = 0, chunk_size: int = 16):
+        super().__init__()
+        if not isinstance(engine, Engine):
+            raise TypeError(f"engine must be a compass_rl Engine, got {type(engine).__name__}: "
+                            "build one with compass_rl.engines.make_engine")
+        if chunk_size < 1:
+            raise ValueError(f"chunk_size={chunk_size} is invalid: it must be >= 1")
+        self.in_keys = [FEEDBACK, PROGRAM_INDEX]
+        self.out_keys = [Z]
+        self.engine = engine  # a plain attribute: the frozen LM is not a parameter of ours
+        self.chunk_size = chunk_size
+        d = engine.hidden_size
+        gen = torch.Generator().manual_seed(seed)
+        direction = torch.randn(d, generator=gen)
+        # On the scale of the LM's own tokens; it need not lie on the language manifold.
+        goal = direction / direction.norm() * engine.embedding_norm()
+        self.goal = nn.Parameter(goal.to(device=engine.device, dtype=engine.dtype))
+        self.register_buffer("z_mean", torch.zeros(d, device=engine.device))
+        self.register_buffer("z_std", torch.ones(d, device=engine.device))
+        self.prefix: PrefixCache | None = None
+        # Grouped-query attention inside SDPA instead of repeating K/V per query head: the
+        # loop step is bound by K/V memory traffic, and on CPU this saves ~40% of it.
+        self.sdpa_gqa = engine.device.type == "cpu"
+
+    def _attention(self):
+        """Context in which transformers' SDPA path uses grouped-query attention natively."""
+        if not self.sdpa_gqa:
+            return contextlib.nullcontext()
+        return _environ("TRANSFORMERS_SDPA_FORCE_GQA", "1")
+
+    @property
+    def embedding_dim(self) -> int:
+        """``d_LM``: the width of ``f``, ``g`` and ``z``."""
+        return self.engine.hidden_size
+
+    # ----------------------------------------------------------------- the prefix cache
+    @torch.no_grad()
+    def encode(self, programs: list[list[int]]) -> PrefixCache:
+        """Run each program P ‖ T once through the first ℓ layers and keep its keys/values."""
+        if not programs:
+            raise ValueError("no programs given: pass one token-id list per distinct program")
+        for k, p in enumerate(programs):
+            if len(p) == 0:
+                raise ValueError(f"program {k} is empty: a program needs at least the prompt")
+            self.engine.check_length(len(p), what=f"program {k}")
+        decoder = self.engine.decoder()
+        width = max(len(p) for p in programs)
+        ids, mask = _left_pad(programs, width, pad=self.engine.tokenizer.pad_token_id,
+                              device=self.engine.device)
+        keys: list[list[torch.Tensor]] = []
+        values: list[list[torch.Tensor]] = []
+        for start in range(0, len(programs), self.chunk_size):
+            sl = slice(start, start + self.chunk_size)
+            cache = DynamicCache(config=decoder.config)
+            with self._attention():
+                decoder(input_ids=ids[sl], attention_mask=mask[sl],
+                        position_ids=_positions(mask[sl]), cache=cache, use_cache=True)
+            for layer, (k, v, *_) in enumerate(cache):
+                if start == 0:
+                    keys.append([])
+                    values.append([])
+                keys[layer].append(k)
+                values[layer].append(v)
+        return PrefixCache(keys=[_with_slots(k) for k in keys],
+                           values=[_with_slots(v) for v in values], mask=mask,
+                           lengths=mask.sum(-1))
+
+    def set_programs(self, programs: list[list[int]]) -> None:
+        """Encode ``programs`` (distinct P ‖ T token lists) as :attr:`prefix`."""
+        self.prefix = self.encode(programs)
+
+    # ----------------------------------------------------------------- the latent update
+    def step(self, feedback: torch.Tensor, index: torch.Tensor,
+             prefix: PrefixCache | None = None) -> torch.Tensor:
+        """Reasoning states of robots reading programs ``index`` with feedback tokens.
+
+        Args:
+            feedback: ``[*, d_LM]`` feedback tokens f.
+            index: ``[*]`` row of ``prefix`` each robot reads.
+            prefix: the cache to read; defaults to :attr:`prefix`.
+
+        Returns:
+            ``[*, d_LM]`` standardised reasoning states (float32).
+        """
+        prefix = self.prefix if prefix is None else prefix
+        if prefix is None:
+            raise RuntimeError("the reasoner has no programs: call set_programs(...) first")
+        lead = index.shape
+        if feedback.shape != (*lead, self.embedding_dim):
+            raise ValueError(f"feedback has shape {tuple(feedback.shape)}, expected "
+                             f"{(*lead, self.embedding_dim)} (d_LM of engine "
+                             f"{self.engine.config.name!r})")
+        flat = index.reshape(-1).to(prefix.mask.device)
+        if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= len(prefix)):
+            raise IndexError(f"program_index must lie in [0, {len(prefix)}): the prefix cache "
+                             f"holds {len(prefix)} programs")
+        rows = flat.numel()
+        decoder = self.engine.decoder()
+        identity = rows == len(prefix) and torch.equal(flat, torch.arange(rows, device=flat.device))
+        if identity and not torch.is_grad_enabled():
+            select = _same  # robots read their own rows: write the loop slots in place
+        elif identity:
+            select = torch.clone  # a graph keeps the buffer: the next step must not overwrite it
+        else:
+            select = lambda t: t.index_select(0, flat)  # noqa: E731
+        length = prefix.mask.shape[-1]
+        cache = Cache(layers=[_LoopLayer(select(k), select(v), length)
+                              for k, v in zip(prefix.keys, prefix.values)])
+        f = feedback.reshape(rows, 1, -1).to(self.goal.dtype)
+        g = self.goal.expand(rows, 1, -1)
+        mask = torch.cat([prefix.mask[flat], prefix.mask.new_ones(rows, LOOP_TOKENS)], dim=-1)
+        positions = prefix.lengths[flat][:, None] + torch.arange(LOOP_TOKENS, device=mask.device)
+        with self._attention():
+            out = decoder(inputs_embeds=torch.cat([f, g], dim=1), attention_mask=mask,
+                          position_ids=positions, cache=cache, use_cache=True)
+        z = out.last_hidden_state[:, -1].float()
+        return self._standardise(z).reshape(*lead, -1)
+
+    def full_forward(self, feedback: torch.Tensor, programs: list[list[int]]) -> torch.Tensor:
+        """Reference: the whole program [P ‖ T ‖ f ‖ g] per robot, without any cache.
+
+        Args:
+            feedback: ``[R, d_LM]``.
+            programs: ``R`` token-id lists.
+        """
+        if feedback.shape != (len(programs), self.embedding_dim):
+            raise ValueError(f"feedback has shape {tuple(feedback.shape)}, expected "
+                             f"{(len(programs), self.embedding_dim)}")
+        width = max(len(p) for p in programs)
+        ids, mask = _left_pad(programs, width, pad=self.engine.tokenizer.pad_token_id,
+                              device=self.engine.device)
+        rows = len(programs)
+        embeds = torch.cat([self.engine.embed(ids), feedback[:, None].to(self.goal.dtype),
+                            self.goal.expand(rows, 1, -1)], dim=1)
+        mask = torch.cat([mask, mask.new_ones(rows, LOOP_TOKENS)], dim=-1)
+        with self._attention():
+            out = self.engine.decoder()(inputs_embeds=embeds, attention_mask=mask,
+                                        position_ids=_positions(mask), use_cache=False)
+        return self._standardise(out.last_hidden_state[:, -1].float())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        z = self.step(tensordict.get(FEEDBACK), tensordict.get(PROGRAM_INDEX))
+        tensordict.set(Z, z)
+        return tensordict
+
+    # ----------------------------------------------------------------- standardisation
+    @torch.no_grad()
+    def calibrate(self, z_raw: torch.Tensor, *, eps: float = 1e-3) -> None:
+        """Set the per-dimension mean and std from raw states ``[M, d_LM]``.
+
+        LM hidden states carry a few dimensions with huge, nearly constant values; without
+        this, they drown the command in the backbone's input.
+        """
+        if z_raw.ndim != 2 or z_raw.shape[-1] != self.embedding_dim or z_raw.shape[0] < 2:
+            raise ValueError(f"calibrate needs raw states [M >= 2, {self.embedding_dim}], got "
+                             f"{tuple(z_raw.shape)}")
+        self.z_mean.copy_(z_raw.mean(0))
+        self.z_std.copy_(z_raw.std(0).clamp_min(eps))
+
+    def reset_standardisation(self) -> None:
+        """Back to the identity (raw states)."""
+        self.z_mean.zero_()
+        self.z_std.fill_(1.0)
+
+    def _standardise(self, z: torch.Tensor) -> torch.Tensor:
+        return (z - self.z_mean) / self.z_std
+
+
+@contextlib.contextmanager
+def _environ(name: str, value: str):
+    old = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = old
+
+
+def _left_pad(programs, width, *, pad, device):
+    ids = torch.full((len(programs), width), pad, dtype=torch.long, device=device)
+    mask = torch.zeros((len(programs), width), dtype=torch.long, device=device)
+    for row, p in enumerate(programs):
+        ids[row, width - len(p):] = torch.as_tensor(p, dtype=torch.long)
+        mask[row, width - len(p):] = 1
+    return ids, mask
+
+
+def _positions(mask: torch.Tensor) -> torch.Tensor:
+    """Position ids that start at 0 on each row's first real token."""
+    return (mask.cumsum(-1) - 1).clamp_min(0)
+
+
+def _with_slots(chunks: list[torch.Tensor]) -> torch.Tensor:
+    """Concatenate per-chunk keys/values and append ``LOOP_TOKENS`` free slots."""
+    t = torch.cat(chunks)
+    out = t.new_zeros(*t.shape[:-2], t.shape[-2] + LOOP_TOKENS, t.shape[-1])
+    out[..., : t.shape[-2], :] = t
+    return out
+
+
+def _same(t: torch.Tensor) -> torch.Tensor:
+    return t
+
+
+class _LoopLayer(DynamicLayer):
+    """One layer's prefix keys/values; the loop tokens go into the free slots at its end.
+
+    The prefix part of the buffer is never written: only the last ``LOOP_TOKENS`` slots,
+    which every step overwrites before reading.
+    """
+
+    def __init__(self, keys: torch.Tensor, values: torch.Tensor, length: int):
+        super().__init__()
+        self.lazy_initialization(keys, values)
+        self.keys, self.values, self.length = keys, values, length
+
+    def update(self, key_states, value_states, *args, **kwargs):
+        if key_states.shape[-2] != LOOP_TOKENS:
+            raise RuntimeError(f"a reasoning step runs exactly {LOOP_TOKENS} loop tokens")
+        self.keys[..., self.length:, :] = key_states
+        self.values[..., self.length:, :] = value_states
+        return self.keys, self.values
+
+    def get_seq_length(self) -> int:
+        return self.length

@@ -1,0 +1,17 @@
+# Any Hugging Face causal LM: python recipes/generate_traces.py engine=hf engine.source=<hub id or folder>
+# engine name (part of every trace key)
+name: hf
+# tiny | gguf | pretrained
+kind: pretrained
+# hub id or local folder (required)
+source: null
+# never contact the hub
+local_files_only: false
+# extraction depth ell in [1, L]: z is read after the first ell layers; null: the last layer
+ell: null
+# weights' dtype: float32 | bfloat16 | float16
+dtype: float32
+# torch device of the LM
+device: cpu
+# longest program accepted [tokens]; null: the model's max_position_embeddings
+max_context: null

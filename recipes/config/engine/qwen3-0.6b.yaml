@@ -1,0 +1,17 @@
+# Qwen/Qwen3-0.6B from the Hugging Face hub or its local cache (28 layers).
+# engine name (part of every trace key)
+name: qwen3-0.6b
+# tiny | gguf | pretrained
+kind: pretrained
+# hub id or local folder; offline, point it at a folder holding the downloaded model
+source: Qwen/Qwen3-0.6B
+# never contact the hub (set true on offline machines with the model cached)
+local_files_only: false
+# extraction depth ell in [1, L]: z is read after the first ell layers; null: the last layer
+ell: null
+# weights' dtype: float32 | bfloat16 | float16
+dtype: float32
+# torch device of the LM
+device: cpu
+# longest program accepted [tokens]; null: the model's max_position_embeddings
+max_context: null

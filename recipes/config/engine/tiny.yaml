@@ -1,0 +1,19 @@
+# A randomly initialised small Qwen3-architecture LM with a byte-level tokenizer (tests, smoke runs).
+# engine name (part of every trace key)
+name: tiny
+# tiny | gguf | pretrained
+kind: tiny
+# decoder layers L
+num_layers: 4
+# width d_LM (divisible by 16)
+hidden_size: 64
+# initialisation seed
+seed: 0
+# extraction depth ell in [1, L]: z is read after the first ell layers; null: the last layer
+ell: null
+# weights' dtype: float32 | bfloat16 | float16
+dtype: float32
+# torch device of the LM
+device: cpu
+# longest program accepted [tokens]; null: the model's max_position_embeddings
+max_context: null

@@ -1,0 +1,40 @@
+"""Sample thinking traces for corpus prompts and store them (resumable).
+
+    python recipes/generate_traces.py engine=smollm2 k=8 prompts.per_class=4
+    python -m compass_rl.traces list outputs/traces/smollm2
+
+The last line of output is one JSON object with the counts (prompts, reused, sampled,
+corrupt) and the store's folder.
+"""
+
+import json
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from compass_rl.engines import EngineConfig, make_engine
+from compass_rl.flight import dataclass_from_mapping
+from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, select_prompts
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="generate_traces")
+def main(cfg: DictConfig) -> None:
+    # config
+    engine_config = dataclass_from_mapping(EngineConfig, OmegaConf.to_container(cfg.engine))
+    sampling = dataclass_from_mapping(SamplingConfig, OmegaConf.to_container(cfg.sampling))
+    sel = OmegaConf.to_container(cfg.prompts)
+    prompts = select_prompts(split=sel["split"], classes=sel["classes"],
+                             per_class=sel["per_class"], text=sel["text"],
+                             seed=sel["corpus_seed"])
+    # engine and store
+    engine = make_engine(engine_config)
+    store = TraceStore(cfg.traces_dir, engine=engine.identity)
+    # sampling
+    stats = generate_traces(engine, store, prompts, k=int(cfg.k), sampling=sampling,
+                            seed=int(cfg.seed), rose=int(cfg.rose),
+                            batch_size=int(cfg.batch_size), progress=bool(cfg.progress))
+    print(json.dumps({**stats, "traces_dir": str(store.root), "engine": engine_config.name}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,109 @@
+"""Reasoning engines: registry, config yamls, frozen LMs, bad input."""
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from compass_rl.engines import ENGINES, EngineConfig, engine_config, make_engine
+
+ROOT = Path(__file__).resolve().parents[1]
+ENGINE_YAMLS = ROOT / "recipes" / "config" / "engine"
+#: Engines that need no hub; smollm2 dequantises its GGUF on first use (~25 s), so slow.
+OFFLINE = [pytest.param("tiny"), pytest.param("smollm2", marks=pytest.mark.slow)]
+
+
+@pytest.fixture(scope="session")
+def engines():
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = make_engine(engine_config(name))
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name", OFFLINE)
+def test_offline_engine_is_frozen_and_reads_at_ell(engines, name):
+    engine = engines(name)
+    assert not engine.model.training
+    assert not any(p.requires_grad for p in engine.model.parameters())
+    assert 1 <= engine.ell <= engine.num_layers
+    ids = engine.prompt_ids("go east")
+    assert engine.tokenizer.decode(ids).count("go east") == 1
+    # The decoder view runs exactly ell layers and shares the LM's weights.
+    decoder = engine.decoder()
+    assert decoder.config.num_hidden_layers == engine.ell
+    assert engine.model.config.num_hidden_layers == engine.num_layers
+    assert decoder.embed_tokens.weight.data_ptr() == engine.model.get_input_embeddings().weight.data_ptr()
+
+
+def test_registry_covers_the_issue_engines():
+    assert {"tiny", "smollm2", "qwen3-0.6b", "qwen3-1.7b", "qwen3-4b"} <= set(ENGINES)
+    assert ENGINES["qwen3-1.7b"].ell == 27  # the paper's default readout
+
+
+@pytest.mark.parametrize("path", sorted(ENGINE_YAMLS.glob("*.yaml")), ids=lambda p: p.stem)
+def test_engine_yaml_builds_its_registered_config(path):
+    mapping = yaml.safe_load(path.read_text())
+    assert mapping["name"] == path.stem
+    if path.stem == "hf":  # any hub id or folder: source must be given
+        with pytest.raises(ValueError, match="engine.source="):
+            EngineConfig(**mapping)
+        return
+    assert EngineConfig(**mapping) == ENGINES[path.stem]
+
+
+def test_ell_sweep_changes_the_depth_only():
+    shallow = make_engine(dataclasses.replace(engine_config("tiny"), ell=2))
+    assert shallow.ell == 2 and shallow.num_layers == 4
+    assert shallow.decoder().config.num_hidden_layers == 2
+
+
+def test_tiny_engine_is_deterministic():
+    a, b = (make_engine(engine_config("tiny")) for _ in range(2))
+    assert torch.equal(a.model.get_input_embeddings().weight, b.model.get_input_embeddings().weight)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"ell": 9}, r"outside \[1, 4\]"),
+    ({"ell": 0}, "must be >= 1"),
+    ({"dtype": "float8"}, "dtype"),
+    ({"kind": "onnx"}, "kind"),
+])
+def test_bad_engine_config(change, message):
+    with pytest.raises(ValueError, match=message):
+        make_engine(dataclasses.replace(engine_config("tiny"), **change))
+
+
+def test_unknown_engine_lists_registered():
+    with pytest.raises(ValueError, match="qwen3-1.7b.*smollm2.*tiny"):
+        engine_config("llama-70b")
+
+
+def test_missing_hub_engine_says_how_to_use_a_local_folder():
+    config = dataclasses.replace(engine_config("qwen3-1.7b"), local_files_only=True)
+    with pytest.raises(OSError, match="engine.source=DIR"):
+        make_engine(config)
+
+
+def test_empty_and_over_context_prompts_are_rejected():
+    engine = make_engine(dataclasses.replace(engine_config("tiny"), max_context=64))
+    with pytest.raises(ValueError, match="prompt is empty"):
+        engine.prompt_ids("   ")
+    with pytest.raises(ValueError, match=r"over the context of engine 'tiny' \(64 tokens"):
+        engine.prompt_ids("go east")
+
+
+def test_local_folder_loads_as_a_pretrained_engine(tmp_path, engines):
+    tiny = engines("tiny")
+    tiny.model.save_pretrained(tmp_path)
+    tiny.tokenizer.save_pretrained(tmp_path)
+    engine = make_engine(EngineConfig(name="local", kind="pretrained", source=str(tmp_path),
+                                      local_files_only=True))
+    ids = torch.tensor([tiny.prompt_ids("go east")])
+    assert torch.allclose(engine.model(ids).logits, tiny.model(ids).logits, atol=1e-5)

@@ -1,0 +1,188 @@
+"""LMReasoner and FeedbackAdapter: cached step = full program, gradients, frozen LM."""
+
+import dataclasses
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictSequential
+
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.keys import FEEDBACK, PI, PROGRAM_INDEX, Z
+from compass_rl.modules.feedback import FeedbackAdapter
+from compass_rl.modules.reasoner import LMReasoner, unique_programs
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return make_engine(engine_config("tiny"))
+
+
+def _programs(engine, n, *, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    prompts = ["go east", "the opposite of South", "stop"]
+    return [engine.prompt_ids(prompts[k % 3])
+            + torch.randint(250, (int(torch.randint(0, 30, (1,), generator=gen)),),
+                            generator=gen).tolist() for k in range(n)]
+
+
+def _feedback(engine, rows, seed=1):
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randn(rows, engine.hidden_size, generator=gen) * 0.2
+
+
+@pytest.mark.parametrize("pattern", ["own", "shared_one", "mixed"])
+def test_cached_step_equals_full_forward(tiny, pattern):
+    reasoner = LMReasoner(engine=tiny)
+    programs = _programs(tiny, 5)
+    if pattern == "own":
+        index = torch.arange(5)
+    elif pattern == "shared_one":
+        programs, index = programs[:1], torch.zeros(7, dtype=torch.long)
+    else:
+        index = torch.tensor([4, 0, 0, 2, 1, 4, 3, 3])
+    reasoner.set_programs(programs)
+    f = _feedback(tiny, index.numel())
+    z = reasoner.step(f, index)
+    reference = reasoner.full_forward(f, [programs[i] for i in index])
+    assert torch.allclose(z, reference, atol=1e-4)
+
+
+def test_equivalence_holds_at_every_depth():
+    for ell in (1, 3):
+        engine = make_engine(dataclasses.replace(engine_config("tiny"), ell=ell))
+        reasoner = LMReasoner(engine=engine)
+        programs = _programs(engine, 3)
+        reasoner.set_programs(programs)
+        f = _feedback(engine, 3)
+        assert torch.allclose(reasoner.step(f, torch.arange(3)),
+                              reasoner.full_forward(f, programs), atol=1e-4)
+
+
+def test_state_depends_on_program_and_feedback(tiny):
+    reasoner = LMReasoner(engine=tiny)
+    reasoner.set_programs(_programs(tiny, 2))
+    f = _feedback(tiny, 1).expand(2, -1)
+    z = reasoner.step(f, torch.arange(2))
+    assert not torch.allclose(z[0], z[1], atol=1e-3)
+    z_other = reasoner.step(f + 1.0, torch.arange(2))
+    assert not torch.allclose(z, z_other, atol=1e-3)
+
+
+@pytest.mark.parametrize("grad", [True, False], ids=["train", "execute"])
+@pytest.mark.parametrize("index", [[0, 1, 2], [2, 2, 0, 1]], ids=["own", "gathered"])
+def test_prefix_is_not_mutated_across_steps(tiny, grad, index):
+    reasoner = LMReasoner(engine=tiny)
+    reasoner.set_programs(_programs(tiny, 3))
+    width = reasoner.prefix.mask.shape[-1]
+    before = [k[..., :width, :].clone() for k in (*reasoner.prefix.keys, *reasoner.prefix.values)]
+    shapes = [k.shape for k in reasoner.prefix.keys]
+    index = torch.tensor(index)
+    f = _feedback(tiny, index.numel())
+    with torch.set_grad_enabled(grad):
+        first = reasoner.step(f, index)
+        for _ in range(3):
+            again = reasoner.step(f * 2, index)
+        again = reasoner.step(f, index)
+    assert torch.equal(first, again)
+    assert [k.shape for k in reasoner.prefix.keys] == shapes
+    after = [k[..., :width, :] for k in (*reasoner.prefix.keys, *reasoner.prefix.values)]
+    assert all(torch.equal(a, b) for a, b in zip(before, after))
+
+
+def test_backward_after_several_steps(tiny):
+    # TBPTT runs several reasoning steps before one backward: no step may overwrite a
+    # buffer an earlier step's graph still needs.
+    reasoner = LMReasoner(engine=tiny)
+    reasoner.set_programs(_programs(tiny, 3))
+    f = _feedback(tiny, 3).requires_grad_(True)
+    total = sum(reasoner.step(f * (k + 1), torch.arange(3)).square().sum() for k in range(3))
+    total.backward()
+    assert f.grad.isfinite().all() and f.grad.abs().sum() > 0
+
+
+def test_gradients_reach_goal_and_feedback_not_the_lm(tiny):
+    reasoner = LMReasoner(engine=tiny)
+    reasoner.set_programs(_programs(tiny, 2))
+    f = _feedback(tiny, 4).requires_grad_(True)
+    reasoner.step(f, torch.tensor([0, 1, 1, 0])).square().sum().backward()
+    assert f.grad is not None and f.grad.abs().sum() > 0
+    assert reasoner.goal.grad is not None and reasoner.goal.grad.abs().sum() > 0
+    assert all(p.grad is None and not p.requires_grad for p in tiny.model.parameters())
+    # Only the goal token is ours; the LM stays out of state_dict (small checkpoints).
+    assert [n for n, _ in reasoner.named_parameters()] == ["goal"]
+    assert set(reasoner.state_dict()) == {"goal", "z_mean", "z_std"}
+
+
+def test_goal_token_starts_on_the_token_scale(tiny):
+    reasoner = LMReasoner(engine=tiny)
+    assert reasoner.goal.norm().item() == pytest.approx(tiny.embedding_norm(), rel=1e-4)
+
+
+def test_calibrate_standardises_per_dimension(tiny):
+    reasoner = LMReasoner(engine=tiny)
+    programs = _programs(tiny, 6)
+    reasoner.set_programs(programs)
+    f = _feedback(tiny, 6)
+    raw = reasoner.step(f, torch.arange(6)).detach()
+    reasoner.calibrate(raw)
+    z = reasoner.step(f, torch.arange(6))
+    assert torch.allclose(z.mean(0), torch.zeros(tiny.hidden_size), atol=1e-4)
+    assert torch.allclose(z.std(0), torch.ones(tiny.hidden_size), atol=1e-3)
+    with pytest.raises(ValueError, match="calibrate needs raw states"):
+        reasoner.calibrate(raw[:1])
+
+
+def test_unique_programs_dedups_in_order():
+    programs, index = unique_programs([[1, 2], [3], [1, 2], [3], [4]])
+    assert programs == [[1, 2], [3], [4]]
+    assert index.tolist() == [0, 1, 0, 1, 2]
+
+
+def test_pipeline_psi_then_reasoner_in_tensordict_sequential(tiny):
+    reasoner = LMReasoner(engine=tiny)
+    programs, index = unique_programs(_programs(tiny, 3) * 2)
+    reasoner.set_programs(programs)
+    psi = FeedbackAdapter(in_features=32, embedding_dim=tiny.hidden_size,
+                          token_norm=tiny.embedding_norm())
+    loop = TensorDictSequential(psi, reasoner)
+    td = TensorDict({"agents": {"pi": torch.randn(2, 3, 32),
+                                "program_index": index.reshape(2, 3)}}, batch_size=[2])
+    out = loop(td)
+    assert out[Z].shape == (2, 3, tiny.hidden_size)
+    assert out[FEEDBACK].shape == (2, 3, tiny.hidden_size)
+    out[Z].sum().backward()
+    assert all(p.grad is not None for p in psi.parameters())
+    assert set(loop.in_keys) == {PI, PROGRAM_INDEX}
+
+
+def test_feedback_norm_is_on_the_lm_token_scale():
+    psi = FeedbackAdapter(in_features=256, embedding_dim=576, token_norm=3.2)
+    norms = psi.adapt(torch.randn(512, 256) * 7.0).norm(dim=-1)
+    assert norms.mean().item() == pytest.approx(3.2, rel=0.1)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"in_features": 0}, "in_features=0"),
+    ({"token_norm": 0.0}, "token_norm"),
+    ({"hidden": 2.5}, "hidden"),
+])
+def test_feedback_adapter_bad_arguments(kwargs, message):
+    args = {"in_features": 8, "embedding_dim": 16, "token_norm": 1.0, **kwargs}
+    with pytest.raises(ValueError, match=message):
+        FeedbackAdapter(**args)
+
+
+def test_reasoner_bad_input(tiny):
+    reasoner = LMReasoner(engine=tiny)
+    with pytest.raises(RuntimeError, match="set_programs"):
+        reasoner.step(torch.zeros(1, tiny.hidden_size), torch.zeros(1, dtype=torch.long))
+    reasoner.set_programs(_programs(tiny, 2))
+    with pytest.raises(ValueError, match=r"expected \(3, 64\).*'tiny'"):
+        reasoner.step(torch.zeros(3, 32), torch.zeros(3, dtype=torch.long))
+    with pytest.raises(IndexError, match=r"\[0, 2\)"):
+        reasoner.step(torch.zeros(1, 64), torch.tensor([2]))
+    with pytest.raises(ValueError, match="program 0 is empty"):
+        reasoner.set_programs([[]])
+    with pytest.raises(TypeError, match="make_engine"):
+        LMReasoner(engine="tiny")
