@@ -87,7 +87,7 @@ def main(argv=None) -> None:
     name = f"{engine.config.name}, ell={engine.ell}/{engine.num_layers}"
     print(f"engine {name}, {args.robots} robots, {args.prefix}-token prefixes, "
           f"{torch.get_num_threads()} threads; baseline: full forward of the program")
-    print(f"| measure | value | ratio vs baseline |\n|---|---|---|")
+    print("| measure | value | ratio vs baseline |\n|---|---|---|")
     print(f"| full forward [P‖T‖f‖g] (baseline) | {t_full * 1e3:.0f} ms | 1.0 |")
     print(f"| cached 2-token update, no grad | {t_step * 1e3:.1f} ms | {t_full / t_step:.1f}× faster |")
     print(f"| cached 2-token update, fwd + bwd | {t_train * 1e3:.1f} ms | "

@@ -11,8 +11,9 @@ from compass_rl.engines import ENGINES, EngineConfig, engine_config, make_engine
 
 ROOT = Path(__file__).resolve().parents[1]
 ENGINE_YAMLS = ROOT / "recipes" / "config" / "engine"
-#: Engines that need no hub; smollm2 dequantises its GGUF on first use (~25 s), so slow.
-OFFLINE = [pytest.param("tiny"), pytest.param("smollm2", marks=pytest.mark.slow)]
+#: Every registered engine that needs no hub; GGUF engines dequantise on first use (~25 s): slow.
+OFFLINE = [pytest.param(name, marks=[pytest.mark.slow] if config.kind == "gguf" else [])
+           for name, config in ENGINES.items() if config.kind != "pretrained"]
 
 
 @pytest.fixture(scope="session")

@@ -113,3 +113,43 @@ def test_normal_install_imports_from_site_packages(tmp_path):
                           text=True, timeout=120, env={"PYTHONPATH": str(target), "PATH": ""})
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip().startswith(str(target))
+
+
+def test_lm_latent_benchmark_runs_on_tiny():
+    proc = _run(["benchmarks/lm_latent.py", "--engine", "tiny", "--robots", "8", "--prefix",
+                 "240", "--shared", "2", "--repeats", "1"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    last = proc.stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", last)
+    assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated
+
+
+def test_readme_python_blocks_run(tmp_path):
+    """Every ```python block of the README runs as written."""
+    readme = (ROOT / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
+    assert len(blocks) >= 2
+    for block in blocks:
+        block = block.replace("duration=40", "duration=2")  # the env example: a short flight
+        proc = subprocess.run([sys.executable, "-c", block], cwd=tmp_path, capture_output=True,
+                              text=True, timeout=600)
+        assert proc.returncode == 0, f"{block}\n{proc.stderr[-2000:]}"
+
+
+def test_readme_trace_commands_run(tmp_path):
+    readme = (ROOT / "README.md").read_text()
+    lines = [l for l in readme.splitlines() if l.startswith(("python recipes/generate_traces.py",
+                                                             "python -m compass_rl.traces"))]
+    assert len(lines) == 3
+    # The same commands on the tiny engine, a short trace and a temporary store.
+    store = tmp_path / "store"
+    gen = lines[0].replace("engine=smollm2", "engine=tiny") + \
+        f" sampling.max_new_tokens=8 progress=false traces_dir={store}"
+    outputs = []
+    for line in (gen, *(l.replace("outputs/traces/smollm2", str(store)) for l in lines[1:])):
+        proc = subprocess.run(["bash", "-c", f"{shlex.quote(sys.executable)} {line[len('python '):]}"],
+                              cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, f"{line}\n{proc.stderr[-2000:]}"
+        outputs.append(proc.stdout)
+    assert json.loads(outputs[0].splitlines()[-1])["sampled"] == 7 * 4 * 8  # classes x prompts x k
+    assert "28 entries" in outputs[1]
