@@ -3,11 +3,20 @@
 * :class:`LMReasoner`: the latent reasoning update ``z = φ_{1:ℓ}(P ‖ T ‖ f ‖ g)`` with a
   cached prefix.
 * :class:`FeedbackAdapter`: ψ, from the backbone's output token π to the feedback token f.
-
-The spatial backbones (MASTPolicy, GNN, MLP) arrive with the backbone layer.
+* Backbones (:data:`BACKBONES`): :class:`MASTPolicy`, :class:`GNNPolicy`,
+  :class:`MLPPolicy`, built with :func:`make_backbone`; :class:`DecentralizedExecutor`
+  runs any of them robot by robot.
 """
 
+from compass_rl.modules.backbone import Backbone, BackboneConfig, Neighbourhood, make_backbone
+from compass_rl.modules.decentralized import DecentralizedExecutor
 from compass_rl.modules.feedback import FeedbackAdapter
+from compass_rl.modules.gnn import GnnConfig, GNNPolicy, MlpConfig, MLPPolicy
+from compass_rl.modules.mast import MastConfig, MASTPolicy
 from compass_rl.modules.reasoner import LOOP_TOKENS, LMReasoner, PrefixCache, unique_programs
+from compass_rl.modules.registry import BACKBONES, backbone_config
 
-__all__ = ["FeedbackAdapter", "LMReasoner", "LOOP_TOKENS", "PrefixCache", "unique_programs"]
+__all__ = ["BACKBONES", "Backbone", "BackboneConfig", "DecentralizedExecutor", "FeedbackAdapter",
+           "GNNPolicy", "GnnConfig", "LMReasoner", "LOOP_TOKENS", "MASTPolicy", "MLPPolicy",
+           "MastConfig", "MlpConfig", "Neighbourhood", "PrefixCache", "backbone_config",
+           "make_backbone", "unique_programs"]

@@ -153,3 +153,10 @@ def test_readme_trace_commands_run(tmp_path):
         outputs.append(proc.stdout)
     assert json.loads(outputs[0].splitlines()[-1])["sampled"] == 7 * 4 * 8  # classes x prompts x k
     assert "28 entries" in outputs[1]
+
+
+def test_mast_scaling_benchmark_runs_small():
+    proc = _run(["benchmarks/mast_scaling.py", "--sizes", "64", "300", "--repeats", "1"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert re.fullmatch(r"mast_sparse_N300_peak_mib=\d+\.\d", proc.stdout.strip().splitlines()[-1])
+    assert "| 300 |" in proc.stdout

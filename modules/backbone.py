@@ -1,0 +1,283 @@
+"""The backbone interface: reasoning state + local observation -> π and acceleration.
+
+Every backbone (MAST, GNN, MLP) maps each robot's context ``c_i`` (the reasoning state
+``z_i``, or the true command for the oracle stage) and its local observation ``x_i`` to an
+output token ``π_i`` and an acceleration ``u_i = MLP(π_i)``; the FeedbackAdapter reads the
+same ``π_i``. Positions enter only as differences ``p_j - p_i`` within the communication
+radius, so every backbone is translation invariant and permutation equivariant, and the
+same weights run at any N.
+
+Backbones are chosen through :data:`BACKBONES` (name -> config dataclass) and built with
+:func:`make_backbone`; a new backbone is a config dataclass + a :class:`Backbone` subclass
++ a registry entry, and the shared tests then run on it.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from compass_rl.graph import neighbor_candidates
+from compass_rl.keys import ACTION, OBSERVATION, PI, POSITION, Z
+
+NEIGHBOR_MODES = ("auto", "dense", "sparse")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BackboneConfig:
+    """Settings shared by every backbone.
+
+    Attributes:
+        hidden: token width ``d``.
+        layers: rounds of neighbour communication (MAST/GNN layers); MLP: residual blocks.
+        r_c: communication radius [m]; 0 means every robot sees only itself.
+        max_neighbors: neighbours a robot listens to (itself included), the nearest first;
+            the sparse path keeps ``O(N k)`` memory with it. At the paper's density a robot
+            has ~13 neighbours within 4 m, so 32 leaves room for compressed flocks.
+        neighbor_mode: ``dense`` (N x N masks), ``sparse`` (neighbour lists) or ``auto``
+            (sparse from ``sparse_from`` robots).
+        sparse_from: N from which ``auto`` uses neighbour lists.
+        seed: initialisation seed.
+    """
+
+    hidden: int = 256
+    layers: int = 4
+    r_c: float = 4.0
+    max_neighbors: int = 32
+    neighbor_mode: str = "auto"
+    sparse_from: int = 512
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.hidden < 1 or self.layers < 1:
+            raise ValueError(f"hidden={self.hidden}, layers={self.layers}: both must be >= 1")
+        if not self.r_c >= 0:
+            raise ValueError(f"r_c={self.r_c} is invalid: the radius must be >= 0 (0: no "
+                             "communication)")
+        if self.max_neighbors < 1:
+            raise ValueError(f"max_neighbors={self.max_neighbors} is invalid: it must be >= 1")
+        if self.neighbor_mode not in NEIGHBOR_MODES:
+            raise ValueError(f"neighbor_mode={self.neighbor_mode!r} is unknown: choose one of "
+                             f"{NEIGHBOR_MODES}")
+
+    @staticmethod
+    def associated_class() -> type[Backbone]:
+        raise NotImplementedError
+
+
+class Neighbourhood:
+    """Each robot's neighbours within ``r_c`` (itself included), dense or as lists.
+
+    Dense: ``mask`` ``[B, N, N]``. Sparse: ``index`` ``[B*N, k]`` flat indices of the
+    ``k`` nearest robots within ``r_c`` (``valid`` marks real slots) with their
+    displacements; memory ``O(B N k)``. Both give the same reductions.
+
+    Attributes:
+        pos: positions ``[B, N, 2]`` relative to each fleet's centroid (a translation
+            that leaves every difference unchanged and keeps rotary angles small).
+    """
+
+    #: Robots per chunk of the sparse attention (bounds its gathered tensors).
+    CHUNK = 512
+
+    def __init__(self, pos: torch.Tensor, *, r_c: float, max_neighbors: int, sparse: bool):
+        B, N, _ = pos.shape
+        self.shape, self.r_c, self.sparse = (B, N), float(r_c), sparse
+        self.pos = pos - pos.mean(dim=1, keepdim=True)
+        scale = max(self.r_c, 1e-6)
+        if sparse:
+            flat = self.pos.reshape(B * N, 2)
+            if r_c > 0:
+                cand, ok = neighbor_candidates(self.pos, r_c)
+            else:
+                cand, ok = torch.arange(B * N, device=pos.device)[:, None], None
+            disp = flat[cand] - flat[:, None]
+            dist = disp.norm(dim=-1)
+            inside = dist <= r_c if ok is None else ok & (dist <= r_c)
+            k = min(max_neighbors, cand.shape[1])
+            # The k nearest within r_c; self (distance 0) always comes first.
+            key = torch.where(inside, dist, torch.full_like(dist, math.inf))
+            order = key.topk(k, dim=1, largest=False).indices
+            self.index = cand.gather(1, order)
+            self.valid = inside.gather(1, order)
+            self.disp = disp.gather(1, order[..., None].expand(-1, -1, 2))
+            self.dist = dist.gather(1, order)
+            self.edge = torch.cat([self.disp, self.dist[..., None]], dim=-1) / scale  # [BN,k,3]
+        else:
+            disp = self.pos[:, None, :, :] - self.pos[:, :, None, :]  # [B, i, j, 2] = p_j - p_i
+            self.dist = disp.norm(dim=-1)
+            self.mask = self.dist <= r_c
+            self.mask |= torch.eye(N, dtype=torch.bool, device=pos.device)
+            if max_neighbors < N:
+                kth = torch.where(self.mask, self.dist, torch.full_like(self.dist, math.inf))
+                limit = kth.topk(max_neighbors, dim=-1, largest=False).values[..., -1:]
+                self.mask &= self.dist <= limit
+        self._scale = scale
+
+    def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Masked softmax attention over neighbours, per head.
+
+        Args:
+            q, k, v: ``[B, N, H, dh]``.
+
+        Returns:
+            ``(Σ_j A_ij v_j, Σ_j A_ij e_ij)``: ``[B, N, H, dh]`` and ``[B, N, H, 3]``.
+        """
+        B, N, H, dh = q.shape
+        if self.sparse:
+            q, k, v = (t.reshape(B * N, H, dh) for t in (q, k, v))
+            # Rows in chunks: the gathered neighbour keys and values are the largest
+            # tensors, [rows, k, H, dh]; chunking caps them without changing the result.
+            outs = [self._attend_rows(q, k, v, rows)
+                    for rows in torch.arange(B * N, device=q.device).split(self.CHUNK)]
+            out_v = torch.cat([o for o, _ in outs])
+            out_e = torch.cat([e for _, e in outs])
+            return out_v.reshape(B, N, H, dh), out_e.reshape(B, N, H, 3)
+        logits = torch.einsum("bihd,bjhd->bhij", q, k) / math.sqrt(dh)
+        att = logits.masked_fill(~self.mask[:, None], -math.inf).softmax(dim=-1)
+        out_v = torch.einsum("bhij,bjhd->bihd", att, v)
+        # Σ_j A_ij (p_j - p_i) = A p - p_i because each row of A sums to one.
+        mean_disp = torch.einsum("bhij,bjc->bihc", att, self.pos) - self.pos[:, :, None, :]
+        mean_dist = torch.einsum("bhij,bij->bih", att, self.dist)
+        out_e = torch.cat([mean_disp, mean_dist[..., None]], dim=-1) / self._scale
+        return out_v, out_e
+
+    def _attend_rows(self, q, k, v, rows):
+        index, valid = self.index[rows], self.valid[rows]
+        logits = torch.einsum("nhd,nkhd->nhk", q[rows], k[index]) / math.sqrt(q.shape[-1])
+        att = logits.masked_fill(~valid[:, None, :], -math.inf).softmax(dim=-1)
+        return (torch.einsum("nhk,nkhd->nhd", att, v[index]),
+                torch.einsum("nhk,nkc->nhc", att, self.edge[rows]))
+
+    def mean(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(mean_j x_j, mean_j e_ij)`` over each robot's neighbours; ``x`` ``[B, N, C]``."""
+        B, N, C = x.shape
+        if self.sparse:
+            w = self.valid.to(x.dtype)
+            w = w / w.sum(-1, keepdim=True)
+            out_x = torch.einsum("nk,nkc->nc", w, x.reshape(B * N, C)[self.index])
+            out_e = torch.einsum("nk,nkc->nc", w, self.edge)
+            return out_x.reshape(B, N, C), out_e.reshape(B, N, 3)
+        w = self.mask.to(x.dtype)
+        w = w / w.sum(-1, keepdim=True)
+        mean_disp = w @ self.pos - self.pos
+        mean_dist = (w * self.dist).sum(-1, keepdim=True)
+        return w @ x, torch.cat([mean_disp, mean_dist], dim=-1) / self._scale
+
+
+def mlp(sizes: list[int]) -> nn.Sequential:
+    """Linear layers with GELU between them."""
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        layers += [nn.Linear(a, b), nn.GELU()]
+    return nn.Sequential(*layers[:-1])
+
+
+class Backbone(TensorDictModuleBase, ABC):
+    """Base of every backbone: input MLP, communication layers, action head.
+
+    Reads ``context_key`` ``[*, N, context_dim]``, ``("agents", "observation")``
+    ``[*, N, obs_dim]`` and ``("agents", "position")`` ``[*, N, 2]``; writes
+    ``("agents", "pi")`` ``[*, N, hidden]`` and ``("agents", "action")`` ``[*, N, 2]``.
+
+    Args:
+        config: the backbone's config dataclass.
+        context_dim: width of the context: the engine's ``hidden_size`` for z, or the
+            oracle command's width.
+        obs_dim: width of the local observation (from the env's spec).
+        action_dim: width of the action (from the env's spec).
+        context_key: where the context is read (default ``("agents", "z")``).
+    """
+
+    def __init__(self, *, config: BackboneConfig, context_dim: int, obs_dim: int,
+                 action_dim: int = 2, context_key=Z):
+        super().__init__()
+        for name, value in (("context_dim", context_dim), ("obs_dim", obs_dim),
+                            ("action_dim", action_dim)):
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} is invalid: it must be a positive integer")
+        self.config = config
+        self.context_dim, self.obs_dim, self.action_dim = context_dim, obs_dim, action_dim
+        self.in_keys = [context_key, OBSERVATION, POSITION]
+        self.out_keys = [PI, ACTION]
+        d = config.hidden
+        with torch.random.fork_rng():
+            torch.manual_seed(config.seed)
+            self.encoder = mlp([context_dim + obs_dim, d, d])
+            self.blocks = nn.ModuleList(self._build_layers())
+            self.head = nn.Sequential(nn.LayerNorm(d), mlp([d, d, action_dim]))
+
+    @abstractmethod
+    def _build_layers(self) -> list[nn.Module]:
+        """The communication layers (built under the config's seed)."""
+
+    @abstractmethod
+    def _propagate(self, h: torch.Tensor, hood: Neighbourhood | None) -> torch.Tensor:
+        """Tokens ``[B, N, d]`` after every layer (``hood`` is None for backbones that
+        do not communicate)."""
+
+    #: Whether the backbone exchanges messages with neighbours.
+    communicates: bool = True
+
+    def use_sparse(self, n_agents: int) -> bool:
+        mode = self.config.neighbor_mode
+        return mode == "sparse" or (mode == "auto" and n_agents >= self.config.sparse_from)
+
+    def neighbourhood(self, pos: torch.Tensor) -> Neighbourhood:
+        c = self.config
+        return Neighbourhood(pos, r_c=c.r_c, max_neighbors=c.max_neighbors,
+                             sparse=self.use_sparse(pos.shape[1]))
+
+    def encode(self, context: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
+        """``h⁰ = MLP([c ‖ x])`` row by row."""
+        return self.encoder(torch.cat([context, obs], dim=-1))
+
+    def check_inputs(self, context, obs, pos) -> None:
+        if context.shape[-1] != self.context_dim:
+            raise ValueError(
+                f"the context (z) has width {context.shape[-1]} but the backbone was built for "
+                f"context_dim={self.context_dim}: build it with context_dim=engine.hidden_size "
+                "of the engine in use")
+        if obs.shape[-1] != self.obs_dim or pos.shape[-1] != 2:
+            raise ValueError(f"observation width {obs.shape[-1]} / position width "
+                             f"{pos.shape[-1]}: expected {self.obs_dim} / 2 (from the env spec)")
+        if not (context.shape[:-1] == obs.shape[:-1] == pos.shape[:-1]) or pos.ndim < 2:
+            raise ValueError(f"context {tuple(context.shape)}, observation {tuple(obs.shape)} "
+                             f"and position {tuple(pos.shape)} must share [*, N]")
+        if not torch.isfinite(pos).all():
+            raise ValueError("positions contain NaN or inf: check the env state (a diverged "
+                             "simulation) before calling the policy")
+
+    def tokens(self, context: torch.Tensor, obs: torch.Tensor, pos: torch.Tensor) -> torch.Tensor:
+        """π for every robot: ``[*, N, d]``."""
+        self.check_inputs(context, obs, pos)
+        lead, n = pos.shape[:-2], pos.shape[-2]
+        flat = (-1, n)
+        h = self.encode(context.reshape(*flat, self.context_dim), obs.reshape(*flat, self.obs_dim))
+        hood = self.neighbourhood(pos.reshape(*flat, 2)) if self.communicates else None
+        return self._propagate(h, hood).reshape(*lead, n, -1)
+
+    def act(self, pi: torch.Tensor) -> torch.Tensor:
+        """Acceleration from π (the env clips it to ``a_max``)."""
+        return self.head(pi)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        context, obs, pos = (tensordict.get(k) for k in self.in_keys)
+        pi = self.tokens(context, obs, pos)
+        tensordict.set(PI, pi)
+        tensordict.set(ACTION, self.act(pi))
+        return tensordict
+
+
+def make_backbone(config: BackboneConfig, *, context_dim: int, obs_dim: int,
+                  action_dim: int = 2, context_key=Z) -> Backbone:
+    """Build the backbone ``config`` describes (sizes from the engine and env specs)."""
+    return config.associated_class()(config=config, context_dim=context_dim, obs_dim=obs_dim,
+                                     action_dim=action_dim, context_key=context_key)

@@ -1,0 +1,28 @@
+"""The backbone registry: ``policy=<name>`` in every recipe."""
+
+from __future__ import annotations
+
+from compass_rl.modules.backbone import BackboneConfig
+from compass_rl.modules.gnn import GnnConfig, MlpConfig
+from compass_rl.modules.mast import MastConfig
+
+#: Backbone name -> config dataclass (a yaml per entry in recipes/config/policy/).
+BACKBONES: dict[str, type[BackboneConfig]] = {"mast": MastConfig, "gnn": GnnConfig,
+                                              "mlp": MlpConfig}
+
+
+def backbone_config(name: str, settings: dict | None = None) -> BackboneConfig:
+    """The config of backbone ``name`` with ``settings`` (e.g. a yaml node without ``name``).
+
+    Raises:
+        ValueError: unknown name (the error lists the registered ones) or unknown keys.
+    """
+    if name not in BACKBONES:
+        raise ValueError(f"unknown backbone {name!r}: choose one of {sorted(BACKBONES)}")
+    cls = BACKBONES[name]
+    settings = dict(settings or {})
+    allowed = set(cls.__dataclass_fields__)
+    unknown = sorted(set(settings) - allowed)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {unknown}: allowed are {sorted(allowed)}")
+    return cls(**settings)

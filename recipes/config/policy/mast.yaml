@@ -1,0 +1,21 @@
+# MAST, the paper's backbone: masked attention over r_c neighbours, 2-D rotary at layer 1.
+# backbone name
+name: mast
+# token width d
+hidden: 256
+# communication rounds (layers); every robot sees L hops
+layers: 4
+# communication radius [m] (paper: 4); 0: each robot sees only itself (no-communication ablation)
+r_c: 4.0
+# neighbours a robot listens to, nearest first, itself included (sparse path: O(N k) memory)
+max_neighbors: 32
+# neighbour structure: auto | dense (N x N) | sparse (neighbour lists)
+neighbor_mode: auto
+# N from which auto uses neighbour lists
+sparse_from: 512
+# initialisation seed
+seed: 0
+# attention heads (hidden / heads divisible by 4)
+heads: 8
+# rotary period lambda [m] (paper: 96)
+wavelength: 96.0
