@@ -32,6 +32,7 @@ def make_schedule(*, command: str, heading: float | None = None, speed: float | 
     return CommandSchedule(commands=(first, second), starts=(0.0, float(switch_at)))
 
 
-def make_env(*, config: EnvConfig, schedule: CommandSchedule) -> LanguageFlockingEnv:
-    """The native vectorised env (the default backend)."""
+def make_env(*, config: EnvConfig, schedule) -> LanguageFlockingEnv:
+    """The native vectorised env (the default backend); ``schedule`` is one
+    :class:`CommandSchedule` or one per fleet."""
     return LanguageFlockingEnv(config=config, schedule=schedule)

@@ -24,7 +24,9 @@ class LanguageFlockingEnv(EnvBase):
 
     Keyword Args:
         config: physical and communication parameters (:class:`EnvConfig`).
-        schedule: the commands and when each starts (:class:`CommandSchedule`).
+        schedule: the commands and when each starts (:class:`CommandSchedule`), shared by
+            every fleet, or one schedule per fleet (all with the same start times);
+            :meth:`set_schedule` replaces it between episodes.
 
     Observation (per robot, under ``"agents"``): ``observation`` ``[v_i, mu_Ni, v_e]``
     from neighbours within ``r_c`` only; ``position`` and ``velocity`` (the policy may use
@@ -45,16 +47,13 @@ class LanguageFlockingEnv(EnvBase):
 
     batch_locked = True
 
-    def __init__(self, *, config: EnvConfig, schedule: CommandSchedule):
+    def __init__(self, *, config: EnvConfig, schedule):
         if not isinstance(config, EnvConfig):
             raise TypeError(f"config must be an EnvConfig, got {type(config).__name__}")
-        if not isinstance(schedule, CommandSchedule):
-            raise TypeError(f"schedule must be a CommandSchedule, got {type(schedule).__name__}")
         super().__init__(device=config.device, batch_size=torch.Size([config.batch_size]))
         self.config = config
-        self.schedule = schedule
         B, N = config.batch_size, config.n_agents
-        self._tables = self._command_tables(schedule, N)
+        self.set_schedule(schedule)
         self._episode = torch.zeros(B, dtype=torch.long)
         self._steps = torch.zeros(B, dtype=torch.long, device=self.device)
         self._pos = torch.zeros(B, N, 2, device=self.device)
@@ -90,26 +89,44 @@ class LanguageFlockingEnv(EnvBase):
         self.done_spec = Composite(done=flag, terminated=flag.clone(), truncated=flag.clone(),
                                    shape=(B,), device=dev)
 
-    def _command_tables(self, schedule: CommandSchedule, N: int) -> dict[str, torch.Tensor]:
-        """Per-command per-robot targets, indexed by the step at which each command starts."""
+    def set_schedule(self, schedule) -> None:
+        """Replace the commands: one :class:`CommandSchedule` for every fleet, or one per
+        fleet (a sequence of ``batch_size`` schedules with the same start times). Takes
+        effect at once; the time of each fleet runs on."""
+        B = self.config.batch_size
+        per_fleet = (list(schedule) if isinstance(schedule, (list, tuple)) else [schedule] * B)
+        if len(per_fleet) != B or not all(isinstance(s, CommandSchedule) for s in per_fleet):
+            raise TypeError(f"schedule must be a CommandSchedule or {B} of them (one per fleet)")
+        if any(s.starts != per_fleet[0].starts for s in per_fleet):
+            raise ValueError("per-fleet schedules must share their start times: "
+                             f"got {sorted({s.starts for s in per_fleet})}")
+        self.schedule = schedule
+        self._tables = self._command_tables(per_fleet, self.config.n_agents)
+
+    def _command_tables(self, schedules: list[CommandSchedule], N: int) -> dict[str, torch.Tensor]:
+        """Per-command per-fleet per-robot targets ``[C, B, N]``, indexed by start step."""
         heads, speeds, prompts = [], [], []
-        for cmd in schedule.commands:
-            heads.append(torch.full((N,), cmd.heading_or_zero))
-            speeds.append(torch.full((N,), float(cmd.speed)))
-            index = cmd.prompt_index
-            if isinstance(index, int):
-                prompts.append(torch.full((N,), index, dtype=torch.long))
-            else:
-                prompts.append(torch.tensor(index, dtype=torch.long).repeat(N // len(index) + 1)[:N])
-        starts = torch.tensor([round(s / self.config.dt) for s in schedule.starts])
+        for c in range(len(schedules[0].commands)):
+            cmds = [s.commands[c] for s in schedules]
+            heads.append(torch.tensor([[cmd.heading_or_zero] * N for cmd in cmds]))
+            speeds.append(torch.tensor([[float(cmd.speed)] * N for cmd in cmds]))
+            prompts.append(torch.stack([self._prompt_row(cmd.prompt_index, N) for cmd in cmds]))
+        starts = torch.tensor([round(s / self.config.dt) for s in schedules[0].starts])
         dev = self.device
         return {"start": starts.to(dev), "heading": torch.stack(heads).to(dev),
                 "speed": torch.stack(speeds).to(dev), "prompt": torch.stack(prompts).to(dev)}
 
+    @staticmethod
+    def _prompt_row(index, N: int) -> torch.Tensor:
+        if isinstance(index, int):
+            return torch.full((N,), index, dtype=torch.long)
+        return torch.tensor(index, dtype=torch.long).repeat(N // len(index) + 1)[:N]
+
     def _targets(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         idx = torch.searchsorted(self._tables["start"], self._steps, right=True) - 1
-        return (self._tables["heading"][idx].unsqueeze(-1), self._tables["speed"][idx].unsqueeze(-1),
-                self._tables["prompt"][idx])
+        fleet = torch.arange(self.config.batch_size, device=self.device)
+        return (self._tables["heading"][idx, fleet].unsqueeze(-1),
+                self._tables["speed"][idx, fleet].unsqueeze(-1), self._tables["prompt"][idx, fleet])
 
     def _observe(self) -> TensorDict:
         cfg = self.config

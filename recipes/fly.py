@@ -1,6 +1,7 @@
 """Fly a policy under a language command: metrics.json, headline.png, metrics as JSON.
 
     python recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30
+    python recipes/fly.py checkpoint=outputs/train/<run>/checkpoints/last.pt command="head north"
 
 The last line of output is one JSON object with the flight's metrics (the median over
 fleets when ``fleets > 1``).
@@ -21,6 +22,7 @@ from compass_rl.flight import (dataclass_from_mapping, fly, make_flight_policy, 
 from compass_rl.io import write_json_atomic
 from compass_rl.metrics import Trajectory
 from compass_rl.plots import headline_figure, save_figure
+from compass_rl.training import load_trained_policy
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="fly")
@@ -35,17 +37,22 @@ def main(cfg: DictConfig) -> None:
     out_dir = Path(cfg.out_dir)
     # env and policy
     env = make_env(config=env_config, schedule=schedule)
-    policy = make_flight_policy(str(cfg.policy), expert_config=expert_config,
-                                env_config=env_config)
+    if cfg.checkpoint:
+        policy = load_trained_policy(cfg.checkpoint, commands=list(schedule.commands),
+                                     progress=bool(cfg.progress))
+    else:
+        policy = make_flight_policy(str(cfg.policy), expert_config=expert_config,
+                                    env_config=env_config)
+    name = policy.label if cfg.checkpoint else str(cfg.policy)
     # flight and evaluation
     rollout = fly(env, policy, duration=float(cfg.duration), progress=bool(cfg.progress))
     per_fleet = score_rollout(rollout, env_config=env_config, settle_window=float(cfg.settle_window))
-    summary = {"policy": str(cfg.policy), "command": str(cfg.command), **summarise(per_fleet)}
+    summary = {"policy": name, "command": str(cfg.command), **summarise(per_fleet)}
     write_json_atomic(out_dir / "metrics.json", {"summary": summary, "per_fleet": per_fleet,
                                                  "config": OmegaConf.to_container(cfg)})
     traj = Trajectory.from_rollout(rollout, dt=env_config.dt, fleet=0)
     save_figure(headline_figure(traj, r_c=env_config.r_c,
-                                title=f"{cfg.policy}: \"{cfg.command}\", N = {env_config.n_agents}"),
+                                title=f"{name}: \"{cfg.command}\", N = {env_config.n_agents}"),
                 out_dir / "headline.png")
     # shutdown
     env.close()

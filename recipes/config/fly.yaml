@@ -1,8 +1,10 @@
 # Fly one policy under a language command, score it and draw the headline figure.
 # Every key can be overridden on the command line: python recipes/fly.py n_agents=1024 command="go east"
 
-# controller that flies: expert (the centralised oracle); trained checkpoints arrive with training
+# controller that flies: expert (the centralised oracle); ignored when checkpoint is set
 policy: expert
+# a trained COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt); null: policy
+checkpoint: null
 # operator command; its ground-truth heading is looked up from the words
 command: go east
 # ground-truth heading [deg, North 0, East 90, clockwise] for free text; null: look it up

@@ -1,0 +1,170 @@
+"""CompassPolicy: the whole controller — reasoning at 1 Hz, a backbone at 10 Hz.
+
+Three context sources, the stages of training:
+
+* ``oracle``: the backbone reads the true command ``[v̂ / 5, ŝ / 5]`` (east, north, speed)
+  instead of z: the upper bound of the language channel, and the diagnostic that separates
+  flocking errors from language errors.
+* ``language``: z from the :class:`~compass_rl.modules.LMReasoner` with the feedback token
+  held at zero.
+* ``loop``: the full COMPASS loop, ``f = ψ(π)`` refreshed at every reasoning step from the
+  latest π, ``z = φ_{1:ℓ}(P ‖ T ‖ f ‖ g)``.
+
+The recurrent state lives in the tensordict under the root group ``"recurrent"`` (z, the f
+that produced it, and the last π) so that rollouts and the TBPTT trainer carry it
+explicitly; a step without it (the first of an episode) starts from f = 0.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from compass_rl import keys
+from compass_rl.headings import CRUISE_SPEED, heading_to_velocity
+from compass_rl.modules.backbone import Backbone
+from compass_rl.modules.feedback import FeedbackAdapter
+from compass_rl.modules.reasoner import LMReasoner
+
+STAGES = ("oracle", "language", "loop")
+#: Recurrent state carried between control steps.
+REC_Z = ("recurrent", "z")
+REC_FEEDBACK = ("recurrent", "feedback")
+REC_PI = ("recurrent", "pi")
+#: Width of the oracle context (east, north, speed), normalised by the cruise speed.
+ORACLE_DIM = 3
+
+
+def oracle_context(heading: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
+    """``[*, N, 1]`` heading (deg) and speed (m/s) -> ``[*, N, 3]`` command features."""
+    speed = speed.squeeze(-1)
+    vel = heading_to_velocity(heading.squeeze(-1), speed)
+    return torch.cat([vel, speed[..., None]], dim=-1) / CRUISE_SPEED
+
+
+class ProgramTable(nn.Module):
+    """Which prefix-cache row each robot reads: robot i of a fleet commanded with corpus
+    prompt p reads trace ``i mod K_p`` of p (each robot its own trace where enough exist).
+
+    Args:
+        rows: ``{corpus prompt index: [prefix rows of its traces]}``; key ``-1`` holds the
+            traces of a command that is not in the corpus (free text flown by ``fly.py``).
+    """
+
+    def __init__(self, rows: dict[int, list[int]]):
+        super().__init__()
+        if not rows or any(len(r) == 0 for r in rows.values()):
+            raise ValueError("the program table needs at least one trace per prompt")
+        # One row per corpus index, plus a last row for key -1 (index -1 reads it).
+        size = max(max(rows), -1) + 2
+        rows = {(k if k >= 0 else size - 1): v for k, v in rows.items()}
+        width = max(len(r) for r in rows.values())
+        table = torch.full((size, width), -1, dtype=torch.long)
+        count = torch.zeros(size, dtype=torch.long)
+        for p, r in rows.items():
+            table[p, : len(r)] = torch.tensor(r)
+            count[p] = len(r)
+        self.register_buffer("table", table, persistent=False)
+        self.register_buffer("count", count, persistent=False)
+
+    def lookup(self, prompt_index: torch.Tensor) -> torch.Tensor:
+        """``[*, N]`` corpus indices -> ``[*, N]`` prefix rows."""
+        p = prompt_index.long()
+        p = torch.where(p == -1, self.table.shape[0] - 1, p)
+        known = (p >= 0) & (p < self.table.shape[0])
+        known &= self.count[p.clamp(0, self.table.shape[0] - 1)] > 0
+        if not known.all():
+            missing = sorted(set(p[~known].tolist()))[:5]
+            raise KeyError(f"corpus prompts {missing} have no thinking traces loaded: generate "
+                           "them (recipes/generate_traces.py) or add them to the program table")
+        robot = torch.arange(p.shape[-1], device=p.device).expand_as(p)
+        return self.table[p, robot % self.count[p]]
+
+
+class CompassPolicy(TensorDictModuleBase):
+    """Context (oracle command or reasoning state) -> backbone -> acceleration.
+
+    Args:
+        backbone: any registered backbone, built with ``context_dim`` = 3 (oracle) or the
+            engine's ``hidden_size``.
+        stage: ``oracle``, ``language`` or ``loop``.
+        reasoner: the LMReasoner (``language`` / ``loop``); its prefix cache must hold the
+            programs the ``programs`` table points at.
+        feedback: ψ (``loop``; optional otherwise, so a language-stage checkpoint can be
+            continued in the loop stage).
+        programs: the :class:`ProgramTable` (``language`` / ``loop``).
+        reason_every: control steps per reasoning step (10 = 1 Hz at dt = 0.1 s).
+        dt: control period (s), to tell reasoning steps from the state's time.
+    """
+
+    def __init__(self, *, backbone: Backbone, stage: str, reasoner: LMReasoner | None = None,
+                 feedback: FeedbackAdapter | None = None, programs: ProgramTable | None = None,
+                 reason_every: int = 10, dt: float = 0.1):
+        super().__init__()
+        if stage not in STAGES:
+            raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
+        if reason_every < 1:
+            raise ValueError(f"reason_every={reason_every} is invalid: it must be >= 1")
+        if stage != "oracle" and (reasoner is None or programs is None):
+            raise ValueError(f"stage={stage!r} needs a reasoner and a program table")
+        if stage == "loop" and feedback is None:
+            raise ValueError("stage='loop' needs a FeedbackAdapter (psi)")
+        want = ORACLE_DIM if stage == "oracle" else reasoner.embedding_dim
+        if backbone.context_dim != want:
+            raise ValueError(f"the backbone was built for context_dim={backbone.context_dim}; "
+                             f"stage {stage!r} feeds it {want} (build it with context_dim={want})")
+        self.stage, self.reason_every, self.dt = stage, reason_every, float(dt)
+        self.backbone, self.reasoner, self.feedback, self.programs = (backbone, reasoner,
+                                                                      feedback, programs)
+        self.in_keys = [keys.OBSERVATION, keys.POSITION, keys.TARGET_HEADING, keys.TARGET_SPEED,
+                        keys.PROMPT_INDEX, keys.TIME]
+        self.out_keys = [keys.ACTION, REC_Z, REC_FEEDBACK, REC_PI]
+
+    def is_reasoning_step(self, time: torch.Tensor) -> torch.Tensor:
+        """``[B]`` whether the state at ``time`` (s) starts a reasoning period."""
+        return torch.round(time.reshape(-1) / self.dt).long() % self.reason_every == 0
+
+    def reason(self, feedback: torch.Tensor, prompt_index: torch.Tensor) -> torch.Tensor:
+        """z for feedback tokens ``[*, N, d_LM]`` and corpus prompts ``[*, N]``.
+
+        In the ``language`` stage f = 0, so z depends on the program only: it is computed
+        once per distinct program in the batch and shared by the robots reading it.
+        """
+        rows = self.programs.lookup(prompt_index)
+        if self.stage != "language":
+            return self.reasoner.step(feedback, rows)
+        distinct, inverse = torch.unique(rows, return_inverse=True)
+        z = self.reasoner.step(feedback.new_zeros(distinct.numel(), feedback.shape[-1]), distinct)
+        return z[inverse]
+
+    def context(self, td: TensorDictBase, z: torch.Tensor | None) -> torch.Tensor:
+        if self.stage == "oracle":
+            return oracle_context(td.get(keys.TARGET_HEADING), td.get(keys.TARGET_SPEED))
+        return z
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        obs, pos = td.get(keys.OBSERVATION), td.get(keys.POSITION)
+        z = td.get(REC_Z, None)
+        f = td.get(REC_FEEDBACK, None)
+        if self.stage != "oracle":
+            start = z is None
+            reason = torch.ones(pos.shape[0], dtype=torch.bool, device=pos.device) if start \
+                else self.is_reasoning_step(td.get(keys.TIME))
+            if start or bool(reason.any()):
+                d = self.reasoner.embedding_dim
+                new_f = pos.new_zeros(*pos.shape[:-1], d)
+                if self.stage == "loop" and not start:
+                    new_f = self.feedback.adapt(td.get(REC_PI))
+                new_z = self.reason(new_f, td.get(keys.PROMPT_INDEX))
+                mask = reason.reshape(-1, *([1] * (new_z.ndim - 1)))
+                z = new_z if start else torch.where(mask, new_z, z)
+                f = new_f if start else torch.where(mask, new_f, f)
+        pi = self.backbone.tokens(self.context(td, z), obs, pos)
+        td.set(keys.ACTION, self.backbone.act(pi))
+        if self.stage != "oracle":
+            td.set(REC_Z, z)
+            td.set(REC_FEEDBACK, f)
+        td.set(REC_PI, pi)
+        return td

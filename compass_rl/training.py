@@ -1,0 +1,243 @@
+"""Builders the training and flight recipes share: programs, policies, checkpoints, evaluation."""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from compass_rl.config import EnvConfig
+from compass_rl.corpus import Prompt
+from compass_rl.dagger import command_for
+from compass_rl.envs import make_env
+from compass_rl.flight import fly, score_rollout, summarise
+from compass_rl.modules import FeedbackAdapter, LMReasoner, make_backbone, unique_programs
+from compass_rl.modules.registry import backbone_config
+from compass_rl.policy import ORACLE_DIM, CompassPolicy, ProgramTable
+from compass_rl.traces import TraceStore, generate_traces, programs_for
+
+
+def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, sampling,
+                  seed: int, rose: int = 8, progress: bool = False
+                  ) -> tuple[list[list[int]], dict[int, list[int]], dict]:
+    """Programs P ‖ T of ``k`` traces per prompt (sampling the missing ones).
+
+    Returns:
+        ``(distinct programs, {corpus index: program rows}, trace-generation counts)``.
+    """
+    texts = [p.text for p in prompts]
+    stats = generate_traces(engine, store, texts, k=k, sampling=sampling, seed=seed, rose=rose,
+                            progress=progress)
+    flat, owner = [], []
+    for p in prompts:
+        traces = store.get(store.key(p.text, rose=rose, sampling=sampling, seed=seed))
+        progs = programs_for(engine, traces, rose=rose)[:k]
+        flat += progs
+        owner += [p.index] * len(progs)
+    programs, index = unique_programs(flat)
+    rows: dict[int, list[int]] = {}
+    for o, i in zip(owner, index.tolist()):
+        rows.setdefault(o, []).append(i)
+    return programs, rows, stats
+
+
+def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim: int,
+                 engine=None, programs=None, rows=None, feedback_hidden: int = 256,
+                 reason_every: int = 10, dt: float = 0.1, seed: int = 0) -> CompassPolicy:
+    """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs)."""
+    config = backbone_config(policy_name, policy_settings)
+    if stage == "oracle":
+        backbone = make_backbone(config, context_dim=ORACLE_DIM, obs_dim=obs_dim)
+        policy = CompassPolicy(backbone=backbone, stage=stage, reason_every=reason_every, dt=dt)
+        policy.label = f"{stage}-{policy_name}"
+        return policy
+    if engine is None or programs is None or rows is None:
+        raise ValueError(f"stage={stage!r} needs an engine and its programs")
+    backbone = make_backbone(config, context_dim=engine.hidden_size, obs_dim=obs_dim)
+    reasoner = LMReasoner(engine=engine, seed=seed)
+    reasoner.set_programs(programs)
+    psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
+                          token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed)
+    policy = CompassPolicy(backbone=backbone, stage=stage, reasoner=reasoner, feedback=psi,
+                           programs=ProgramTable(rows), reason_every=reason_every, dt=dt)
+    policy.label = f"{stage}-{policy_name}"  # how flights and reports name it
+    return policy
+
+
+@torch.no_grad()
+def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64) -> None:
+    """Standardise z per dimension with the statistics of every loaded program at f = 0."""
+    reasoner = policy.reasoner
+    reasoner.reset_standardisation()
+    n = len(reasoner.prefix)
+    f = torch.zeros(min(chunk, n), reasoner.embedding_dim)
+    raw = torch.cat([reasoner.step(f[: len(rows)], rows)
+                     for rows in torch.arange(n).split(chunk)])
+    if n < 2:
+        raw = torch.cat([raw, raw + 1e-3])
+    reasoner.calibrate(raw)
+
+
+def save_checkpoint(path: str | Path, state: dict) -> Path:
+    """``torch.save`` through a temp file and a rename: a crash keeps the previous file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None) -> dict:
+    """Load a checkpoint (``weights_only=True``), optionally checking its fingerprint.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``.
+        ValueError: it was written by another engine, backbone, stage or config.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}: train first (recipes/dagger_bc.py) "
+                                "or pass the path of a saved one")
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if fingerprint is not None and state.get("fingerprint") != fingerprint:
+        theirs = state.get("fingerprint", {})
+        diff = sorted(k for k in set(theirs) | set(fingerprint)
+                      if theirs.get(k) != fingerprint.get(k))
+        raise ValueError(f"checkpoint {path} was written with different {diff}: resume with the "
+                         "same config, or use a new out_dir (nothing was overwritten)")
+    return state
+
+
+def rng_state() -> dict:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist(),
+            "python": list(random.getstate()[1])}
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    np_state = np.random.get_state()
+    np.random.set_state((np_state[0], np.array(state["numpy"], dtype=np.uint32), *np_state[2:]))
+    py = random.getstate()
+    random.setstate((py[0], tuple(state["python"]), py[2]))
+
+
+@torch.no_grad()
+def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvConfig,
+             duration: float, settle_window: float, progress: bool = False) -> dict:
+    """Fly the learner alone on each prompt (one fleet per prompt, same seeds every call).
+
+    Returns:
+        ``{"summary": medians, "per_flight": [...], "one_fragment_rate": ...}``.
+    """
+    env = make_env(config=env_config.__class__(**{**env_config.__dict__,
+                                                  "batch_size": len(prompts)}),
+                   schedule=[command_for(p) for p in prompts])
+    env.set_seed(env_config.seed)
+    rollout = fly(env, policy, duration=duration, progress=progress)
+    per_flight = score_rollout(rollout, env_config=env.config, settle_window=settle_window)
+    for p, m in zip(prompts, per_flight):
+        m.update(prompt=p.text, klass=p.klass)
+    numeric = [{k: v for k, v in m.items() if not isinstance(v, str) and k != "target_heading"}
+               for m in per_flight]
+    moving = [m for m, p in zip(numeric, prompts) if p.speed > 0]
+    summary = summarise(moving or numeric)
+    summary["one_fragment_rate"] = float(np.mean([m["fragments"] == 1 for m in numeric]))
+    stops = [m for m, p in zip(numeric, prompts) if p.speed == 0]
+    if stops:
+        summary["stop_mean_speed"] = float(np.median([m["mean_speed"] for m in stops]))
+    env.close()
+    return {"summary": summary, "per_flight": per_flight}
+
+
+def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | None,
+                 seed: int) -> list[Prompt]:
+    """A seeded draw of ``per_class`` prompts of each class from ``split``."""
+    out = []
+    for klass in classes:
+        pool = corpus.select(split=split, klass=klass)
+        if not pool:
+            raise ValueError(f"class {klass!r} has no {split} prompts: vague and secondary are "
+                             "test-only; train on the seven training classes")
+        if per_class is not None and per_class < len(pool):
+            gen = torch.Generator().manual_seed(seed)
+            pool = [pool[i] for i in sorted(torch.randperm(len(pool), generator=gen)[:per_class]
+                                            .tolist())]
+        out += pool
+    return out
+
+
+def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
+    """Copy every tensor of checkpoint ``path`` whose name and shape match; returns the
+    names that did not (e.g. the input layer when the context width changes)."""
+    state = load_checkpoint(path)["policy"]
+    own = policy.state_dict()
+    taken = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    policy.load_state_dict(taken, strict=False)
+    return sorted(set(own) - set(taken))
+
+
+def make_logger(backend: str, *, out_dir: Path, project: str):
+    """torchrl's CSV or wandb logger (wandb offline unless configured), or None."""
+    if backend in ("none", "", None):
+        return None
+    if backend == "csv":
+        from torchrl.record.loggers.csv import CSVLogger
+
+        return CSVLogger(exp_name="logs", log_dir=str(out_dir))
+    if backend == "wandb":
+        from torchrl.record.loggers.wandb import WandbLogger
+
+        return WandbLogger(exp_name=out_dir.name, save_dir=str(out_dir), project=project,
+                           offline=os.environ.get("WANDB_MODE", "offline") == "offline")
+    raise ValueError(f"logger.backend={backend!r} is unknown: choose csv, wandb or none")
+
+
+def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -> CompassPolicy:
+    """Rebuild a trained CompassPolicy from its checkpoint for flying ``commands``.
+
+    The engine, backbone and stage come from the checkpoint's config; the thinking traces
+    of every commanded prompt are read from the run's trace store, or sampled now (free
+    text that is not in the corpus included: it is index -1 of the program table).
+    """
+    from compass_rl.corpus import build_corpus
+    from compass_rl.engines import EngineConfig, make_engine
+    from compass_rl.envs.dynamics import OBS_DIM
+    from compass_rl.flight import dataclass_from_mapping
+    from compass_rl.traces import SamplingConfig
+
+    state = load_checkpoint(path)
+    cfg = state["config"]
+    settings = {k: v for k, v in cfg["policy"].items() if k != "name"}
+    common = dict(stage=cfg["stage"], policy_name=cfg["policy"]["name"], policy_settings=settings,
+                  obs_dim=OBS_DIM, feedback_hidden=cfg["train"]["feedback_hidden"],
+                  reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"], seed=cfg["seed"])
+    if cfg["stage"] == "oracle":
+        policy = build_policy(**common)
+    else:
+        engine = make_engine(dataclass_from_mapping(EngineConfig, cfg["engine"]))
+        traces = cfg["traces"]
+        store = TraceStore(traces["dir"], engine=engine.identity)
+        corpus = build_corpus(cfg["data"]["corpus_seed"])
+        prompts = []
+        for c in commands:
+            found = corpus.find(c.text)
+            prompts.append(found or Prompt(index=-1, klass="free", text=c.text, surface=c.text,
+                                           template=-1, heading=c.heading, speed=c.speed,
+                                           split="test", heldout_template=True))
+        programs, rows, _ = load_programs(engine, store, prompts, k=traces["k"],
+                                          sampling=SamplingConfig(**traces["sampling"]),
+                                          seed=traces["seed"], rose=traces["rose"],
+                                          progress=progress)
+        policy = build_policy(**common, engine=engine, programs=programs, rows=rows)
+    policy.load_state_dict(state["policy"])
+    return policy.eval()

@@ -1,0 +1,150 @@
+# Behaviour cloning of the centralised expert with DAgger relabelling and truncated BPTT.
+#   python recipes/dagger_bc.py stage=oracle policy=mast
+#   python recipes/dagger_bc.py stage=language engine=smollm2 init_from=<oracle run>/checkpoints/last.pt
+defaults:
+  # reasoning engine: tiny | smollm2 | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf
+  - engine: smollm2
+  # backbone: mast | gnn | mlp
+  - policy: mast
+  - _self_
+
+# oracle (true command as context) | language (z with f = 0) | loop (full feedback loop)
+stage: language
+# checkpoint of an earlier stage to start from (weights only); null: fresh weights
+init_from: null
+# continue this run (out_dir) from its last checkpoint
+resume: false
+# run folder: checkpoints, logs, buffer, final metrics
+out_dir: outputs/train/${stage}-${policy.name}-${engine.name}
+# seed of weights, prompts, initial conditions and mixing
+seed: 0
+# progress bars
+progress: true
+
+data:
+  # corpus classes to train on (paper: the seven training classes)
+  classes: [plain, abbreviation, hold]
+  # training prompts drawn per class from the train split (seeded); null: all of them
+  prompts_per_class: 16
+  # validation prompts per class (fixed; they steer beta)
+  val_prompts_per_class: 2
+  # test prompts per class for the final evaluation (never trained on)
+  test_prompts_per_class: 4
+  # seed of the corpus split and the draws
+  corpus_seed: 0
+
+traces:
+  # trace store of this engine (missing traces are generated)
+  dir: outputs/traces/${engine.name}
+  # traces per prompt; robot i reads trace i mod k (paper: 64)
+  k: 4
+  # sampling seed (part of the trace key)
+  seed: 0
+  # multiple-choice wrapper: 8 or 16
+  rose: 8
+  sampling:
+    # softmax temperature (paper: 0.6)
+    temperature: 0.6
+    # nucleus mass (paper: 0.95)
+    top_p: 0.95
+    # top-k cut (paper: 20)
+    top_k: 20
+    # thinking length in tokens (paper: 160)
+    max_new_tokens: 32
+
+env:
+  # team sizes trained on, one fleet batch each per epoch (paper: 32 and 64)
+  team_sizes: [32, 64]
+  # fleets per team size per epoch (each under its own training prompt)
+  fleets: 4
+  # episode length [s] (paper: 10)
+  episode_seconds: 10.0
+  # control period [s] (paper: 0.1)
+  dt: 0.1
+  # control steps per reasoning step (10: 1 Hz reasoning at 10 Hz control)
+  reason_every: 10
+  # acceleration limit [m/s^2]
+  a_max: 5.0
+  # communication radius of the observation [m]
+  r_c: 4.0
+  # initial density [robots per m^2]
+  density: 0.25
+  # initial velocity components uniform in [-init_speed, init_speed] [m/s]
+  init_speed: 5.0
+
+expert:
+  # alignment gain [1/s]
+  k_align: 1.0
+  # tracking gain [1/s]
+  k_track: 1.0
+  # cohesion pull at the nominal rim [m/s^2]
+  k_cohesion: 0.25
+  # peak repulsion [m/s^2]
+  k_repulsion: 6.0
+  # repulsion range [m]
+  d_repulsion: 3.0
+  # density of the nominal fleet radius [robots per m^2]
+  density: 0.25
+
+dagger:
+  # beta of the first epoch (1: the expert flies)
+  start: 1.0
+  # factor applied to beta after a validation the learner passes
+  decay: 0.7
+  # lowest beta
+  minimum: 0.0
+  # median settled heading error [deg] the learner must reach alone to lower beta
+  keep_up_heading_deg: 10.0
+  # fragments the learner may have (median) to lower beta
+  keep_up_fragments: 1
+
+buffer:
+  # fleet-steps kept per team size (oldest dropped)
+  capacity: 20000
+  # reasoning steps per TBPTT slice (slice = this x env.reason_every control steps)
+  slice_reasoning_steps: 2
+  # slices per update
+  batch_slices: 4
+
+train:
+  # epochs: one DAgger round + updates_per_epoch updates each (paper: 200)
+  epochs: 30
+  # gradient updates per epoch
+  updates_per_epoch: 20
+  # AdamW learning rate (paper: 1e-4), cosine-annealed to 0 over the run
+  lr: 1.0e-4
+  # AdamW weight decay (paper: 1e-4)
+  weight_decay: 1.0e-4
+  # max gradient norm
+  grad_clip: 1.0
+  # width of the feedback adapter's hidden layer
+  feedback_hidden: 256
+
+eval:
+  # validation every this many epochs (also when beta may drop)
+  every: 5
+  # robots per evaluation flight
+  n_agents: 64
+  # validation flight length [s]
+  duration: 20.0
+  # final test flight length [s]
+  final_duration: 30.0
+  # metrics over the last settle_window seconds
+  settle_window: 10.0
+
+checkpoint:
+  # write a checkpoint every this many epochs (and at the end)
+  every: 5
+
+logger:
+  # csv | wandb (offline unless WANDB_MODE says otherwise) | none
+  backend: csv
+  # wandb project
+  project: compass_rl
+
+hydra:
+  run:
+    # hydra's own files go to the run folder
+    dir: ${out_dir}
+  job:
+    chdir: false

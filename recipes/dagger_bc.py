@@ -1,0 +1,201 @@
+"""Train COMPASS: behaviour cloning with DAgger relabelling and truncated BPTT.
+
+    python recipes/dagger_bc.py stage=oracle engine=tiny
+    python recipes/dagger_bc.py stage=language engine=smollm2 policy=mast
+    python recipes/dagger_bc.py stage=loop init_from=outputs/train/language-mast-smollm2/checkpoints/last.pt
+    python recipes/dagger_bc.py ... resume=true          # continue a killed run
+
+The last line of output is one JSON object with the final test metrics.
+"""
+
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tqdm.auto import tqdm
+
+from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.corpus import build_corpus
+from compass_rl.dagger import BetaConfig, BetaSchedule, DAggerCollector, make_buffer
+from compass_rl.engines import EngineConfig, make_engine
+from compass_rl.envs import make_env
+from compass_rl.envs.builders import make_schedule
+from compass_rl.flight import dataclass_from_mapping, make_expert
+from compass_rl.io import write_json_atomic
+from compass_rl.keys import OBSERVATION
+from compass_rl.tbptt import TBPTTTrainer
+from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts, evaluate,
+                                 init_weights_from, load_checkpoint, load_programs, make_logger,
+                                 rng_state, save_checkpoint, set_rng_state)
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="dagger_bc")
+def main(cfg: DictConfig) -> None:
+    # config
+    t_start = time.time()
+    torch.manual_seed(cfg.seed)
+    out_dir = Path(cfg.out_dir)
+    ckpt_path = out_dir / "checkpoints" / "last.pt"
+    policy_settings = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "name"}
+    env_keys = {"dt": cfg.env.dt, "a_max": cfg.env.a_max, "r_c": cfg.env.r_c,
+                "density": cfg.env.density, "init_speed": cfg.env.init_speed}
+    expert_config = dataclass_from_mapping(ExpertConfig, OmegaConf.to_container(cfg.expert))
+    beta = BetaSchedule(dataclass_from_mapping(BetaConfig, OmegaConf.to_container(cfg.dagger)))
+    corpus = build_corpus(cfg.data.corpus_seed)
+    classes = list(cfg.data.classes)
+    train_prompts = draw_prompts(corpus, classes=classes, split="train",
+                                 per_class=cfg.data.prompts_per_class, seed=cfg.seed)
+    val_prompts = draw_prompts(corpus, classes=classes, split="val",
+                               per_class=cfg.data.val_prompts_per_class, seed=cfg.seed)
+    test_prompts = draw_prompts(corpus, classes=classes, split="test",
+                                per_class=cfg.data.test_prompts_per_class, seed=cfg.seed)
+    fingerprint = {"stage": cfg.stage, "policy": OmegaConf.to_container(cfg.policy),
+                   "classes": classes, "prompts_per_class": cfg.data.prompts_per_class,
+                   "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
+                   "engine": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.engine),
+                   "traces": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.traces)}
+    resumed = load_checkpoint(ckpt_path, fingerprint=fingerprint) if cfg.resume else None
+    if not cfg.resume and ckpt_path.exists():
+        raise SystemExit(f"{out_dir} already holds a run: pass resume=true to continue it or "
+                         "choose another out_dir (nothing was overwritten)")
+    steps = int(round(cfg.env.episode_seconds / cfg.env.dt))
+
+    # env
+    envs = {n: make_env(config=EnvConfig(n_agents=n, batch_size=cfg.env.fleets, seed=cfg.seed,
+                                         **env_keys), schedule=make_schedule(command="go east"))
+            for n in cfg.env.team_sizes}
+    obs_dim = next(iter(envs.values())).observation_spec[OBSERVATION].shape[-1]
+    eval_config = EnvConfig(n_agents=cfg.eval.n_agents, batch_size=1, seed=10_000 + cfg.seed,
+                            **env_keys)
+
+    # modules
+    engine = programs = rows = None
+    if cfg.stage != "oracle":
+        engine = make_engine(dataclass_from_mapping(EngineConfig, OmegaConf.to_container(cfg.engine)))
+        store = TraceStore(cfg.traces.dir, engine=engine.identity)
+        sampling = dataclass_from_mapping(SamplingConfig, OmegaConf.to_container(cfg.traces.sampling))
+        programs, rows, trace_stats = load_programs(
+            engine, store, train_prompts + val_prompts + test_prompts, k=cfg.traces.k,
+            sampling=sampling, seed=cfg.traces.seed, rose=cfg.traces.rose, progress=cfg.progress)
+        print(f"traces: {json.dumps(trace_stats)}; {len(programs)} programs", file=sys.stderr)
+    policy = build_policy(stage=cfg.stage, policy_name=cfg.policy.name,
+                          policy_settings=policy_settings, obs_dim=obs_dim, engine=engine,
+                          programs=programs, rows=rows, feedback_hidden=cfg.train.feedback_hidden,
+                          reason_every=cfg.env.reason_every, dt=cfg.env.dt, seed=cfg.seed)
+    if cfg.init_from and resumed is None:
+        skipped = init_weights_from(policy, cfg.init_from)
+        print(f"initialised from {cfg.init_from}; not taken: {skipped}", file=sys.stderr)
+    if cfg.stage != "oracle" and resumed is None:
+        calibrate_reasoner(policy)
+    expert = make_expert(config=expert_config, env_config=envs[cfg.env.team_sizes[0]].config,
+                         relabel=True)
+
+    # collector and buffer
+    slice_steps = cfg.buffer.slice_reasoning_steps * cfg.env.reason_every
+    buffers = {n: make_buffer(capacity=cfg.buffer.capacity, slice_steps=slice_steps,
+                              batch_slices=cfg.buffer.batch_slices,
+                              scratch_dir=out_dir / "buffer" / f"N{n}") for n in envs}
+    collectors = {n: DAggerCollector(env=envs[n], learner=policy, expert=expert,
+                                     buffer=buffers[n], prompts=train_prompts,
+                                     episode_steps=steps, store_feedback=cfg.stage == "loop")
+                  for n in envs}
+
+    # loss and optimiser
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    total_updates = cfg.train.epochs * cfg.train.updates_per_epoch
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, total_updates))
+    trainer = TBPTTTrainer(policy=policy, optimizer=optimizer, scheduler=scheduler,
+                           slice_steps=slice_steps, a_max=cfg.env.a_max,
+                           grad_clip=cfg.train.grad_clip)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    start_epoch = 0
+    if resumed is not None:
+        policy.load_state_dict(resumed["policy"])
+        optimizer.load_state_dict(resumed["optimizer"])
+        scheduler.load_state_dict(resumed["scheduler"])
+        beta.load_state_dict(resumed["beta"])
+        gen.set_state(resumed["generator"])
+        set_rng_state(resumed["rng"])
+        for n, c in collectors.items():
+            c.next_traj = resumed["next_traj"][str(n)]
+            buffers[n].loads(str(out_dir / "checkpoints" / resumed["buffer_dir"] / f"N{n}"))
+        start_epoch = resumed["epoch"]
+        print(f"resumed {out_dir} at epoch {start_epoch}", file=sys.stderr)
+    logger = make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project)
+
+    def log(metrics: dict, step: int) -> None:
+        if logger is not None:
+            for k, v in metrics.items():
+                logger.log_scalar(k, float(v), step=step)
+
+    def checkpoint(epoch: int) -> None:
+        name = f"buffer-{epoch:05d}"
+        (out_dir / "checkpoints" / name).mkdir(parents=True, exist_ok=True)
+        for n, b in buffers.items():
+            b.dumps(str(out_dir / "checkpoints" / name / f"N{n}"))
+        save_checkpoint(ckpt_path, {
+            "fingerprint": fingerprint, "epoch": epoch, "policy": policy.state_dict(),
+            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+            "beta": beta.state_dict(), "generator": gen.get_state(), "rng": rng_state(),
+            "next_traj": {str(n): c.next_traj for n, c in collectors.items()},
+            "buffer_dir": name, "config": OmegaConf.to_container(cfg, resolve=True)})
+        for old in (out_dir / "checkpoints").glob("buffer-*"):
+            if old.name != name:
+                shutil.rmtree(old, ignore_errors=True)
+
+    # training loop
+    bar = tqdm(range(start_epoch, cfg.train.epochs), desc=f"train ({cfg.stage})", unit="epoch",
+               disable=not cfg.progress, initial=start_epoch, total=cfg.train.epochs)
+    for epoch in bar:
+        t0 = time.time()
+        collected = [c.collect(beta=beta.beta, generator=gen, progress=cfg.progress)
+                     for c in collectors.values()]
+        t_collect = time.time() - t0
+        losses = []
+        for u in range(cfg.train.updates_per_epoch):
+            n = list(buffers)[u % len(buffers)]
+            losses.append(trainer.step(buffers[n].sample()))
+        step = (epoch + 1) * cfg.train.updates_per_epoch
+        loss = sum(m["loss"] for m in losses) / len(losses)
+        log({"train/loss": loss, "train/beta": beta.beta, "train/lr": losses[-1]["lr"],
+             "train/learner_share": sum(c["learner_share"] for c in collected) / len(collected),
+             "time/collect_s": t_collect, "time/update_s": time.time() - t0 - t_collect}, step)
+        bar.set_postfix(loss=f"{loss:.3f}", beta=f"{beta.beta:.2f}")
+        if (epoch + 1) % cfg.eval.every == 0:
+            val = evaluate(policy, val_prompts, env_config=eval_config, duration=cfg.eval.duration,
+                           settle_window=cfg.eval.settle_window)["summary"]
+            lowered = beta.update(val)
+            log({f"eval/{k}": v for k, v in val.items() if isinstance(v, (int, float))}
+                | {"eval/beta_lowered": float(lowered)}, step)
+            print(f"epoch {epoch + 1}: loss {loss:.3f}, val heading error "
+                  f"{val['heading_error_deg']}, fragments {val['fragments']}, beta {beta.beta:.2f}",
+                  file=sys.stderr)
+        if (epoch + 1) % cfg.checkpoint.every == 0 or epoch + 1 == cfg.train.epochs:
+            checkpoint(epoch + 1)
+
+    # evaluation on test prompts of the trained classes
+    final = evaluate(policy, test_prompts, env_config=eval_config,
+                     duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
+                     progress=cfg.progress)
+    summary = {"stage": cfg.stage, "policy": cfg.policy.name,
+               "engine": None if cfg.stage == "oracle" else cfg.engine.name, **final["summary"],
+               "wall_s": time.time() - t_start}
+    write_json_atomic(out_dir / "metrics.json", {"summary": summary,
+                                                 "per_flight": final["per_flight"]})
+
+    # shutdown
+    for env in envs.values():
+        env.close()
+    print(f"wrote {ckpt_path} and {out_dir / 'metrics.json'}", file=sys.stderr)
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()
