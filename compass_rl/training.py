@@ -17,7 +17,7 @@ from compass_rl.envs import make_env
 from compass_rl.flight import fly, score_rollout, summarise
 from compass_rl.modules import FeedbackAdapter, LMReasoner, make_backbone, unique_programs
 from compass_rl.modules.registry import backbone_config
-from compass_rl.policy import ORACLE_DIM, CompassPolicy, ProgramTable
+from compass_rl.policy import ORACLE_DIM, STAGES, CompassPolicy, ProgramTable
 from compass_rl.traces import TraceStore, generate_traces, programs_for
 
 
@@ -49,6 +49,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                  engine=None, programs=None, rows=None, feedback_hidden: int = 256,
                  reason_every: int = 10, dt: float = 0.1, seed: int = 0) -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs)."""
+    if stage not in STAGES:
+        raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
     config = backbone_config(policy_name, policy_settings)
     if stage == "oracle":
         backbone = make_backbone(config, context_dim=ORACLE_DIM, obs_dim=obs_dim)

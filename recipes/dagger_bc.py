@@ -28,6 +28,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import dataclass_from_mapping, make_expert
 from compass_rl.io import write_json_atomic
 from compass_rl.keys import OBSERVATION
+from compass_rl.policy import STAGES
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts, evaluate,
@@ -39,6 +40,8 @@ from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts,
 def main(cfg: DictConfig) -> None:
     # config
     t_start = time.time()
+    if cfg.stage not in STAGES:
+        raise SystemExit(f"stage={cfg.stage!r} is unknown: choose one of {STAGES}")
     torch.manual_seed(cfg.seed)
     out_dir = Path(cfg.out_dir)
     ckpt_path = out_dir / "checkpoints" / "last.pt"
@@ -96,7 +99,8 @@ def main(cfg: DictConfig) -> None:
     expert = make_expert(config=expert_config, env_config=envs[cfg.env.team_sizes[0]].config,
                          relabel=True)
 
-    # collector and buffer
+    # collector and buffer (the scratch memmaps are rebuilt; checkpoints hold the durable copy)
+    shutil.rmtree(out_dir / "buffer", ignore_errors=True)
     slice_steps = cfg.buffer.slice_reasoning_steps * cfg.env.reason_every
     buffers = {n: make_buffer(capacity=cfg.buffer.capacity, slice_steps=slice_steps,
                               batch_slices=cfg.buffer.batch_slices,

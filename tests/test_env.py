@@ -197,3 +197,20 @@ def test_nan_action_names_the_robots(small_env):
 def test_wrong_types_rejected():
     with pytest.raises(TypeError, match="EnvConfig"):
         LanguageFlockingEnv(config={"n_agents": 3}, schedule=make_schedule(command="go east"))
+
+
+def test_per_fleet_schedules_command_each_fleet_its_own_prompt():
+    from compass_rl.config import Command, CommandSchedule, EnvConfig
+    from compass_rl.envs import make_env
+
+    east = CommandSchedule.constant(Command.from_text("go east"))
+    stop = CommandSchedule.constant(Command.from_text("stop"))
+    env = make_env(config=EnvConfig(n_agents=4, batch_size=2), schedule=[east, stop])
+    td = env.reset()
+    assert td["agents", "target_heading"][:, 0, 0].tolist() == [90.0, 0.0]
+    assert td["agents", "target_speed"][:, 0, 0].tolist() == [5.0, 0.0]
+    assert td["agents", "prompt_index"][1].eq(Command.from_text("stop").prompt_index).all()
+    env.set_schedule(stop)  # one schedule for every fleet again
+    assert env.reset()["agents", "target_speed"].eq(0).all()
+    with pytest.raises(TypeError, match="one per fleet"):
+        env.set_schedule([east])

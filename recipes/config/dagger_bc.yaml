@@ -147,4 +147,5 @@ hydra:
     # hydra's own files go to the run folder
     dir: ${out_dir}
   job:
+    # run in the folder it was started from (paths stay relative to it)
     chdir: false

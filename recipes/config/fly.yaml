@@ -67,4 +67,5 @@ hydra:
     # hydra's own files go to the output folder, not ./outputs/<date>
     dir: ${out_dir}
   job:
+    # run in the folder it was started from (paths stay relative to it)
     chdir: false

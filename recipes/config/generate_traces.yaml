@@ -45,4 +45,5 @@ hydra:
     # hydra's own files go next to the traces, not ./outputs/<date>
     dir: ${traces_dir}/.hydra_runs/${now:%Y-%m-%d_%H-%M-%S}
   job:
+    # run in the folder it was started from (paths stay relative to it)
     chdir: false

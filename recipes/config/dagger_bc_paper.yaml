@@ -1,0 +1,37 @@
+# The paper's scale, for a GPU: python recipes/dagger_bc.py --config-name dagger_bc_paper
+defaults:
+  # everything else as dagger_bc.yaml
+  - dagger_bc
+  # the paper's reasoning engine, read at ell = 27
+  - override engine: qwen3-1.7b
+  - _self_
+
+# the full loop
+stage: loop
+
+data:
+  # the seven training classes of the corpus table
+  classes: [plain, abbreviation, opposite, map, clock, numeric, hold]
+  # every training prompt
+  prompts_per_class: null
+
+traces:
+  # one trace per robot
+  k: 64
+  sampling:
+    # the paper's thinking length
+    max_new_tokens: 160
+
+env:
+  # fleets per team size per epoch
+  fleets: 16
+
+train:
+  # the paper's epochs and learning rate
+  epochs: 200
+  # AdamW learning rate (paper)
+  lr: 1.0e-4
+
+engine:
+  # on the GPU
+  device: cuda

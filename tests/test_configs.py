@@ -1,0 +1,41 @@
+"""Recipe configs: every key commented; the paper-scale config composes as the paper says."""
+
+import re
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config"
+YAMLS = sorted(CONFIG.rglob("*.yaml"))
+
+
+@pytest.mark.parametrize("path", YAMLS, ids=lambda p: str(p.relative_to(CONFIG)))
+def test_every_yaml_key_has_a_comment_above(path):
+    lines = path.read_text().splitlines()
+    for k, line in enumerate(lines):
+        # Every key with a value; section headers ("env:") group commented keys.
+        if re.match(r"^\s*[A-Za-z_][\w-]*:\s*\S", line) and not line.strip().startswith("#"):
+            above = lines[k - 1].strip() if k else ""
+            assert above.startswith("#"), f"{path.name}:{k + 1} {line.strip()!r} has no comment"
+
+
+def test_paper_scale_config_composes():
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc_paper")
+    assert (cfg.engine.name, cfg.engine.ell, cfg.traces.k, cfg.traces.sampling.max_new_tokens,
+            cfg.train.epochs, cfg.train.lr, cfg.stage) == ("qwen3-1.7b", 27, 64, 160, 200, 1e-4,
+                                                           "loop")
+    assert list(cfg.env.team_sizes) == [32, 64] and cfg.policy.name == "mast"
+    assert len(cfg.data.classes) == 7 and cfg.data.prompts_per_class is None
+
+
+@pytest.mark.parametrize("group, choices", [("engine", {"tiny", "smollm2", "qwen3-0.6b",
+                                                         "qwen3-1.7b", "qwen3-4b", "hf"}),
+                                            ("policy", {"mast", "gnn", "mlp"})])
+def test_config_groups_offer_the_registered_choices(group, choices):
+    assert {p.stem for p in (CONFIG / group).glob("*.yaml")} == choices
+    for choice in choices:
+        with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+            cfg = compose(config_name="dagger_bc", overrides=[f"{group}={choice}"])
+        assert cfg[group].name == choice

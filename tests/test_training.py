@@ -1,0 +1,221 @@
+"""Training components and the dagger_bc recipe (tiny engine, small backbones)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from compass_rl import keys
+from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.corpus import build_corpus
+from compass_rl.dagger import BetaConfig, BetaSchedule, DAggerCollector, make_buffer
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.envs import make_env
+from compass_rl.envs.builders import make_schedule
+from compass_rl.flight import make_expert
+from compass_rl.modules import BACKBONES
+from compass_rl.policy import CompassPolicy, ProgramTable
+from compass_rl.tbptt import TBPTTTrainer
+from compass_rl.training import build_policy, draw_prompts, load_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = {"hidden": 32, "layers": 2}
+
+
+def small_settings(name):
+    return {**SMALL, **({"heads": 2} if name == "mast" else {})}
+
+
+def recipe_args(out_dir, traces_dir, *extra):
+    return [sys.executable, "recipes/dagger_bc.py", "engine=tiny", f"out_dir={out_dir}",
+            f"traces.dir={traces_dir}", "train.updates_per_epoch=3", "eval.every=1",
+            "eval.duration=2", "eval.final_duration=2", "eval.n_agents=16", "env.fleets=2",
+            "env.team_sizes=[8,16]", "env.episode_seconds=3", "policy.hidden=32",
+            "policy.layers=2", "data.prompts_per_class=2", "data.val_prompts_per_class=1",
+            "data.test_prompts_per_class=1", "traces.k=2", "traces.sampling.max_new_tokens=8",
+            "buffer.batch_slices=2", "progress=false", "logger.backend=csv", *extra]
+
+
+def run(args, timeout=600):
+    return subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return make_engine(engine_config("tiny"))
+
+
+@pytest.fixture(scope="module")
+def prompts():
+    return draw_prompts(build_corpus(0), classes=["plain", "hold"], split="train", per_class=2,
+                        seed=0)
+
+
+def loop_policy(tiny, prompts, name="mast"):
+    programs = [tiny.prompt_ids(p.text) + [65 + k] for p in prompts for k in range(2)]
+    rows = {p.index: [2 * i, 2 * i + 1] for i, p in enumerate(prompts)}
+    return build_policy(stage="loop", policy_name=name, policy_settings=small_settings(name),
+                        obs_dim=5, engine=tiny, programs=programs, rows=rows, feedback_hidden=16)
+
+
+def collect(policy, prompts, tmp_path, *, beta, steps=20, n=8):
+    env = make_env(config=EnvConfig(n_agents=n, batch_size=2), schedule=make_schedule(command="go east"))
+    expert = make_expert(config=ExpertConfig(), env_config=env.config, relabel=True)
+    buffer = make_buffer(capacity=1000, slice_steps=steps, batch_slices=2, scratch_dir=tmp_path)
+    collector = DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer,
+                                prompts=prompts, episode_steps=steps,
+                                store_feedback=policy.stage == "loop")
+    stats = collector.collect(beta=beta, generator=torch.Generator().manual_seed(0))
+    return buffer, expert, stats
+
+
+def test_dagger_relabels_the_states_the_learner_visited(tiny, prompts, tmp_path):
+    policy = loop_policy(tiny, prompts)
+    buffer, expert, stats = collect(policy, prompts, tmp_path, beta=0.0)
+    assert stats["learner_share"] == 1.0 and len(buffer) == 2 * 20
+    stored = buffer[:]
+    relabelled = expert(stored.clone().exclude((keys.AGENTS, "expert_action")))
+    assert torch.allclose(relabelled[keys.EXPERT_ACTION], stored[keys.EXPERT_ACTION], atol=1e-6)
+    # The learner flew: the visited states are not the expert's own trajectory.
+    expert_buffer, _, expert_stats = collect(policy, prompts, tmp_path / "e", beta=1.0)
+    assert expert_stats["learner_share"] == 0.0
+    assert not torch.allclose(expert_buffer[:][keys.POSITION], stored[keys.POSITION])
+    # Each episode of each fleet is one trajectory; the robots got their prompts.
+    assert sorted(set(stored["traj_id"].tolist())) == [0, 1]
+    assert set(stored[keys.PROMPT_INDEX].unique().tolist()) <= {p.index for p in prompts}
+
+
+def test_tbptt_gradients_cross_reasoning_steps_and_stop_at_the_slice_start(tiny, prompts,
+                                                                           tmp_path):
+    policy = loop_policy(tiny, prompts)
+    buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0, steps=20)
+    batch = buffer[:].clone()  # two whole 20-step episodes = 2 slices of 2 reasoning steps
+    batch[keys.FEEDBACK] = batch[keys.FEEDBACK].clone().requires_grad_(True)
+    trainer = TBPTTTrainer(policy=policy, optimizer=torch.optim.SGD(policy.parameters(), lr=0.0),
+                           scheduler=None, slice_steps=20, a_max=5.0)
+    trainer.loss(batch).backward()
+    psi_grad = sum(p.grad.abs().sum() for p in policy.feedback.parameters())
+    assert psi_grad > 0 and policy.reasoner.goal.grad.abs().sum() > 0
+    # The stored f at each slice start gets gradient only there (t = 0): truncation.
+    f_grad = batch[keys.FEEDBACK].grad.reshape(2, 20, 8, -1).abs().sum((-1, -2))
+    assert (f_grad[:, 0] > 0).all() and (f_grad[:, 1:] == 0).all()
+    # A slice of one reasoning step gives psi no gradient at all.
+    policy.zero_grad()
+    short = TBPTTTrainer(policy=policy, optimizer=torch.optim.SGD(policy.parameters(), lr=0.0),
+                         scheduler=None, slice_steps=10, a_max=5.0)
+    short.loss(buffer[:].reshape(4, 10)[:, :10].reshape(-1)).backward()
+    assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.feedback.parameters())
+
+
+def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):
+    policy = loop_policy(tiny, prompts)
+    buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0)
+    batch = buffer[:].clone()
+    batch[keys.OBSERVATION] = batch[keys.OBSERVATION] * float("nan")
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    trainer = TBPTTTrainer(policy=policy, optimizer=torch.optim.AdamW(policy.parameters()),
+                           scheduler=None, slice_steps=20, a_max=5.0)
+    with pytest.raises(FloatingPointError, match="non-finite loss"):
+        trainer.step(batch)
+    assert all(torch.equal(v, policy.state_dict()[k]) for k, v in before.items())
+
+
+def test_beta_drops_only_when_the_learner_keeps_up():
+    beta = BetaSchedule(BetaConfig(decay=0.5, keep_up_heading_deg=10.0))
+    assert not beta.update({"heading_error_deg": 25.0, "fragments": 1}) and beta.beta == 1.0
+    assert not beta.update({"heading_error_deg": 3.0, "fragments": 4}) and beta.beta == 1.0
+    assert beta.update({"heading_error_deg": 3.0, "fragments": 1}) and beta.beta == 0.5
+    with pytest.raises(ValueError, match="beta"):
+        BetaConfig(start=0.2, minimum=0.5)
+
+
+def test_program_table_reads_trace_i_mod_k_and_names_missing_prompts():
+    table = ProgramTable({4: [0, 1, 2], 7: [3], -1: [5]})
+    rows = table.lookup(torch.tensor([[4, 4, 4, 4, 7, -1]]))
+    assert rows.tolist() == [[0, 1, 2, 0, 3, 5]]
+    with pytest.raises(KeyError, match=r"\[5\].*generate_traces"):
+        table.lookup(torch.tensor([[5]]))
+
+
+def test_policy_checks_its_stage_and_context():
+    with pytest.raises(ValueError, match="stage='planning' is unknown"):
+        build_policy(stage="planning", policy_name="mast", policy_settings={}, obs_dim=5)
+    with pytest.raises(ValueError, match="needs an engine"):
+        build_policy(stage="loop", policy_name="mast", policy_settings={}, obs_dim=5)
+    oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
+    with pytest.raises(ValueError, match="context_dim=3"):
+        CompassPolicy(backbone=loop_backbone_of_width(64), stage="oracle")
+    assert oracle.label == "oracle-mlp"
+
+
+def loop_backbone_of_width(width):
+    from compass_rl.modules import backbone_config, make_backbone
+
+    return make_backbone(backbone_config("mlp", SMALL), context_dim=width, obs_dim=5)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(BACKBONES))
+def test_recipe_smoke_run_per_backbone(tmp_path, name):
+    proc = run(recipe_args(tmp_path / "run", tmp_path / "traces", f"policy={name}",
+                           "stage=loop", "train.epochs=2"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["stage"] == "loop" and summary["policy"] == name
+    assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
+    assert (tmp_path / "run" / "logs" / "scalars" / "train" / "loss.csv").is_file()
+    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    assert state["epoch"] == 2 and state["fingerprint"]["policy"]["name"] == name
+    # fly.py flies the checkpoint on a command it never saw, thinking on the spot.
+    fly = run([sys.executable, "recipes/fly.py", f"checkpoint={tmp_path / 'run/checkpoints/last.pt'}",
+               "command=go the opposite of South", "n_agents=8", "duration=2", "progress=false",
+               f"out_dir={tmp_path / 'fly'}"])
+    assert fly.returncode == 0, fly.stderr[-3000:]
+    assert json.loads(fly.stdout.strip().splitlines()[-1])["policy"] == f"loop-{name}"
+
+
+def _weights(path):
+    return load_checkpoint(path)["policy"]
+
+
+@pytest.mark.slow
+def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path):
+    common = ("stage=language", "train.epochs=4", "checkpoint.every=2", "eval.every=2")
+    whole = run(recipe_args(tmp_path / "whole", tmp_path / "traces", *common))
+    assert whole.returncode == 0, whole.stderr[-3000:]
+    killed_dir = tmp_path / "killed"
+    proc = subprocess.Popen(recipe_args(killed_dir, tmp_path / "traces", *common), cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = killed_dir / "checkpoints" / "last.pt"
+    deadline = time.time() + 300
+    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert load_checkpoint(ckpt)["epoch"] == 2, "the run finished before it could be killed"
+    resumed = run(recipe_args(killed_dir, tmp_path / "traces", *common, "resume=true"))
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    a, b = _weights(tmp_path / "whole/checkpoints/last.pt"), _weights(ckpt)
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+@pytest.mark.slow
+def test_bad_runs_fail_clearly_and_overwrite_nothing(tmp_path):
+    first = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle", "train.epochs=1"))
+    assert first.returncode == 0, first.stderr[-3000:]
+    ckpt = tmp_path / "run" / "checkpoints" / "last.pt"
+    stamp = ckpt.stat().st_mtime_ns
+    again = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle", "train.epochs=1"))
+    assert again.returncode != 0 and "resume=true" in again.stderr
+    other = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle",
+                            "train.epochs=2", "resume=true", "policy=gnn"))
+    assert other.returncode != 0 and "different ['policy']" in other.stderr
+    assert ckpt.stat().st_mtime_ns == stamp
+    unknown = run(recipe_args(tmp_path / "x", tmp_path / "traces", "policy=transformer"))
+    assert unknown.returncode != 0 and "mast" in unknown.stderr and "gnn" in unknown.stderr
