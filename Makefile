@@ -5,7 +5,7 @@ PYTHON ?= python3
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.compass_rl-installed
 
-.PHONY: install demo test test-fast bench
+.PHONY: install demo demo-train test test-fast bench
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -21,6 +21,18 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30 out_dir=outputs/demo
 
+# The staged training pipeline on the embedded default (2 CPU cores: about an hour):
+# stage 1, the backbone imitates the expert with the true command as input; stage 2,
+# SmolLM2's reasoning state replaces the command (f = 0); then a test flight.
+DEMO_TRAIN := outputs/demo-train
+demo-train: $(STAMP)
+	rm -rf $(DEMO_TRAIN)
+	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO_TRAIN)/oracle train.epochs=40
+	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=20 \
+		init_from=$(DEMO_TRAIN)/oracle/checkpoints/last.pt out_dir=$(DEMO_TRAIN)/language
+	$(PY) recipes/fly.py checkpoint=$(DEMO_TRAIN)/language/checkpoints/last.pt \
+		command="head southeast" n_agents=64 duration=30 out_dir=$(DEMO_TRAIN)/fly
+
 # Every test, the slow integration tests included (what CI runs).
 test: $(STAMP)
 	$(PY) -m pytest -m "slow or not slow" -q
@@ -31,3 +43,5 @@ test-fast: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) benchmarks/env_step.py
+	$(PY) benchmarks/lm_latent.py
+	$(PY) benchmarks/mast_scaling.py

@@ -180,10 +180,24 @@ def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | Non
 
 def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
     """Copy every tensor of checkpoint ``path`` whose name and shape match; returns the
-    names that did not (e.g. the input layer when the context width changes)."""
+    names that did not.
+
+    The backbone's input layer reads ``[context ‖ observation]``; when only the context's
+    width changed (oracle → language), its observation columns and bias are still copied and
+    the new context columns start at zero, so the backbone first flies as it learnt to with
+    an all-zero command and the new context (z) gains influence as it learns. Random
+    576-wide context columns drowned the observation and broke the flock apart (measured:
+    32-60 fragments at N = 64 after 10 epochs).
+    """
     state = load_checkpoint(path)["policy"]
     own = policy.state_dict()
     taken = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    first = "backbone.encoder.0.weight"
+    obs_dim = policy.backbone.obs_dim
+    if first in state and first not in taken and state[first].shape[0] == own[first].shape[0]:
+        weight = torch.zeros_like(own[first])
+        weight[:, -obs_dim:] = state[first][:, -obs_dim:]
+        taken[first] = weight
     policy.load_state_dict(taken, strict=False)
     return sorted(set(own) - set(taken))
 

@@ -25,7 +25,7 @@ from compass_rl.plots import headline_figure, save_figure
 from compass_rl.training import load_trained_policy
 
 
-@hydra.main(version_base="1.3", config_path="config", config_name="fly")
+@hydra.main(version_base="1.3", config_path="config/flight", config_name="fly")
 def main(cfg: DictConfig) -> None:
     # config
     env_config = dataclass_from_mapping(EnvConfig, {

@@ -1,6 +1,8 @@
 """Training components and the dagger_bc recipe (tiny engine, small backbones)."""
 
 import json
+import re
+import shlex
 import os
 import signal
 import subprocess
@@ -127,7 +129,7 @@ def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):
 
 
 def test_beta_drops_only_when_the_learner_keeps_up():
-    beta = BetaSchedule(BetaConfig(decay=0.5, keep_up_heading_deg=10.0))
+    beta = BetaSchedule(BetaConfig(decay=0.5, keep_up_heading_deg=10.0, keep_up_fragments=1))
     assert not beta.update({"heading_error_deg": 25.0, "fragments": 1}) and beta.beta == 1.0
     assert not beta.update({"heading_error_deg": 3.0, "fragments": 4}) and beta.beta == 1.0
     assert beta.update({"heading_error_deg": 3.0, "fragments": 1}) and beta.beta == 0.5
@@ -219,3 +221,22 @@ def test_bad_runs_fail_clearly_and_overwrite_nothing(tmp_path):
     assert ckpt.stat().st_mtime_ns == stamp
     unknown = run(recipe_args(tmp_path / "x", tmp_path / "traces", "policy=transformer"))
     assert unknown.returncode != 0 and "mast" in unknown.stderr and "gnn" in unknown.stderr
+
+
+@pytest.mark.slow
+def test_readme_training_commands_run(tmp_path):
+    """The README's training block, verbatim but on the tiny engine, small and short."""
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"## Training.*?```bash\n(.*?)```", readme, re.S).group(1)
+    lines = [line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
+    assert [line.split()[1] for line in lines] == ["recipes/dagger_bc.py"] * 3 + ["recipes/fly.py"]
+    small = recipe_args("X", tmp_path / "traces", "train.epochs=1")[3:]
+    small.remove("out_dir=X")
+    for line in lines:
+        line = line.replace("engine=smollm2", "engine=tiny").replace("outputs/", f"{tmp_path}/")
+        extra = small if "dagger_bc" in line else ["n_agents=8", "duration=2", "progress=false",
+                                                  f"out_dir={tmp_path}/fly"]
+        proc = subprocess.run(["bash", "-c", f"{shlex.quote(sys.executable)} {line[7:]} "
+                               + " ".join(shlex.quote(a) for a in extra)],
+                              cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"

@@ -96,7 +96,7 @@ dagger:
   # median settled heading error [deg] the learner must reach alone to lower beta
   keep_up_heading_deg: 10.0
   # fragments the learner may have (median) to lower beta
-  keep_up_fragments: 1
+  keep_up_fragments: 4
 
 buffer:
   # fleet-steps kept per team size (oldest dropped)
@@ -110,9 +110,9 @@ train:
   # epochs: one DAgger round + updates_per_epoch updates each (paper: 200)
   epochs: 30
   # gradient updates per epoch
-  updates_per_epoch: 20
-  # AdamW learning rate (paper: 1e-4), cosine-annealed to 0 over the run
-  lr: 1.0e-4
+  updates_per_epoch: 25
+  # AdamW learning rate, cosine-annealed to 0 (paper: 1e-4; 1e-3 fits the CPU budget, measured)
+  lr: 1.0e-3
   # AdamW weight decay (paper: 1e-4)
   weight_decay: 1.0e-4
   # max gradient norm

@@ -1,4 +1,5 @@
 # Fly one policy under a language command, score it and draw the headline figure.
+# (Its own folder: here `policy=` is a plain key, not the training recipe's backbone group.)
 # Every key can be overridden on the command line: python recipes/fly.py n_agents=1024 command="go east"
 
 # controller that flies: expert (the centralised oracle); ignored when checkpoint is set
