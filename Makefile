@@ -21,14 +21,16 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(PY) recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30 out_dir=outputs/demo
 
-# The staged training pipeline on the embedded default (2 CPU cores: about an hour):
+# The staged training pipeline on the embedded default (2 CPU cores: about 45 minutes):
 # stage 1, the backbone imitates the expert with the true command as input; stage 2,
-# SmolLM2's reasoning state replaces the command (f = 0); then a test flight.
+# SmolLM2's reasoning state replaces the command (f = 0, no trace: SmolLM2's sampled
+# traces measured worse than none); then a test flight. See README "Training".
 DEMO_TRAIN := outputs/demo-train
 demo-train: $(STAMP)
 	rm -rf $(DEMO_TRAIN)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO_TRAIN)/oracle train.epochs=40
 	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=20 \
+		traces.k=1 traces.sampling.max_new_tokens=0 \
 		init_from=$(DEMO_TRAIN)/oracle/checkpoints/last.pt out_dir=$(DEMO_TRAIN)/language
 	$(PY) recipes/fly.py checkpoint=$(DEMO_TRAIN)/language/checkpoints/last.pt \
 		command="head southeast" n_agents=64 duration=30 out_dir=$(DEMO_TRAIN)/fly
