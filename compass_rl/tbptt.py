@@ -53,11 +53,11 @@ class TBPTTTrainer:
                     f = (step.get(keys.FEEDBACK) if p.stage == "loop"
                          else step.get(keys.POSITION).new_zeros(*prompt.shape, p.reasoner.embedding_dim))
                     z = p.reason(f, prompt)
-                elif bool(p.is_reasoning_step(step.get(keys.TIME)).any()):
-                    reason = p.is_reasoning_step(step.get(keys.TIME))[:, None, None]
-                    if p.stage == "loop":
-                        f = p.feedback.adapt(pi)
-                        z = torch.where(reason, p.reason(f, prompt), z)
+                elif p.stage == "loop":  # with f = 0 (language) z stays what it was
+                    reason = p.is_reasoning_step(step.get(keys.TIME))
+                    if bool(reason.any()):
+                        z = torch.where(reason[:, None, None],
+                                        p.reason(p.feedback.adapt(pi), prompt), z)
             pi = p.backbone.tokens(p.context(step, z), step.get(keys.OBSERVATION),
                                    step.get(keys.POSITION))
             target = clip_norm(step.get(keys.EXPERT_ACTION), self.a_max)

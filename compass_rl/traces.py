@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+from collections import Counter
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -193,7 +194,7 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
         if len(found) >= k:
             stats["reused"] += 1
         rows += [(prompt, j) for j in range(len(found), k)]
-    remaining = {p: sum(1 for q, _ in rows if q == p) for p in have}
+    remaining = Counter(prompt for prompt, _ in rows)
     bar = tqdm(total=len(rows), desc=f"traces ({engine.config.name})", unit="trace",
                disable=not progress)
     for start in range(0, len(rows), batch_size):

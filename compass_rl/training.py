@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import random
 import tempfile
@@ -141,8 +142,7 @@ def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvCon
     Returns:
         ``{"summary": medians, "per_flight": [...], "one_fragment_rate": ...}``.
     """
-    env = make_env(config=env_config.__class__(**{**env_config.__dict__,
-                                                  "batch_size": len(prompts)}),
+    env = make_env(config=dataclasses.replace(env_config, batch_size=len(prompts)),
                    schedule=[command_for(p) for p in prompts])
     env.set_seed(env_config.seed)
     rollout = fly(env, policy, duration=duration, progress=progress)
