@@ -5,7 +5,7 @@ PYTHON ?= python3
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.compass_rl-installed
 
-.PHONY: install demo demo-train test test-fast bench
+.PHONY: install demo demo-expert test test-fast bench
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -16,24 +16,25 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The main job on the embedded default. Until training lands it flies the expert and
-# writes the headline figure to outputs/demo/.
+# The main job on the embedded default (engine=smollm2, 2 CPU cores: see README "The
+# demo" for the measured wall time): the three training stages, each evaluated on the same
+# test flights (test-split prompts never trained on), the side-by-side table, and a flight
+# of the final checkpoint. Everything lands in outputs/demo/.
+DEMO := outputs/demo
 demo: $(STAMP)
-	$(PY) recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30 out_dir=outputs/demo
+	rm -rf $(DEMO)
+	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40
+	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=10 \
+		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/language
+	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 train.epochs=4 \
+		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
+	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/language $(DEMO)/loop --out $(DEMO)/metrics.json
+	$(PY) recipes/fly.py checkpoint=$(DEMO)/loop/checkpoints/last.pt command="head southeast" \
+		n_agents=64 duration=30 out_dir=$(DEMO)/fly
 
-# The staged training pipeline on the embedded default (2 CPU cores: about 45 minutes):
-# stage 1, the backbone imitates the expert with the true command as input; stage 2,
-# SmolLM2's reasoning state replaces the command (f = 0, no trace: SmolLM2's sampled
-# traces measured worse than none); then a test flight. See README "Training".
-DEMO_TRAIN := outputs/demo-train
-demo-train: $(STAMP)
-	rm -rf $(DEMO_TRAIN)
-	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO_TRAIN)/oracle train.epochs=40
-	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=20 \
-		traces.k=1 traces.sampling.max_new_tokens=0 \
-		init_from=$(DEMO_TRAIN)/oracle/checkpoints/last.pt out_dir=$(DEMO_TRAIN)/language
-	$(PY) recipes/fly.py checkpoint=$(DEMO_TRAIN)/language/checkpoints/last.pt \
-		command="head southeast" n_agents=64 duration=30 out_dir=$(DEMO_TRAIN)/fly
+# The centralised expert with 1024 robots under "go east" (about 10 s).
+demo-expert: $(STAMP)
+	$(PY) recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30 out_dir=outputs/demo-expert
 
 # Every test, the slow integration tests included (what CI runs).
 test: $(STAMP)

@@ -15,16 +15,19 @@ tracks velocity fills the buffer with broken-up, off-distribution states.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from compass_rl import keys
-from compass_rl.config import Command, CommandSchedule
+from compass_rl.config import Command, CommandSchedule, EnvConfig
 from compass_rl.corpus import Prompt
 from compass_rl.policy import REC_FEEDBACK, CompassPolicy
 
@@ -94,8 +97,54 @@ def command_for(prompt: Prompt) -> CommandSchedule:
                                             speed=prompt.speed, prompt_index=prompt.index))
 
 
+class DAggerMixture(TensorDictModuleBase):
+    """The DAgger behaviour policy as one TensorDict module: the learner acts, the expert
+    labels the state (``("agents", "expert_action")``), and each robot executes the expert's
+    action with probability β. A torchrl collector runs it like any policy; β is a buffer,
+    so ``update_policy_weights_()`` carries it to collector workers with the weights.
+
+    Args:
+        learner: the policy being trained.
+        expert: the relabelling expert (it writes ``keys.EXPERT_ACTION``).
+        generator: draws the mixing; ``None`` uses the process's global RNG (collector
+            workers, seeded by the collector).
+    """
+
+    def __init__(self, *, learner: CompassPolicy, expert, generator: torch.Generator | None = None):
+        super().__init__()
+        self.learner, self.expert, self.generator = learner, expert, generator
+        self.register_buffer("beta", torch.ones(()))
+        self.in_keys = list(dict.fromkeys([*learner.in_keys, *expert.in_keys]))
+        self.out_keys = list(dict.fromkeys([*learner.out_keys, keys.EXPERT_ACTION]))
+
+    @torch.no_grad()
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td = self.learner(td)
+        learner_action = td.get(keys.ACTION)
+        td = self.expert(td)
+        expert_action = td.get(keys.EXPERT_ACTION)
+        use_expert = torch.rand(*learner_action.shape[:-1], 1, generator=self.generator,
+                                device=learner_action.device) < self.beta
+        td.set(keys.ACTION, torch.where(use_expert, expert_action, learner_action))
+        return td
+
+
+def _records(td: TensorDictBase, traj: torch.Tensor, store_feedback: bool) -> TensorDict:
+    """What the buffer keeps of fleet-steps ``td`` (any leading batch shape ``S``)."""
+    names = ["observation", "position", "velocity", "target_heading", "target_speed",
+             "prompt_index", "expert_action"]
+    agents = {k: td.get((keys.AGENTS, k)) for k in names}
+    if store_feedback:
+        agents["feedback"] = td.get(REC_FEEDBACK)
+    S = td.get(keys.POSITION).shape[:-2]
+    N = td.get(keys.POSITION).shape[-2]
+    return TensorDict({keys.AGENTS: TensorDict(agents, batch_size=[*S, N]),
+                       keys.TIME: td.get(keys.TIME), TRAJ_ID: traj.expand(S).clone()},
+                      batch_size=S)
+
+
 class DAggerCollector:
-    """Fly β-mixtures, relabel with the expert, extend the buffer.
+    """Fly β-mixtures, relabel with the expert, extend the buffer (in this process).
 
     Args:
         env: a :class:`~compass_rl.envs.LanguageFlockingEnv` (its batch = fleets per round).
@@ -114,7 +163,8 @@ class DAggerCollector:
             raise ValueError("no training prompts: select classes with prompts in the train split")
         if episode_steps < 1:
             raise ValueError(f"episode_steps={episode_steps} is invalid: it must be >= 1")
-        self.env, self.learner, self.expert, self.buffer = env, learner, expert, buffer
+        self.env, self.buffer = env, buffer
+        self.mixture = DAggerMixture(learner=learner, expert=expert)
         self.prompts, self.episode_steps, self.store_feedback = prompts, episode_steps, store_feedback
         self.next_traj = 0
 
@@ -122,36 +172,102 @@ class DAggerCollector:
     def collect(self, *, beta: float, generator: torch.Generator, progress: bool = False) -> dict:
         """One round: every fleet flies one episode; returns counts and the learner's share."""
         env = self.env
-        B, N = env.batch_size[0], env.n_agents
+        B = env.batch_size[0]
         picks = torch.randint(len(self.prompts), (B,), generator=generator).tolist()
         env.set_schedule([command_for(self.prompts[i]) for i in picks])
         env.set_seed(int(torch.randint(2 ** 31 - 1, (1,), generator=generator)))
+        self.mixture.beta.fill_(beta)
+        self.mixture.generator = generator
         td = env.reset()
         traj = torch.arange(self.next_traj, self.next_traj + B)
         self.next_traj += B
         records, learner_share = [], 0.0
         for _ in tqdm(range(self.episode_steps), desc="collect", unit="step", disable=not progress,
                       leave=False):
-            td = self.learner(td)
-            learner_action = td.get(keys.ACTION)
-            td = self.expert(td)
-            expert_action = td.get(keys.EXPERT_ACTION)
-            use_expert = torch.rand(B, N, 1, generator=generator) < beta
-            td.set(keys.ACTION, torch.where(use_expert, expert_action, learner_action))
-            learner_share += float((~use_expert).float().mean())
-            records.append(self._record(td, traj))
+            td = self.mixture(td)
+            learner_share += float((td.get(keys.ACTION) != td.get(keys.EXPERT_ACTION))
+                                   .any(-1).float().mean())
+            records.append(_records(td, traj, self.store_feedback))
             td = step_mdp(env.step(td), keep_other=True)
         batch = torch.stack(records, dim=1).reshape(-1)  # [B * T], fleet-major
         self.buffer.extend(batch)
         return {"fleet_steps": batch.shape[0], "learner_share": learner_share / self.episode_steps,
                 "prompts": [self.prompts[i].text for i in picks]}
 
-    def _record(self, td, traj) -> TensorDict:
-        agents = {k: td.get((keys.AGENTS, k)) for k in
-                  ("observation", "position", "velocity", "target_heading", "target_speed",
-                   "prompt_index", "expert_action")}
-        if self.store_feedback:
-            agents["feedback"] = td.get(REC_FEEDBACK)
-        B, N = td.get(keys.POSITION).shape[:2]
-        return TensorDict({keys.AGENTS: TensorDict(agents, batch_size=[B, N]),
-                           keys.TIME: td.get(keys.TIME), TRAJ_ID: traj.clone()}, batch_size=[B])
+
+def make_pool_env(*, config: EnvConfig, prompts: list[Prompt]):
+    """A training env whose fleets draw a training prompt at every reset and truncate after
+    ``config.max_steps`` (what a collector worker runs; picklable through ``partial``)."""
+    from compass_rl.envs import make_env
+
+    env = make_env(config=config, schedule=command_for(prompts[0]))
+    env.set_command_pool([command_for(p) for p in prompts])
+    return env
+
+
+class MultiProcessDAggerCollector:
+    """The same DAgger rounds through torchrl's :class:`~torchrl.collectors.MultiSyncCollector`:
+    ``workers`` processes, each with its own env of ``config.batch_size`` fleets and a copy of
+    the :class:`DAggerMixture`, whose weights and β are synchronised before every round.
+
+    A round is one episode of every fleet of every worker (``frames_per_batch`` = workers ×
+    fleets × episode steps and the envs truncate at the episode length, so batches hold
+    whole episodes). Fleets draw their prompts at reset (:meth:`set_command_pool`) and
+    workers are seeded ``seed + w``, so the data do not depend on process timing; the
+    mixing draws come from each worker's global RNG, so resuming continues the run but is
+    not bit-identical to an uninterrupted one (the in-process :class:`DAggerCollector` is).
+
+    Args:
+        config: the env config of one worker (``max_steps`` is set to ``episode_steps``).
+        workers: collector processes (>= 1).
+        learner, expert, buffer, prompts, episode_steps, store_feedback: as
+            :class:`DAggerCollector`.
+        seed: seeds the workers' envs and RNGs.
+    """
+
+    def __init__(self, *, config: EnvConfig, workers: int, learner: CompassPolicy, expert,
+                 buffer, prompts: list[Prompt], episode_steps: int, store_feedback: bool,
+                 seed: int = 0):
+        from torchrl.collectors import MultiSyncCollector
+
+        if workers < 1:
+            raise ValueError(f"workers={workers} is invalid: use >= 1 (0 is the in-process "
+                             "DAggerCollector)")
+        if not prompts:
+            raise ValueError("no training prompts: select classes with prompts in the train split")
+        if episode_steps < 1:
+            raise ValueError(f"episode_steps={episode_steps} is invalid: it must be >= 1")
+        config = dataclasses.replace(config, max_steps=episode_steps)
+        self.buffer, self.prompts, self.store_feedback = buffer, prompts, store_feedback
+        self.episode_steps, self.workers = episode_steps, workers
+        self.mixture = DAggerMixture(learner=learner, expert=expert)
+        self.collector = MultiSyncCollector(
+            [functools.partial(make_pool_env, config=config, prompts=prompts)] * workers,
+            policy=self.mixture, frames_per_batch=workers * config.batch_size * episode_steps,
+            total_frames=-1, cat_results="stack", auto_register_policy_transforms=False)
+        self.collector.set_seed(seed)
+        self._batches = iter(self.collector)
+        self.next_traj = 0
+
+    @torch.no_grad()
+    def collect(self, *, beta: float, generator: torch.Generator | None = None,
+                progress: bool = False) -> dict:
+        """One round on every worker (``generator`` is unused: workers draw their own)."""
+        self.mixture.beta.fill_(beta)
+        self.collector.update_policy_weights_()
+        batch = next(self._batches)
+        batch = batch.reshape(-1, batch.shape[-1])  # [fleets of all workers, T]
+        F = batch.shape[0]
+        traj = torch.arange(self.next_traj, self.next_traj + F)[:, None]
+        self.next_traj += F
+        learner_share = float((batch.get(keys.ACTION) != batch.get(keys.EXPERT_ACTION))
+                              .any(-1).float().mean())
+        records = _records(batch, traj, self.store_feedback).reshape(-1)  # fleet-major
+        self.buffer.extend(records)
+        prompts = batch.get(keys.PROMPT_INDEX)[:, 0, 0].tolist()
+        return {"fleet_steps": records.shape[0], "learner_share": learner_share,
+                "prompts": prompts}
+
+    def shutdown(self) -> None:
+        """Stop the worker processes."""
+        self.collector.shutdown()

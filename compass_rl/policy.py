@@ -29,6 +29,8 @@ from compass_rl.modules.feedback import FeedbackAdapter
 from compass_rl.modules.reasoner import LMReasoner
 
 STAGES = ("oracle", "language", "loop")
+#: How z enters the backbone (see :class:`CompassPolicy`).
+CONTEXTS = ("latent", "command")
 #: Recurrent state carried between control steps.
 REC_Z = ("recurrent", "z")
 REC_FEEDBACK = ("recurrent", "feedback")
@@ -83,6 +85,31 @@ class ProgramTable(nn.Module):
         return self.table[p, robot % self.count[p]]
 
 
+class CommandReader(nn.Module):
+    """z ``[*, d_LM]`` -> the commanded velocity ``[*, 3]`` in the oracle's features
+    ``[v̂ / 5, ŝ / 5]``: the auxiliary head of the language stage (an MLP, since a linear
+    read-out of LM states gave 11-13° median error, measured).
+
+    Args:
+        embedding_dim: d_LM.
+        hidden: width of the hidden layer.
+        seed: seeds the initial weights.
+    """
+
+    def __init__(self, *, embedding_dim: int, hidden: int = 256, seed: int = 0):
+        super().__init__()
+        if embedding_dim < 1 or hidden < 1:
+            raise ValueError(f"CommandReader needs embedding_dim >= 1 and hidden >= 1, got "
+                             f"{embedding_dim} and {hidden}")
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            self.net = nn.Sequential(nn.Linear(embedding_dim, hidden), nn.GELU(),
+                                     nn.Linear(hidden, ORACLE_DIM))
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        return self.net(z)
+
+
 class CompassPolicy(TensorDictModuleBase):
     """Context (oracle command or reasoning state) -> backbone -> acceleration.
 
@@ -95,12 +122,21 @@ class CompassPolicy(TensorDictModuleBase):
         feedback: ψ (``loop``; optional otherwise, so a language-stage checkpoint can be
             continued in the loop stage).
         programs: the :class:`ProgramTable` (``language`` / ``loop``).
+        reader: a :class:`CommandReader`, the auxiliary head regressing the commanded
+            velocity from z (trained by :class:`~compass_rl.tbptt.SliceLoss` when its
+            ``aux_weight`` > 0).
+        context: how z enters the backbone. ``latent`` (the paper): z itself, into the
+            backbone's input MLP (``context_dim = d_LM``). ``command``: the reader's
+            estimate of the command, into a backbone of the oracle's shape
+            (``context_dim = 3``), so an oracle-trained backbone is reused whole and
+            language errors stay apart from flocking errors.
         reason_every: control steps per reasoning step (10 = 1 Hz at dt = 0.1 s).
         dt: control period (s), to tell reasoning steps from the state's time.
     """
 
     def __init__(self, *, backbone: Backbone, stage: str, reasoner: LMReasoner | None = None,
                  feedback: FeedbackAdapter | None = None, programs: ProgramTable | None = None,
+                 reader: CommandReader | None = None, context: str = "latent",
                  reason_every: int = 10, dt: float = 0.1):
         super().__init__()
         if stage not in STAGES:
@@ -111,13 +147,19 @@ class CompassPolicy(TensorDictModuleBase):
             raise ValueError(f"stage={stage!r} needs a reasoner and a program table")
         if stage == "loop" and feedback is None:
             raise ValueError("stage='loop' needs a FeedbackAdapter (psi)")
-        want = ORACLE_DIM if stage == "oracle" else reasoner.embedding_dim
+        if context not in CONTEXTS:
+            raise ValueError(f"context={context!r} is unknown: choose one of {CONTEXTS}")
+        if context == "command" and stage != "oracle" and reader is None:
+            raise ValueError("context='command' needs a CommandReader (reader=...)")
+        want = (ORACLE_DIM if stage == "oracle" or context == "command"
+                else reasoner.embedding_dim)
         if backbone.context_dim != want:
             raise ValueError(f"the backbone was built for context_dim={backbone.context_dim}; "
                              f"stage {stage!r} feeds it {want} (build it with context_dim={want})")
         self.stage, self.reason_every, self.dt = stage, reason_every, float(dt)
         self.backbone, self.reasoner, self.feedback, self.programs = (backbone, reasoner,
                                                                       feedback, programs)
+        self.reader, self.context_mode = reader, context
         self.in_keys = [keys.OBSERVATION, keys.POSITION, keys.TARGET_HEADING, keys.TARGET_SPEED,
                         keys.PROMPT_INDEX, keys.TIME]
         self.out_keys = [keys.ACTION, REC_Z, REC_FEEDBACK, REC_PI]
@@ -125,6 +167,10 @@ class CompassPolicy(TensorDictModuleBase):
     def is_reasoning_step(self, time: torch.Tensor) -> torch.Tensor:
         """``[B]`` whether the state at ``time`` (s) starts a reasoning period."""
         return torch.round(time.reshape(-1) / self.dt).long() % self.reason_every == 0
+
+    def is_episode_start(self, time: torch.Tensor) -> torch.Tensor:
+        """``[B]`` whether the state at ``time`` (s) is the first of an episode."""
+        return torch.round(time.reshape(-1) / self.dt).long() == 0
 
     def reason(self, feedback: torch.Tensor, prompt_index: torch.Tensor) -> torch.Tensor:
         """z for feedback tokens ``[*, N, d_LM]`` and corpus prompts ``[*, N]``.
@@ -142,6 +188,8 @@ class CompassPolicy(TensorDictModuleBase):
     def context(self, td: TensorDictBase, z: torch.Tensor | None) -> torch.Tensor:
         if self.stage == "oracle":
             return oracle_context(td.get(keys.TARGET_HEADING), td.get(keys.TARGET_SPEED))
+        if self.context_mode == "command":
+            return self.reader(z)
         return z
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
@@ -156,7 +204,10 @@ class CompassPolicy(TensorDictModuleBase):
                 d = self.reasoner.embedding_dim
                 new_f = pos.new_zeros(*pos.shape[:-1], d)
                 if self.stage == "loop" and not start:
-                    new_f = self.feedback.adapt(td.get(REC_PI))
+                    # An episode's first state starts from f = 0 even when a collector
+                    # carried the last episode's state across the reset.
+                    fresh = self.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)
+                    new_f = torch.where(fresh, new_f, self.feedback.adapt(td.get(REC_PI)))
                 new_z = self.reason(new_f, td.get(keys.PROMPT_INDEX))
                 mask = reason.reshape(-1, *([1] * (new_z.ndim - 1)))
                 z = new_z if start else torch.where(mask, new_z, z)

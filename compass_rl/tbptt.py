@@ -13,10 +13,73 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
+from torch import nn
 
 from compass_rl import keys
 from compass_rl.envs.dynamics import clip_norm
-from compass_rl.policy import CompassPolicy
+from compass_rl.policy import CompassPolicy, oracle_context
+
+
+class SliceLoss(nn.Module):
+    """The TBPTT loss as a module (so ``DistributedDataParallel`` can wrap it).
+
+    Args:
+        policy: the CompassPolicy whose learnable parts are trained.
+        slice_steps: ``L``, fleet-steps per slice.
+        a_max: labels are norm-clipped to the env's limit, as executed.
+        aux_weight: weight of the auxiliary loss, the squared error of the policy's
+            :class:`~compass_rl.policy.CommandReader` against the commanded velocity at
+            every reasoning state of the slice (0: off; needs a reader when > 0).
+    """
+
+    def __init__(self, *, policy: CompassPolicy, slice_steps: int, a_max: float,
+                 aux_weight: float = 0.0):
+        super().__init__()
+        if slice_steps < 1:
+            raise ValueError(f"slice_steps={slice_steps} is invalid: it must be >= 1")
+        if aux_weight < 0 or (aux_weight > 0 and policy.reader is None):
+            raise ValueError(f"aux_weight={aux_weight} needs to be >= 0, and > 0 only with a "
+                             "policy that has a CommandReader")
+        self.policy, self.slice_steps, self.a_max = policy, slice_steps, a_max
+        self.aux_weight = float(aux_weight) if policy.stage != "oracle" else 0.0
+        self.last_aux = None  # the last auxiliary loss (for logging)
+
+    def forward(self, batch: TensorDictBase) -> torch.Tensor:
+        """Mean squared acceleration error over a ``[S * L]`` batch of slices."""
+        L = self.slice_steps
+        slices = batch.reshape(-1, L)
+        p = self.policy
+        z = pi = None
+        total, aux, n_aux = 0.0, 0.0, 0
+        for t in range(L):
+            step = slices[:, t]
+            if p.stage != "oracle":
+                prompt = step.get(keys.PROMPT_INDEX)
+                fresh = False
+                if t == 0:
+                    f = (step.get(keys.FEEDBACK) if p.stage == "loop"
+                         else step.get(keys.POSITION).new_zeros(*prompt.shape, p.reasoner.embedding_dim))
+                    z, fresh = p.reason(f, prompt), True
+                elif p.stage == "loop":  # with f = 0 (language) z stays what it was
+                    reason = p.is_reasoning_step(step.get(keys.TIME))
+                    if bool(reason.any()):
+                        z = torch.where(reason[:, None, None],
+                                        p.reason(p.feedback.adapt(pi), prompt), z)
+                        fresh = True
+                if fresh and self.aux_weight > 0:
+                    command = oracle_context(step.get(keys.TARGET_HEADING),
+                                             step.get(keys.TARGET_SPEED))
+                    aux = aux + (p.reader(z) - command).square().sum(-1).mean()
+                    n_aux += 1
+            pi = p.backbone.tokens(p.context(step, z), step.get(keys.OBSERVATION),
+                                   step.get(keys.POSITION))
+            target = clip_norm(step.get(keys.EXPERT_ACTION), self.a_max)
+            total = total + (p.backbone.act(pi) - target).square().sum(-1).mean()
+        loss = total / L
+        if n_aux:
+            self.last_aux = float(aux.detach()) / n_aux
+            loss = loss + self.aux_weight * aux / n_aux
+        return loss
 
 
 class TBPTTTrainer:
@@ -29,40 +92,22 @@ class TBPTTTrainer:
         slice_steps: ``L``, fleet-steps per slice.
         a_max: labels are norm-clipped to the env's limit, as executed.
         grad_clip: max gradient norm.
+        aux_weight: weight of the auxiliary command loss (see :class:`SliceLoss`).
+        wrap: applied to the :class:`SliceLoss` module, e.g.
+            :func:`compass_rl.distributed.wrap_ddp` to average gradients across ranks.
     """
 
     def __init__(self, *, policy: CompassPolicy, optimizer, scheduler, slice_steps: int,
-                 a_max: float, grad_clip: float = 1.0):
-        if slice_steps < 1:
-            raise ValueError(f"slice_steps={slice_steps} is invalid: it must be >= 1")
+                 a_max: float, grad_clip: float = 1.0, aux_weight: float = 0.0, wrap=None):
         self.policy, self.optimizer, self.scheduler = policy, optimizer, scheduler
-        self.slice_steps, self.a_max, self.grad_clip = slice_steps, a_max, grad_clip
+        self.slice_steps, self.grad_clip = slice_steps, grad_clip
+        self.loss_module = SliceLoss(policy=policy, slice_steps=slice_steps, a_max=a_max,
+                                     aux_weight=aux_weight)
+        self.model = self.loss_module if wrap is None else wrap(self.loss_module)
 
     def loss(self, batch: TensorDictBase) -> torch.Tensor:
         """Mean squared acceleration error over a ``[S * L]`` batch of slices."""
-        L = self.slice_steps
-        slices = batch.reshape(-1, L)
-        p = self.policy
-        z = pi = None
-        total = 0.0
-        for t in range(L):
-            step = slices[:, t]
-            if p.stage != "oracle":
-                prompt = step.get(keys.PROMPT_INDEX)
-                if t == 0:
-                    f = (step.get(keys.FEEDBACK) if p.stage == "loop"
-                         else step.get(keys.POSITION).new_zeros(*prompt.shape, p.reasoner.embedding_dim))
-                    z = p.reason(f, prompt)
-                elif p.stage == "loop":  # with f = 0 (language) z stays what it was
-                    reason = p.is_reasoning_step(step.get(keys.TIME))
-                    if bool(reason.any()):
-                        z = torch.where(reason[:, None, None],
-                                        p.reason(p.feedback.adapt(pi), prompt), z)
-            pi = p.backbone.tokens(p.context(step, z), step.get(keys.OBSERVATION),
-                                   step.get(keys.POSITION))
-            target = clip_norm(step.get(keys.EXPERT_ACTION), self.a_max)
-            total = total + (p.backbone.act(pi) - target).square().sum(-1).mean()
-        return total / L
+        return self.model(batch)
 
     def step(self, batch: TensorDictBase) -> dict:
         """Backward and update; returns the loss and gradient norm.
@@ -71,9 +116,14 @@ class TBPTTTrainer:
             FloatingPointError: a non-finite loss (nothing is updated).
         """
         loss = self.loss(batch)
-        if not torch.isfinite(loss):
-            raise FloatingPointError(f"non-finite loss {loss.item()}: lower train.lr or check "
-                                     "the data; the last good checkpoint is kept")
+        finite = torch.isfinite(loss.detach()).reshape(1).to(torch.int32)
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            # every rank stops together, or the others would wait forever in backward
+            torch.distributed.all_reduce(finite, op=torch.distributed.ReduceOp.MIN)
+        if not bool(finite):
+            raise FloatingPointError(f"non-finite loss {loss.item()} (on this or another rank): "
+                                     "lower train.lr or check the data; the last good "
+                                     "checkpoint is kept")
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         params = [q for g in self.optimizer.param_groups for q in g["params"]]
@@ -81,5 +131,6 @@ class TBPTTTrainer:
         self.optimizer.step()
         if self.scheduler is not None:
             self.scheduler.step()
-        return {"loss": loss.item(), "grad_norm": float(grad_norm),
+        return {"loss": loss.item(), "aux_loss": self.loss_module.last_aux,
+                "grad_norm": float(grad_norm),
                 "lr": self.optimizer.param_groups[0]["lr"]}

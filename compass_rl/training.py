@@ -18,25 +18,31 @@ from compass_rl.envs import make_env
 from compass_rl.flight import fly, score_rollout, summarise
 from compass_rl.modules import FeedbackAdapter, LMReasoner, make_backbone, unique_programs
 from compass_rl.modules.registry import backbone_config
-from compass_rl.policy import ORACLE_DIM, STAGES, CompassPolicy, ProgramTable
+from compass_rl.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader, CompassPolicy,
+                               ProgramTable, oracle_context)
 from compass_rl.traces import TraceStore, generate_traces, programs_for
 
 
 def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, sampling,
-                  seed: int, rose: int = 8, progress: bool = False
+                  seed: int, rose: int = 8, cue: str = "", progress: bool = False
                   ) -> tuple[list[list[int]], dict[int, list[int]], dict]:
-    """Programs P ‖ T of ``k`` traces per prompt (sampling the missing ones).
+    """Programs P ‖ T ‖ cue of ``k`` traces per prompt (sampling the missing ones).
+
+    ``cue`` is fixed text the program ends with after the trace, before f and g (e.g.
+    "The fleet should fly"): the reply's opening words, which make the LM's state at the
+    end of the program a prediction of the answer.
 
     Returns:
         ``(distinct programs, {corpus index: program rows}, trace-generation counts)``.
     """
     texts = [p.text for p in prompts]
+    cue_ids = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
     stats = generate_traces(engine, store, texts, k=k, sampling=sampling, seed=seed, rose=rose,
                             progress=progress)
     flat, owner = [], []
     for p in prompts:
         traces = store.get(store.key(p.text, rose=rose, sampling=sampling, seed=seed))
-        progs = programs_for(engine, traces, rose=rose)[:k]
+        progs = [prog + list(cue_ids) for prog in programs_for(engine, traces, rose=rose)[:k]]
         flat += progs
         owner += [p.index] * len(progs)
     programs, index = unique_programs(flat)
@@ -48,8 +54,10 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
 
 def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim: int,
                  engine=None, programs=None, rows=None, feedback_hidden: int = 256,
-                 reason_every: int = 10, dt: float = 0.1, seed: int = 0) -> CompassPolicy:
-    """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs)."""
+                 context: str = "latent", reader_hidden: int = 256, reason_every: int = 10,
+                 dt: float = 0.1, seed: int = 0) -> CompassPolicy:
+    """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
+    ``context`` says how z enters the backbone (see :class:`CompassPolicy`)."""
     if stage not in STAGES:
         raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
     config = backbone_config(policy_name, policy_settings)
@@ -60,13 +68,18 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
         return policy
     if engine is None or programs is None or rows is None:
         raise ValueError(f"stage={stage!r} needs an engine and its programs")
-    backbone = make_backbone(config, context_dim=engine.hidden_size, obs_dim=obs_dim)
+    if context not in CONTEXTS:
+        raise ValueError(f"context={context!r} is unknown: choose one of {CONTEXTS}")
+    width = ORACLE_DIM if context == "command" else engine.hidden_size
+    backbone = make_backbone(config, context_dim=width, obs_dim=obs_dim)
     reasoner = LMReasoner(engine=engine, seed=seed)
     reasoner.set_programs(programs)
     psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
                           token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed)
+    reader = CommandReader(embedding_dim=engine.hidden_size, hidden=reader_hidden, seed=seed)
     policy = CompassPolicy(backbone=backbone, stage=stage, reasoner=reasoner, feedback=psi,
-                           programs=ProgramTable(rows), reason_every=reason_every, dt=dt)
+                           programs=ProgramTable(rows), reader=reader, context=context,
+                           reason_every=reason_every, dt=dt)
     policy.label = f"{stage}-{policy_name}"  # how flights and reports name it
     return policy
 
@@ -83,6 +96,56 @@ def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64) -> None:
     if n < 2:
         raw = torch.cat([raw, raw + 1e-3])
     reasoner.calibrate(raw)
+
+
+def balance_classes(prompts: list[Prompt]) -> list[Prompt]:
+    """Each class's prompts repeated (in turn) up to the size of the largest class, so that
+    uniform draws fly every class equally often (the corpus has 864 Plain prompts in its
+    train split but 13 Hold ones)."""
+    by_class: dict[str, list[Prompt]] = {}
+    for p in prompts:
+        by_class.setdefault(p.klass, []).append(p)
+    most = max((len(v) for v in by_class.values()), default=0)
+    return [group[i % len(group)] for group in by_class.values() for i in range(most)]
+
+
+def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int, lr: float,
+                    weight_decay: float = 1e-4, batch: int = 64, seed: int = 0,
+                    progress: bool = False) -> list[float]:
+    """Fit the goal token g and the :class:`CommandReader` to regress each training prompt's
+    commanded velocity from z at f = 0, before any flight (the auxiliary task alone: no
+    rollout, one LM step per sampled program). Each step draws ``batch`` programs, classes
+    balanced (:func:`balance_classes`).
+
+    Returns:
+        The loss of every step.
+    """
+    from tqdm.auto import tqdm
+
+    if steps <= 0:
+        return []
+    rows, targets = [], []
+    for p in balance_classes(prompts):
+        count = int(policy.programs.count[p.index])
+        rows += policy.programs.table[p.index, :count].tolist()
+        heading = torch.tensor([[[p.heading if p.heading is not None else 0.0]]])
+        targets += [oracle_context(heading, torch.tensor([[[float(p.speed)]]]))[0, 0]] * count
+    rows_t, target = torch.tensor(rows), torch.stack(targets)
+    params = [policy.reasoner.goal, *policy.reader.parameters()]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    gen = torch.Generator().manual_seed(seed)
+    batch = min(batch, len(rows))
+    zeros = torch.zeros(batch, policy.reasoner.embedding_dim)
+    losses = []
+    for _ in tqdm(range(steps), desc="pretrain reader", unit="step", disable=not progress):
+        pick = torch.randint(len(rows), (batch,), generator=gen)
+        z = policy.reasoner.step(zeros, rows_t[pick])
+        loss = (policy.reader(z) - target[pick]).square().sum(-1).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses
 
 
 def save_checkpoint(path: str | Path, state: dict) -> Path:
@@ -236,6 +299,8 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -
     settings = {k: v for k, v in cfg["policy"].items() if k != "name"}
     common = dict(stage=cfg["stage"], policy_name=cfg["policy"]["name"], policy_settings=settings,
                   obs_dim=OBS_DIM, feedback_hidden=cfg["train"]["feedback_hidden"],
+                  context=cfg.get("context", "latent"),
+                  reader_hidden=cfg["train"].get("reader_hidden", 256),
                   reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"], seed=cfg["seed"])
     if cfg["stage"] == "oracle":
         policy = build_policy(**common)
@@ -253,7 +318,7 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -
         programs, rows, _ = load_programs(engine, store, prompts, k=traces["k"],
                                           sampling=SamplingConfig(**traces["sampling"]),
                                           seed=traces["seed"], rose=traces["rose"],
-                                          progress=progress)
+                                          cue=traces.get("cue", ""), progress=progress)
         policy = build_policy(**common, engine=engine, programs=programs, rows=rows)
     policy.load_state_dict(state["policy"])
     return policy.eval()

@@ -19,6 +19,10 @@ from compass_rl.envs.dynamics import (OBS_DIM, clip_norm, fleet_generator, integ
                            sample_initial_state, tracking_reward)
 
 
+#: Offsets the seed of command-pool draws from that of initial states.
+POOL_SALT = 0x5EED
+
+
 class LanguageFlockingEnv(EnvBase):
     """Fleets of robots flying a schedule of language commands.
 
@@ -54,6 +58,7 @@ class LanguageFlockingEnv(EnvBase):
         self.config = config
         B, N = config.batch_size, config.n_agents
         self.set_schedule(schedule)
+        self._pool: tuple[CommandSchedule, ...] | None = None
         self._episode = torch.zeros(B, dtype=torch.long)
         self._steps = torch.zeros(B, dtype=torch.long, device=self.device)
         self._pos = torch.zeros(B, N, 2, device=self.device)
@@ -101,7 +106,28 @@ class LanguageFlockingEnv(EnvBase):
             raise ValueError("per-fleet schedules must share their start times: "
                              f"got {sorted({s.starts for s in per_fleet})}")
         self.schedule = schedule
+        self._per_fleet = per_fleet
         self._tables = self._command_tables(per_fleet, self.config.n_agents)
+
+    def set_command_pool(self, pool) -> None:
+        """Draw each fleet's schedule anew at every reset from ``pool`` (a sequence of
+        :class:`CommandSchedule` with the same start times), or stop drawing (``None``).
+
+        The draw of fleet ``b`` in its ``e``-th episode is seeded by ``(seed, b, e)`` like its
+        initial state, so a fleet flies the same commands whatever process or batch it runs
+        in: this is how collectors that only call ``reset`` / ``step`` (torchrl's
+        multi-process collectors) train on many prompts.
+        """
+        if pool is None:
+            self._pool = None
+            return
+        pool = tuple(pool)
+        if not pool or not all(isinstance(s, CommandSchedule) for s in pool):
+            raise TypeError("the command pool must be a non-empty sequence of CommandSchedule")
+        if any(s.starts != pool[0].starts for s in pool):
+            raise ValueError("the schedules of a command pool must share their start times")
+        self._pool = pool
+        self.set_schedule([pool[0]] * self.config.batch_size)  # replaced at the next reset
 
     def _command_tables(self, schedules: list[CommandSchedule], N: int) -> dict[str, torch.Tensor]:
         """Per-command per-fleet per-robot targets ``[C, B, N]``, indexed by start step."""
@@ -146,6 +172,12 @@ class LanguageFlockingEnv(EnvBase):
         B = cfg.batch_size
         mask = None if tensordict is None else tensordict.get("_reset", None)
         fleets = range(B) if mask is None else mask.reshape(B).nonzero().flatten().tolist()
+        if self._pool is not None:
+            per_fleet = list(self._per_fleet)
+            for b in fleets:
+                draw = fleet_generator(self._seed + POOL_SALT, b, int(self._episode[b]))
+                per_fleet[b] = self._pool[int(torch.randint(len(self._pool), (1,), generator=draw))]
+            self.set_schedule(per_fleet)
         for b in fleets:
             gen = fleet_generator(self._seed, b, int(self._episode[b]))
             self._episode[b] += 1

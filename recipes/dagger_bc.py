@@ -8,6 +8,7 @@
 The last line of output is one JSON object with the final test metrics.
 """
 
+import functools
 import json
 import shutil
 import sys
@@ -21,7 +22,9 @@ from tqdm.auto import tqdm
 
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.corpus import build_corpus
-from compass_rl.dagger import BetaConfig, BetaSchedule, DAggerCollector, make_buffer
+from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector,
+                               MultiProcessDAggerCollector, make_buffer)
+from compass_rl.distributed import barrier, init_distributed, shutdown, wrap_ddp
 from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
@@ -31,9 +34,10 @@ from compass_rl.keys import OBSERVATION
 from compass_rl.policy import STAGES
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts, evaluate,
-                                 init_weights_from, load_checkpoint, load_programs, make_logger,
-                                 rng_state, save_checkpoint, set_rng_state)
+from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
+                                 evaluate, init_weights_from, load_checkpoint, load_programs,
+                                 make_logger, pretrain_reader, rng_state, save_checkpoint,
+                                 set_rng_state)
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="dagger_bc")
@@ -42,7 +46,13 @@ def main(cfg: DictConfig) -> None:
     t_start = time.time()
     if cfg.stage not in STAGES:
         raise SystemExit(f"stage={cfg.stage!r} is unknown: choose one of {STAGES}")
-    torch.manual_seed(cfg.seed)
+    if cfg.collector.workers < 0:
+        raise SystemExit(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
+                         "in this process) or the number of collector processes")
+    dist = init_distributed(cfg.distributed.backend)  # rank 0 of 1 without torchrun
+    main_rank = dist.is_main
+    progress = cfg.progress and main_rank
+    torch.manual_seed(cfg.seed)  # the same initial weights on every rank
     out_dir = Path(cfg.out_dir)
     ckpt_path = out_dir / "checkpoints" / "last.pt"
     policy_settings = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "name"}
@@ -62,7 +72,9 @@ def main(cfg: DictConfig) -> None:
                    "classes": classes, "prompts_per_class": cfg.data.prompts_per_class,
                    "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
                    "engine": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.engine),
-                   "traces": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.traces)}
+                   "traces": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.traces),
+                   "context": None if cfg.stage == "oracle" else cfg.context,
+                   "world_size": dist.world_size}
     resumed = load_checkpoint(ckpt_path, fingerprint=fingerprint) if cfg.resume else None
     if not cfg.resume and ckpt_path.exists():
         raise SystemExit(f"{out_dir} already holds a run: pass resume=true to continue it or "
@@ -85,30 +97,51 @@ def main(cfg: DictConfig) -> None:
         sampling = dataclass_from_mapping(SamplingConfig, OmegaConf.to_container(cfg.traces.sampling))
         programs, rows, trace_stats = load_programs(
             engine, store, train_prompts + val_prompts + test_prompts, k=cfg.traces.k,
-            sampling=sampling, seed=cfg.traces.seed, rose=cfg.traces.rose, progress=cfg.progress)
-        print(f"traces: {json.dumps(trace_stats)}; {len(programs)} programs", file=sys.stderr)
+            sampling=sampling, seed=cfg.traces.seed, rose=cfg.traces.rose, cue=cfg.traces.cue,
+            progress=progress)
+        if main_rank:
+            print(f"traces: {json.dumps(trace_stats)}; {len(programs)} programs", file=sys.stderr)
     policy = build_policy(stage=cfg.stage, policy_name=cfg.policy.name,
                           policy_settings=policy_settings, obs_dim=obs_dim, engine=engine,
                           programs=programs, rows=rows, feedback_hidden=cfg.train.feedback_hidden,
+                          context=cfg.context, reader_hidden=cfg.train.reader_hidden,
                           reason_every=cfg.env.reason_every, dt=cfg.env.dt, seed=cfg.seed)
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)
-        print(f"initialised from {cfg.init_from}; not taken: {skipped}", file=sys.stderr)
+        if main_rank:
+            print(f"initialised from {cfg.init_from}; not taken: {skipped}", file=sys.stderr)
     if cfg.stage != "oracle" and resumed is None:
         calibrate_reasoner(policy)
+        losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
+                                 lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                                 seed=cfg.seed, progress=progress)
+        if losses and main_rank:
+            print(f"reader pretrained: loss {losses[0]:.4f} -> {losses[-1]:.4f}", file=sys.stderr)
     expert = make_expert(config=expert_config, env_config=envs[cfg.env.team_sizes[0]].config,
                          relabel=True)
 
-    # collector and buffer (the scratch memmaps are rebuilt; checkpoints hold the durable copy)
-    shutil.rmtree(out_dir / "buffer", ignore_errors=True)
+    # collector and buffer, one per team size and rank (the scratch memmaps are rebuilt;
+    # checkpoints hold the durable copy)
+    rank_dir = f"rank{dist.rank}"
+    shutil.rmtree(out_dir / "buffer" / rank_dir, ignore_errors=True)
     slice_steps = cfg.buffer.slice_reasoning_steps * cfg.env.reason_every
     buffers = {n: make_buffer(capacity=cfg.buffer.capacity, slice_steps=slice_steps,
                               batch_slices=cfg.buffer.batch_slices,
-                              scratch_dir=out_dir / "buffer" / f"N{n}") for n in envs}
-    collectors = {n: DAggerCollector(env=envs[n], learner=policy, expert=expert,
-                                     buffer=buffers[n], prompts=train_prompts,
-                                     episode_steps=steps, store_feedback=cfg.stage == "loop")
-                  for n in envs}
+                              scratch_dir=out_dir / "buffer" / rank_dir / f"N{n}") for n in envs}
+    store_feedback = cfg.stage == "loop"
+    flown = balance_classes(train_prompts)  # every class as often (Hold has 13 prompts)
+    if cfg.collector.workers == 0:
+        collectors = {n: DAggerCollector(env=envs[n], learner=policy, expert=expert,
+                                         buffer=buffers[n], prompts=flown,
+                                         episode_steps=steps, store_feedback=store_feedback)
+                      for n in envs}
+    else:  # torchrl MultiSyncCollector workers; seeds move on with the rank and the epoch
+        epoch0 = resumed["epoch"] if resumed is not None else 0
+        collectors = {n: MultiProcessDAggerCollector(
+            config=envs[n].config, workers=cfg.collector.workers, learner=policy, expert=expert,
+            buffer=buffers[n], prompts=flown, episode_steps=steps,
+            store_feedback=store_feedback,
+            seed=cfg.seed + 1_000_003 * dist.rank + 10_007 * epoch0 + 101 * n) for n in envs}
 
     # loss and optimiser
     params = [p for p in policy.parameters() if p.requires_grad]
@@ -117,22 +150,28 @@ def main(cfg: DictConfig) -> None:
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, total_updates))
     trainer = TBPTTTrainer(policy=policy, optimizer=optimizer, scheduler=scheduler,
                            slice_steps=slice_steps, a_max=cfg.env.a_max,
-                           grad_clip=cfg.train.grad_clip)
-    gen = torch.Generator().manual_seed(cfg.seed)
+                           grad_clip=cfg.train.grad_clip,
+                           aux_weight=0.0 if cfg.stage == "oracle" else cfg.train.aux_weight,
+                           wrap=functools.partial(wrap_ddp, info=dist) if dist.distributed else None)
+    gen = torch.Generator().manual_seed(cfg.seed + 1_000_003 * dist.rank)  # each rank its data
     start_epoch = 0
     if resumed is not None:
         policy.load_state_dict(resumed["policy"])
         optimizer.load_state_dict(resumed["optimizer"])
         scheduler.load_state_dict(resumed["scheduler"])
         beta.load_state_dict(resumed["beta"])
-        gen.set_state(resumed["generator"])
-        set_rng_state(resumed["rng"])
+        folder = out_dir / "checkpoints" / resumed["buffer_dir"] / rank_dir
+        local = resumed if main_rank else load_checkpoint(folder / "state.pt")
+        gen.set_state(local["generator"])
+        set_rng_state(local["rng"])
         for n, c in collectors.items():
-            c.next_traj = resumed["next_traj"][str(n)]
-            buffers[n].loads(str(out_dir / "checkpoints" / resumed["buffer_dir"] / f"N{n}"))
+            c.next_traj = local["next_traj"][str(n)]
+            buffers[n].loads(str(folder / f"N{n}"))
         start_epoch = resumed["epoch"]
-        print(f"resumed {out_dir} at epoch {start_epoch}", file=sys.stderr)
-    logger = make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project)
+        if main_rank:
+            print(f"resumed {out_dir} at epoch {start_epoch}", file=sys.stderr)
+    logger = (make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project)
+              if main_rank else None)
 
     def log(metrics: dict, step: int) -> None:
         if logger is not None:
@@ -140,26 +179,35 @@ def main(cfg: DictConfig) -> None:
                 logger.log_scalar(k, float(v), step=step)
 
     def checkpoint(epoch: int) -> None:
+        # Every rank writes its buffers and RNG state into buffer-<epoch>/rank<r>; rank 0's
+        # atomic rename of last.pt, after all of them, is what commits the checkpoint.
         name = f"buffer-{epoch:05d}"
-        (out_dir / "checkpoints" / name).mkdir(parents=True, exist_ok=True)
+        folder = out_dir / "checkpoints" / name / rank_dir
+        folder.mkdir(parents=True, exist_ok=True)
         for n, b in buffers.items():
-            b.dumps(str(out_dir / "checkpoints" / name / f"N{n}"))
-        save_checkpoint(ckpt_path, {
-            "fingerprint": fingerprint, "epoch": epoch, "policy": policy.state_dict(),
-            "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-            "beta": beta.state_dict(), "generator": gen.get_state(), "rng": rng_state(),
-            "next_traj": {str(n): c.next_traj for n, c in collectors.items()},
-            "buffer_dir": name, "config": OmegaConf.to_container(cfg, resolve=True)})
-        for old in (out_dir / "checkpoints").glob("buffer-*"):
-            if old.name != name:
-                shutil.rmtree(old, ignore_errors=True)
+            b.dumps(str(folder / f"N{n}"))
+        local = {"generator": gen.get_state(), "rng": rng_state(),
+                 "next_traj": {str(n): c.next_traj for n, c in collectors.items()}}
+        if not main_rank:
+            save_checkpoint(folder / "state.pt", local)
+        barrier(dist)
+        if main_rank:
+            save_checkpoint(ckpt_path, {
+                "fingerprint": fingerprint, "epoch": epoch, "policy": policy.state_dict(),
+                "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                "beta": beta.state_dict(), **local, "buffer_dir": name,
+                "config": OmegaConf.to_container(cfg, resolve=True)})
+            for old in (out_dir / "checkpoints").glob("buffer-*"):
+                if old.name != name:
+                    shutil.rmtree(old, ignore_errors=True)
+        barrier(dist)
 
     # training loop
     bar = tqdm(range(start_epoch, cfg.train.epochs), desc=f"train ({cfg.stage})", unit="epoch",
-               disable=not cfg.progress, initial=start_epoch, total=cfg.train.epochs)
+               disable=not progress, initial=start_epoch, total=cfg.train.epochs)
     for epoch in bar:
         t0 = time.time()
-        collected = [c.collect(beta=beta.beta, generator=gen, progress=cfg.progress)
+        collected = [c.collect(beta=beta.beta, generator=gen, progress=progress)
                      for c in collectors.values()]
         t_collect = time.time() - t0
         losses = []
@@ -168,6 +216,9 @@ def main(cfg: DictConfig) -> None:
             losses.append(trainer.step(buffers[n].sample()))
         step = (epoch + 1) * cfg.train.updates_per_epoch
         loss = sum(m["loss"] for m in losses) / len(losses)
+        aux = [m["aux_loss"] for m in losses if m["aux_loss"] is not None]
+        if aux:
+            log({"train/aux_loss": sum(aux) / len(aux)}, step)
         log({"train/loss": loss, "train/beta": beta.beta, "train/lr": losses[-1]["lr"],
              "train/learner_share": sum(c["learner_share"] for c in collected) / len(collected),
              "time/collect_s": t_collect, "time/update_s": time.time() - t0 - t_collect}, step)
@@ -178,27 +229,38 @@ def main(cfg: DictConfig) -> None:
             lowered = beta.update(val)
             log({f"eval/{k}": v for k, v in val.items() if isinstance(v, (int, float))}
                 | {"eval/beta_lowered": float(lowered)}, step)
-            print(f"epoch {epoch + 1}: loss {loss:.3f}, val heading error "
-                  f"{val['heading_error_deg']}, fragments {val['fragments']}, beta {beta.beta:.2f}",
-                  file=sys.stderr)
+            if main_rank:  # every rank flies the same validation, so beta moves in step
+                print(f"epoch {epoch + 1}: loss {loss:.3f}, val heading error "
+                      f"{val['heading_error_deg']}, fragments {val['fragments']}, "
+                      f"beta {beta.beta:.2f}", file=sys.stderr)
         if (epoch + 1) % cfg.checkpoint.every == 0 or epoch + 1 == cfg.train.epochs:
             checkpoint(epoch + 1)
 
-    # evaluation on test prompts of the trained classes
-    final = evaluate(policy, test_prompts, env_config=eval_config,
-                     duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
-                     progress=cfg.progress)
-    summary = {"stage": cfg.stage, "policy": cfg.policy.name,
-               "engine": None if cfg.stage == "oracle" else cfg.engine.name, **final["summary"],
-               "wall_s": time.time() - t_start}
-    write_json_atomic(out_dir / "metrics.json", {"summary": summary,
-                                                 "per_flight": final["per_flight"]})
+    # evaluation on test prompts of the trained classes (rank 0; the weights are the same)
+    for c in collectors.values():
+        if isinstance(c, MultiProcessDAggerCollector):
+            c.shutdown()
+    if main_rank:
+        final = evaluate(policy, test_prompts, env_config=eval_config,
+                         duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
+                         progress=progress)
+        summary = {"stage": cfg.stage, "policy": cfg.policy.name,
+                   "engine": None if cfg.stage == "oracle" else cfg.engine.name,
+                   **final["summary"], "wall_s": time.time() - t_start}
+        write_json_atomic(out_dir / "metrics.json", {"summary": summary,
+                                                     "per_flight": final["per_flight"]})
 
     # shutdown
     for env in envs.values():
         env.close()
-    print(f"wrote {ckpt_path} and {out_dir / 'metrics.json'}", file=sys.stderr)
-    print(json.dumps(summary))
+    if dist.distributed:  # DDP keeps the replicas equal: each rank says what it holds
+        total = sum(float(p.double().sum()) for p in policy.parameters() if p.requires_grad)
+        print(f"rank {dist.rank}/{dist.world_size}: parameter sum {total:.12e}", file=sys.stderr)
+    barrier(dist)
+    shutdown(dist)
+    if main_rank:
+        print(f"wrote {ckpt_path} and {out_dir / 'metrics.json'}", file=sys.stderr)
+        print(json.dumps(summary))
 
 
 if __name__ == "__main__":

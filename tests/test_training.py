@@ -23,8 +23,9 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import make_expert
 from compass_rl.modules import BACKBONES
 from compass_rl.policy import CompassPolicy, ProgramTable
-from compass_rl.tbptt import TBPTTTrainer
-from compass_rl.training import build_policy, draw_prompts, load_checkpoint
+from compass_rl.tbptt import SliceLoss, TBPTTTrainer
+from compass_rl.training import (balance_classes, build_policy, draw_prompts, init_weights_from,
+                                 load_checkpoint, pretrain_reader, save_checkpoint)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"hidden": 32, "layers": 2}
@@ -154,6 +155,54 @@ def test_policy_checks_its_stage_and_context():
     with pytest.raises(ValueError, match="context_dim=3"):
         CompassPolicy(backbone=loop_backbone_of_width(64), stage="oracle")
     assert oracle.label == "oracle-mlp"
+
+
+def test_command_context_reuses_an_oracle_backbone_whole(tiny, prompts, tmp_path):
+    programs = [tiny.prompt_ids(p.text) for p in prompts]
+    rows = {p.index: [i] for i, p in enumerate(prompts)}
+    policy = build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
+                          engine=tiny, programs=programs, rows=rows, context="command",
+                          reader_hidden=16)
+    assert policy.backbone.context_dim == 3
+    oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
+    save_checkpoint(tmp_path / "oracle.pt", {"policy": oracle.state_dict()})
+    skipped = init_weights_from(policy, tmp_path / "oracle.pt")
+    assert not [k for k in skipped if k.startswith("backbone.")]
+    assert all(torch.equal(v, policy.backbone.state_dict()[k])
+               for k, v in oracle.backbone.state_dict().items())
+    with pytest.raises(ValueError, match="context='nowhere' is unknown"):
+        build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
+                     engine=tiny, programs=programs, rows=rows, context="nowhere")
+
+
+def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
+    policy = loop_policy(tiny, prompts, name="mlp")
+    buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0, steps=20)
+    plain = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)
+    plain(buffer[:]).backward()
+    assert all(p.grad is None for p in policy.reader.parameters())  # latent context: unused
+    policy.zero_grad()
+    aux = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0)
+    aux(buffer[:]).backward()
+    assert aux.last_aux > 0 and all(p.grad.abs().sum() > 0 for p in policy.reader.parameters())
+    assert policy.reasoner.goal.grad.abs().sum() > 0
+    oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
+    with pytest.raises(ValueError, match="CommandReader"):
+        SliceLoss(policy=CompassPolicy(backbone=oracle.backbone, stage="oracle"), slice_steps=2,
+                  a_max=5.0, aux_weight=1.0)
+
+
+def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts):
+    balanced = balance_classes(prompts[:3])  # 2 plain + 1 hold -> 2 of each
+    assert sorted(p.klass for p in balanced) == ["hold", "hold", "plain", "plain"]
+    programs = [tiny.prompt_ids(p.text) for p in prompts]
+    rows = {p.index: [i] for i, p in enumerate(prompts)}
+    policy = build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
+                          engine=tiny, programs=programs, rows=rows, context="command")
+    goal = policy.reasoner.goal.detach().clone()
+    losses = pretrain_reader(policy, prompts, steps=100, lr=3e-3, batch=4)
+    assert len(losses) == 100 and sum(losses[-10:]) / 10 < 0.3 * sum(losses[:5]) / 5
+    assert not torch.equal(goal, policy.reasoner.goal)
 
 
 def loop_backbone_of_width(width):

@@ -10,6 +10,9 @@ defaults:
 
 # oracle (true command as context) | language (z with f = 0) | loop (full feedback loop)
 stage: language
+# how z enters the backbone: latent (the paper: z into its input MLP) | command (z -> the
+# reader's estimate of the commanded velocity -> a backbone of the oracle's shape)
+context: command
 # checkpoint of an earlier stage to start from (weights only); null: fresh weights
 init_from: null
 # continue this run (out_dir) from its last checkpoint
@@ -24,8 +27,8 @@ progress: true
 data:
   # corpus classes to train on (paper: the seven training classes)
   classes: [plain, abbreviation, hold]
-  # training prompts drawn per class from the train split (seeded); null: all of them
-  prompts_per_class: 16
+  # training prompts drawn per class from the train split (seeded; Hold has 13); null: all
+  prompts_per_class: 192
   # validation prompts per class (fixed; they steer beta)
   val_prompts_per_class: 2
   # test prompts per class for the final evaluation (never trained on)
@@ -37,11 +40,13 @@ traces:
   # trace store of this engine (missing traces are generated)
   dir: outputs/traces/${engine.name}
   # traces per prompt; robot i reads trace i mod k (paper: 64)
-  k: 4
+  k: 1
   # sampling seed (part of the trace key)
   seed: 0
   # multiple-choice wrapper: 8 or 16
   rose: 8
+  # fixed text the program ends with after the trace, before f and g ("": none)
+  cue: The fleet should fly
   sampling:
     # softmax temperature (paper: 0.6)
     temperature: 0.6
@@ -49,8 +54,8 @@ traces:
     top_p: 0.95
     # top-k cut (paper: 20)
     top_k: 20
-    # thinking length in tokens (paper: 160)
-    max_new_tokens: 32
+    # thinking length in tokens (paper: 160; 0: no thinking, measured best for SmolLM2-135M)
+    max_new_tokens: 0
 
 env:
   # team sizes trained on, one fleet batch each per epoch (paper: 32 and 64)
@@ -119,6 +124,12 @@ train:
   grad_clip: 1.0
   # width of the feedback adapter's hidden layer
   feedback_hidden: 256
+  # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
+  reader_hidden: 256
+  # weight of the auxiliary loss: reader(z) against the commanded velocity (0: off)
+  aux_weight: 1.0
+  # updates of g and the reader on the auxiliary task alone before the first flight
+  reader_pretrain_steps: 200
 
 eval:
   # validation every this many epochs (also when beta may drop)
@@ -131,6 +142,14 @@ eval:
   final_duration: 30.0
   # metrics over the last settle_window seconds
   settle_window: 10.0
+
+collector:
+  # collector processes per team size (torchrl MultiSyncCollector); 0: collect in this process
+  workers: 0
+
+distributed:
+  # process-group backend under torchrun: auto (nccl with CUDA, else gloo) | gloo | nccl
+  backend: auto
 
 checkpoint:
   # write a checkpoint every this many epochs (and at the end)

@@ -8,6 +8,8 @@ defaults:
 
 # the full loop
 stage: loop
+# z straight into the backbone's input MLP, as the paper
+context: latent
 
 data:
   # the seven training classes of the corpus table
@@ -18,6 +20,8 @@ data:
 traces:
   # one trace per robot
   k: 64
+  # the program ends with the trace, as the paper
+  cue: ""
   sampling:
     # the paper's thinking length
     max_new_tokens: 160
@@ -31,6 +35,10 @@ train:
   epochs: 200
   # AdamW learning rate (paper)
   lr: 1.0e-4
+  # no auxiliary command loss and no reader pretraining (the paper trains on BC alone)
+  aux_weight: 0.0
+  # no updates before the first flight
+  reader_pretrain_steps: 0
 
 engine:
   # on the GPU

@@ -1,0 +1,124 @@
+"""Scale-out: torchrl multi-process DAgger collection and the recipe under torchrun DDP."""
+
+import json
+import re
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from test_training import ROOT, recipe_args, run
+
+from compass_rl import keys
+from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.corpus import build_corpus
+from compass_rl.dagger import MultiProcessDAggerCollector, command_for, make_buffer
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.envs import make_env
+from compass_rl.flight import make_expert
+from compass_rl.training import build_policy, draw_prompts
+
+
+@pytest.fixture(scope="module")
+def prompts():
+    return draw_prompts(build_corpus(0), classes=["plain", "hold"], split="train", per_class=2,
+                        seed=0)
+
+
+def test_command_pool_draws_per_fleet_and_episode_reproducibly(prompts):
+    def draws(batch_size, seed):
+        env = make_env(config=EnvConfig(n_agents=4, batch_size=batch_size, seed=seed),
+                       schedule=command_for(prompts[0]))
+        env.set_command_pool([command_for(p) for p in prompts])
+        return [env.reset()[keys.PROMPT_INDEX][:, 0].tolist() for _ in range(6)]
+
+    a, b = draws(3, seed=0), draws(1, seed=0)
+    assert [r[0] for r in a] == [r[0] for r in b]  # fleet 0's draws do not depend on the batch
+    assert len({i for r in a for i in r}) > 1  # the fleets fly several prompts
+    assert draws(3, seed=1) != a
+    env = make_env(config=EnvConfig(n_agents=4, batch_size=2), schedule=command_for(prompts[0]))
+    with pytest.raises(TypeError, match="CommandSchedule"):
+        env.set_command_pool([])
+
+
+@pytest.mark.slow
+def test_two_worker_collector_fills_whole_relabelled_episodes(prompts, tmp_path):
+    tiny = make_engine(engine_config("tiny"))
+    programs = [tiny.prompt_ids(p.text) + [65 + k] for p in prompts for k in range(2)]
+    rows = {p.index: [2 * i, 2 * i + 1] for i, p in enumerate(prompts)}
+    policy = build_policy(stage="loop", policy_name="mlp", policy_settings={"hidden": 32, "layers": 2},
+                          obs_dim=5, engine=tiny, programs=programs, rows=rows, feedback_hidden=16)
+    config = EnvConfig(n_agents=8, batch_size=2, seed=0)
+    expert = make_expert(config=ExpertConfig(), env_config=config, relabel=True)
+    buffer = make_buffer(capacity=1000, slice_steps=10, batch_slices=2, scratch_dir=tmp_path)
+    steps = 20
+    collector = MultiProcessDAggerCollector(config=config, workers=2, learner=policy,
+                                            expert=expert, buffer=buffer, prompts=prompts,
+                                            episode_steps=steps, store_feedback=True, seed=0)
+    try:
+        mixed = collector.collect(beta=0.5)
+        alone = collector.collect(beta=0.0)
+    finally:
+        collector.shutdown()
+    assert mixed["fleet_steps"] == alone["fleet_steps"] == 2 * 2 * steps
+    assert 0.3 < mixed["learner_share"] < 0.7 and alone["learner_share"] == 1.0
+    data = buffer[:]
+    # Every (worker, fleet) episode is one trajectory of times 0, 0.1, ..., 1.9 s.
+    traj = data["traj_id"].reshape(-1, steps)
+    assert sorted(traj[:, 0].tolist()) == list(range(8)) and (traj == traj[:, :1]).all()
+    times = data[keys.TIME].reshape(-1, steps)
+    assert torch.allclose(times, (torch.arange(steps) * 0.1).expand_as(times), atol=1e-5)
+    # The expert's label is its action on the stored (visited) state.
+    relabelled = expert(data.clone().exclude((keys.AGENTS, "expert_action")))
+    assert torch.allclose(relabelled[keys.EXPERT_ACTION], data[keys.EXPERT_ACTION], atol=1e-6)
+    # The recurrent state survives the collector: f = 0 only at an episode's start, psi(pi)
+    # from the first refresh (t = 1 s) on.
+    f = data[keys.FEEDBACK].reshape(-1, steps, 8, data[keys.FEEDBACK].shape[-1]).abs().sum((-1, -2))
+    assert (f[:, :10] == 0).all() and (f[:, 10:] > 0).all()
+    assert set(data[keys.PROMPT_INDEX].unique().tolist()) <= {p.index for p in prompts}
+
+
+@pytest.mark.slow
+def test_readme_scale_out_commands_run(tmp_path):
+    """README "Scaling out", verbatim but on the tiny engine, small and short; the
+    multi-worker run then resumes from its checkpoint."""
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"### Scaling out.*?```bash\n(.*?)```", readme, re.S).group(1)
+    lines = [line.split() for line in block.splitlines() if line.strip()]
+    assert [line[0] for line in lines] == ["python", "torchrun"]
+    torchrun = str(Path(sys.executable).with_name("torchrun"))
+    small = [a for a in recipe_args("X", tmp_path / "traces")[2:] if a != "out_dir=X"]
+    for line in lines:
+        line = [a.replace("outputs/", f"{tmp_path}/") for a in line]
+        cmd = [sys.executable if line[0] == "python" else torchrun, *line[1:], *small,
+               "train.epochs=1"]
+        if line[0] == "torchrun":
+            cmd.append("distributed.backend=gloo")
+        proc = run(cmd)
+        assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
+        assert json.loads(proc.stdout.strip().splitlines()[-1])["stage"] == "oracle"
+    workers_run = [a.replace("outputs/", f"{tmp_path}/") for a in lines[0][1:]]
+    resumed = run([sys.executable, *workers_run, *small, "train.epochs=2", "resume=true"])
+    assert resumed.returncode == 0 and "resumed" in resumed.stderr, resumed.stderr[-3000:]
+
+
+@pytest.mark.slow
+def test_recipe_under_torchrun_ddp_with_two_gloo_processes(tmp_path):
+    torchrun = Path(sys.executable).with_name("torchrun")
+    args = recipe_args(tmp_path / "run", tmp_path / "traces", "stage=loop", "policy=mlp",
+                       "train.epochs=2", "distributed.backend=gloo")
+    proc = run([str(torchrun), "--standalone", "--nproc_per_node=2", *args[1:]])
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    sums = dict(re.findall(r"rank (\d)/2: parameter sum (\S+)", proc.stderr))
+    assert set(sums) == {"0", "1"} and sums["0"] == sums["1"], proc.stderr[-2000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])  # rank 0 alone reports
+    assert summary["stage"] == "loop" and proc.stdout.count('"stage"') == 1
+    ckpt_dir = tmp_path / "run" / "checkpoints"
+    assert (ckpt_dir / "last.pt").is_file()
+    assert sorted(p.name for p in next(ckpt_dir.glob("buffer-*")).iterdir()) == ["rank0", "rank1"]
+    # resume under torchrun picks every rank's own buffers and RNG state back up
+    more = run([str(torchrun), "--standalone", "--nproc_per_node=2", *recipe_args(
+        tmp_path / "run", tmp_path / "traces", "stage=loop", "policy=mlp", "train.epochs=3",
+        "distributed.backend=gloo", "resume=true")[1:]])
+    assert more.returncode == 0, more.stderr[-4000:]
+    assert "resumed" in more.stderr
