@@ -90,24 +90,40 @@ class CommandReader(nn.Module):
     ``[v̂ / 5, ŝ / 5]``: the auxiliary head of the language stage (an MLP, since a linear
     read-out of LM states gave 11-13° median error, measured).
 
+    With ``anchors = K > 0`` the MLP scores K + 1 anchor commands — K headings evenly round
+    the rose at cruise speed, and stop — and returns their softmax-weighted mean: a
+    confident read-out lands exactly on a compass point, and a mix of two neighbouring
+    anchors still gives any heading in between (at a slightly lower speed).
+
     Args:
         embedding_dim: d_LM.
         hidden: width of the hidden layer.
+        anchors: 0 (plain regression) or the number of anchor headings (8 or 16 usual).
         seed: seeds the initial weights.
     """
 
-    def __init__(self, *, embedding_dim: int, hidden: int = 256, seed: int = 0):
+    def __init__(self, *, embedding_dim: int, hidden: int = 256, anchors: int = 0, seed: int = 0):
         super().__init__()
-        if embedding_dim < 1 or hidden < 1:
-            raise ValueError(f"CommandReader needs embedding_dim >= 1 and hidden >= 1, got "
-                             f"{embedding_dim} and {hidden}")
+        if embedding_dim < 1 or hidden < 1 or anchors < 0:
+            raise ValueError(f"CommandReader needs embedding_dim >= 1, hidden >= 1 and "
+                             f"anchors >= 0, got {embedding_dim}, {hidden} and {anchors}")
+        out = anchors + 1 if anchors else ORACLE_DIM
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.net = nn.Sequential(nn.Linear(embedding_dim, hidden), nn.GELU(),
-                                     nn.Linear(hidden, ORACLE_DIM))
+                                     nn.Linear(hidden, out))
+        self.anchors = anchors
+        if anchors:
+            heading = torch.arange(anchors, dtype=torch.float32) * (360.0 / anchors)
+            table = oracle_context(heading[:, None], torch.full((anchors, 1), CRUISE_SPEED))
+            self.register_buffer("table", torch.cat([table, torch.zeros(1, ORACLE_DIM)]),
+                                 persistent=False)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        return self.net(z)
+        out = self.net(z)
+        if not self.anchors:
+            return out
+        return out.softmax(-1) @ self.table
 
 
 class CompassPolicy(TensorDictModuleBase):

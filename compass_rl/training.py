@@ -54,7 +54,8 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
 
 def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim: int,
                  engine=None, programs=None, rows=None, feedback_hidden: int = 256,
-                 context: str = "latent", reader_hidden: int = 256, reason_every: int = 10,
+                 context: str = "latent", reader_hidden: int = 256, reader_anchors: int = 0,
+                 reason_every: int = 10,
                  dt: float = 0.1, seed: int = 0) -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
     ``context`` says how z enters the backbone (see :class:`CompassPolicy`)."""
@@ -76,7 +77,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
     reasoner.set_programs(programs)
     psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
                           token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed)
-    reader = CommandReader(embedding_dim=engine.hidden_size, hidden=reader_hidden, seed=seed)
+    reader = CommandReader(embedding_dim=engine.hidden_size, hidden=reader_hidden,
+                           anchors=reader_anchors, seed=seed)
     policy = CompassPolicy(backbone=backbone, stage=stage, reasoner=reasoner, feedback=psi,
                            programs=ProgramTable(rows), reader=reader, context=context,
                            reason_every=reason_every, dt=dt)
@@ -301,6 +303,7 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -
                   obs_dim=OBS_DIM, feedback_hidden=cfg["train"]["feedback_hidden"],
                   context=cfg.get("context", "latent"),
                   reader_hidden=cfg["train"].get("reader_hidden", 256),
+                  reader_anchors=cfg["train"].get("reader_anchors", 0),
                   reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"], seed=cfg["seed"])
     if cfg["stage"] == "oracle":
         policy = build_policy(**common)

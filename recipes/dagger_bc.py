@@ -105,6 +105,7 @@ def main(cfg: DictConfig) -> None:
                           policy_settings=policy_settings, obs_dim=obs_dim, engine=engine,
                           programs=programs, rows=rows, feedback_hidden=cfg.train.feedback_hidden,
                           context=cfg.context, reader_hidden=cfg.train.reader_hidden,
+                          reader_anchors=cfg.train.reader_anchors,
                           reason_every=cfg.env.reason_every, dt=cfg.env.dt, seed=cfg.seed)
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)
@@ -113,7 +114,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.stage != "oracle" and resumed is None:
         calibrate_reasoner(policy)
         losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
-                                 lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                                 lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,
                                  seed=cfg.seed, progress=progress)
         if losses and main_rank:
             print(f"reader pretrained: loss {losses[0]:.4f} -> {losses[-1]:.4f}", file=sys.stderr)

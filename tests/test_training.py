@@ -42,7 +42,8 @@ def recipe_args(out_dir, traces_dir, *extra):
             "env.team_sizes=[8,16]", "env.episode_seconds=3", "policy.hidden=32",
             "policy.layers=2", "data.prompts_per_class=2", "data.val_prompts_per_class=1",
             "data.test_prompts_per_class=1", "traces.k=2", "traces.sampling.max_new_tokens=8",
-            "buffer.batch_slices=2", "progress=false", "logger.backend=csv", *extra]
+            "buffer.batch_slices=2", "train.reader_pretrain_steps=5", "progress=false",
+            "logger.backend=csv", *extra]
 
 
 def run(args, timeout=600):
@@ -289,3 +290,20 @@ def test_readme_training_commands_run(tmp_path):
                                + " ".join(shlex.quote(a) for a in extra)],
                               cwd=ROOT, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
+
+
+def test_compare_runs_tables_runs_against_the_targets(tmp_path):
+    for name, heading, stop in (("oracle", 0.5, 0.2), ("language", 12.0, 0.9)):
+        summary = {"stage": name, "heading_error_deg": heading, "one_fragment_rate": 0.95,
+                   "mean_speed": 5.1, "stop_mean_speed": stop, "wall_s": 60.0}
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(json.dumps({"summary": summary}))
+    proc = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "oracle"),
+                str(tmp_path / "language"), "--out", str(tmp_path / "all.json")])
+    assert proc.returncode == 0, proc.stderr
+    rows = proc.stdout.strip().splitlines()
+    assert "0.50°" in rows[2] and "✗" not in rows[2]
+    assert "12.00° ✗" in rows[3] and "0.90 m/s ✗" in rows[3]
+    assert len(json.loads((tmp_path / "all.json").read_text())["runs"]) == 2
+    missing = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "nowhere")])
+    assert missing.returncode != 0 and "train that run first" in missing.stderr

@@ -126,10 +126,14 @@ train:
   feedback_hidden: 256
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256
+  # reader output: 0 (regress the command) | K (softmax mix of K rose headings and stop)
+  reader_anchors: 8
   # weight of the auxiliary loss: reader(z) against the commanded velocity (0: off)
   aux_weight: 1.0
   # updates of g and the reader on the auxiliary task alone before the first flight
   reader_pretrain_steps: 200
+  # AdamW learning rate of that pretraining
+  reader_lr: 1.0e-3
 
 eval:
   # validation every this many epochs (also when beta may drop)
