@@ -24,9 +24,10 @@ DEMO := outputs/demo
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40
-	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=10 \
+	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=10 train.lr=3e-4 \
 		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/language
-	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 train.epochs=4 \
+	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 train.epochs=2 train.lr=3e-4 \
+		train.updates_per_epoch=10 buffer.batch_slices=2 \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
 	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/language $(DEMO)/loop --out $(DEMO)/metrics.json
 	$(PY) recipes/fly.py checkpoint=$(DEMO)/loop/checkpoints/last.pt command="head southeast" \

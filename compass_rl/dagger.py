@@ -50,7 +50,7 @@ class BetaConfig:
     decay: float = 0.7
     minimum: float = 0.0
     keep_up_heading_deg: float = 10.0
-    keep_up_fragments: int = 4
+    keep_up_fragments: int = 8
 
     def __post_init__(self):
         if not (0 <= self.minimum <= self.start <= 1 and 0 < self.decay <= 1):

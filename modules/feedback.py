@@ -56,6 +56,15 @@ class FeedbackAdapter(TensorDictModuleBase):
                 self.net[-1].weight.mul_(scale)
                 self.net[-1].bias.mul_(scale)
 
+    @torch.no_grad()
+    def start_silent(self) -> None:
+        """Zero the output layer, so f = 0 until training moves it: a loop stage continued
+        from a language-stage policy (trained at f = 0) starts exactly where that ended
+        (a random ψ at the token scale threw its reader off: BC loss 0.25 -> 15, measured).
+        Gradients still reach the output layer, and through it the rest of ψ."""
+        self.net[-1].weight.zero_()
+        self.net[-1].bias.zero_()
+
     def adapt(self, pi: torch.Tensor) -> torch.Tensor:
         """f = ψ(π)."""
         return self.net(pi)

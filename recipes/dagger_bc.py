@@ -107,11 +107,18 @@ def main(cfg: DictConfig) -> None:
                           context=cfg.context, reader_hidden=cfg.train.reader_hidden,
                           reader_anchors=cfg.train.reader_anchors,
                           reason_every=cfg.env.reason_every, dt=cfg.env.dt, seed=cfg.seed)
+    skipped = []
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)
         if main_rank:
             print(f"initialised from {cfg.init_from}; not taken: {skipped}", file=sys.stderr)
-    if cfg.stage != "oracle" and resumed is None:
+    # A fresh reasoner (not resumed, not taken from an earlier language stage) is calibrated
+    # and its reader pretrained; a taken one keeps the statistics its reader was fitted on.
+    fresh_reasoner = not cfg.init_from or "reasoner.z_mean" in skipped
+    if (cfg.stage == "loop" and cfg.init_from and resumed is None
+            and load_checkpoint(cfg.init_from)["fingerprint"]["stage"] == "language"):
+        policy.feedback.start_silent()  # continue the language stage exactly: f = 0 at first
+    if cfg.stage != "oracle" and resumed is None and fresh_reasoner:
         calibrate_reasoner(policy)
         losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
                                  lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,

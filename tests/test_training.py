@@ -290,6 +290,10 @@ def test_readme_training_commands_run(tmp_path):
                                + " ".join(shlex.quote(a) for a in extra)],
                               cwd=ROOT, capture_output=True, text=True, timeout=600)
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
+    # the loop stage keeps the z statistics its reader was fitted on in the language stage
+    language, loop = (_weights(tmp_path / f"train/{s}/checkpoints/last.pt")
+                      for s in ("language", "loop"))
+    assert torch.equal(language["reasoner.z_mean"], loop["reasoner.z_mean"])
 
 
 def test_compare_runs_tables_runs_against_the_targets(tmp_path):
@@ -307,3 +311,14 @@ def test_compare_runs_tables_runs_against_the_targets(tmp_path):
     assert len(json.loads((tmp_path / "all.json").read_text())["runs"]) == 2
     missing = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "nowhere")])
     assert missing.returncode != 0 and "train that run first" in missing.stderr
+
+
+def test_a_silent_feedback_adapter_starts_at_zero_and_still_learns():
+    from compass_rl.modules import FeedbackAdapter
+
+    psi = FeedbackAdapter(in_features=8, embedding_dim=16, token_norm=2.0, hidden=8)
+    psi.start_silent()
+    f = psi.adapt(torch.randn(5, 8))
+    assert torch.equal(f, torch.zeros_like(f))
+    (psi.adapt(torch.randn(5, 8)) * torch.randn(5, 16)).sum().backward()
+    assert psi.net[-1].weight.grad.abs().sum() > 0

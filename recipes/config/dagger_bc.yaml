@@ -100,8 +100,8 @@ dagger:
   minimum: 0.0
   # median settled heading error [deg] the learner must reach alone to lower beta
   keep_up_heading_deg: 10.0
-  # fragments the learner may have (median) to lower beta
-  keep_up_fragments: 4
+  # fragments the learner may have (median) to lower beta (4 kept beta at 1 for 40 epochs)
+  keep_up_fragments: 8
 
 buffer:
   # fleet-steps kept per team size (oldest dropped)
@@ -129,7 +129,7 @@ train:
   # reader output: 0 (regress the command) | K (softmax mix of K rose headings and stop)
   reader_anchors: 8
   # weight of the auxiliary loss: reader(z) against the commanded velocity (0: off)
-  aux_weight: 1.0
+  aux_weight: 10.0
   # updates of g and the reader on the auxiliary task alone before the first flight
   reader_pretrain_steps: 200
   # AdamW learning rate of that pretraining
