@@ -152,8 +152,13 @@ def main(cfg: DictConfig) -> None:
             seed=cfg.seed + 1_000_003 * dist.rank + 10_007 * epoch0 + 101 * n) for n in envs}
 
     # loss and optimiser
-    params = [p for p in policy.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    # psi gets its own, lower learning rate: Adam moves each of its 576 x 256 output weights
+    # by ~lr per update, which grew f past the LM's token norm within 10 updates at 3e-4
+    psi = {id(q) for q in policy.feedback.parameters()} if policy.feedback is not None else set()
+    groups = [{"params": [q for q in policy.parameters() if q.requires_grad and id(q) not in psi]}]
+    if psi:
+        groups.append({"params": list(policy.feedback.parameters()), "lr": cfg.train.feedback_lr})
+    optimizer = torch.optim.AdamW(groups, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     total_updates = cfg.train.epochs * cfg.train.updates_per_epoch
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, total_updates))
     trainer = TBPTTTrainer(policy=policy, optimizer=optimizer, scheduler=scheduler,

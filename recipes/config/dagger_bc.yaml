@@ -124,6 +124,8 @@ train:
   grad_clip: 1.0
   # width of the feedback adapter's hidden layer
   feedback_hidden: 256
+  # AdamW learning rate of the feedback adapter psi (cosine-annealed like train.lr)
+  feedback_lr: 1.0e-5
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256
   # reader output: 0 (regress the command) | K (softmax mix of K rose headings and stop)

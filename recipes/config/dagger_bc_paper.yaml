@@ -33,8 +33,10 @@ env:
 train:
   # the paper's epochs and learning rate
   epochs: 200
-  # AdamW learning rate (paper)
+  # AdamW learning rate (paper), psi included
   lr: 1.0e-4
+  # the paper's optimiser has one learning rate
+  feedback_lr: 1.0e-4
   # no auxiliary command loss and no reader pretraining (the paper trains on BC alone)
   aux_weight: 0.0
   # no updates before the first flight
