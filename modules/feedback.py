@@ -59,9 +59,12 @@ class FeedbackAdapter(TensorDictModuleBase):
     @torch.no_grad()
     def start_silent(self) -> None:
         """Zero the output layer, so f = 0 until training moves it: a loop stage continued
-        from a language-stage policy (trained at f = 0) starts exactly where that ended
-        (a random ψ at the token scale threw its reader off: BC loss 0.25 -> 15, measured).
-        Gradients still reach the output layer, and through it the rest of ψ."""
+        from a language-stage policy (trained at f = 0) starts exactly where that ended.
+        Gradients still reach the output layer, and through it the rest of ψ.
+
+        Measured limit: f = 0 is a singular point of the LM's first RMSNorm (a tiny f is
+        normalised to a unit-scale input), so the first update already moves z far (SmolLM2:
+        BC loss 0.14 -> 34 after one AdamW step at lr 1e-5 for ψ)."""
         self.net[-1].weight.zero_()
         self.net[-1].bias.zero_()
 

@@ -152,8 +152,7 @@ def main(cfg: DictConfig) -> None:
             seed=cfg.seed + 1_000_003 * dist.rank + 10_007 * epoch0 + 101 * n) for n in envs}
 
     # loss and optimiser
-    # psi gets its own, lower learning rate: Adam moves each of its 576 x 256 output weights
-    # by ~lr per update, which grew f past the LM's token norm within 10 updates at 3e-4
+    # psi has its own learning rate (train.feedback_lr): the LM is very sensitive to f
     psi = {id(q) for q in policy.feedback.parameters()} if policy.feedback is not None else set()
     groups = [{"params": [q for q in policy.parameters() if q.requires_grad and id(q) not in psi]}]
     if psi:
