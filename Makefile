@@ -19,7 +19,8 @@ install: $(STAMP)
 # The main job on the embedded default (engine=smollm2, 2 CPU cores: see README "The
 # demo" for the measured wall time): the three training stages, each evaluated on the same
 # test flights (test-split prompts never trained on), the side-by-side table, and a flight
-# of the final checkpoint. Everything lands in outputs/demo/.
+# of the language-stage checkpoint (the best of the three, measured). Everything lands in
+# outputs/demo/.
 DEMO := outputs/demo
 demo: $(STAMP)
 	rm -rf $(DEMO)
@@ -30,7 +31,7 @@ demo: $(STAMP)
 		train.updates_per_epoch=10 buffer.batch_slices=2 \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
 	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/language $(DEMO)/loop --out $(DEMO)/metrics.json
-	$(PY) recipes/fly.py checkpoint=$(DEMO)/loop/checkpoints/last.pt command="head southeast" \
+	$(PY) recipes/fly.py checkpoint=$(DEMO)/language/checkpoints/last.pt command="head southeast" \
 		n_agents=64 duration=30 out_dir=$(DEMO)/fly
 
 # The centralised expert with 1024 robots under "go east" (about 10 s).
