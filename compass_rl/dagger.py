@@ -129,6 +129,13 @@ class DAggerMixture(TensorDictModuleBase):
         return td
 
 
+def _check_round(prompts: list[Prompt], episode_steps: int) -> None:
+    if not prompts:
+        raise ValueError("no training prompts: select classes with prompts in the train split")
+    if episode_steps < 1:
+        raise ValueError(f"episode_steps={episode_steps} is invalid: it must be >= 1")
+
+
 def _records(td: TensorDictBase, traj: torch.Tensor, store_feedback: bool) -> TensorDict:
     """What the buffer keeps of fleet-steps ``td`` (any leading batch shape ``S``)."""
     names = ["observation", "position", "velocity", "target_heading", "target_speed",
@@ -159,10 +166,7 @@ class DAggerCollector:
 
     def __init__(self, *, env, learner: CompassPolicy, expert, buffer, prompts: list[Prompt],
                  episode_steps: int, store_feedback: bool):
-        if not prompts:
-            raise ValueError("no training prompts: select classes with prompts in the train split")
-        if episode_steps < 1:
-            raise ValueError(f"episode_steps={episode_steps} is invalid: it must be >= 1")
+        _check_round(prompts, episode_steps)
         self.env, self.buffer = env, buffer
         self.mixture = DAggerMixture(learner=learner, expert=expert)
         self.prompts, self.episode_steps, self.store_feedback = prompts, episode_steps, store_feedback
@@ -233,10 +237,7 @@ class MultiProcessDAggerCollector:
         if workers < 1:
             raise ValueError(f"workers={workers} is invalid: use >= 1 (0 is the in-process "
                              "DAggerCollector)")
-        if not prompts:
-            raise ValueError("no training prompts: select classes with prompts in the train split")
-        if episode_steps < 1:
-            raise ValueError(f"episode_steps={episode_steps} is invalid: it must be >= 1")
+        _check_round(prompts, episode_steps)
         config = dataclasses.replace(config, max_steps=episode_steps)
         self.buffer, self.prompts, self.store_feedback = buffer, prompts, store_feedback
         self.episode_steps, self.workers = episode_steps, workers
@@ -264,7 +265,8 @@ class MultiProcessDAggerCollector:
                               .any(-1).float().mean())
         records = _records(batch, traj, self.store_feedback).reshape(-1)  # fleet-major
         self.buffer.extend(records)
-        prompts = batch.get(keys.PROMPT_INDEX)[:, 0, 0].tolist()
+        text = {p.index: p.text for p in self.prompts}
+        prompts = [text[i] for i in batch.get(keys.PROMPT_INDEX)[:, 0, 0].tolist()]
         return {"fleet_steps": records.shape[0], "learner_share": learner_share,
                 "prompts": prompts}
 
