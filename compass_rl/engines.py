@@ -243,6 +243,20 @@ def make_engine(config: EngineConfig) -> Engine:
     return Engine(config=config, model=model, tokenizer=tokenizer)
 
 
+def engine_folder(config: EngineConfig) -> Path:
+    """A local model folder of a GGUF engine (dequantised once into the cache), e.g. for
+    ``transformers serve <folder>``.
+
+    Raises:
+        ValueError: the engine is not a GGUF one (tiny is built in memory, hub ones live
+            in the Hugging Face cache).
+    """
+    if config.kind != "gguf":
+        raise ValueError(f"engine {config.name!r} is of kind {config.kind!r}: only GGUF engines "
+                         "(e.g. smollm2) have a compass_rl model folder")
+    return _dequantised_folder(config)
+
+
 def _build_tiny(config: EngineConfig):
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers
     from transformers import AutoModelForCausalLM, PreTrainedTokenizerFast, Qwen3Config

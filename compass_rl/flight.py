@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import fields
+from dataclasses import dataclass, fields
 from typing import Callable
 
 import numpy as np
@@ -11,8 +11,9 @@ from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from compass_rl import keys
-from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.config import CommandSchedule, EnvConfig, ExpertConfig
 from compass_rl.expert import CentralizedExpert
+from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
 from compass_rl.metrics import Trajectory, flock_metrics
 
 
@@ -29,23 +30,60 @@ def make_expert(*, config: ExpertConfig, env_config: EnvConfig, relabel: bool = 
                              out_key=keys.EXPERT_ACTION if relabel else keys.ACTION)
 
 
-#: Policies ``fly.py`` can fly: name -> builder(expert_config, env_config).
-POLICY_BUILDERS: dict[str, Callable[[ExpertConfig, EnvConfig], TensorDictModuleBase]] = {
-    "expert": lambda expert_config, env_config: make_expert(config=expert_config,
-                                                            env_config=env_config),
+@dataclass(frozen=True, kw_only=True)
+class FlightSetup:
+    """What a flight policy may be built from.
+
+    Attributes:
+        env_config: the env it flies in.
+        expert_config: the expert's gains.
+        schedule: the commands flown.
+        llm_config: the centralised LLM controller's settings (``None``: not configured).
+    """
+
+    env_config: EnvConfig
+    expert_config: ExpertConfig
+    schedule: CommandSchedule
+    llm_config: LLMControllerConfig | None = None
+
+
+def _expert(setup: FlightSetup) -> TensorDictModuleBase:
+    return make_expert(config=setup.expert_config, env_config=setup.env_config)
+
+
+def _centralized_llm(setup: FlightSetup) -> TensorDictModuleBase:
+    if setup.llm_config is None:
+        raise ValueError("policy=centralized_llm needs the llm settings (llm.base_url, "
+                         "llm.model, ...)")
+    tokenizer = None
+    if setup.llm_config.tokenizer:
+        from transformers import AutoTokenizer
+
+        tokenizer = AutoTokenizer.from_pretrained(setup.llm_config.tokenizer)
+    c = setup.env_config
+    return CentralizedLLMController(config=setup.llm_config, schedule=setup.schedule,
+                                    n_agents=c.n_agents, a_max=c.a_max, dt=c.dt,
+                                    tokenizer=tokenizer)
+
+
+#: Policies ``fly.py`` flies by name (trained ones come from ``checkpoint=``):
+#: name -> builder(setup).
+POLICY_BUILDERS: dict[str, Callable[[FlightSetup], TensorDictModuleBase]] = {
+    "expert": _expert,
+    "centralized_llm": _centralized_llm,
 }
 
 
-def make_flight_policy(name: str, *, expert_config: ExpertConfig, env_config: EnvConfig
-                       ) -> TensorDictModuleBase:
+def make_flight_policy(name: str, setup: FlightSetup) -> TensorDictModuleBase:
     """Build a registered flight policy by name.
 
     Raises:
         ValueError: unknown name (the message lists the registered ones).
     """
     if name not in POLICY_BUILDERS:
-        raise ValueError(f"policy={name!r} is unknown: choose one of {sorted(POLICY_BUILDERS)}")
-    return POLICY_BUILDERS[name](expert_config, env_config)
+        raise ValueError(f"policy={name!r} is unknown: choose one of {sorted(POLICY_BUILDERS)} "
+                         "or fly a trained checkpoint with checkpoint=<path>")
+    return POLICY_BUILDERS[name](setup)
 
 
 def fly(env, policy, *, duration: float, progress: bool = False):

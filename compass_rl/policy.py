@@ -24,6 +24,7 @@ from torch import nn
 
 from compass_rl import keys
 from compass_rl.headings import CRUISE_SPEED, heading_to_velocity
+from compass_rl.modules.ablations import NeighbourText
 from compass_rl.modules.backbone import Backbone
 from compass_rl.modules.feedback import FeedbackAdapter
 from compass_rl.modules.reasoner import LMReasoner
@@ -148,18 +149,22 @@ class CompassPolicy(TensorDictModuleBase):
             language errors stay apart from flocking errors.
         reason_every: control steps per reasoning step (10 = 1 Hz at dt = 0.1 s).
         dt: control period (s), to tell reasoning steps from the state's time.
+        describer: the language-only ablation's
+            :class:`~compass_rl.modules.NeighbourText`: at every reasoning step each
+            robot's program is its neighbourhood as text + its command, encoded afresh
+            (``language`` stage, ``latent`` context; the program table is not read).
     """
 
     def __init__(self, *, backbone: Backbone, stage: str, reasoner: LMReasoner | None = None,
                  feedback: FeedbackAdapter | None = None, programs: ProgramTable | None = None,
                  reader: CommandReader | None = None, context: str = "latent",
-                 reason_every: int = 10, dt: float = 0.1):
+                 reason_every: int = 10, dt: float = 0.1, describer: NeighbourText | None = None):
         super().__init__()
         if stage not in STAGES:
             raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
         if reason_every < 1:
             raise ValueError(f"reason_every={reason_every} is invalid: it must be >= 1")
-        if stage != "oracle" and (reasoner is None or programs is None):
+        if stage != "oracle" and (reasoner is None or (programs is None and describer is None)):
             raise ValueError(f"stage={stage!r} needs a reasoner and a program table")
         if stage == "loop" and feedback is None:
             raise ValueError("stage='loop' needs a FeedbackAdapter (psi)")
@@ -167,6 +172,9 @@ class CompassPolicy(TensorDictModuleBase):
             raise ValueError(f"context={context!r} is unknown: choose one of {CONTEXTS}")
         if context == "command" and stage != "oracle" and reader is None:
             raise ValueError("context='command' needs a CommandReader (reader=...)")
+        if describer is not None and (stage != "language" or context != "latent"):
+            raise ValueError(f"the language-only ablation (describer=...) flies stage "
+                             f"'language' with context 'latent', got {stage!r} / {context!r}")
         want = (ORACLE_DIM if stage == "oracle" or context == "command"
                 else reasoner.embedding_dim)
         if backbone.context_dim != want:
@@ -175,7 +183,7 @@ class CompassPolicy(TensorDictModuleBase):
         self.stage, self.reason_every, self.dt = stage, reason_every, float(dt)
         self.backbone, self.reasoner, self.feedback, self.programs = (backbone, reasoner,
                                                                       feedback, programs)
-        self.reader, self.context_mode = reader, context
+        self.reader, self.context_mode, self.describer = reader, context, describer
         self.in_keys = [keys.OBSERVATION, keys.POSITION, keys.TARGET_HEADING, keys.TARGET_SPEED,
                         keys.PROMPT_INDEX, keys.TIME]
         self.out_keys = [keys.ACTION, REC_Z, REC_FEEDBACK, REC_PI]
@@ -188,12 +196,30 @@ class CompassPolicy(TensorDictModuleBase):
         """``[B]`` whether the state at ``time`` (s) is the first of an episode."""
         return torch.round(time.reshape(-1) / self.dt).long() == 0
 
-    def reason(self, feedback: torch.Tensor, prompt_index: torch.Tensor) -> torch.Tensor:
+    @property
+    def z_changes(self) -> bool:
+        """Whether z changes from one reasoning step to the next within an episode (the
+        feedback loop, or the language-only ablation's state text)."""
+        return self.stage == "loop" or self.describer is not None
+
+    def reason(self, feedback: torch.Tensor, prompt_index: torch.Tensor,
+               td: TensorDictBase | None = None) -> torch.Tensor:
         """z for feedback tokens ``[*, N, d_LM]`` and corpus prompts ``[*, N]``.
 
         In the ``language`` stage f = 0, so z depends on the program only: it is computed
-        once per distinct program in the batch and shared by the robots reading it.
+        once per distinct program in the batch and shared by the robots reading it. With a
+        describer the programs are written from the state ``td`` and encoded now.
         """
+        if self.describer is not None:
+            pos, vel = td.get(keys.POSITION), td.get(keys.OBSERVATION)[..., :2]
+            programs = self.describer.programs(pos.reshape(-1, *pos.shape[-2:]),
+                                               vel.reshape(-1, *vel.shape[-2:]),
+                                               prompt_index.reshape(-1, prompt_index.shape[-1]))
+            prefix = self.reasoner.encode(programs)
+            rows = torch.arange(len(programs), device=feedback.device)
+            z = self.reasoner.step(feedback.new_zeros(len(programs), feedback.shape[-1]), rows,
+                                   prefix=prefix)
+            return z.reshape(*prompt_index.shape, -1)
         rows = self.programs.lookup(prompt_index)
         if self.stage != "language":
             return self.reasoner.step(feedback, rows)
@@ -224,7 +250,7 @@ class CompassPolicy(TensorDictModuleBase):
                     # carried the last episode's state across the reset.
                     fresh = self.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)
                     new_f = torch.where(fresh, new_f, self.feedback.adapt(td.get(REC_PI)))
-                new_z = self.reason(new_f, td.get(keys.PROMPT_INDEX))
+                new_z = self.reason(new_f, td.get(keys.PROMPT_INDEX), td)
                 mask = reason.reshape(-1, *([1] * (new_z.ndim - 1)))
                 z = new_z if start else torch.where(mask, new_z, z)
                 f = new_f if start else torch.where(mask, new_f, f)

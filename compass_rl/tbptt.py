@@ -56,15 +56,15 @@ class SliceLoss(nn.Module):
             if p.stage != "oracle":
                 prompt = step.get(keys.PROMPT_INDEX)
                 fresh = False
+                zeros = step.get(keys.POSITION).new_zeros(*prompt.shape, p.reasoner.embedding_dim)
                 if t == 0:
-                    f = (step.get(keys.FEEDBACK) if p.stage == "loop"
-                         else step.get(keys.POSITION).new_zeros(*prompt.shape, p.reasoner.embedding_dim))
-                    z, fresh = p.reason(f, prompt), True
-                elif p.stage == "loop":  # with f = 0 (language) z stays what it was
+                    f = step.get(keys.FEEDBACK) if p.stage == "loop" else zeros
+                    z, fresh = p.reason(f, prompt, step), True
+                elif p.z_changes:  # with f = 0 and a fixed program z stays what it was
                     reason = p.is_reasoning_step(step.get(keys.TIME))
                     if bool(reason.any()):
-                        z = torch.where(reason[:, None, None],
-                                        p.reason(p.feedback.adapt(pi), prompt), z)
+                        f = p.feedback.adapt(pi) if p.stage == "loop" else zeros
+                        z = torch.where(reason[:, None, None], p.reason(f, prompt, step), z)
                         fresh = True
                 if fresh and self.aux_weight > 0:
                     command = oracle_context(step.get(keys.TARGET_HEADING),

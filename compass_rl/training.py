@@ -16,7 +16,8 @@ from compass_rl.corpus import Prompt
 from compass_rl.dagger import command_for
 from compass_rl.envs import make_env
 from compass_rl.flight import fly, score_rollout, summarise
-from compass_rl.modules import FeedbackAdapter, LMReasoner, make_backbone, unique_programs
+from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner, NeighbourText,
+                                make_backbone, unique_programs)
 from compass_rl.modules.registry import backbone_config
 from compass_rl.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader, CompassPolicy,
                                ProgramTable, oracle_context)
@@ -55,13 +56,28 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
 def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim: int,
                  engine=None, programs=None, rows=None, feedback_hidden: int = 256,
                  context: str = "latent", reader_hidden: int = 256, reader_anchors: int = 0,
-                 reason_every: int = 10,
-                 dt: float = 0.1, seed: int = 0) -> CompassPolicy:
+                 reason_every: int = 10, dt: float = 0.1, seed: int = 0,
+                 prompt_texts: dict[int, str] | None = None, rose: int = 8, cue: str = ""
+                 ) -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
-    ``context`` says how z enters the backbone (see :class:`CompassPolicy`)."""
+    ``context`` says how z enters the backbone (see :class:`CompassPolicy`).
+
+    ``policy_name="language_only"`` (the ablation) also needs ``prompt_texts`` ({corpus
+    index: command text}), the wrapper ``rose`` and the ``cue``: its programs are written
+    at every reasoning step from the robots' states.
+    """
     if stage not in STAGES:
         raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
     config = backbone_config(policy_name, policy_settings)
+    if stage not in config.stages:
+        raise ValueError(f"policy={policy_name} trains only in stage {' or '.join(config.stages)}"
+                         f", not stage={stage}")
+    if stage != "oracle" and context in CONTEXTS and context not in config.contexts:
+        raise ValueError(f"policy={policy_name} takes context {' or '.join(config.contexts)}: "
+                         f"pass context={config.contexts[0]}")
+    language_only = isinstance(config, LanguageOnlyConfig)
+    if language_only and not prompt_texts:
+        raise ValueError("policy=language_only needs prompt_texts (the command of every prompt)")
     if stage == "oracle":
         backbone = make_backbone(config, context_dim=ORACLE_DIM, obs_dim=obs_dim)
         policy = CompassPolicy(backbone=backbone, stage=stage, reason_every=reason_every, dt=dt)
@@ -79,9 +95,14 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                           token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed)
     reader = CommandReader(embedding_dim=engine.hidden_size, hidden=reader_hidden,
                            anchors=reader_anchors, seed=seed)
+    describer = None
+    if language_only:
+        cue_ids = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
+        describer = NeighbourText(engine=engine, prompts=prompt_texts, config=config, rose=rose,
+                                  cue_ids=cue_ids)
     policy = CompassPolicy(backbone=backbone, stage=stage, reasoner=reasoner, feedback=psi,
                            programs=ProgramTable(rows), reader=reader, context=context,
-                           reason_every=reason_every, dt=dt)
+                           reason_every=reason_every, dt=dt, describer=describer)
     policy.label = f"{stage}-{policy_name}"  # how flights and reports name it
     return policy
 
@@ -322,6 +343,8 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -
                                           sampling=SamplingConfig(**traces["sampling"]),
                                           seed=traces["seed"], rose=traces["rose"],
                                           cue=traces.get("cue", ""), progress=progress)
-        policy = build_policy(**common, engine=engine, programs=programs, rows=rows)
+        policy = build_policy(**common, engine=engine, programs=programs, rows=rows,
+                              prompt_texts={p.index: p.text for p in prompts},
+                              rose=traces["rose"], cue=traces.get("cue", ""))
     policy.load_state_dict(state["policy"])
     return policy.eval()

@@ -5,9 +5,11 @@
 * :class:`FeedbackAdapter`: ψ, from the backbone's output token π to the feedback token f.
 * Backbones (:data:`BACKBONES`): :class:`MASTPolicy`, :class:`GNNPolicy`,
   :class:`MLPPolicy`, built with :func:`make_backbone`; :class:`DecentralizedExecutor`
-  runs any of them robot by robot.
+  runs any of them robot by robot; the ablations ``nocomm`` and ``language_only``
+  (:mod:`compass_rl.modules.ablations`) are registered backbones too.
 """
 
+from compass_rl.modules.ablations import LanguageOnlyConfig, NeighbourText, NoCommConfig
 from compass_rl.modules.backbone import Backbone, BackboneConfig, Neighbourhood, make_backbone
 from compass_rl.modules.decentralized import DecentralizedExecutor
 from compass_rl.modules.feedback import FeedbackAdapter
@@ -17,6 +19,7 @@ from compass_rl.modules.reasoner import LOOP_TOKENS, LMReasoner, PrefixCache, un
 from compass_rl.modules.registry import BACKBONES, backbone_config
 
 __all__ = ["BACKBONES", "Backbone", "BackboneConfig", "DecentralizedExecutor", "FeedbackAdapter",
-           "GNNPolicy", "GnnConfig", "LMReasoner", "LOOP_TOKENS", "MASTPolicy", "MLPPolicy",
-           "MastConfig", "MlpConfig", "Neighbourhood", "PrefixCache", "backbone_config",
+           "GNNPolicy", "GnnConfig", "LMReasoner", "LOOP_TOKENS", "LanguageOnlyConfig",
+           "MASTPolicy", "MLPPolicy", "MastConfig", "MlpConfig", "NeighbourText", "Neighbourhood",
+           "NoCommConfig", "PrefixCache", "backbone_config",
            "make_backbone", "unique_programs"]

@@ -66,6 +66,11 @@ class BackboneConfig:
             raise ValueError(f"neighbor_mode={self.neighbor_mode!r} is unknown: choose one of "
                              f"{NEIGHBOR_MODES}")
 
+    #: Training stages the backbone takes part in (an ablation may allow fewer).
+    stages = ("oracle", "language", "loop")
+    #: How z may enter it (``CompassPolicy``'s ``context``).
+    contexts = ("latent", "command")
+
     @staticmethod
     def associated_class() -> type[Backbone]:
         raise NotImplementedError
@@ -235,9 +240,17 @@ class Backbone(TensorDictModuleBase, ABC):
         return Neighbourhood(pos, r_c=c.r_c, max_neighbors=c.max_neighbors,
                              sparse=self.use_sparse(pos.shape[1]))
 
+    def observe(self, obs: torch.Tensor) -> torch.Tensor:
+        """The observation the backbone uses. With ``r_c = 0`` a robot sees only itself: the
+        neighbour statistics after its own velocity (the env's layout ``[v_i, μ, v_e]``) take
+        the values of a robot without neighbours (``μ = r_c = 0``, ``v_e = 0``)."""
+        if self.config.r_c > 0:
+            return obs
+        return torch.cat([obs[..., :2], obs.new_zeros(*obs.shape[:-1], obs.shape[-1] - 2)], -1)
+
     def encode(self, context: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
         """``h⁰ = MLP([c ‖ x])`` row by row."""
-        return self.encoder(torch.cat([context, obs], dim=-1))
+        return self.encoder(torch.cat([context, self.observe(obs)], dim=-1))
 
     def check_inputs(self, context, obs, pos) -> None:
         if context.shape[-1] != self.context_dim:

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+from compass_rl.modules.ablations import LanguageOnlyConfig, NoCommConfig
 from compass_rl.modules.backbone import BackboneConfig
 from compass_rl.modules.gnn import GnnConfig, MlpConfig
 from compass_rl.modules.mast import MastConfig
 
 #: Backbone name -> config dataclass (a yaml per entry in recipes/config/policy/).
-BACKBONES: dict[str, type[BackboneConfig]] = {"mast": MastConfig, "gnn": GnnConfig,
-                                              "mlp": MlpConfig}
+BACKBONES: dict[str, type[BackboneConfig]] = {
+    "mast": MastConfig, "gnn": GnnConfig, "mlp": MlpConfig,
+    # the paper's ablations (compass_rl.modules.ablations)
+    "nocomm": NoCommConfig, "language_only": LanguageOnlyConfig,
+}
 
 
 def backbone_config(name: str, settings: dict | None = None) -> BackboneConfig:

@@ -106,7 +106,10 @@ def main(cfg: DictConfig) -> None:
                           programs=programs, rows=rows, feedback_hidden=cfg.train.feedback_hidden,
                           context=cfg.context, reader_hidden=cfg.train.reader_hidden,
                           reader_anchors=cfg.train.reader_anchors,
-                          reason_every=cfg.env.reason_every, dt=cfg.env.dt, seed=cfg.seed)
+                          reason_every=cfg.env.reason_every, dt=cfg.env.dt, seed=cfg.seed,
+                          prompt_texts={p.index: p.text
+                                        for p in train_prompts + val_prompts + test_prompts},
+                          rose=cfg.traces.rose, cue=cfg.traces.cue)
     skipped = []
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)

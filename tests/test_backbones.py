@@ -82,7 +82,7 @@ def test_locality(name):
     near = td.clone()
     near["agents", "z"][:, 2] += 5.0  # 2 hops away
     changed = not torch.allclose(actions(bb, near)[:, 0], base[:, 0], atol=1e-6)
-    assert changed == bb.communicates
+    assert changed == (bb.communicates and bb.config.r_c > 0)
 
 
 def test_no_communication_ablation_is_mast_with_zero_radius():
@@ -105,6 +105,8 @@ def test_weights_run_at_any_n(name):
 @pytest.mark.parametrize("name", sorted(BACKBONES))
 @pytest.mark.parametrize("r_c", [4.0, 0.0])
 def test_dense_and_sparse_paths_agree(name, r_c):
+    if r_c > 0 and BACKBONES[name].__dataclass_fields__["r_c"].default == 0:
+        pytest.skip(f"the {name} ablation fixes r_c = 0")
     td = fleet(300, batch=2)
     dense = actions(small(name, neighbor_mode="dense", r_c=r_c), td)
     sparse = actions(small(name, neighbor_mode="sparse", r_c=r_c), td)
@@ -188,7 +190,8 @@ def test_bad_mast_config(settings, message):
 
 
 def test_bad_backbone_choice_and_keys():
-    with pytest.raises(ValueError, match=r"choose one of \['gnn', 'mast', 'mlp'\]"):
+    with pytest.raises(ValueError, match=r"choose one of \['gnn', 'language_only', 'mast', 'mlp', "
+                                         r"'nocomm'\]"):
         backbone_config("transformer")
     with pytest.raises(ValueError, match="unknown GnnConfig keys \\['heads'\\]"):
         backbone_config("gnn", {"heads": 8})

@@ -215,11 +215,13 @@ def loop_backbone_of_width(width):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(BACKBONES))
 def test_recipe_smoke_run_per_backbone(tmp_path, name):
+    config = BACKBONES[name]  # the full loop, or the furthest stage an ablation trains in
+    stage = "loop" if "loop" in config.stages else config.stages[-1]
     proc = run(recipe_args(tmp_path / "run", tmp_path / "traces", f"policy={name}",
-                           "stage=loop", "train.epochs=2"))
+                           f"stage={stage}", f"context={config.contexts[-1]}", "train.epochs=2"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["stage"] == "loop" and summary["policy"] == name
+    assert summary["stage"] == stage and summary["policy"] == name
     assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
     assert (tmp_path / "run" / "logs" / "scalars" / "train" / "loss.csv").is_file()
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
@@ -229,7 +231,7 @@ def test_recipe_smoke_run_per_backbone(tmp_path, name):
                "command=go the opposite of South", "n_agents=8", "duration=2", "progress=false",
                f"out_dir={tmp_path / 'fly'}"])
     assert fly.returncode == 0, fly.stderr[-3000:]
-    assert json.loads(fly.stdout.strip().splitlines()[-1])["policy"] == f"loop-{name}"
+    assert json.loads(fly.stdout.strip().splitlines()[-1])["policy"] == f"{stage}-{name}"
 
 
 def _weights(path):

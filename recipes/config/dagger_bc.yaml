@@ -4,7 +4,7 @@
 defaults:
   # reasoning engine: tiny | smollm2 | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf
   - engine: smollm2
-  # backbone: mast | gnn | mlp
+  # backbone: mast | gnn | mlp | nocomm (ablation: r_c = 0) | language_only (ablation)
   - policy: mast
   - _self_
 

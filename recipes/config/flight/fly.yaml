@@ -2,7 +2,8 @@
 # (Its own folder: here `policy=` is a plain key, not the training recipe's backbone group.)
 # Every key can be overridden on the command line: python recipes/fly.py n_agents=1024 command="go east"
 
-# controller that flies: expert (the centralised oracle); ignored when checkpoint is set
+# controller that flies: expert (the centralised oracle) | centralized_llm (one LLM for the
+# whole fleet, settings under llm:); ignored when checkpoint is set
 policy: expert
 # a trained COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt); null: policy
 checkpoint: null
@@ -62,6 +63,34 @@ expert:
   d_repulsion: 3.0
   # density that sets the nominal fleet radius [robots per m^2]
   density: 0.25
+
+llm:
+  # OpenAI-compatible endpoint (a local `transformers serve`, or a hosted provider)
+  base_url: http://127.0.0.1:8000/v1
+  # model id the server knows (transformers serve: the folder it serves); required
+  model: ""
+  # name of the environment variable holding the API key (required for a hosted endpoint)
+  api_key_env: null
+  # baseline (uniform spacing) | no_uniform (no spacing request) | image (picture attached)
+  prompt: baseline
+  # control steps per LLM query; actions are held in between (10: 1 Hz at dt = 0.1 s)
+  control_every: 10
+  # further attempts after a malformed reply (the error is sent back to the model)
+  max_retries: 2
+  # seconds to wait for one reply before the flight stops
+  timeout_s: 120
+  # sampling temperature
+  temperature: 0.0
+  # reply budget in tokens; null: reply_tokens_per_robot x N + 64
+  max_tokens: null
+  # tokens one [ax, ay] pair takes (reply budget and context check)
+  reply_tokens_per_robot: 16
+  # the model's context window in tokens (SmolLM2: 8192); checked before the flight
+  context_tokens: 8192
+  # local tokenizer folder to count prompt tokens; null: estimate 1 token per 2 characters
+  tokenizer: null
+  # decimals of the states written into the prompt
+  decimals: 1
 
 hydra:
   run:
