@@ -50,3 +50,4 @@ bench: $(STAMP)
 	$(PY) benchmarks/env_step.py
 	$(PY) benchmarks/lm_latent.py
 	$(PY) benchmarks/mast_scaling.py
+	$(PY) benchmarks/closed_loop.py

@@ -169,6 +169,17 @@ class Engine:
         """The LM's input embeddings of ``token_ids``."""
         return self.model.get_input_embeddings()(token_ids)
 
+    def token_embedding(self, text: str) -> torch.Tensor:
+        """``[d_LM]`` float embedding of the last token of ``text`` (e.g. ``"."``).
+
+        Raises:
+            ValueError: ``text`` has no token.
+        """
+        ids = self.tokenizer(text, add_special_tokens=False)["input_ids"]
+        if not ids:
+            raise ValueError(f"{text!r} has no token: give a non-empty text such as '.'")
+        return self.embed(torch.tensor(ids[-1:], device=self.device))[0].detach().float()
+
     def embedding_norm(self) -> float:
         """Mean L2 norm of the LM's token embeddings (the scale of a token)."""
         return float(self.model.get_input_embeddings().weight.float().norm(dim=-1).mean())

@@ -6,13 +6,13 @@ Three context sources, the stages of training:
   instead of z: the upper bound of the language channel, and the diagnostic that separates
   flocking errors from language errors.
 * ``language``: z from the :class:`~compass_rl.modules.LMReasoner` with the feedback token
-  held at zero.
-* ``loop``: the full COMPASS loop, ``f = ψ(π)`` refreshed at every reasoning step from the
+  held at rest (ψ's ``rest`` token; 0 without one).
+* ``loop``: the full COMPASS loop, ``f = rest + ψ(π)`` refreshed at every reasoning step from the
   latest π, ``z = φ_{1:ℓ}(P ‖ T ‖ f ‖ g)``.
 
 The recurrent state lives in the tensordict under the root group ``"recurrent"`` (z, the f
 that produced it, and the last π) so that rollouts and the TBPTT trainer carry it
-explicitly; a step without it (the first of an episode) starts from f = 0.
+explicitly; a step without it (the first of an episode) starts from f = rest.
 """
 
 from __future__ import annotations
@@ -196,6 +196,14 @@ class CompassPolicy(TensorDictModuleBase):
         """``[B]`` whether the state at ``time`` (s) is the first of an episode."""
         return torch.round(time.reshape(-1) / self.dt).long() == 0
 
+    def rest_feedback(self, like: torch.Tensor, shape) -> torch.Tensor:
+        """``[*shape, d_LM]`` feedback of robots that have none (an episode's first step, the
+        language stage): ψ's rest token (see :class:`FeedbackAdapter`), or 0 without ψ."""
+        d = self.reasoner.embedding_dim
+        if self.feedback is None:
+            return like.new_zeros(*shape, d)
+        return self.feedback.rest.to(like.dtype).expand(*shape, d).clone()
+
     @property
     def z_changes(self) -> bool:
         """Whether z changes from one reasoning step to the next within an episode (the
@@ -206,7 +214,7 @@ class CompassPolicy(TensorDictModuleBase):
                td: TensorDictBase | None = None) -> torch.Tensor:
         """z for feedback tokens ``[*, N, d_LM]`` and corpus prompts ``[*, N]``.
 
-        In the ``language`` stage f = 0, so z depends on the program only: it is computed
+        In the ``language`` stage f is the rest token, so z depends on the program only: it is computed
         once per distinct program in the batch and shared by the robots reading it. With a
         describer the programs are written from the state ``td`` and encoded now.
         """
@@ -217,14 +225,14 @@ class CompassPolicy(TensorDictModuleBase):
                                                prompt_index.reshape(-1, prompt_index.shape[-1]))
             prefix = self.reasoner.encode(programs)
             rows = torch.arange(len(programs), device=feedback.device)
-            z = self.reasoner.step(feedback.new_zeros(len(programs), feedback.shape[-1]), rows,
+            z = self.reasoner.step(self.rest_feedback(feedback, (len(programs),)), rows,
                                    prefix=prefix)
             return z.reshape(*prompt_index.shape, -1)
         rows = self.programs.lookup(prompt_index)
         if self.stage != "language":
             return self.reasoner.step(feedback, rows)
         distinct, inverse = torch.unique(rows, return_inverse=True)
-        z = self.reasoner.step(feedback.new_zeros(distinct.numel(), feedback.shape[-1]), distinct)
+        z = self.reasoner.step(self.rest_feedback(feedback, (distinct.numel(),)), distinct)
         return z[inverse]
 
     def context(self, td: TensorDictBase, z: torch.Tensor | None) -> torch.Tensor:
@@ -244,9 +252,9 @@ class CompassPolicy(TensorDictModuleBase):
                 else self.is_reasoning_step(td.get(keys.TIME))
             if start or bool(reason.any()):
                 d = self.reasoner.embedding_dim
-                new_f = pos.new_zeros(*pos.shape[:-1], d)
+                new_f = self.rest_feedback(pos, pos.shape[:-1])
                 if self.stage == "loop" and not start:
-                    # An episode's first state starts from f = 0 even when a collector
+                    # An episode's first state starts from f = rest even when a collector
                     # carried the last episode's state across the reset.
                     fresh = self.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)
                     new_f = torch.where(fresh, new_f, self.feedback.adapt(td.get(REC_PI)))

@@ -56,14 +56,14 @@ class SliceLoss(nn.Module):
             if p.stage != "oracle":
                 prompt = step.get(keys.PROMPT_INDEX)
                 fresh = False
-                zeros = step.get(keys.POSITION).new_zeros(*prompt.shape, p.reasoner.embedding_dim)
+                rest = p.rest_feedback(step.get(keys.POSITION), prompt.shape)
                 if t == 0:
-                    f = step.get(keys.FEEDBACK) if p.stage == "loop" else zeros
+                    f = step.get(keys.FEEDBACK) if p.stage == "loop" else rest
                     z, fresh = p.reason(f, prompt, step), True
-                elif p.z_changes:  # with f = 0 and a fixed program z stays what it was
+                elif p.z_changes:  # with f at rest and a fixed program z stays what it was
                     reason = p.is_reasoning_step(step.get(keys.TIME))
                     if bool(reason.any()):
-                        f = p.feedback.adapt(pi) if p.stage == "loop" else zeros
+                        f = p.feedback.adapt(pi) if p.stage == "loop" else rest
                         z = torch.where(reason[:, None, None], p.reason(f, prompt, step), z)
                         fresh = True
                 if fresh and self.aux_weight > 0:

@@ -57,14 +57,15 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                  engine=None, programs=None, rows=None, feedback_hidden: int = 256,
                  context: str = "latent", reader_hidden: int = 256, reader_anchors: int = 0,
                  reason_every: int = 10, dt: float = 0.1, seed: int = 0,
-                 prompt_texts: dict[int, str] | None = None, rose: int = 8, cue: str = ""
-                 ) -> CompassPolicy:
+                 prompt_texts: dict[int, str] | None = None, rose: int = 8, cue: str = "",
+                 feedback_rest: str = "") -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
     ``context`` says how z enters the backbone (see :class:`CompassPolicy`).
 
     ``policy_name="language_only"`` (the ablation) also needs ``prompt_texts`` ({corpus
     index: command text}), the wrapper ``rose`` and the ``cue``: its programs are written
-    at every reasoning step from the robots' states.
+    at every reasoning step from the robots' states. ``feedback_rest`` is the text whose
+    last token's embedding is ψ's rest token (``""``: f rests at 0, the paper's ψ).
     """
     if stage not in STAGES:
         raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
@@ -92,7 +93,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
     reasoner = LMReasoner(engine=engine, seed=seed)
     reasoner.set_programs(programs)
     psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
-                          token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed)
+                          token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed,
+                          rest=engine.token_embedding(feedback_rest) if feedback_rest else None)
     reader = CommandReader(embedding_dim=engine.hidden_size, hidden=reader_hidden,
                            anchors=reader_anchors, seed=seed)
     describer = None
@@ -109,11 +111,11 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
 
 @torch.no_grad()
 def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64) -> None:
-    """Standardise z per dimension with the statistics of every loaded program at f = 0."""
+    """Standardise z per dimension with the statistics of every loaded program at f = rest."""
     reasoner = policy.reasoner
     reasoner.reset_standardisation()
     n = len(reasoner.prefix)
-    f = torch.zeros(min(chunk, n), reasoner.embedding_dim)
+    f = policy.rest_feedback(torch.zeros(()), (min(chunk, n),))
     raw = torch.cat([reasoner.step(f[: len(rows)], rows)
                      for rows in torch.arange(n).split(chunk)])
     if n < 2:
@@ -136,7 +138,7 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
                     weight_decay: float = 1e-4, batch: int = 64, seed: int = 0,
                     progress: bool = False) -> list[float]:
     """Fit the goal token g and the :class:`CommandReader` to regress each training prompt's
-    commanded velocity from z at f = 0, before any flight (the auxiliary task alone: no
+    commanded velocity from z at f = rest, before any flight (the auxiliary task alone: no
     rollout, one LM step per sampled program). Each step draws ``batch`` programs, classes
     balanced (:func:`balance_classes`).
 
@@ -158,11 +160,11 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
     gen = torch.Generator().manual_seed(seed)
     batch = min(batch, len(rows))
-    zeros = torch.zeros(batch, policy.reasoner.embedding_dim)
+    rest = policy.rest_feedback(torch.zeros(()), (batch,))
     losses = []
     for _ in tqdm(range(steps), desc="pretrain reader", unit="step", disable=not progress):
         pick = torch.randint(len(rows), (batch,), generator=gen)
-        z = policy.reasoner.step(zeros, rows_t[pick])
+        z = policy.reasoner.step(rest, rows_t[pick])
         loss = (policy.reader(z) - target[pick]).square().sum(-1).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -325,6 +327,7 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -
                   context=cfg.get("context", "latent"),
                   reader_hidden=cfg["train"].get("reader_hidden", 256),
                   reader_anchors=cfg["train"].get("reader_anchors", 0),
+                  feedback_rest=cfg["train"].get("feedback_rest", ""),
                   reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"], seed=cfg["seed"])
     if cfg["stage"] == "oracle":
         policy = build_policy(**common)

@@ -27,6 +27,13 @@ class FeedbackAdapter(TensorDictModuleBase):
         in_key: where π is read.
         out_key: where f is written.
         seed: initialisation seed.
+        rest: the token f is centred on, ``f = rest + MLP(π)`` (``[d_LM]``; ``None``: 0, the
+            paper's ψ). It is also the feedback of a robot that has none yet (an episode's
+            first reasoning step, the language stage). f = 0 is a singular point of the
+            LM's first RMSNorm: measured on SmolLM2 at ℓ = 30, ``|dz| / |df|`` is 3,370
+            at f = 0 against 22 at the embedding of ".", so a loop stage that starts from
+            f = 0 loses the command at its first update. A real token's embedding as the
+            rest point removes that.
 
     Examples:
         >>> psi = FeedbackAdapter(in_features=256, embedding_dim=576, token_norm=3.2)
@@ -35,7 +42,8 @@ class FeedbackAdapter(TensorDictModuleBase):
     """
 
     def __init__(self, *, in_features: int, embedding_dim: int, token_norm: float,
-                 hidden: int = 256, in_key=PI, out_key=FEEDBACK, seed: int = 0):
+                 hidden: int = 256, in_key=PI, out_key=FEEDBACK, seed: int = 0,
+                 rest: torch.Tensor | None = None):
         super().__init__()
         for name, value in (("in_features", in_features), ("embedding_dim", embedding_dim),
                             ("hidden", hidden)):
@@ -44,8 +52,14 @@ class FeedbackAdapter(TensorDictModuleBase):
         if not token_norm > 0:
             raise ValueError(f"token_norm={token_norm!r} is invalid: pass the engine's "
                              "embedding_norm() (> 0)")
+        if rest is not None and tuple(rest.shape) != (embedding_dim,):
+            raise ValueError(f"rest has shape {tuple(rest.shape)}: it must be one token "
+                             f"[{embedding_dim}] of the LM's embedding space")
         self.in_keys = [in_key]
         self.out_keys = [out_key]
+        # Not persistent: it is rebuilt from the config (train.feedback_rest).
+        self.register_buffer("rest", torch.zeros(embedding_dim) if rest is None
+                             else rest.detach().float().clone(), persistent=False)
         with torch.random.fork_rng():
             torch.manual_seed(seed)
             self.net = nn.Sequential(nn.LayerNorm(in_features), nn.Linear(in_features, hidden),
@@ -58,19 +72,19 @@ class FeedbackAdapter(TensorDictModuleBase):
 
     @torch.no_grad()
     def start_silent(self) -> None:
-        """Zero the output layer, so f = 0 until training moves it: a loop stage continued
-        from a language-stage policy (trained at f = 0) starts exactly where that ended.
-        Gradients still reach the output layer, and through it the rest of ψ.
+        """Zero the output layer, so f = ``rest`` until training moves it: a loop stage
+        continued from a language-stage policy (trained at f = rest) starts exactly where
+        that ended. Gradients still reach the output layer, and through it the rest of ψ.
 
-        Measured limit: f = 0 is a singular point of the LM's first RMSNorm (a tiny f is
-        normalised to a unit-scale input), so the first update already moves z far (SmolLM2:
-        BC loss 0.14 -> 34 after one AdamW step at lr 1e-5 for ψ)."""
+        With ``rest`` = 0 this starts at the singular point f = 0 (see the class doc): the
+        first update already moves z far (SmolLM2: BC loss 0.14 -> 34 after one AdamW step
+        at lr 1e-5 for ψ)."""
         self.net[-1].weight.zero_()
         self.net[-1].bias.zero_()
 
     def adapt(self, pi: torch.Tensor) -> torch.Tensor:
-        """f = ψ(π)."""
-        return self.net(pi)
+        """f = rest + ψ(π)."""
+        return self.rest + self.net(pi)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.adapt(tensordict.get(self.in_keys[0])))

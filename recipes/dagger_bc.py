@@ -74,6 +74,7 @@ def main(cfg: DictConfig) -> None:
                    "engine": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.engine),
                    "traces": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.traces),
                    "context": None if cfg.stage == "oracle" else cfg.context,
+                   "feedback_rest": None if cfg.stage == "oracle" else cfg.train.feedback_rest,
                    "world_size": dist.world_size}
     resumed = load_checkpoint(ckpt_path, fingerprint=fingerprint) if cfg.resume else None
     if not cfg.resume and ckpt_path.exists():
@@ -109,7 +110,8 @@ def main(cfg: DictConfig) -> None:
                           reason_every=cfg.env.reason_every, dt=cfg.env.dt, seed=cfg.seed,
                           prompt_texts={p.index: p.text
                                         for p in train_prompts + val_prompts + test_prompts},
-                          rose=cfg.traces.rose, cue=cfg.traces.cue)
+                          rose=cfg.traces.rose, cue=cfg.traces.cue,
+                          feedback_rest=cfg.train.feedback_rest)
     skipped = []
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)

@@ -62,6 +62,16 @@ def test_env_step_benchmark_runs():
     assert re.fullmatch(r"env_speedup_vs_vmas_N1024=\d+(\.\d+)?", last)
 
 
+def test_closed_loop_benchmark_runs():
+    proc = _run(["benchmarks/closed_loop.py", "--engine", "tiny", "--robots", "16",
+                 "--duration", "2", "--traces", "2", "--trace-tokens", "4"])
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.strip().splitlines()
+    for row in ("prefix computation", "latent updates", "backbone", "env"):
+        assert any(line.startswith(f"| {row} |") for line in lines), row
+    assert re.fullmatch(r"closed_loop_N16_2s_seconds=\d+(\.\d+)?", lines[-1])
+
+
 def test_wheel_maps_envs_and_modules_into_the_package(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps",
                            "--no-build-isolation", "-q", "-w", str(tmp_path)],

@@ -22,7 +22,7 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import make_expert
 from compass_rl.modules import BACKBONES
-from compass_rl.policy import CompassPolicy, ProgramTable
+from compass_rl.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.training import (balance_classes, build_policy, draw_prompts, init_weights_from,
                                  load_checkpoint, pretrain_reader, save_checkpoint)
@@ -324,3 +324,25 @@ def test_a_silent_feedback_adapter_starts_at_zero_and_still_learns():
     assert torch.equal(f, torch.zeros_like(f))
     (psi.adapt(torch.randn(5, 8)) * torch.randn(5, 16)).sum().backward()
     assert psi.net[-1].weight.grad.abs().sum() > 0
+
+
+def test_feedback_rests_at_a_token_through_both_stages(tiny, prompts):
+    """f = rest + ψ(π); an episode's first step and the language stage read f = rest."""
+    rest = tiny.token_embedding(".")
+    assert rest.shape == (tiny.hidden_size,) and rest.norm() > 0
+    programs = [tiny.prompt_ids(p.text) for p in prompts]
+    rows = {p.index: [i] for i, p in enumerate(prompts)}
+    env = make_env(config=EnvConfig(n_agents=6, batch_size=1),
+                   schedule=make_schedule(command="go east"))
+    for stage in ("language", "loop"):
+        policy = build_policy(stage=stage, policy_name="mlp", policy_settings=SMALL, obs_dim=5,
+                              engine=tiny, programs=programs, rows=rows, feedback_rest=".")
+        assert torch.equal(policy.feedback.rest, rest)
+        policy.feedback.start_silent()
+        assert torch.allclose(policy.feedback.adapt(torch.randn(3, 32)), rest.expand(3, -1))
+        td = env.reset()
+        td[keys.PROMPT_INDEX] = torch.full((1, 6), prompts[0].index)
+        out = policy(td)
+        assert torch.allclose(out[REC_FEEDBACK], rest.expand(1, 6, -1))
+    with pytest.raises(ValueError, match="has no token"):
+        tiny.token_embedding("")

@@ -126,6 +126,9 @@ train:
   feedback_hidden: 256
   # AdamW learning rate of the feedback adapter psi (cosine-annealed like train.lr)
   feedback_lr: 1.0e-5
+  # text whose last token's embedding f rests at: f = rest + psi(pi), and f = rest in the
+  # language stage ("": 0, the paper's psi; f = 0 is singular for the LM's RMSNorm, measured)
+  feedback_rest: "."
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256
   # reader output: 0 (regress the command) | K (softmax mix of K rose headings and stop)
