@@ -306,12 +306,15 @@ def make_logger(backend: str, *, out_dir: Path, project: str):
     raise ValueError(f"logger.backend={backend!r} is unknown: choose csv, wandb or none")
 
 
-def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -> CompassPolicy:
+def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
+                        rose: int | None = None) -> CompassPolicy:
     """Rebuild a trained CompassPolicy from its checkpoint for flying ``commands``.
 
     The engine, backbone and stage come from the checkpoint's config; the thinking traces
     of every commanded prompt are read from the run's trace store, or sampled now (free
     text that is not in the corpus included: it is index -1 of the program table).
+    ``rose`` overrides the multiple-choice wrapper the run trained with (16: the
+    zero-shot 16-point rose).
     """
     from compass_rl.corpus import build_corpus
     from compass_rl.engines import EngineConfig, make_engine
@@ -333,7 +336,7 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False) -
         policy = build_policy(**common)
     else:
         engine = make_engine(dataclass_from_mapping(EngineConfig, cfg["engine"]))
-        traces = cfg["traces"]
+        traces = {**cfg["traces"], **({"rose": rose} if rose else {})}
         store = TraceStore(traces["dir"], engine=engine.identity)
         corpus = build_corpus(cfg["data"]["corpus_seed"])
         prompts = []

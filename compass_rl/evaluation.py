@@ -1,0 +1,241 @@
+"""Shared machinery of the evaluation recipes: which policies fly, flying them from the same
+initial conditions, memory estimates, tables and the paper's reference numbers.
+
+An experiment (:mod:`compass_rl.experiments`) is a function of an :class:`EvalContext`
+that writes CSV and PNG files into its own folder and returns a markdown
+:class:`Section`; ``recipes/evaluate.py`` runs one or all and writes ``report.md``.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from compass_rl.config import Command, CommandSchedule, EnvConfig, ExpertConfig
+from compass_rl.envs import make_env
+from compass_rl.flight import fly, make_expert, score_rollout
+from compass_rl.io import write_text_atomic
+from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
+
+#: The paper's published numbers, cited per experiment (``report.md`` prints them beside ours).
+PAPER_REFERENCE: dict[str, list[tuple[str, str]]] = {
+    "scalability": [
+        ("COMPASS median heading error, N = 8", "2.79°"),
+        ("COMPASS median heading error, N = 1024", "0.34°"),
+        ("language-only ablation, N = 64: fragments", "15"),
+        ("language-only ablation, N = 64: mean speed", "2.5 m/s"),
+    ],
+    "generalization": [
+        ("median heading error, in-training templates (16 flights)", "1.0°"),
+        ("median heading error, held-out templates (16 flights)", "1.9°"),
+        ("median heading error, concept prompts (16 flights)", "5.7°"),
+    ],
+    "stop_switch": [("residual drift speed after stop", "0.2 m/s")],
+    "rose16": [
+        ("cardinals (trained): trials / in sector / median error", "20 / 100% / 1.1°"),
+        ("intercardinals (trained): trials / in sector / median error", "20 / 100% / 1.2°"),
+        ("secondary intercardinals (zero-shot): trials / in sector / median error",
+         "24 / 75% / 7.7°"),
+        ("numeric bearings (zero-shot): trials / median error", "16 / 2.0°"),
+        ("secondary intercardinals: mean ± std error", "7.96° ± 4.41°"),
+    ],
+    "diversity": [("finding", "mixed phrasings with one easy phrasing recover heading and "
+                              "speed; same or all-vague phrasings do not")],
+    "centralized_llm": [("finding", "wrong-count retries grow with N; NN-distance CV worse "
+                                    "than COMPASS")],
+}
+PAPER_CITATION = ("COMPASS paper, \"Results\" (Claude Opus 4.8 as the centralised LLM; "
+                  "Qwen3-1.7B at ℓ = 27 as the engine; RTX A5000)")
+
+
+@dataclass(frozen=True)
+class Section:
+    """One experiment's part of ``report.md``."""
+
+    name: str
+    title: str
+    body: str
+
+
+@dataclass(kw_only=True)
+class EvalContext:
+    """What every experiment reads.
+
+    Attributes:
+        out_dir: the run folder; each experiment writes into ``out_dir / <name>``.
+        checkpoint: the COMPASS checkpoint (``None``: experiments that need it say so).
+        baselines: ``{name: checkpoint}`` of trained ablations (``nocomm``,
+            ``language_only``); a missing one is skipped and the report says so.
+        llm_config: the centralised LLM controller's settings (``None``: not flown).
+        llm_max_agents: largest N the LLM is flown at (larger N is skipped, reported).
+        env: EnvConfig keys (dt, a_max, r_c, density, init_speed).
+        expert_config: the expert's gains.
+        settings: this experiment's settings (from the scale yaml).
+        seed: base seed of every initial condition.
+        hardware: one line describing the machine (for the report).
+        progress: progress bars.
+    """
+
+    out_dir: Path
+    checkpoint: str | None
+    baselines: dict[str, str | None]
+    llm_config: LLMControllerConfig | None
+    llm_max_agents: int
+    env: dict
+    expert_config: ExpertConfig
+    settings: dict
+    seed: int = 0
+    hardware: str = ""
+    progress: bool = False
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    def folder(self, name: str) -> Path:
+        path = self.out_dir / name
+        path.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def env_config(self, n_agents: int, fleets: int) -> EnvConfig:
+        return EnvConfig(n_agents=n_agents, batch_size=fleets, seed=self.seed, **self.env)
+
+    def require_checkpoint(self) -> str:
+        if not self.checkpoint:
+            raise ValueError("this experiment flies COMPASS: pass checkpoint=<run>/checkpoints/"
+                             "last.pt (recipes/dagger_bc.py writes it)")
+        return self.checkpoint
+
+    def trained(self, path: str, commands: list[Command], *, rose: int | None = None):
+        """A trained policy (cached per checkpoint, commands and wrapper)."""
+        from compass_rl.training import load_trained_policy
+
+        key = (path, tuple(c.text for c in commands), rose)
+        if key not in self._cache:
+            self._cache.clear()  # one LM in memory at a time
+            self._cache[key] = load_trained_policy(path, commands=commands, rose=rose,
+                                                   progress=self.progress)
+        return self._cache[key]
+
+
+def check_memory(*, n_agents: int, fleets: int, steps: int, width: int = 1500) -> None:
+    """Refuse, before flying, a flight whose rollout would not fit in this machine's memory.
+
+    The rollout keeps every step's per-robot entries (observation, state, action, and for
+    COMPASS z, f and π: about ``width`` floats per robot-step).
+
+    Raises:
+        MemoryError: with the estimate and the memory available.
+    """
+    need = 2 * n_agents * fleets * steps * width * 4  # the state and its "next"
+    try:
+        avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError):
+        return
+    if need > 0.8 * avail:
+        raise MemoryError(f"N={n_agents} x {fleets} fleets x {steps} steps needs ~{need / 2**30:.1f}"
+                          f" GiB for the rollout but {avail / 2**30:.1f} GiB are free: lower N, "
+                          "the fleets (trials) or the duration")
+
+
+def fly_policy(ctx: EvalContext, name: str, schedules: list[CommandSchedule], *, n_agents: int,
+               duration: float, settle: float, commands: list[Command] | None = None,
+               rose: int | None = None):
+    """Fly policy ``name`` with one fleet per schedule, from the shared seeded initial
+    conditions (fleet ``b`` starts from seed ``(seed, b)`` whatever the policy).
+
+    ``name``: ``compass``, ``expert``, ``centralized_llm`` or a baseline of ``ctx``.
+
+    Returns:
+        ``(rollout, per-fleet metrics, policy)``.
+    """
+    config = ctx.env_config(n_agents, len(schedules))
+    steps = int(round(duration / config.dt))
+    check_memory(n_agents=n_agents, fleets=len(schedules), steps=steps)
+    if commands is None:
+        commands = list({c.text: c for s in schedules for c in s.commands}.values())
+    if name == "expert":
+        policy = make_expert(config=ctx.expert_config, env_config=config)
+    elif name == "centralized_llm":
+        if len(schedules) != 1 or len(schedules[0].commands) != 1:
+            raise ValueError("the centralised LLM flies one fleet under one command per flight")
+        policy = CentralizedLLMController(config=ctx.llm_config, schedule=schedules[0],
+                                          n_agents=n_agents, a_max=config.a_max, dt=config.dt)
+    else:
+        path = ctx.require_checkpoint() if name == "compass" else ctx.baselines[name]
+        policy = ctx.trained(path, commands, rose=rose)
+    env = make_env(config=config, schedule=schedules)
+    env.set_seed(ctx.seed)
+    rollout = fly(env, policy, duration=duration, progress=ctx.progress)
+    env.close()
+    return rollout, score_rollout(rollout, env_config=config, settle_window=settle), policy
+
+
+def available_baselines(ctx: EvalContext) -> tuple[list[str], list[str]]:
+    """``(baselines with a checkpoint, notes on the ones skipped)``."""
+    flown, skipped = [], []
+    for name, path in ctx.baselines.items():
+        if path:
+            flown.append(name)
+        else:
+            skipped.append(f"{name} (no checkpoint given: baselines.{name}=<path>)")
+    return flown, skipped
+
+
+def write_csv(path: Path, rows: list[dict]) -> Path:
+    """Rows of dicts as CSV (columns of the first row), atomically."""
+    buf = io.StringIO()
+    if rows:
+        writer = csv.DictWriter(buf, fieldnames=list(rows[0]), extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(rows)
+    return write_text_atomic(path, buf.getvalue())
+
+
+def markdown_table(header: list[str], rows: list[list]) -> str:
+    def cell(v):
+        if v is None:
+            return "-"
+        if isinstance(v, float):
+            return f"{v:.3g}" if abs(v) < 1000 else f"{v:.0f}"
+        return str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)
+
+
+def reference_block(name: str) -> str:
+    """The paper's numbers for experiment ``name`` as a cited markdown table."""
+    rows = PAPER_REFERENCE.get(name)
+    if not rows:
+        return ""
+    return ("Paper reference (copied from the " + PAPER_CITATION + "):\n\n"
+            + markdown_table(["quantity", "paper"], [list(r) for r in rows]))
+
+
+def median(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else None
+
+
+def com_speed_series(rollout, fleet: int) -> np.ndarray:
+    """Mean fleet speed over time ``[T]`` of one fleet (the robots' mean speed)."""
+    vel = rollout["next", "agents", "velocity"][fleet]
+    return vel.norm(dim=-1).mean(-1).cpu().numpy()
+
+
+def replace_settings(ctx: EvalContext, settings: dict) -> EvalContext:
+    return dataclasses.replace(ctx, settings=settings, _cache=ctx._cache)
+
+
+def seeded_pick(items: list, k: int, seed: int) -> list:
+    """``k`` items drawn without replacement (all when fewer), reproducibly."""
+    if len(items) <= k:
+        return list(items)
+    order = torch.randperm(len(items), generator=torch.Generator().manual_seed(seed))
+    return [items[i] for i in sorted(order[:k].tolist())]

@@ -1,0 +1,427 @@
+"""The paper's experiments ("Results"), each a function ``(EvalContext) -> Section`` in
+:data:`EXPERIMENTS`. Every experiment writes ``<name>.csv`` and PNG figures into its own
+folder; every policy is flown from the same seeded initial conditions.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from compass_rl.config import Command, CommandSchedule
+from compass_rl.corpus import build_corpus
+from compass_rl.dagger import command_for
+from compass_rl.envs.builders import make_schedule
+from compass_rl.evaluation import (EvalContext, Section, available_baselines, com_speed_series,
+                                   fly_policy, markdown_table, median, reference_block,
+                                   seeded_pick, write_csv)
+from compass_rl.llm_controller import LLMUnavailable
+from compass_rl.metrics import Trajectory, nn_cv_series
+from compass_rl.plots import plt, save_figure
+
+CARDINALS = (0.0, 90.0, 180.0, 270.0)
+DIRECTION_COLOURS = {0.0: "tab:blue", 90.0: "tab:orange", 180.0: "tab:green", 270.0: "tab:red"}
+
+
+def _settled_heading(rollout, fleet: int, dt: float, settle: float) -> float:
+    vel = rollout["next", "agents", "velocity"][fleet].cpu().numpy()
+    window = vel[-max(1, int(round(settle / dt))):].mean(axis=(0, 1))
+    return float(np.mod(np.degrees(np.arctan2(window[0], window[1])), 360.0))
+
+
+# ----------------------------------------------------------------------------- scalability
+def scalability(ctx: EvalContext) -> Section:
+    """"go east" at growing N: COMPASS against the expert, the ablations and the LLM."""
+    s = ctx.settings
+    out = ctx.folder("scalability")
+    baselines, skipped = available_baselines(ctx)
+    policies = ["compass", "expert", *baselines]
+    if ctx.llm_config is not None:
+        policies.append("centralized_llm")
+    else:
+        skipped.append("centralized_llm (no llm.model configured)")
+    schedule = make_schedule(command="go east")
+    rows, last = [], {}
+    for name in policies:
+        for n in s["sizes"]:
+            if name == "centralized_llm" and n > ctx.llm_max_agents:
+                skipped.append(f"centralized_llm at N={n} (> llm_max_agents={ctx.llm_max_agents})")
+                continue
+            trials = 1 if name == "centralized_llm" else s["trials"]
+            try:
+                rollout, metrics, _ = fly_policy(ctx, name, [schedule] * trials, n_agents=n,
+                                                 duration=s["duration"], settle=s["settle"])
+            except LLMUnavailable as err:
+                skipped.append(f"centralized_llm at N={n}: {err}")
+                continue
+            last[name] = (n, rollout)
+            rows += [{"policy": name, "n_agents": n, "trial": t,
+                      **{k: m[k] for k in ("heading_error_deg", "velocity_variance", "fragments",
+                                           "mean_speed", "nn_cv")}}
+                     for t, m in enumerate(metrics)]
+    write_csv(out / "scalability.csv", rows)
+
+    def med(name, n, key):
+        return median([r[key] for r in rows if r["policy"] == name and r["n_agents"] == n])
+
+    flown = [p for p in policies if any(r["policy"] == p for r in rows)]
+    fig, axes = plt.subplots(2, max(3, len(flown)), figsize=(4 * max(3, len(flown)), 7.5),
+                             constrained_layout=True)
+    for ax, key, log in zip(axes[0], ("velocity_variance", "heading_error_deg", "fragments"),
+                            (True, True, False)):
+        for name in flown:
+            ns = [n for n in s["sizes"] if med(name, n, key) is not None]
+            ax.plot(ns, [max(med(name, n, key), 1e-6) if log else med(name, n, key) for n in ns],
+                    "o-", label=name)
+        ax.set_xscale("log", base=2)
+        if log:
+            ax.set_yscale("log")
+        ax.set_xlabel("N")
+        ax.set_title(key)
+    axes[0][0].legend(fontsize=8)
+    for ax in axes[0][3:]:
+        ax.axis("off")
+    for ax, name in zip(axes[1], flown):
+        n, rollout = last[name]
+        traj = Trajectory.from_rollout(rollout, dt=ctx.env["dt"], fleet=0)
+        snaps = np.linspace(0, traj.pos.shape[0] - 1, 3).astype(int)
+        for k in snaps:
+            ax.scatter(traj.pos[k, :, 0], traj.pos[k, :, 1], s=2, c="k")
+        com = traj.pos.mean(axis=1)
+        ax.plot(com[:, 0], com[:, 1], color="red")
+        ax.plot(com[snaps, 0], com[snaps, 1], "x", color="red")
+        ax.set_aspect("equal")
+        ax.set_title(f"{name}, N = {n}")
+    for ax in axes[1][len(flown):]:
+        ax.axis("off")
+    save_figure(fig, out / "scalability.png")
+    table = markdown_table(["policy", *[f"N={n}" for n in s["sizes"]]],
+                           [[p, *[f"{_fmt(med(p, n, 'heading_error_deg'))}° / "
+                                  f"{_fmt(med(p, n, 'fragments'))}" for n in s["sizes"]]]
+                            for p in flown])
+    body = (f'"go east", {s["duration"]:g} s flights, metrics over the last {s["settle"]:g} s, '
+            f'{s["trials"]} trial(s) per N (the LLM: 1). Cells: median heading error / '
+            f"fragments.\n\n{table}\n\n![scalability](scalability/scalability.png)\n\n"
+            + _skipped(skipped) + reference_block("scalability"))
+    return Section("scalability", "Scalability", body)
+
+
+def _fmt(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def _skipped(notes: list[str]) -> str:
+    return ("Not flown: " + "; ".join(notes) + ".\n\n") if notes else ""
+
+
+# ----------------------------------------------------------------------------- stop switch
+def stop_switch(ctx: EvalContext) -> Section:
+    """"go east" then "stop": |COMPASS - expert| mean fleet speed over time, residual drift."""
+    s = ctx.settings
+    out = ctx.folder("stop_switch")
+    schedule = make_schedule(command="go east", switch_to="stop", switch_at=s["switch_at"])
+    speeds = {}
+    for name in ("compass", "expert"):
+        rollout, _, _ = fly_policy(ctx, name, [schedule] * s["trials"], n_agents=s["n_agents"],
+                                   duration=s["duration"], settle=s["settle"])
+        speeds[name] = np.stack([com_speed_series(rollout, b) for b in range(s["trials"])])
+    times = (np.arange(speeds["compass"].shape[1]) + 1) * ctx.env["dt"]
+    diff = np.abs(speeds["compass"] - speeds["expert"])
+    tail = times > times[-1] - s["settle"]
+    drift = {k: float(v[:, tail].mean()) for k, v in speeds.items()}
+    write_csv(out / "stop_switch.csv", [
+        {"time": float(t), "compass_speed": float(c), "expert_speed": float(e), "abs_diff": float(d)}
+        for t, c, e, d in zip(times, speeds["compass"].mean(0), speeds["expert"].mean(0),
+                              diff.mean(0))])
+    fig, ax = plt.subplots(figsize=(7, 3.5), constrained_layout=True)
+    ax.plot(times, diff.mean(0), color="tab:green", label="|COMPASS - expert|")
+    ax.fill_between(times, diff.mean(0) - diff.std(0), diff.mean(0) + diff.std(0),
+                    color="tab:green", alpha=0.2)
+    ax.axvline(s["switch_at"], color="0.5", linestyle="--", label='"stop"')
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("mean fleet speed difference [m/s]")
+    ax.legend(fontsize=8)
+    save_figure(fig, out / "stop_switch.png")
+    body = (f'"go east" for {s["switch_at"]:g} s, then "stop" (programs of "stop" read from the '
+            f'switch on), N = {s["n_agents"]}, {s["trials"]} trials, {s["duration"]:g} s.\n\n'
+            + markdown_table(["policy", f"residual speed, last {s['settle']:g} s [m/s]"],
+                             [[k, v] for k, v in drift.items()])
+            + "\n\n![stop switch](stop_switch/stop_switch.png)\n\n" + reference_block("stop_switch"))
+    return Section("stop_switch", "Stop switch", body)
+
+
+# ----------------------------------------------------------------------------- generalization
+def _cardinal_pick(prompts, per_direction: int, seed: int):
+    out = []
+    for h in CARDINALS:
+        out += seeded_pick([p for p in prompts if p.heading == h], per_direction, seed)
+    return out
+
+
+def generalization(ctx: EvalContext) -> Section:
+    """Per-class median settled heading error at N = 64 on cardinal commands."""
+    s = ctx.settings
+    out = ctx.folder("generalization")
+    corpus = build_corpus(0)
+    classes = s.get("classes") or _trained_classes(ctx)
+    trained = [k for k in classes if k != "hold"]
+    pools = {
+        "in-training templates": [p for p in corpus.select(split="test")
+                                  if p.klass in trained and not p.heldout_template],
+        "held-out templates": [p for p in corpus.select(split="test")
+                               if p.klass in trained and p.heldout_template],
+        "concept": corpus.select(split="test", klass="vague"),
+    }
+    rows = []
+    for category, pool in pools.items():
+        prompts = _cardinal_pick(pool, s["per_direction"], ctx.seed)
+        commands = [command_for(p).commands[0] for p in prompts]
+        rollout, metrics, _ = fly_policy(ctx, "compass", [command_for(p) for p in prompts],
+                                         n_agents=s["n_agents"], duration=s["duration"],
+                                         settle=s["settle"], commands=commands)
+        for b, (p, m) in enumerate(zip(prompts, metrics)):
+            rows.append({"category": category, "prompt": p.text, "commanded": p.heading,
+                         "settled_heading": _settled_heading(rollout, b, ctx.env["dt"], s["settle"]),
+                         "heading_error_deg": m["heading_error_deg"], "fragments": m["fragments"]})
+    write_csv(out / "generalization.csv", rows)
+    fig, (ax, ax_p) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True,
+                                   gridspec_kw={"width_ratios": (1.4, 1)})
+    ax_p.remove()
+    ax_p = fig.add_subplot(1, 2, 2, projection="polar")
+    names = list(pools)
+    errs = [[r["heading_error_deg"] for r in rows if r["category"] == c] for c in names]
+    ax.boxplot(errs, tick_labels=names, showfliers=False)
+    jitter = np.random.default_rng(0)
+    for i, c in enumerate(names):
+        for r in (r for r in rows if r["category"] == c):
+            ax.scatter(i + 1 + jitter.uniform(-0.15, 0.15), r["heading_error_deg"], s=12,
+                       color=DIRECTION_COLOURS[r["commanded"]], zorder=3)
+    ax.set_ylabel("settled heading error [deg]")
+    ax_p.set_theta_zero_location("N")
+    ax_p.set_theta_direction(-1)
+    for r in (r for r in rows if r["category"] == "concept"):
+        ax_p.annotate("", xy=(np.radians(r["settled_heading"]), 1.0), xytext=(0, 0),
+                      arrowprops={"arrowstyle": "->", "color": DIRECTION_COLOURS[r["commanded"]]})
+    ax_p.set_yticks([])
+    ax_p.set_title("concept commands: settled headings")
+    save_figure(fig, out / "generalization.png")
+    table = markdown_table(["category", "flights", "median heading error [deg]", "one fragment"],
+                           [[c, len(e), median(e),
+                             f"{np.mean([r['fragments'] == 1 for r in rows if r['category'] == c]):.0%}"]
+                            for c, e in zip(names, errs)])
+    body = (f"N = {s['n_agents']}, {s['per_direction']} flights per cardinal direction and "
+            f"category, {s['duration']:g} s, settled over the last {s['settle']:g} s; test-split "
+            f"prompts of the classes {trained} (never trained on) and the concept prompts.\n\n"
+            f"{table}\n\n![generalization](generalization/generalization.png)\n\n"
+            + reference_block("generalization"))
+    return Section("generalization", "Command generalization", body)
+
+
+def _trained_classes(ctx: EvalContext) -> list[str]:
+    from compass_rl.training import load_checkpoint
+
+    return list(load_checkpoint(ctx.require_checkpoint())["config"]["data"]["classes"])
+
+
+# ----------------------------------------------------------------------------- 16-point rose
+def rose16(ctx: EvalContext) -> Section:
+    """The 16-point wrapper, zero-shot: secondary intercardinals and held-out bearings."""
+    s = ctx.settings
+    out = ctx.folder("rose16")
+    corpus = build_corpus(0)
+    test = corpus.select(split="test")
+    plain = [p for p in test if p.klass == "plain" and not p.heldout_template]
+    families = {
+        "cardinals (trained)": [p for p in plain if p.heading % 90 == 0],
+        "intercardinals (trained)": [p for p in plain if p.heading % 90 == 45],
+        "secondary intercardinals (zero-shot)": corpus.select(split="test", klass="secondary"),
+        "numeric bearings (zero-shot)": [p for p in test if p.klass == "numeric"
+                                         and p.heldout_template],
+    }
+    rows = []
+    for family, pool in families.items():
+        prompts = seeded_pick(pool, s["trials"][family.split(" (")[0]], ctx.seed)
+        commands = [command_for(p).commands[0] for p in prompts]
+        rollout, metrics, _ = fly_policy(ctx, "compass", [command_for(p) for p in prompts],
+                                         n_agents=s["n_agents"], duration=s["duration"],
+                                         settle=s["settle"], commands=commands, rose=16)
+        for b, (p, m) in enumerate(zip(prompts, metrics)):
+            rows.append({"family": family, "prompt": p.text, "commanded": p.heading,
+                         "settled_heading": _settled_heading(rollout, b, ctx.env["dt"], s["settle"]),
+                         "heading_error_deg": m["heading_error_deg"],
+                         "in_sector": bool(m["heading_error_deg"] <= 11.25)})
+    write_csv(out / "rose16.csv", rows)
+    secondary = [r for r in rows if r["family"].startswith("secondary")]
+    headings = sorted({r["commanded"] for r in secondary})
+    fig, axes = plt.subplots(2, 4, figsize=(12, 6.5), subplot_kw={"projection": "polar"},
+                             constrained_layout=True)
+    for ax, h in zip(axes.flat, headings):
+        ax.set_theta_zero_location("N")
+        ax.set_theta_direction(-1)
+        ax.bar(np.radians(h), 1.0, width=np.radians(22.5), color="0.85")
+        errs = []
+        for r in (r for r in secondary if r["commanded"] == h):
+            ax.annotate("", xy=(np.radians(r["settled_heading"]), 0.9), xytext=(0, 0),
+                        arrowprops={"arrowstyle": "->", "color": "red"})
+            errs.append(r["heading_error_deg"])
+        ax.set_yticks([])
+        ax.set_title(f"{h:g}°: {np.mean(errs):.1f} ± {np.std(errs):.1f}°", fontsize=9)
+    for ax in axes.flat[len(headings):]:
+        ax.axis("off")
+    save_figure(fig, out / "rose16.png")
+    table = []
+    for family in families:
+        e = [r["heading_error_deg"] for r in rows if r["family"] == family]
+        sector = ("N/A" if family.startswith("numeric") else
+                  f"{np.mean([r['in_sector'] for r in rows if r['family'] == family]):.0%}")
+        table.append([family, len(e), sector, median(e)])
+    sec_err = [r["heading_error_deg"] for r in secondary]
+    per_dir = [[f"{h:g}°", float(np.mean([r["heading_error_deg"] for r in secondary
+                                            if r["commanded"] == h])),
+                float(np.std([r["heading_error_deg"] for r in secondary if r["commanded"] == h]))]
+               for h in headings]
+    body = (f"The 16-point wrapper (never trained on), N = {s['n_agents']}, {s['duration']:g} s "
+            f"flights, settled over the last {s['settle']:g} s; in sector: within ±11.25°.\n\n"
+            + markdown_table(["direction family", "trials", "in sector", "median error [deg]"],
+                             table)
+            + f"\n\nSecondary intercardinals: mean ± std error {np.mean(sec_err):.2f}° ± "
+              f"{np.std(sec_err):.2f}°.\n\n"
+            + markdown_table(["secondary direction", "mean error [deg]", "std [deg]"], per_dir)
+            + "\n\n![16-point rose](rose16/rose16.png)\n\n" + reference_block("rose16"))
+    return Section("rose16", "Generalisation to the 16-point rose and numeric bearings", body)
+
+
+# ----------------------------------------------------------------------------- diversity
+def diversity(ctx: EvalContext) -> Section:
+    """Structured diversity: the same vague prompt, four vague phrasings, or four phrasings
+    of which one (a quarter of the fleet) is easy."""
+    s = ctx.settings
+    out = ctx.folder("diversity")
+    corpus = build_corpus(0)
+    heading = float(s["heading"])
+    vague = seeded_pick([p for p in corpus.select(split="test", klass="vague")
+                         if p.heading == heading and p.template == 0], 4, ctx.seed)
+    if len(vague) < 4:
+        raise ValueError(f"diversity.heading={heading:g} has fewer than 4 vague phrasings: use "
+                         "a cardinal or intercardinal heading")
+    easy = next(p for p in corpus.select(split="test", klass="plain")
+                if p.heading == heading and not p.heldout_template)
+    setups = {"same vague prompt": [vague[0]] * 4, "four vague phrasings": vague,
+              "four phrasings, one easy": [easy, *vague[1:]]}
+    rows = []
+    for setup, phrasing in setups.items():
+        for n in s["sizes"]:
+            index = tuple(phrasing[i % 4].index for i in range(n))
+            mixed = CommandSchedule.constant(Command(text=phrasing[0].text, heading=heading,
+                                                     speed=phrasing[0].speed, prompt_index=index))
+            commands = [command_for(p).commands[0] for p in dict.fromkeys(phrasing)]
+            rollout, metrics, _ = fly_policy(ctx, "compass", [mixed] * s["trials"], n_agents=n,
+                                             duration=s["duration"], settle=s["settle"],
+                                             commands=commands)
+            for t, m in enumerate(metrics):
+                rows.append({"setup": setup, "n_agents": n, "trial": t,
+                             "com_speed": _com_speed(rollout, t),
+                             "heading_error_deg": m["heading_error_deg"]})
+    write_csv(out / "diversity.csv", rows)
+    fig, (ax_s, ax_h) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    for setup in setups:
+        ns = s["sizes"]
+        ax_s.plot(ns, [median(r["com_speed"] for r in rows if r["setup"] == setup
+                              and r["n_agents"] == n) for n in ns], "o-", label=setup)
+        ax_h.plot(ns, [median(r["heading_error_deg"] for r in rows if r["setup"] == setup
+                              and r["n_agents"] == n) for n in ns], "o-", label=setup)
+    for ax, label in ((ax_s, "median COM speed [m/s]"), (ax_h, "median settled heading error [deg]")):
+        ax.set_xscale("log", base=2)
+        ax.set_xlabel("N")
+        ax.set_ylabel(label)
+    ax_s.legend(fontsize=8)
+    save_figure(fig, out / "diversity.png")
+    table = markdown_table(["setup", *[f"N={n}" for n in s["sizes"]]],
+                           [[k, *[f"{_fmt(median(r['com_speed'] for r in rows if r['setup'] == k and r['n_agents'] == n))} m/s / "
+                                  f"{_fmt(median(r['heading_error_deg'] for r in rows if r['setup'] == k and r['n_agents'] == n))}°"
+                                  for n in s["sizes"]]] for k in setups])
+    body = (f"Heading {heading:g}°; vague phrasings {[p.text for p in vague]}, easy phrasing "
+            f"{easy.text!r}; robot i reads phrasing i mod 4; {s['trials']} trials per N, "
+            f"{s['duration']:g} s. Cells: median COM speed over the flight / median settled "
+            f"heading error.\n\n{table}\n\n![diversity](diversity/diversity.png)\n\n"
+            + reference_block("diversity"))
+    return Section("diversity", "Structured diversity", body)
+
+
+def _com_speed(rollout, fleet: int) -> float:
+    """Speed of the centre of mass, averaged over the flight."""
+    vel = rollout["next", "agents", "velocity"][fleet]
+    return float(vel.mean(1).norm(dim=-1).mean())
+
+
+# ----------------------------------------------------------------------------- centralised LLM
+def centralized_llm(ctx: EvalContext) -> Section:
+    """The LLM controller's three prompts over growing N against COMPASS (same ICs)."""
+    s = ctx.settings
+    out = ctx.folder("centralized_llm")
+    if ctx.llm_config is None:
+        return Section("centralized_llm", "Centralised LLM controller",
+                       "Not flown: no llm.model configured (see README \"Baselines\").\n\n"
+                       + reference_block("centralized_llm"))
+    import dataclasses
+
+    schedule = make_schedule(command="go east")
+    rows = []
+    for n in s["sizes"]:
+        rollout, _, _ = fly_policy(ctx, "compass", [schedule], n_agents=n,
+                                   duration=s["duration"], settle=s["duration"])
+        cv = float(nn_cv_series(Trajectory.from_rollout(rollout, dt=ctx.env["dt"])).mean())
+        rows.append({"policy": "compass", "n_agents": n, "nn_cv": cv, "retries": 0,
+                     "failed_queries": 0, "mean_latency_s": None, "error": ""})
+        for prompt in s["prompts"]:
+            llm = dataclasses.replace(ctx.llm_config, prompt=prompt)
+            local = dataclasses.replace(ctx, llm_config=llm)
+            try:
+                rollout, _, policy = fly_policy(local, "centralized_llm", [schedule], n_agents=n,
+                                                duration=s["duration"], settle=s["duration"])
+            except (LLMUnavailable, ValueError) as err:
+                rows.append({"policy": f"llm/{prompt}", "n_agents": n, "nn_cv": None,
+                             "retries": None, "failed_queries": None, "mean_latency_s": None,
+                             "error": str(err)})
+                continue
+            cv = float(nn_cv_series(Trajectory.from_rollout(rollout, dt=ctx.env["dt"])).mean())
+            rep = policy.report()
+            rows.append({"policy": f"llm/{prompt}", "n_agents": n, "nn_cv": cv,
+                         "retries": rep["retries"], "failed_queries": rep["failed_queries"],
+                         "mean_latency_s": rep["mean_latency_s"], "error": ""})
+    write_csv(out / "centralized_llm.csv", rows)
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.5), constrained_layout=True)
+    for policy in dict.fromkeys(r["policy"] for r in rows):
+        mine = [r for r in rows if r["policy"] == policy and r["nn_cv"] is not None]
+        for ax, key in zip(axes, ("nn_cv", "retries", "mean_latency_s")):
+            pts = [(r["n_agents"], r[key]) for r in mine if r[key] is not None]
+            if pts:
+                ax.plot(*zip(*pts), "o-", label=policy)
+    for ax, key in zip(axes, ("NN-distance CV (flight mean)", "wrong-reply retries", "latency [s]")):
+        ax.set_xlabel("N")
+        ax.set_title(key)
+    axes[0].legend(fontsize=8)
+    save_figure(fig, out / "centralized_llm.png")
+    table = markdown_table(["policy", "N", "NN CV", "retries", "failed queries", "latency [s]",
+                            "error"],
+                           [[r["policy"], r["n_agents"], r["nn_cv"], r["retries"],
+                             r["failed_queries"], r["mean_latency_s"], r["error"][:80]]
+                            for r in rows])
+    body = (f"Model {ctx.llm_config.model!r} at {ctx.llm_config.base_url}, a query every "
+            f"{ctx.llm_config.control_every} control steps, up to {ctx.llm_config.max_retries} "
+            f"retries; \"go east\", {s['duration']:g} s.\n\n{table}\n\n"
+            "![centralised LLM](centralized_llm/centralized_llm.png)\n\n"
+            + reference_block("centralized_llm"))
+    return Section("centralized_llm", "Centralised LLM controller", body)
+
+
+#: Experiment name -> function (``experiment=<name>``; ``all`` runs them in this order).
+EXPERIMENTS: dict[str, Callable[[EvalContext], Section]] = {
+    "scalability": scalability,
+    "centralized_llm": centralized_llm,
+    "diversity": diversity,
+    "generalization": generalization,
+    "stop_switch": stop_switch,
+    "rose16": rose16,
+}

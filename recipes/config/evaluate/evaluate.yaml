@@ -1,0 +1,83 @@
+# The paper's experiments: python recipes/evaluate.py experiment=<name> checkpoint=<path>
+#   experiment=all runs every one and writes report.md; scale=paper gives the paper's sizes.
+defaults:
+  # sizes, trials and durations per experiment: cpu (this machine) | paper | tiny (smoke tests)
+  - scale: cpu
+  - _self_
+
+# scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | all
+experiment: all
+# the COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt)
+checkpoint: null
+# engine the checkpoints must have been trained with (e.g. smollm2); null: any, but one
+engine: null
+# trained ablations flown beside COMPASS (null: skipped, and the report says so)
+baselines:
+  # policy=nocomm checkpoint
+  nocomm: null
+  # policy=language_only checkpoint
+  language_only: null
+# fly the centralised LLM controller (the llm settings of recipes/config/flight/fly.yaml)
+llm:
+  # false: not flown; true: flown with the settings below
+  enabled: false
+  # largest N the LLM is flown at (its prompt grows with N; larger N is skipped, reported)
+  max_agents: 64
+  # OpenAI-compatible endpoint
+  base_url: http://127.0.0.1:8000/v1
+  # model id the server knows
+  model: ""
+  # environment variable holding the API key (hosted endpoints)
+  api_key_env: null
+  # control steps per LLM query (actions held in between)
+  control_every: 10
+  # further attempts after a malformed reply
+  max_retries: 2
+  # seconds to wait for one reply
+  timeout_s: 120
+  # the model's context window in tokens
+  context_tokens: 8192
+  # reply budget in tokens; null: 16 per robot + 64
+  max_tokens: null
+# base seed of every initial condition (every policy flies the same ones)
+seed: 0
+# run folder: <experiment>/ with CSV and PNG files, and report.md
+out_dir: outputs/eval/${experiment}
+# progress bars
+progress: true
+# the machine, as the report states it
+hardware: "2 CPU cores (no GPU)"
+
+env:
+  # control period [s]
+  dt: 0.1
+  # acceleration limit [m/s^2]
+  a_max: 5.0
+  # communication radius [m]; also the fragment radius
+  r_c: 4.0
+  # initial density [robots per m^2]
+  density: 0.25
+  # initial velocity components uniform in [-init_speed, init_speed] [m/s]
+  init_speed: 5.0
+
+expert:
+  # alignment gain [1/s]
+  k_align: 1.0
+  # tracking gain [1/s]
+  k_track: 1.0
+  # cohesion pull at the nominal rim [m/s^2]
+  k_cohesion: 0.25
+  # peak repulsion [m/s^2]
+  k_repulsion: 6.0
+  # repulsion range [m]
+  d_repulsion: 3.0
+  # density of the nominal fleet radius [robots per m^2]
+  density: 0.25
+
+hydra:
+  run:
+    # hydra's own files go to the run folder
+    dir: ${out_dir}
+  job:
+    # run in the folder it was started from
+    chdir: false

@@ -1,0 +1,59 @@
+# Sizes for this machine's 2 CPU cores (SmolLM2): the paper's experiments, smaller.
+scalability:
+  # team sizes (paper: 8 ... 1024)
+  sizes: [8, 16, 32, 64, 128, 256]
+  # flight length [s] (paper: 30)
+  duration: 30.0
+  # metrics over the last settle seconds (paper: 15)
+  settle: 15.0
+  # fleets per N
+  trials: 2
+centralized_llm:
+  # team sizes the LLM is asked to control
+  sizes: [4, 8]
+  # prompt variants: baseline | no_uniform | image
+  prompts: [baseline, no_uniform]
+  # flight length [s]
+  duration: 5.0
+diversity:
+  # commanded heading of the vague phrasings [deg]
+  heading: 90
+  # team sizes
+  sizes: [16, 64]
+  # trials per N (paper: 10)
+  trials: 3
+  # flight length [s]
+  duration: 20.0
+  # settled window [s]
+  settle: 10.0
+generalization:
+  # classes whose test prompts are flown (null: those the checkpoint trained on)
+  classes: null
+  # flights per cardinal direction and category (paper: 4)
+  per_direction: 4
+  # robots
+  n_agents: 64
+  # flight length [s]
+  duration: 30.0
+  # settled window [s]
+  settle: 10.0
+stop_switch:
+  # time of the switch to "stop" [s] (paper: 15)
+  switch_at: 15.0
+  # robots (paper: 64)
+  n_agents: 64
+  # trials (paper: 10)
+  trials: 4
+  # flight length [s]
+  duration: 30.0
+  # residual drift over the last settle seconds
+  settle: 5.0
+rose16:
+  # robots (paper: 64)
+  n_agents: 64
+  # flight length [s] (paper: 60)
+  duration: 30.0
+  # settled window [s]
+  settle: 10.0
+  # flights per direction family (paper: 20, 20, 24, 16)
+  trials: {cardinals: 8, intercardinals: 8, secondary intercardinals: 16, numeric bearings: 8}

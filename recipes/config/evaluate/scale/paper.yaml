@@ -1,0 +1,59 @@
+# The paper's sizes, trials and durations (a GPU machine).
+scalability:
+  # team sizes
+  sizes: [8, 16, 32, 64, 128, 256, 512, 1024]
+  # flight length [s]
+  duration: 30.0
+  # metrics over the last settle seconds
+  settle: 15.0
+  # fleets per N
+  trials: 1
+centralized_llm:
+  # team sizes the LLM is asked to control
+  sizes: [8, 16, 32, 64]
+  # prompt variants: baseline | no_uniform | image
+  prompts: [baseline, no_uniform, image]
+  # flight length [s]
+  duration: 30.0
+diversity:
+  # commanded heading of the vague phrasings [deg]
+  heading: 90
+  # team sizes
+  sizes: [8, 16, 32, 64, 128]
+  # trials per N
+  trials: 10
+  # flight length [s]
+  duration: 30.0
+  # settled window [s]
+  settle: 15.0
+generalization:
+  # classes whose test prompts are flown (null: those the checkpoint trained on)
+  classes: null
+  # flights per cardinal direction and category
+  per_direction: 4
+  # robots
+  n_agents: 64
+  # flight length [s]
+  duration: 30.0
+  # settled window [s]
+  settle: 15.0
+stop_switch:
+  # time of the switch to "stop" [s]
+  switch_at: 15.0
+  # robots
+  n_agents: 64
+  # trials
+  trials: 10
+  # flight length [s]
+  duration: 30.0
+  # residual drift over the last settle seconds
+  settle: 5.0
+rose16:
+  # robots
+  n_agents: 64
+  # flight length [s]
+  duration: 60.0
+  # settled window [s]
+  settle: 15.0
+  # flights per direction family
+  trials: {cardinals: 20, intercardinals: 20, secondary intercardinals: 24, numeric bearings: 16}

@@ -1,0 +1,94 @@
+"""The paper's experiments: CSV, PNG figures and a markdown report, side by side with the paper.
+
+    python recipes/evaluate.py experiment=scalability checkpoint=outputs/demo/language/checkpoints/last.pt
+    python recipes/evaluate.py experiment=all checkpoint=<path> baselines.nocomm=<path> scale=paper
+
+Every policy flies from the same seeded initial conditions. Each experiment writes into
+``<out_dir>/<experiment>/``; ``report.md`` in ``out_dir`` holds every section run, each
+with the paper's published numbers beside ours. The last line of output is one JSON
+object: the sections written and the report's path.
+"""
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import DictConfig, OmegaConf
+
+from compass_rl.config import ExpertConfig
+from compass_rl.evaluation import EvalContext
+from compass_rl.experiments import EXPERIMENTS
+from compass_rl.flight import dataclass_from_mapping
+from compass_rl.io import write_text_atomic
+from compass_rl.llm_controller import LLMControllerConfig
+from compass_rl.training import load_checkpoint
+
+
+@hydra.main(version_base="1.3", config_path="config/evaluate", config_name="evaluate")
+def main(cfg: DictConfig) -> None:
+    # config
+    names = list(EXPERIMENTS) if cfg.experiment == "all" else [str(cfg.experiment)]
+    unknown = [n for n in names if n not in EXPERIMENTS]
+    if unknown:
+        raise SystemExit(f"experiment={cfg.experiment!r} is unknown: choose one of "
+                         f"{sorted(EXPERIMENTS)} or all")
+    checkpoints = {"checkpoint": cfg.checkpoint, **{f"baselines.{k}": v
+                                                    for k, v in cfg.baselines.items()}}
+    engines = {}
+    for key, path in checkpoints.items():
+        if path:  # fail before flying: a missing file, or a checkpoint of another engine
+            state = load_checkpoint(path)
+            engines[key] = (state["fingerprint"].get("engine") or {}).get("name")  # oracle: None
+    wrong = {k: e for k, e in engines.items() if cfg.engine and e and e != cfg.engine}
+    if wrong:
+        raise SystemExit(f"engine={cfg.engine} but {wrong} were trained with another engine: "
+                         "pass their engine= or checkpoints of that engine")
+    if len({e for e in engines.values() if e}) > 1:
+        raise SystemExit(f"the checkpoints were trained with different engines {engines}: "
+                         "compare runs of one engine (train the baselines with the same engine=)")
+    llm = None
+    if cfg.llm.enabled:
+        settings = {k: v for k, v in OmegaConf.to_container(cfg.llm).items()
+                    if k not in ("enabled", "max_agents")}
+        llm = dataclass_from_mapping(LLMControllerConfig, settings)
+    out_dir = Path(cfg.out_dir)
+    ctx = EvalContext(out_dir=out_dir, checkpoint=cfg.checkpoint,
+                      baselines=dict(OmegaConf.to_container(cfg.baselines)), llm_config=llm,
+                      llm_max_agents=int(cfg.llm.max_agents),
+                      env=dict(OmegaConf.to_container(cfg.env)),
+                      expert_config=dataclass_from_mapping(ExpertConfig,
+                                                           OmegaConf.to_container(cfg.expert)),
+                      settings={}, seed=int(cfg.seed), hardware=str(cfg.hardware),
+                      progress=bool(cfg.progress))
+
+    # experiments
+    sections, timings = [], {}
+    for name in names:
+        t0 = time.time()
+        print(f"experiment {name} ...", file=sys.stderr)
+        ctx.settings = OmegaConf.to_container(cfg.scale[name])
+        sections.append(EXPERIMENTS[name](ctx))
+        timings[name] = time.time() - t0
+
+    # report
+    engine = next(iter(engines.values()), None)
+    header = (f"# COMPASS evaluation report\n\nCheckpoint `{cfg.checkpoint}` (engine "
+              f"`{engine}`); scale `{HydraConfig.get().runtime.choices['scale']}`; seed {cfg.seed}; hardware: "
+              f"{cfg.hardware}. Each section gives its N and trials; the paper's numbers are "
+              "quoted beside ours, and where ours are worse, they are worse.\n")
+    body = "\n".join(f"## {s.title}\n\n{s.body}\n\n_Wall time: {timings[s.name]:.0f} s._\n"
+                     for s in sections)
+    report = out_dir / "report.md"
+    write_text_atomic(report, header + "\n" + body)
+    for s in sections:
+        write_text_atomic(out_dir / s.name / f"{s.name}.md", f"## {s.title}\n\n{s.body}")
+    print(f"wrote {report}", file=sys.stderr)
+    print(json.dumps({"sections": [s.name for s in sections], "report": str(report),
+                      "wall_s": timings}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,129 @@
+"""recipes/evaluate.py: every experiment end to end on tiny checkpoints, the report and its
+reference table, and bad input."""
+
+import json
+import re
+import sys
+
+import pytest
+from test_training import ROOT, recipe_args, run
+
+from compass_rl.evaluation import PAPER_REFERENCE, check_memory
+from compass_rl.experiments import EXPERIMENTS
+
+PAPER = ROOT.parent / "shared" / "seed" / "000_9b238de4727905b9.txt"
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """A tiny-engine COMPASS (language stage) and a no-communication checkpoint."""
+    base = tmp_path_factory.mktemp("runs")
+    out = {}
+    for name, policy in (("compass", "mast"), ("nocomm", "nocomm")):
+        proc = run(recipe_args(base / name, base / "traces", f"policy={policy}",
+                               "stage=language", "train.epochs=1"))
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        out[name] = base / name / "checkpoints" / "last.pt"
+    return out
+
+
+def evaluate(*args, timeout=900):
+    return run([sys.executable, "recipes/evaluate.py", "scale=tiny", "progress=false", *args],
+               timeout=timeout)
+
+
+@pytest.mark.slow
+def test_every_experiment_writes_csv_figures_and_its_report_section(tiny_runs, tmp_path):
+    out = tmp_path / "eval"
+    proc = evaluate("experiment=all", f"checkpoint={tiny_runs['compass']}",
+                    f"baselines.nocomm={tiny_runs['nocomm']}", f"out_dir={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["sections"] == list(EXPERIMENTS)
+    report = (out / "report.md").read_text()
+    for name in EXPERIMENTS:
+        folder = out / name
+        assert (folder / f"{name}.md").is_file()
+        if name == "centralized_llm":  # not configured: the section says so
+            assert "Not flown: no llm.model configured" in (folder / f"{name}.md").read_text()
+            continue
+        assert (folder / f"{name}.csv").read_text().count("\n") >= 2, name
+        assert (folder / f"{name}.png").stat().st_size > 5_000, name
+    # the scalability table has COMPASS, the expert and the ablation at every N
+    scal = (out / "scalability" / "scalability.csv").read_text()
+    assert {line.split(",")[0] for line in scal.splitlines()[1:]} == {"compass", "expert", "nocomm"}
+    assert "language_only (no checkpoint given" in report
+    # every reference number is in the report, beside ours
+    for rows in PAPER_REFERENCE.values():
+        for quantity, value in rows:
+            assert f"| {quantity} | {value} |" in report
+
+
+def test_reference_table_matches_the_paper():
+    if not PAPER.is_file():
+        pytest.skip(f"the paper is not at {PAPER}")
+    text = PAPER.read_text()
+    flat = " ".join(text.split())
+    for needle in ("$2.79^\\circ$ at $N=8$ to $0.34^\\circ$ at $N=1024$",
+                   "fragments into $15$ groups",
+                   "average velocity of $\\qty{2.5}{\\meter\\per\\second}$",
+                   "in-training $1.0^\\circ$, held-out templates $1.9^\\circ$, concept $5.7^\\circ$",
+                   "drift velocity of $\\qty{0.2}{\\meter\\per\\second}$",
+                   "Cardinals (trained) & 20 & 100\\% & 1.1",
+                   "Intercardinals (trained) & 20 & 100\\% & 1.2",
+                   "Sec.\\ intercardinals (zero-shot) & 24 & 75\\% & 7.7",
+                   "Numeric bearings (zero-shot) & 16 & N/A & 2.0",
+                   "$7.96^\\circ \\pm 4.41^\\circ$"):
+        assert needle in flat, needle
+    ours = dict(row for rows in PAPER_REFERENCE.values() for row in rows)
+    assert ours["COMPASS median heading error, N = 8"] == "2.79°"
+    assert ours["COMPASS median heading error, N = 1024"] == "0.34°"
+    assert ours["secondary intercardinals (zero-shot): trials / in sector / median error"] == \
+        "24 / 75% / 7.7°"
+
+
+def test_unknown_experiment_lists_the_names(tmp_path):
+    proc = evaluate("experiment=swarm_dance", f"out_dir={tmp_path}")
+    assert proc.returncode != 0
+    assert "experiment='swarm_dance' is unknown: choose one of" in proc.stderr
+    assert all(name in proc.stderr for name in EXPERIMENTS)
+
+
+@pytest.mark.slow
+def test_checkpoint_of_another_engine_is_refused(tiny_runs, tmp_path):
+    proc = evaluate("experiment=stop_switch", f"checkpoint={tiny_runs['compass']}",
+                    "engine=smollm2", f"out_dir={tmp_path}")
+    assert proc.returncode != 0
+    assert re.search(r"engine=smollm2 but .* another engine", proc.stderr)
+    assert not (tmp_path / "report.md").exists()
+
+
+def test_missing_checkpoint_is_refused_before_flying(tmp_path):
+    proc = evaluate("experiment=stop_switch", f"checkpoint={tmp_path / 'nope.pt'}",
+                    f"out_dir={tmp_path}")
+    assert proc.returncode != 0 and "no checkpoint at" in proc.stderr
+
+
+def test_memory_is_estimated_before_a_flight():
+    check_memory(n_agents=64, fleets=1, steps=300)
+    with pytest.raises(MemoryError, match=r"N=1000000 .* GiB .* lower N"):
+        check_memory(n_agents=1_000_000, fleets=1, steps=300)
+
+
+
+@pytest.mark.slow
+def test_readme_evaluation_commands_run(tiny_runs, tmp_path):
+    """README "Evaluation", verbatim but on the tiny checkpoints and scale=tiny."""
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"## Evaluation.*?```bash\n(.*?)```", readme, re.S).group(1)
+    for k, line in enumerate(l for l in block.splitlines() if l.strip()):
+        args = line.split()
+        assert args[:2] == ["python", "recipes/evaluate.py"]
+        args = [a.replace("outputs/demo/language/checkpoints/last.pt", str(tiny_runs["compass"]))
+                .replace("outputs/baselines/nocomm/checkpoints/last.pt", str(tiny_runs["nocomm"]))
+                for a in args[2:]]
+        if "experiment=all" in args:
+            args.append("experiment=stop_switch")  # the full set runs in the test above
+        proc = evaluate(*args, f"out_dir={tmp_path / str(k)}")
+        assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
+        assert (tmp_path / str(k) / "report.md").is_file()
