@@ -57,3 +57,12 @@ rose16:
   settle: 10.0
   # flights per direction family (paper: 20, 20, 24, 16)
   trials: {cardinals: 8, intercardinals: 8, secondary intercardinals: 16, numeric bearings: 8}
+engines:
+  # engines compared, the reference first (hub engines are skipped when not cached locally)
+  engines: [smollm2, tiny, qwen3-0.6b, qwen3-1.7b, qwen3-4b]
+  # engine whose layers are swept
+  sweep_engine: smollm2
+  # training prompts of the head (plain class, cardinal directions)
+  train_prompts: 128
+  # held-out vague prompts it is scored on
+  test_prompts: 64

@@ -57,3 +57,12 @@ rose16:
   settle: 15.0
   # flights per direction family
   trials: {cardinals: 20, intercardinals: 20, secondary intercardinals: 24, numeric bearings: 16}
+engines:
+  # engines compared, the reference first (hub engines are skipped when not cached locally)
+  engines: [qwen3-0.6b, qwen3-1.7b, qwen3-4b, smollm2, tiny]
+  # engine whose layers are swept
+  sweep_engine: qwen3-1.7b
+  # training prompts of the head (plain class, cardinal directions)
+  train_prompts: 256
+  # held-out vague prompts it is scored on
+  test_prompts: 128

@@ -57,3 +57,12 @@ rose16:
   settle: 1.0
   # flights per direction family
   trials: {cardinals: 2, intercardinals: 2, secondary intercardinals: 4, numeric bearings: 2}
+engines:
+  # engines compared, the reference first (hub engines are skipped when not cached locally)
+  engines: [tiny]
+  # engine whose layers are swept
+  sweep_engine: tiny
+  # training prompts of the head (plain class, cardinal directions)
+  train_prompts: 16
+  # held-out vague prompts it is scored on
+  test_prompts: 8
