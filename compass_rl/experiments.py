@@ -519,6 +519,66 @@ def engines(ctx: EvalContext) -> Section:
     return Section("engines", "Reasoning engines", body)
 
 
+# ----------------------------------------------------------------------------- delays
+def delays(ctx: EvalContext) -> Section:
+    """Robustness to communication faults (beyond the paper): every message from another
+    robot delayed by k control steps, or lost with probability p (:mod:`compass_rl.faults`)."""
+    from compass_rl.faults import FaultConfig, FaultyChannel
+
+    s = ctx.settings
+    out = ctx.folder("delays")
+    schedule = make_schedule(command="go east")
+    policy = ctx.trained(ctx.require_checkpoint(), list(schedule.commands))
+    from compass_rl.modules import MASTPolicy
+
+    if not isinstance(policy.backbone, MASTPolicy):
+        return Section("delays", "Communication faults",
+                       f"Not flown: the checkpoint's backbone is {policy.label}; faults are "
+                       "modelled for MAST messages.\n\n")
+    settings = [("delay", k, FaultConfig(delay_steps=k, seed=ctx.seed)) for k in s["delays"]]
+    settings += [("loss", p, FaultConfig(loss=p, seed=ctx.seed)) for p in s["losses"]]
+    rows = []
+    try:
+        for kind, value, config in settings:
+            policy.backbone.channel = FaultyChannel(config)
+            _, metrics, _ = fly_policy(ctx, "compass", [schedule] * s["trials"],
+                                       n_agents=s["n_agents"], duration=s["duration"],
+                                       settle=s["settle"])
+            rows += [{"fault": kind, "value": value, "trial": t,
+                      "heading_error_deg": m["heading_error_deg"], "fragments": m["fragments"]}
+                     for t, m in enumerate(metrics)]
+    finally:
+        policy.backbone.channel = None
+    write_csv(out / "delays.csv", rows)
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6), constrained_layout=True)
+    for col, (kind, label) in enumerate((("delay", "delay k [control steps]"),
+                                          ("loss", "message loss p"))):
+        values = s["delays"] if kind == "delay" else s["losses"]
+        for row, key in enumerate(("heading_error_deg", "fragments")):
+            axes[row][col].plot(values, [median(r[key] for r in rows if r["fault"] == kind
+                                                and r["value"] == v) for v in values], "o-")
+            axes[row][col].set_xlabel(label)
+            axes[row][col].set_ylabel(key)
+    save_figure(fig, out / "delays.png")
+
+    def cell(kind, v):
+        mine = [r for r in rows if r["fault"] == kind and r["value"] == v]
+        return (f"{_fmt(median(r['heading_error_deg'] for r in mine))}° / "
+                f"{_fmt(median(r['fragments'] for r in mine))}")
+
+    body = (f'"go east", N = {s["n_agents"]}, {s["trials"]} trial(s), {s["duration"]:g} s, '
+            f'settled over the last {s["settle"]:g} s. Cells: median heading error / '
+            "fragments. A delayed message is the sender's MAST key and value of that layer as "
+            "computed k steps before; displacements are measured on reception; a robot's own "
+            "token is never delayed or lost.\n\n"
+            + markdown_table(["delay k", *map(str, s["delays"])],
+                             [["COMPASS", *[cell("delay", k) for k in s["delays"]]]]) + "\n\n"
+            + markdown_table(["loss p", *map(str, s["losses"])],
+                             [["COMPASS", *[cell("loss", p) for p in s["losses"]]]])
+            + "\n\n![delays](delays/delays.png)\n\n")
+    return Section("delays", "Communication faults (beyond the paper)", body)
+
+
 #: Experiment name -> function (``experiment=<name>``; ``all`` runs them in this order).
 EXPERIMENTS: dict[str, Callable[[EvalContext], Section]] = {
     "scalability": scalability,
@@ -528,4 +588,5 @@ EXPERIMENTS: dict[str, Callable[[EvalContext], Section]] = {
     "stop_switch": stop_switch,
     "rose16": rose16,
     "engines": engines,
+    "delays": delays,
 }

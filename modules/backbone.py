@@ -212,6 +212,9 @@ class Backbone(TensorDictModuleBase, ABC):
         self.context_dim, self.obs_dim, self.action_dim = context_dim, obs_dim, action_dim
         self.in_keys = [context_key, OBSERVATION, POSITION]
         self.out_keys = [PI, ACTION]
+        #: How messages travel between robots: None is the perfect channel; e.g.
+        #: :class:`compass_rl.faults.FaultyChannel` delays and drops them.
+        self.channel = None
         d = config.hidden
         with torch.random.fork_rng():
             torch.manual_seed(config.seed)
@@ -275,7 +278,11 @@ class Backbone(TensorDictModuleBase, ABC):
         flat = (-1, n)
         h = self.encode(context.reshape(*flat, self.context_dim), obs.reshape(*flat, self.obs_dim))
         hood = self.neighbourhood(pos.reshape(*flat, 2)) if self.communicates else None
-        return self._propagate(h, hood).reshape(*lead, n, -1)
+        if self.channel is not None and hood is not None:
+            h = self.channel.propagate(self, h, hood)
+        else:
+            h = self._propagate(h, hood)
+        return h.reshape(*lead, n, -1)
 
     def act(self, pi: torch.Tensor) -> torch.Tensor:
         """Acceleration from π (the env clips it to ``a_max``)."""

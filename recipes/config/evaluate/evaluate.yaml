@@ -5,7 +5,8 @@ defaults:
   - scale: cpu
   - _self_
 
-# scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | engines | all
+# scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | engines |
+#   delays | all
 experiment: all
 # the COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt)
 checkpoint: null

@@ -66,3 +66,16 @@ engines:
   train_prompts: 256
   # held-out vague prompts it is scored on
   test_prompts: 128
+delays:
+  # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
+  n_agents: 256
+  # message delays k [control steps]
+  delays: [0, 1, 2, 5, 10]
+  # message loss probabilities p
+  losses: [0.0, 0.1, 0.3, 0.5, 0.8]
+  # fleets per setting
+  trials: 4
+  # flight length [s]
+  duration: 30.0
+  # settled window [s]
+  settle: 15.0

@@ -66,3 +66,16 @@ engines:
   train_prompts: 16
   # held-out vague prompts it is scored on
   test_prompts: 8
+delays:
+  # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
+  n_agents: 8
+  # message delays k [control steps]
+  delays: [0, 2]
+  # message loss probabilities p
+  losses: [0.0, 0.5]
+  # fleets per setting
+  trials: 1
+  # flight length [s]
+  duration: 2.0
+  # settled window [s]
+  settle: 1.0
