@@ -59,27 +59,41 @@ def test_every_experiment_writes_csv_figures_and_its_report_section(tiny_runs, t
             assert f"| {quantity} | {value} |" in report
 
 
+EXCERPTS = ROOT / "tests" / "data" / "paper_excerpts.txt"
+#: Which excerpt of the paper each reference row is copied from (a word it must contain).
+SOURCES = {
+    "COMPASS median heading error, N = 8": "$N=8$",
+    "COMPASS median heading error, N = 1024": "$N=1024$",
+    "language-only ablation, N = 64: fragments": "groups",
+    "language-only ablation, N = 64: mean speed": "average velocity",
+    "median heading error, in-training templates (16 flights)": "in-training",
+    "median heading error, held-out templates (16 flights)": "in-training",
+    "median heading error, concept prompts (16 flights)": "in-training",
+    "residual drift speed after stop": "drift velocity",
+    "cardinals (trained): trials / in sector / median error": "Cardinals (trained)",
+    "intercardinals (trained): trials / in sector / median error": "Intercardinals (trained)",
+    "secondary intercardinals (zero-shot): trials / in sector / median error": "Sec.",
+    "numeric bearings (zero-shot): trials / median error": "Numeric bearings",
+    "secondary intercardinals: mean ± std error": "7.96",
+    "Qwen3-0.6B (ref): ℓ / d_LM / err. (v. ref) / latency / VRAM": "Qwen3-0.6B",
+    "Qwen3-1.7B: ℓ / d_LM / err. (v. ref) / latency / VRAM": "Qwen3-1.7B",
+    "Qwen3-4B: ℓ / d_LM / err. (v. ref) / latency / VRAM": "Qwen3-4B",
+}
+
+
 def test_reference_table_matches_the_paper():
-    if not PAPER.is_file():
-        pytest.skip(f"the paper is not at {PAPER}")
-    text = PAPER.read_text()
-    flat = " ".join(text.split())
-    for needle in ("$2.79^\\circ$ at $N=8$ to $0.34^\\circ$ at $N=1024$",
-                   "fragments into $15$ groups",
-                   "average velocity of $\\qty{2.5}{\\meter\\per\\second}$",
-                   "in-training $1.0^\\circ$, held-out templates $1.9^\\circ$, concept $5.7^\\circ$",
-                   "drift velocity of $\\qty{0.2}{\\meter\\per\\second}$",
-                   "Cardinals (trained) & 20 & 100\\% & 1.1",
-                   "Intercardinals (trained) & 20 & 100\\% & 1.2",
-                   "Sec.\\ intercardinals (zero-shot) & 24 & 75\\% & 7.7",
-                   "Numeric bearings (zero-shot) & 16 & N/A & 2.0",
-                   "$7.96^\\circ \\pm 4.41^\\circ$"):
-        assert needle in flat, needle
-    ours = dict(row for rows in PAPER_REFERENCE.values() for row in rows)
-    assert ours["COMPASS median heading error, N = 8"] == "2.79°"
-    assert ours["COMPASS median heading error, N = 1024"] == "0.34°"
-    assert ours["secondary intercardinals (zero-shot): trials / in sector / median error"] == \
-        "24 / 75% / 7.7°"
+    """Every number of PAPER_REFERENCE is in the paper sentence or table row it cites; the
+    excerpts are verbatim from the paper (checked against it where the paper is present)."""
+    lines = [l for l in EXCERPTS.read_text().splitlines() if l and not l.startswith("#")]
+    if PAPER.is_file():
+        flat = " ".join(PAPER.read_text().split())
+        assert all(line in flat for line in lines)
+    rows = {q: v for block in PAPER_REFERENCE.values() for q, v in block if q != "finding"}
+    assert set(rows) == set(SOURCES)
+    for quantity, value in rows.items():
+        source = next(l for l in lines if SOURCES[quantity] in l)
+        for number in re.findall(r"\d+(?:\.\d+)?", value):
+            assert re.search(rf"(?<![\d.]){re.escape(number)}(?![\d])", source), (quantity, number)
 
 
 def test_unknown_experiment_lists_the_names(tmp_path):
