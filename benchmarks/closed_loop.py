@@ -17,7 +17,6 @@ is ``closed_loop_N1024_30s_seconds=<s>`` (N and duration as flown).
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import functools
 import time
 

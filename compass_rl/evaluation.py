@@ -47,14 +47,17 @@ PAPER_REFERENCE: dict[str, list[tuple[str, str]]] = {
         ("secondary intercardinals: mean ± std error", "7.96° ± 4.41°"),
     ],
     "engines": [
-        ("Qwen3-0.6B (ref): ℓ / d_LM / err. (v. ref) / latency / VRAM", "28 / 1024 / 1.00 / 3.7 s / 1.2 GB"),
-        ("Qwen3-1.7B: ℓ / d_LM / err. (v. ref) / latency / VRAM", "28 / 2048 / 0.80 / 4.0 s / 3.3 GB"),
-        ("Qwen3-4B: ℓ / d_LM / err. (v. ref) / latency / VRAM", "36 / 2560 / 0.65 / 5.0 s / 7.7 GB"),
+        ("Qwen3-0.6B (ref): ℓ / d_LM / err. (v. ref) / latency / VRAM",
+         "28 / 1024 / 1.00 / 3.7 s / 1.2 GB"),
+        ("Qwen3-1.7B: ℓ / d_LM / err. (v. ref) / latency / VRAM",
+         "28 / 2048 / 0.80 / 4.0 s / 3.3 GB"),
+        ("Qwen3-4B: ℓ / d_LM / err. (v. ref) / latency / VRAM",
+         "36 / 2560 / 0.65 / 5.0 s / 7.7 GB"),
     ],
-    "diversity": [("finding", "mixed phrasings with one easy phrasing recover heading and "
-                              "speed; same or all-vague phrasings do not")],
-    "centralized_llm": [("finding", "wrong-count retries grow with N; NN-distance CV worse "
-                                    "than COMPASS")],
+    "diversity": [("finding", ("mixed phrasings with one easy phrasing recover heading and "
+                               "speed; same or all-vague phrasings do not"))],
+    "centralized_llm": [("finding", ("wrong-count retries grow with N; NN-distance CV worse "
+                                     "than COMPASS"))],
 }
 PAPER_CITATION = ("COMPASS paper, \"Results\" (Claude Opus 4.8 as the centralised LLM; "
                   "Qwen3-1.7B at ℓ = 27 as the engine; RTX A5000)")

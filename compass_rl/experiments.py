@@ -338,10 +338,13 @@ def diversity(ctx: EvalContext) -> Section:
         ax.set_ylabel(label)
     ax_s.legend(fontsize=8)
     save_figure(fig, out / "diversity.png")
+    def cell(setup, n):
+        mine = [r for r in rows if r["setup"] == setup and r["n_agents"] == n]
+        return (f"{_fmt(median(r['com_speed'] for r in mine))} m/s / "
+                f"{_fmt(median(r['heading_error_deg'] for r in mine))}°")
+
     table = markdown_table(["setup", *[f"N={n}" for n in s["sizes"]]],
-                           [[k, *[f"{_fmt(median(r['com_speed'] for r in rows if r['setup'] == k and r['n_agents'] == n))} m/s / "
-                                  f"{_fmt(median(r['heading_error_deg'] for r in rows if r['setup'] == k and r['n_agents'] == n))}°"
-                                  for n in s["sizes"]]] for k in setups])
+                           [[k, *[cell(k, n) for n in s["sizes"]]] for k in setups])
     body = (f"Heading {heading:g}°; vague phrasings {[p.text for p in vague]}, easy phrasing "
             f"{easy.text!r}; robot i reads phrasing i mod 4; {s['trials']} trials per N, "
             f"{s['duration']:g} s. Cells: median COM speed over the flight / median settled "
