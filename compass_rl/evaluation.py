@@ -64,6 +64,43 @@ PAPER_CITATION = ("COMPASS paper, \"Results\" (Claude Opus 4.8 as the centralise
 
 
 @dataclass(frozen=True)
+class Comparison:
+    """One of our numbers against the paper's for the same cell.
+
+    Attributes:
+        quantity: what is compared.
+        ours: our value (``None``: not measured).
+        paper: the paper's value.
+        unit: printed after both.
+        higher_is_better: False for errors and drift, True for rates.
+    """
+
+    quantity: str
+    ours: float | None
+    paper: float
+    unit: str = "°"
+    higher_is_better: bool = False
+
+    def verdict(self) -> str:
+        if self.ours is None:
+            return "not measured"
+        if abs(self.ours - self.paper) <= 0.05 * abs(self.paper):
+            return "on par"
+        better = self.ours > self.paper if self.higher_is_better else self.ours < self.paper
+        return "better than the paper" if better else "**worse than the paper**"
+
+
+def comparison_table(comparisons: list[Comparison]) -> str:
+    """Ours against the paper, with a verdict per row (the report says where we are worse)."""
+    if not comparisons:
+        return ""
+    return "Ours against the paper:\n\n" + markdown_table(
+        ["quantity", "ours", "paper", "verdict"],
+        [[c.quantity, "-" if c.ours is None else f"{c.ours:.3g}{c.unit}",
+          f"{c.paper:g}{c.unit}", c.verdict()] for c in comparisons]) + "\n\n"
+
+
+@dataclass(frozen=True)
 class Section:
     """One experiment's part of ``report.md``."""
 

@@ -14,9 +14,10 @@ from compass_rl.config import Command, CommandSchedule
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import command_for
 from compass_rl.envs.builders import make_schedule
-from compass_rl.evaluation import (EvalContext, Section, available_baselines, com_speed_series,
-                                   fly_policy, markdown_table, median, reference_block,
-                                   seeded_pick, write_csv)
+from compass_rl.evaluation import (Comparison, EvalContext, Section, available_baselines,
+                                   com_speed_series, comparison_table, fly_policy,
+                                   markdown_table, median, reference_block, seeded_pick,
+                                   write_csv)
 from compass_rl.llm_controller import LLMUnavailable
 from compass_rl.metrics import Trajectory, nn_cv_series
 from compass_rl.plots import plt, save_figure
@@ -104,7 +105,17 @@ def scalability(ctx: EvalContext) -> Section:
     body = (f'"go east", {s["duration"]:g} s flights, metrics over the last {s["settle"]:g} s, '
             f'{s["trials"]} trial(s) per N (the LLM: 1). Cells: median heading error / '
             f"fragments.\n\n{table}\n\n![scalability](scalability/scalability.png)\n\n"
-            + _skipped(skipped) + reference_block("scalability"))
+            + _skipped(skipped)
+            + comparison_table([
+                Comparison("COMPASS median heading error, N = 8", med("compass", 8, "heading_error_deg")
+                           if 8 in s["sizes"] else None, 2.79),
+                Comparison("COMPASS median heading error, N = 1024",
+                           med("compass", 1024, "heading_error_deg") if 1024 in s["sizes"] else None,
+                           0.34),
+                Comparison("language-only ablation, N = 64: fragments",
+                           med("language_only", 64, "fragments") if 64 in s["sizes"] else None,
+                           15, unit="")])
+            + reference_block("scalability"))
     return Section("scalability", "Scalability", body)
 
 
@@ -148,7 +159,10 @@ def stop_switch(ctx: EvalContext) -> Section:
             f'switch on), N = {s["n_agents"]}, {s["trials"]} trials, {s["duration"]:g} s.\n\n'
             + markdown_table(["policy", f"residual speed, last {s['settle']:g} s [m/s]"],
                              [[k, v] for k, v in drift.items()])
-            + "\n\n![stop switch](stop_switch/stop_switch.png)\n\n" + reference_block("stop_switch"))
+            + "\n\n![stop switch](stop_switch/stop_switch.png)\n\n"
+            + comparison_table([Comparison("residual drift speed after stop", drift["compass"], 0.2,
+                                           unit=" m/s")])
+            + reference_block("stop_switch"))
     return Section("stop_switch", "Stop switch", body)
 
 
@@ -215,6 +229,8 @@ def generalization(ctx: EvalContext) -> Section:
             f"category, {s['duration']:g} s, settled over the last {s['settle']:g} s; test-split "
             f"prompts of the classes {trained} (never trained on) and the concept prompts.\n\n"
             f"{table}\n\n![generalization](generalization/generalization.png)\n\n"
+            + comparison_table([Comparison(f"median heading error, {c}", median(e), ref)
+                                for c, e, ref in zip(names, errs, (1.0, 1.9, 5.7))])
             + reference_block("generalization"))
     return Section("generalization", "Command generalization", body)
 
@@ -289,7 +305,16 @@ def rose16(ctx: EvalContext) -> Section:
             + f"\n\nSecondary intercardinals: mean ± std error {np.mean(sec_err):.2f}° ± "
               f"{np.std(sec_err):.2f}°.\n\n"
             + markdown_table(["secondary direction", "mean error [deg]", "std [deg]"], per_dir)
-            + "\n\n![16-point rose](rose16/rose16.png)\n\n" + reference_block("rose16"))
+            + "\n\n![16-point rose](rose16/rose16.png)\n\n"
+            + comparison_table(
+                [Comparison(f"{row[0]}: median error", row[3], ref)
+                 for row, ref in zip(table, (1.1, 1.2, 7.7, 2.0))]
+                + [Comparison("secondary intercardinals: in sector",
+                              100 * float(np.mean([r["in_sector"] for r in secondary])), 75,
+                              unit="%", higher_is_better=True),
+                   Comparison("secondary intercardinals: mean error", float(np.mean(sec_err)),
+                              7.96)])
+            + reference_block("rose16"))
     return Section("rose16", "Generalisation to the 16-point rose and numeric bearings", body)
 
 

@@ -8,7 +8,7 @@ import sys
 import pytest
 from test_training import ROOT, recipe_args, run
 
-from compass_rl.evaluation import PAPER_REFERENCE, check_memory
+from compass_rl.evaluation import PAPER_REFERENCE, Comparison, check_memory
 from compass_rl.experiments import EXPERIMENTS
 
 PAPER = ROOT.parent / "shared" / "seed" / "000_9b238de4727905b9.txt"
@@ -53,6 +53,9 @@ def test_every_experiment_writes_csv_figures_and_its_report_section(tiny_runs, t
     scal = (out / "scalability" / "scalability.csv").read_text()
     assert {line.split(",")[0] for line in scal.splitlines()[1:]} == {"compass", "expert", "nocomm"}
     assert "language_only (no checkpoint given" in report
+    # ours against the paper's, cell by cell, with a verdict
+    assert report.count("Ours against the paper:") == 4
+    assert re.search(r"\| COMPASS median heading error, N = 8 \| [\d.]+° \| 2.79° \| ", report)
     # every reference number is in the report, beside ours
     for rows in PAPER_REFERENCE.values():
         for quantity, value in rows:
@@ -141,3 +144,12 @@ def test_readme_evaluation_commands_run(tiny_runs, tmp_path):
         proc = evaluate(*args, f"out_dir={tmp_path / str(k)}")
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
         assert (tmp_path / str(k) / "report.md").is_file()
+
+
+def test_comparison_says_where_ours_is_worse():
+    assert Comparison("e", 3.0, 1.0).verdict() == "**worse than the paper**"
+    assert Comparison("e", 0.5, 1.0).verdict() == "better than the paper"
+    assert Comparison("e", 1.02, 1.0).verdict() == "on par"
+    assert Comparison("rate", 50.0, 75.0, higher_is_better=True).verdict() == \
+        "**worse than the paper**"
+    assert Comparison("e", None, 1.0).verdict() == "not measured"
