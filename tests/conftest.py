@@ -1,4 +1,13 @@
-"""Shared fixtures: small envs and the expert."""
+"""Shared fixtures: small envs, the expert, and a local LLM server."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
 
 import pytest
 import torch
@@ -27,3 +36,50 @@ def _threads():
 
 def expert_for(env):
     return make_expert(config=ExpertConfig(), env_config=env.config)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="session")
+def smollm2_server(tmp_path_factory):
+    """``transformers serve`` of the embedded SmolLM2 on 127.0.0.1 (a free port); the whole
+    process group is stopped afterwards."""
+    from compass_rl.engines import engine_config, engine_folder
+
+    folder = str(engine_folder(engine_config("smollm2")))
+    port = _free_port()
+    cli = Path(sys.executable).with_name("transformers")
+    log = tmp_path_factory.mktemp("serve") / "serve.log"  # a file: a full pipe would block it
+    with open(log, "wb") as sink:
+        proc = subprocess.Popen([str(cli), "serve", folder, "--host", "127.0.0.1", "--port",
+                                 str(port), "--device", "cpu", "--log-level", "warning"],
+                                stdout=subprocess.DEVNULL, stderr=sink, start_new_session=True,
+                                env={**os.environ, "HF_HUB_OFFLINE": "1"})
+    url = f"http://127.0.0.1:{port}/v1"
+    try:
+        deadline = time.time() + 240
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"transformers serve exited: {log.read_text()[-2000:]}")
+            try:
+                with urllib.request.urlopen(f"{url}/models", timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            if time.time() > deadline:
+                raise RuntimeError("transformers serve did not start within 240 s")
+            time.sleep(1)
+        yield url, folder
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()

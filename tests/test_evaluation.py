@@ -153,3 +153,20 @@ def test_comparison_says_where_ours_is_worse():
     assert Comparison("rate", 50.0, 75.0, higher_is_better=True).verdict() == \
         "**worse than the paper**"
     assert Comparison("e", None, 1.0).verdict() == "not measured"
+
+
+@pytest.mark.slow
+def test_centralized_llm_experiment_against_a_real_local_server(tiny_runs, smollm2_server,
+                                                                 tmp_path):
+    url, folder = smollm2_server
+    out = tmp_path / "eval"
+    proc = evaluate("experiment=centralized_llm", f"checkpoint={tiny_runs['compass']}",
+                    "llm.enabled=true", f"llm.base_url={url}", f"llm.model={folder}",
+                    "llm.max_retries=0", "llm.max_tokens=32", f"out_dir={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = (out / "centralized_llm" / "centralized_llm.csv").read_text().splitlines()
+    assert rows[0].startswith("policy,n_agents,nn_cv,retries")
+    assert [r.split(",")[0] for r in rows[1:]] == ["compass", "llm/baseline"]  # N = 2
+    assert float(rows[2].split(",")[5]) > 0  # the LLM's latency was measured
+    assert (out / "centralized_llm" / "centralized_llm.png").is_file()
+    assert "llm/baseline" in (out / "report.md").read_text()

@@ -3,13 +3,10 @@ against a local ``transformers serve`` of the embedded SmolLM2."""
 
 import base64
 import json
-import os
-import signal
 import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -156,52 +153,7 @@ def test_unreachable_server_stops_the_flight_cleanly(tmp_path):
 
 
 # ----------------------------------------------------------------------------- real server
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def smollm2_server():
-    """``transformers serve`` of the embedded SmolLM2 on 127.0.0.1 (a free port); the whole
-    process group is stopped afterwards."""
-    from compass_rl.engines import engine_config, engine_folder
-
-    folder = str(engine_folder(engine_config("smollm2")))
-    port = _free_port()
-    cli = Path(sys.executable).with_name("transformers")
-    proc = subprocess.Popen([str(cli), "serve", folder, "--host", "127.0.0.1", "--port",
-                             str(port), "--device", "cpu", "--log-level", "warning"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                            start_new_session=True, env={**os.environ, "HF_HUB_OFFLINE": "1"})
-    url = f"http://127.0.0.1:{port}/v1"
-    try:
-        deadline = time.time() + 240
-        while True:
-            if proc.poll() is not None:
-                raise RuntimeError(f"transformers serve exited: {proc.stderr.read().decode()[-2000:]}")
-            try:
-                with urllib.request.urlopen(f"{url}/models", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                pass
-            if time.time() > deadline:
-                raise RuntimeError("transformers serve did not start within 240 s")
-            time.sleep(1)
-        yield url, folder
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
-        proc.stderr.close()
-
-
+# (the smollm2_server fixture is in conftest.py)
 @pytest.mark.slow
 def test_controller_flies_against_a_real_local_server(smollm2_server, tmp_path):
     url, folder = smollm2_server
