@@ -6,6 +6,8 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from compass_rl.modules import BACKBONES
+
 CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config"
 YAMLS = sorted(CONFIG.rglob("*.yaml"))
 
@@ -32,7 +34,7 @@ def test_paper_scale_config_composes():
 
 @pytest.mark.parametrize("group, choices", [("engine", {"tiny", "smollm2", "qwen3-0.6b",
                                                          "qwen3-1.7b", "qwen3-4b", "hf"}),
-                                            ("policy", {"mast", "gnn", "mlp"})])
+                                            ("policy", set(BACKBONES))])
 def test_config_groups_offer_the_registered_choices(group, choices):
     assert {p.stem for p in (CONFIG / group).glob("*.yaml")} == choices
     for choice in choices:
