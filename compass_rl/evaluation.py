@@ -9,7 +9,6 @@ that writes CSV and PNG files into its own folder and returns a markdown
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import os
 from dataclasses import dataclass, field
@@ -268,14 +267,10 @@ def median(values) -> float | None:
     return float(np.median(values)) if values else None
 
 
-def com_speed_series(rollout, fleet: int) -> np.ndarray:
+def mean_speed_series(rollout, fleet: int) -> np.ndarray:
     """Mean fleet speed over time ``[T]`` of one fleet (the robots' mean speed)."""
     vel = rollout["next", "agents", "velocity"][fleet]
     return vel.norm(dim=-1).mean(-1).cpu().numpy()
-
-
-def replace_settings(ctx: EvalContext, settings: dict) -> EvalContext:
-    return dataclasses.replace(ctx, settings=settings, _cache=ctx._cache)
 
 
 def seeded_pick(items: list, k: int, seed: int) -> list:

@@ -5,6 +5,8 @@ folder; every policy is flown from the same seeded initial conditions.
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from typing import Callable
 
 import numpy as np
@@ -15,7 +17,7 @@ from compass_rl.corpus import build_corpus
 from compass_rl.dagger import command_for
 from compass_rl.envs.builders import make_schedule
 from compass_rl.evaluation import (Comparison, EvalContext, Section, available_baselines,
-                                   com_speed_series, comparison_table, fly_policy,
+                                   mean_speed_series, comparison_table, fly_policy,
                                    markdown_table, median, reference_block, seeded_pick,
                                    write_csv)
 from compass_rl.llm_controller import LLMUnavailable
@@ -137,7 +139,7 @@ def stop_switch(ctx: EvalContext) -> Section:
     for name in ("compass", "expert"):
         rollout, _, _ = fly_policy(ctx, name, [schedule] * s["trials"], n_agents=s["n_agents"],
                                    duration=s["duration"], settle=s["settle"])
-        speeds[name] = np.stack([com_speed_series(rollout, b) for b in range(s["trials"])])
+        speeds[name] = np.stack([mean_speed_series(rollout, b) for b in range(s["trials"])])
     times = (np.arange(speeds["compass"].shape[1]) + 1) * ctx.env["dt"]
     diff = np.abs(speeds["compass"] - speeds["expert"])
     tail = times > times[-1] - s["settle"]
@@ -393,8 +395,6 @@ def centralized_llm(ctx: EvalContext) -> Section:
         return Section("centralized_llm", "Centralised LLM controller",
                        "Not flown: no llm.model configured (see README \"Baselines\").\n\n"
                        + reference_block("centralized_llm"))
-    import dataclasses
-
     schedule = make_schedule(command="go east")
     rows = []
     for n in s["sizes"]:
@@ -479,9 +479,6 @@ def engines(ctx: EvalContext) -> Section:
     """The reasoning-engine trade-off: a linear head on z regressing the bearing (cos θ,
     sin θ) of cardinal commands, fitted on training prompts and scored zero-shot on vague
     ones (the paper reads z at the last layer; N = 1); latency and memory; an ℓ sweep."""
-    import dataclasses
-    import time
-
     from compass_rl.engines import engine_config, make_engine
 
     s = ctx.settings

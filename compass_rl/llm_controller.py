@@ -236,11 +236,16 @@ def fleet_png(pos: np.ndarray, vel: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
+def _user_text(config: LLMControllerConfig, *, command: str, pos: np.ndarray, vel: np.ndarray,
+               t: float) -> str:
+    return (f'Operator command: "{command}"\nState at t = {t:.1f} s:\n'
+            f"{state_text(pos, vel, decimals=config.decimals)}")
+
+
 def build_messages(config: LLMControllerConfig, *, command: str, pos: np.ndarray,
                    vel: np.ndarray, t: float, a_max: float, period: float) -> list[dict]:
     """The chat messages of one query: the task (system) and the fleet's state (user)."""
-    user = (f'Operator command: "{command}"\nState at t = {t:.1f} s:\n'
-            f"{state_text(pos, vel, decimals=config.decimals)}")
+    user = _user_text(config, command=command, pos=pos, vel=vel, t=t)
     content: str | list[dict] = user
     if config.prompt == "image":
         url = "data:image/png;base64," + base64.b64encode(fleet_png(pos, vel)).decode()
@@ -298,12 +303,11 @@ class OpenAIChatClient:
 # ----------------------------------------------------------------------------- controller
 def prompt_tokens(config: LLMControllerConfig, n_agents: int, *, a_max: float, period: float,
                   tokenizer=None) -> int:
-    """Tokens of a query for ``n_agents`` robots with worst-case-width numbers."""
+    """Text tokens of a query for ``n_agents`` robots with worst-case-width numbers (an
+    attached image is not counted)."""
     pos = np.full((n_agents, 2), -888.8)
-    messages = build_messages(config, command="fly toward twelve o'clock", pos=pos, vel=pos,
-                              t=888.8, a_max=a_max, period=period)
-    text = "".join(m["content"] if isinstance(m["content"], str) else m["content"][0]["text"]
-                   for m in messages)
+    text = (_task(config.prompt, n=n_agents, a_max=a_max, period=period)
+            + _user_text(config, command="fly toward twelve o'clock", pos=pos, vel=pos, t=888.8))
     return len(tokenizer(text)["input_ids"]) if tokenizer is not None else math.ceil(len(text) / 2)
 
 
@@ -394,9 +398,8 @@ class CentralizedLLMController(TensorDictModuleBase):
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         pos, vel = td.get(keys.POSITION), td.get(keys.VELOCITY)
         step = torch.round(td.get(keys.TIME).reshape(-1) / self.dt).long()
-        if self.held is None or self.held.shape != pos.shape:
-            self.held = torch.zeros_like(pos)
-        held = self.held.clone()
+        held = (torch.zeros_like(pos) if self.held is None or self.held.shape != pos.shape
+                else self.held.clone())
         for b in range(pos.shape[0]):
             if int(step[b]) % self.config.control_every:
                 continue
@@ -405,7 +408,7 @@ class CentralizedLLMController(TensorDictModuleBase):
             if out is not None:  # else the previous actions stay in force
                 held[b] = torch.as_tensor(out, dtype=pos.dtype, device=pos.device)
         self.held = held
-        td.set(keys.ACTION, held.clone())
+        td.set(keys.ACTION, held.clone())  # the env must not alias the held actions
         return td
 
     def report(self) -> dict:

@@ -51,12 +51,14 @@ class SliceLoss(nn.Module):
         p = self.policy
         z = pi = None
         total, aux, n_aux = 0.0, 0.0, 0
+        if p.stage != "oracle":  # the feedback of robots without any: the same at every step
+            first = slices[:, 0]
+            rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
         for t in range(L):
             step = slices[:, t]
             if p.stage != "oracle":
                 prompt = step.get(keys.PROMPT_INDEX)
                 fresh = False
-                rest = p.rest_feedback(step.get(keys.POSITION), prompt.shape)
                 if t == 0:
                     f = step.get(keys.FEEDBACK) if p.stage == "loop" else rest
                     z, fresh = p.reason(f, prompt, step), True

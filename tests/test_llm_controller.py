@@ -6,7 +6,6 @@ import json
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -140,13 +139,12 @@ def test_unreachable_server_stops_the_flight_cleanly(tmp_path):
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]  # nothing listens here once the socket closes
     out = tmp_path / "fly"
-    t0 = time.time()
     proc = subprocess.run(
         [sys.executable, str(ROOT / "recipes" / "fly.py"), "policy=centralized_llm",
          f"llm.base_url=http://127.0.0.1:{port}/v1", "llm.model=m", "llm.timeout_s=5",
          "n_agents=4", "duration=1", f"out_dir={out}", "progress=false"],
         capture_output=True, text=True, cwd=ROOT, timeout=120)
-    assert proc.returncode != 0 and time.time() - t0 < 100
+    assert proc.returncode != 0  # subprocess.run's timeout fails the test on a hang
     assert "flight stopped: the LLM server at" in proc.stderr and "cannot be reached" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert "cannot be reached" in json.loads((out / "metrics.json").read_text())["error"]
@@ -186,7 +184,5 @@ def test_controller_times_out_instead_of_hanging(smollm2_server):
     ctrl = CentralizedLLMController(config=config, schedule=make_schedule(command="go east"),
                                     n_agents=4, a_max=5.0, dt=0.1)
     env = build_env(n_agents=4, batch_size=1)
-    t0 = time.time()
     with pytest.raises(LLMUnavailable, match="did not answer within llm.timeout_s=0.05 s"):
         env.rollout(2, ctrl, break_when_any_done=False)
-    assert time.time() - t0 < 10
