@@ -200,6 +200,11 @@ class ExpertConfig:
             ``k (1 - d/d_rep)^2`` and its slope vanish at the cut-off, so robots come to
             rest without chattering across it.
         density: robots per m^2 that sets the nominal radius ``sqrt(N / (pi density))``.
+        cohesion_radius: m; when > 0, only robots with a neighbour within this radius feel
+            the cohesion pull. A robot with no neighbour sees nothing of where the fleet is,
+            so a neighbour-only student cannot learn that pull and learns a bias instead (at
+            r_c, isolated oracle students drifted 0.1-0.3 m/s off the fleet). 0: every robot
+            (the paper's expert).
     """
 
     k_align: float = 1.0
@@ -208,9 +213,10 @@ class ExpertConfig:
     k_repulsion: float = 6.0
     d_repulsion: float = 3.0
     density: float = 0.25
+    cohesion_radius: float = 0.0
 
     def __post_init__(self):
-        for name in ("k_align", "k_track", "k_cohesion", "k_repulsion"):
+        for name in ("k_align", "k_track", "k_cohesion", "k_repulsion", "cohesion_radius"):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, value, "a finite number >= 0")
         _check(math.isfinite(self.d_repulsion) and self.d_repulsion > 0, "d_repulsion",

@@ -5,6 +5,8 @@ Four terms summed per robot, then norm-clipped to ``a_max``:
 ``u_i = k_a (vbar - v_i) + k_t (v* - v_i) + (k_c / R) (pbar - p_i)
 + k_r sum_{j: d_ij < d_r} (1 - d_ij / d_r)^2 (p_i - p_j) / d_ij``
 
+(the cohesion term optionally only for robots with a neighbour within ``cohesion_radius``)
+
 with ``vbar`` / ``pbar`` the fleet's mean velocity / centroid, ``v*`` the commanded
 velocity and ``R = sqrt(N / (pi density))`` the nominal fleet radius. Alignment,
 cohesion and repulsion sum to zero over the fleet, so only tracking moves the centre of
@@ -34,6 +36,9 @@ def expert_acceleration(pos: torch.Tensor, vel: torch.Tensor, target_vel: torch.
     align = config.k_align * (vel.mean(dim=-2, keepdim=True) - vel)
     track = config.k_track * (target_vel - vel)
     cohesion = (config.k_cohesion / radius) * (pos.mean(dim=-2, keepdim=True) - pos)
+    if config.cohesion_radius > 0:  # isolated robots: no pull they could not observe
+        near = RadiusGraph.build(pos, radius=config.cohesion_radius, sparse=sparse).count()
+        cohesion = cohesion * (near > 0).unsqueeze(-1).to(cohesion.dtype)
     d_r = config.d_repulsion
 
     def push(disp, dist):  # disp = p_j - p_i; push i away from j

@@ -65,12 +65,26 @@ def com_heading_deg(vel: np.ndarray) -> np.ndarray:
     return np.mod(np.degrees(np.arctan2(v[..., 0], v[..., 1])), 360.0)
 
 
-def fragments(pos: np.ndarray, r_c: float) -> int:
-    """Connected components of the ``r_c`` graph of positions ``[N, 2]``."""
+def fragment_labels(pos: np.ndarray, r_c: float) -> np.ndarray:
+    """The connected component of every robot in the ``r_c`` graph of positions ``[N, 2]``
+    (labels ``0 .. fragments - 1``)."""
     n = pos.shape[0]
     pairs = cKDTree(pos).query_pairs(r_c, output_type="ndarray") if r_c > 0 else np.empty((0, 2))
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    return int(connected_components(graph, directed=False)[0])
+    return connected_components(graph, directed=False)[1]
+
+
+def fragments(pos: np.ndarray, r_c: float) -> int:
+    """Connected components of the ``r_c`` graph of positions ``[N, 2]``."""
+    return int(fragment_labels(pos, r_c).max()) + 1
+
+
+def largest_fragment_share(pos: np.ndarray, r_c: float) -> float:
+    """Share of the robots in the largest connected component (1.0: one flock).
+
+    Tells a flock that lost one straggler (63/64) from one split in half (0.5), which the
+    fragment count alone does not."""
+    return float(np.bincount(fragment_labels(pos, r_c)).max() / pos.shape[0])
 
 
 def nn_distances(pos: np.ndarray) -> np.ndarray:
@@ -122,6 +136,7 @@ def flock_metrics(traj: Trajectory, *, r_c: float = 4.0, settle_window: float = 
                                     if moving else None),
         "fragments": frags[-1],
         "fragments_max": int(max(frags)),
+        "largest_fragment_share": largest_fragment_share(traj.pos[-1], r_c),
         "velocity_variance": float(velocity_variance(vel).mean()),
         "nn_cv": float(np.mean([nn_cv(p) for p in traj.pos[window]])),
         "mean_speed": float(np.linalg.norm(vel, axis=-1).mean()),

@@ -19,6 +19,7 @@ from compass_rl.io import write_json_atomic
 COLUMNS = (
     ("heading_error_deg", "median heading error", "{:.2f}°", "≤ 5°", lambda v: v <= 5),
     ("one_fragment_rate", "one fragment", "{:.0%}", "≥ 90 %", lambda v: v >= 0.9),
+    ("largest_fragment_share", "largest group (median)", "{:.0%}", "", None),
     ("mean_speed", "median speed", "{:.2f} m/s", "5 ± 0.5 m/s", lambda v: abs(v - 5) <= 0.5),
     ("stop_mean_speed", '"stop": speed', "{:.2f} m/s", "< 0.5 m/s", lambda v: v < 0.5),
     ("wall_s", "wall time", "{:.0f} s", "", None),

@@ -77,6 +77,19 @@ def test_repulsion_is_smooth_at_cutoff():
         assert u.abs().max() < 1e-5  # no jump at the cut-off
 
 
+def test_cohesion_radius_spares_isolated_robots_only():
+    # three robots in a row 0.5 m apart and one 50 m away, all at rest and at the target
+    pos = torch.tensor([[[0.0, 0.0], [0.5, 0.0], [1.0, 0.0], [50.0, 0.0]]])
+    zeros = torch.zeros(1, 4, 2)
+    cfg = dict(k_align=0.0, k_track=0.0, k_repulsion=0.0)
+    every = expert_acceleration(pos, zeros, zeros, config=ExpertConfig(**cfg), a_max=1e6,
+                                sparse=False)
+    near = expert_acceleration(pos, zeros, zeros, a_max=1e6, sparse=False,
+                               config=ExpertConfig(**cfg, cohesion_radius=4.0))
+    assert every[0, 3].norm() > 0 and near[0, 3].norm() == 0  # the isolated robot
+    torch.testing.assert_close(near[0, :3], every[0, :3])  # the others keep their pull
+
+
 def test_relabeller_writes_expert_action_only():
     env = build_env(n_agents=8, batch_size=2)
     td = env.reset()
@@ -93,6 +106,7 @@ def test_relabeller_writes_expert_action_only():
 @pytest.mark.parametrize("kwargs, match", [
     ({"k_align": -1.0}, "k_align=-1.0 is invalid"),
     ({"d_repulsion": 0.0}, "d_repulsion=0.0 is invalid"),
+    ({"cohesion_radius": -1.0}, "cohesion_radius=-1.0 is invalid"),
 ])
 def test_bad_gains(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -8,7 +8,8 @@ import torch
 
 from compass_rl.headings import heading_to_velocity, lookup_command, velocity_to_heading
 from compass_rl.metrics import (Trajectory, com_heading_deg, flock_metrics, fragments,
-                                heading_error_deg, nn_cv, velocity_variance)
+                                heading_error_deg, largest_fragment_share, nn_cv,
+                                velocity_variance)
 
 
 def _lattice(n_side, spacing=2.0):
@@ -22,6 +23,16 @@ def test_two_separated_clusters_are_two_fragments():
     assert fragments(np.concatenate([a, b]), r_c=4.0) == 2
     assert fragments(a, r_c=4.0) == 1
     assert fragments(a, r_c=1.0) == 9  # spacing 2 > r_c: all isolated
+
+
+def test_largest_fragment_share_tells_a_straggler_from_a_split():
+    flock = _lattice(7)  # 49 robots
+    straggler = np.concatenate([flock, [[100.0, 100.0]]])
+    halves = np.concatenate([_lattice(5), _lattice(5) + 100.0])
+    assert fragments(straggler, r_c=4.0) == fragments(halves, r_c=4.0) == 2
+    assert largest_fragment_share(straggler, r_c=4.0) == pytest.approx(49 / 50)
+    assert largest_fragment_share(halves, r_c=4.0) == pytest.approx(0.5)
+    assert largest_fragment_share(flock, r_c=4.0) == 1.0
 
 
 def test_perfect_lattice_has_zero_cv_and_clumps_do_not():

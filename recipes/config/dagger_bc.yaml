@@ -90,6 +90,8 @@ expert:
   d_repulsion: 3.0
   # density of the nominal fleet radius [robots per m^2]
   density: 0.25
+  # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
+  cohesion_radius: 0.0
 
 dagger:
   # beta of the first epoch (1: the expert flies)

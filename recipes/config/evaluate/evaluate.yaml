@@ -74,6 +74,8 @@ expert:
   d_repulsion: 3.0
   # density of the nominal fleet radius [robots per m^2]
   density: 0.25
+  # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
+  cohesion_radius: 0.0
 
 hydra:
   run:

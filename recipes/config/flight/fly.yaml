@@ -63,6 +63,8 @@ expert:
   d_repulsion: 3.0
   # density that sets the nominal fleet radius [robots per m^2]
   density: 0.25
+  # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
+  cohesion_radius: 0.0
 
 llm:
   # OpenAI-compatible endpoint (a local `transformers serve`, or a hosted provider)
