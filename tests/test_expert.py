@@ -57,13 +57,15 @@ def test_internal_terms_do_not_move_the_centre_of_mass():
     torch.testing.assert_close(u.sum(dim=1), torch.zeros(2, 2), atol=1e-4, rtol=0)
 
 
-def test_dense_and_sparse_expert_agree():
+@pytest.mark.parametrize("cohesion_radius", [0.0, 4.0])
+def test_dense_and_sparse_expert_agree(cohesion_radius):
     g = torch.Generator().manual_seed(1)
-    pos = torch.rand(2, 300, 2, generator=g) * 20
+    pos = torch.rand(2, 300, 2, generator=g) * 60  # sparse enough for isolated robots
     vel = torch.randn(2, 300, 2, generator=g)
     target = torch.ones(2, 300, 2)
-    a = expert_acceleration(pos, vel, target, config=ExpertConfig(), a_max=5.0, sparse=False)
-    b = expert_acceleration(pos, vel, target, config=ExpertConfig(), a_max=5.0, sparse=True)
+    cfg = ExpertConfig(cohesion_radius=cohesion_radius)
+    a = expert_acceleration(pos, vel, target, config=cfg, a_max=5.0, sparse=False)
+    b = expert_acceleration(pos, vel, target, config=cfg, a_max=5.0, sparse=True)
     torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
 
 
