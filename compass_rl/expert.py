@@ -5,12 +5,11 @@ Four terms summed per robot, then norm-clipped to ``a_max``:
 ``u_i = k_a (vbar - v_i) + k_t (v* - v_i) + (k_c / R) (pbar - p_i)
 + k_r sum_{j: d_ij < d_r} (1 - d_ij / d_r)^2 (p_i - p_j) / d_ij``
 
-(the cohesion term optionally only for robots with a neighbour within ``cohesion_radius``)
-
 with ``vbar`` / ``pbar`` the fleet's mean velocity / centroid, ``v*`` the commanded
 velocity and ``R = sqrt(N / (pi density))`` the nominal fleet radius. Alignment,
 cohesion and repulsion sum to zero over the fleet, so only tracking moves the centre of
-mass. The expert sees the whole fleet, which a decentralised policy cannot.
+mass (unless ``cohesion_radius`` spares isolated robots the cohesion term). The expert
+sees the whole fleet, which a decentralised policy cannot.
 """
 
 from __future__ import annotations

@@ -84,7 +84,11 @@ def largest_fragment_share(pos: np.ndarray, r_c: float) -> float:
 
     Tells a flock that lost one straggler (63/64) from one split in half (0.5), which the
     fragment count alone does not."""
-    return float(np.bincount(fragment_labels(pos, r_c)).max() / pos.shape[0])
+    return _largest_share(fragment_labels(pos, r_c))
+
+
+def _largest_share(labels: np.ndarray) -> float:
+    return float(np.bincount(labels).max() / labels.shape[0])
 
 
 def nn_distances(pos: np.ndarray) -> np.ndarray:
@@ -129,14 +133,15 @@ def flock_metrics(traj: Trajectory, *, r_c: float = 4.0, settle_window: float = 
     target = float(traj.target_heading[-1])
     com_vel = vel.mean(axis=(0, 1))
     heading = float(np.mod(np.degrees(np.arctan2(com_vel[0], com_vel[1])), 360.0))
-    frags = [fragments(p, r_c) for p in traj.pos[window]]
+    labels = [fragment_labels(p, r_c) for p in traj.pos[window]]
+    frags = [int(lab.max()) + 1 for lab in labels]
     return {
         "heading_error_deg": float(heading_error_deg(heading, target)) if moving else None,
         "heading_error_final_deg": (float(heading_error_deg(com_heading_deg(traj.vel[-1]), target))
                                     if moving else None),
         "fragments": frags[-1],
         "fragments_max": int(max(frags)),
-        "largest_fragment_share": largest_fragment_share(traj.pos[-1], r_c),
+        "largest_fragment_share": _largest_share(labels[-1]),
         "velocity_variance": float(velocity_variance(vel).mean()),
         "nn_cv": float(np.mean([nn_cv(p) for p in traj.pos[window]])),
         "mean_speed": float(np.linalg.norm(vel, axis=-1).mean()),
