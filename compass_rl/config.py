@@ -205,6 +205,11 @@ class ExpertConfig:
             so a neighbour-only student cannot learn that pull and learns a bias instead (at
             r_c, isolated oracle students drifted 0.1-0.3 m/s off the fleet). 0: every robot
             (the paper's expert).
+        local_radius: m; when > 0, the mean velocity and centroid of the alignment and
+            cohesion terms are each robot's neighbours' within this radius instead of the
+            fleet's, and a robot with no neighbour gets neither term. At the student's r_c
+            every term is then observable to a neighbour-only policy. 0: the whole fleet
+            (the paper's centralised expert).
     """
 
     k_align: float = 1.0
@@ -214,9 +219,11 @@ class ExpertConfig:
     d_repulsion: float = 3.0
     density: float = 0.25
     cohesion_radius: float = 0.0
+    local_radius: float = 0.0
 
     def __post_init__(self):
-        for name in ("k_align", "k_track", "k_cohesion", "k_repulsion", "cohesion_radius"):
+        for name in ("k_align", "k_track", "k_cohesion", "k_repulsion", "cohesion_radius",
+                     "local_radius"):
             value = getattr(self, name)
             _check(math.isfinite(value) and value >= 0, name, value, "a finite number >= 0")
         _check(math.isfinite(self.d_repulsion) and self.d_repulsion > 0, "d_repulsion",

@@ -47,10 +47,10 @@ class BetaConfig:
     """
 
     start: float = 1.0
-    decay: float = 0.7
+    decay: float = 0.5
     minimum: float = 0.0
     keep_up_heading_deg: float = 10.0
-    keep_up_fragments: int = 8
+    keep_up_fragments: int = 16
 
     def __post_init__(self):
         if not (0 <= self.minimum <= self.start <= 1 and 0 < self.decay <= 1):

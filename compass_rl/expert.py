@@ -9,7 +9,9 @@ with ``vbar`` / ``pbar`` the fleet's mean velocity / centroid, ``v*`` the comman
 velocity and ``R = sqrt(N / (pi density))`` the nominal fleet radius. Alignment,
 cohesion and repulsion sum to zero over the fleet, so only tracking moves the centre of
 mass (unless ``cohesion_radius`` spares isolated robots the cohesion term). The expert
-sees the whole fleet, which a decentralised policy cannot.
+sees the whole fleet, which a decentralised policy cannot; with ``local_radius`` > 0,
+``vbar`` and ``pbar`` are each robot's neighbourhood means instead, so every term is
+observable from neighbours (the neighbourhood means do not sum to zero exactly).
 """
 
 from __future__ import annotations
@@ -32,9 +34,17 @@ def expert_acceleration(pos: torch.Tensor, vel: torch.Tensor, target_vel: torch.
     """The expert's accelerations ``[B, N, 2]`` for states ``pos``, ``vel`` ``[B, N, 2]``."""
     N = pos.shape[-2]
     radius = math.sqrt(N / (math.pi * config.density))
-    align = config.k_align * (vel.mean(dim=-2, keepdim=True) - vel)
+    if config.local_radius > 0:  # neighbourhood means; a robot alone is its own mean
+        graph = RadiusGraph.build(pos, radius=config.local_radius, sparse=sparse)
+        count = graph.count().unsqueeze(-1)
+        alone = (count == 0).to(pos.dtype)
+        vbar = graph.sum_neighbors(vel) / count.clamp_min(1) + alone * vel
+        pbar = graph.sum_neighbors(pos) / count.clamp_min(1) + alone * pos
+    else:
+        vbar, pbar = vel.mean(dim=-2, keepdim=True), pos.mean(dim=-2, keepdim=True)
+    align = config.k_align * (vbar - vel)
     track = config.k_track * (target_vel - vel)
-    cohesion = (config.k_cohesion / radius) * (pos.mean(dim=-2, keepdim=True) - pos)
+    cohesion = (config.k_cohesion / radius) * (pbar - pos)
     if config.cohesion_radius > 0:  # isolated robots: no pull they could not observe
         near = RadiusGraph.build(pos, radius=config.cohesion_radius, sparse=sparse).count()
         cohesion = cohesion * (near > 0).unsqueeze(-1).to(cohesion.dtype)

@@ -14,22 +14,26 @@ from compass_rl.metrics import Trajectory, flock_metrics
 from tests.conftest import build_env
 
 
-def _flight(n_agents, *, stop_at=None, duration=60.0, seed=0):
+#: The neighbour-only expert of the CPU demo (``recipes/config/dagger_bc.yaml``).
+LOCAL = ExpertConfig(k_cohesion=0.0, d_repulsion=3.5, local_radius=4.0)
+
+
+def _flight(n_agents, *, stop_at=None, duration=60.0, seed=0, expert=ExpertConfig()):
     schedule = make_schedule(command="go east", switch_to="stop" if stop_at else None,
                              switch_at=stop_at)
     cfg = EnvConfig(n_agents=n_agents, batch_size=1, seed=seed)
     env = make_env(config=cfg, schedule=schedule)
-    rollout = fly(env, make_expert(config=ExpertConfig(), env_config=cfg), duration=duration)
+    rollout = fly(env, make_expert(config=expert, env_config=cfg), duration=duration)
     return Trajectory.from_rollout(rollout, dt=cfg.dt)
 
 
-def _check_flocking(n_agents, seed=0):
-    traj = _flight(n_agents, seed=seed)
+def _check_flocking(n_agents, seed=0, expert=ExpertConfig()):
+    traj = _flight(n_agents, seed=seed, expert=expert)
     m = flock_metrics(traj)
     assert m["fragments_max"] == 1
     assert abs(m["mean_speed"] - 5.0) <= 0.1
     assert m["heading_error_deg"] < 0.5
-    stop = _flight(n_agents, stop_at=15.0, duration=40.0, seed=seed)
+    stop = _flight(n_agents, stop_at=15.0, duration=40.0, seed=seed, expert=expert)
     speed = np.linalg.norm(stop.vel, axis=-1).mean(axis=-1)
     after = speed[int(round(35.0 / stop.dt)):]  # from 20 s after the switch on
     assert after.max() < 0.05
@@ -39,6 +43,11 @@ def _check_flocking(n_agents, seed=0):
 @pytest.mark.parametrize("seed", [0, 1])
 def test_expert_flocks_at_64(seed):
     _check_flocking(64, seed=seed)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_neighbour_only_expert_flocks_at_64(seed):
+    _check_flocking(64, seed=seed, expert=LOCAL)
 
 
 @pytest.mark.slow
@@ -57,13 +66,13 @@ def test_internal_terms_do_not_move_the_centre_of_mass():
     torch.testing.assert_close(u.sum(dim=1), torch.zeros(2, 2), atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("cohesion_radius", [0.0, 4.0])
-def test_dense_and_sparse_expert_agree(cohesion_radius):
+@pytest.mark.parametrize("cohesion_radius, local_radius", [(0.0, 0.0), (4.0, 0.0), (0.0, 4.0)])
+def test_dense_and_sparse_expert_agree(cohesion_radius, local_radius):
     g = torch.Generator().manual_seed(1)
     pos = torch.rand(2, 300, 2, generator=g) * 60  # sparse enough for isolated robots
     vel = torch.randn(2, 300, 2, generator=g)
     target = torch.ones(2, 300, 2)
-    cfg = ExpertConfig(cohesion_radius=cohesion_radius)
+    cfg = ExpertConfig(cohesion_radius=cohesion_radius, local_radius=local_radius)
     a = expert_acceleration(pos, vel, target, config=cfg, a_max=5.0, sparse=False)
     b = expert_acceleration(pos, vel, target, config=cfg, a_max=5.0, sparse=True)
     torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
@@ -92,6 +101,24 @@ def test_cohesion_radius_spares_isolated_robots_only():
     torch.testing.assert_close(near[0, :3], every[0, :3])  # the others keep their pull
 
 
+def test_local_radius_uses_neighbourhood_means():
+    # robots 0-2 in a row 1 m apart, robot 3 alone 50 m away; only alignment and cohesion
+    pos = torch.tensor([[[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [50.0, 0.0]]])
+    vel = torch.tensor([[[1.0, 0.0], [0.0, 1.0], [0.0, 0.0], [3.0, 3.0]]])
+    zeros = torch.zeros(1, 4, 2)
+    cfg = ExpertConfig(k_align=1.0, k_track=0.0, k_cohesion=1.0, k_repulsion=0.0,
+                       local_radius=1.5)
+    u = expert_acceleration(pos, vel, zeros, config=cfg, a_max=1e6, sparse=False)
+    rim = 1 / np.sqrt(4 / (np.pi * cfg.density))  # cohesion gain k_c / R
+    # robot 0 sees robot 1 only; robot 1 sees 0 and 2 (centred, so no pull)
+    torch.testing.assert_close(u[0, 0], (vel[0, 1] - vel[0, 0]) + rim * (pos[0, 1] - pos[0, 0]))
+    torch.testing.assert_close(u[0, 1], (vel[0, [0, 2]].mean(0) - vel[0, 1]))
+    assert u[0, 3].norm() == 0  # alone: neither term, whatever its velocity
+    fleet = expert_acceleration(pos, vel, zeros, config=ExpertConfig(
+        k_align=1.0, k_track=0.0, k_cohesion=1.0, k_repulsion=0.0), a_max=1e6, sparse=False)
+    assert fleet[0, 3].norm() > 1  # the paper's expert pulls it with the fleet's means
+
+
 def test_relabeller_writes_expert_action_only():
     env = build_env(n_agents=8, batch_size=2)
     td = env.reset()
@@ -109,6 +136,7 @@ def test_relabeller_writes_expert_action_only():
     ({"k_align": -1.0}, "k_align=-1.0 is invalid"),
     ({"d_repulsion": 0.0}, "d_repulsion=0.0 is invalid"),
     ({"cohesion_radius": -1.0}, "cohesion_radius=-1.0 is invalid"),
+    ({"local_radius": float("nan")}, "local_radius=nan is invalid"),
 ])
 def test_bad_gains(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -92,18 +92,22 @@ expert:
   density: 0.25
   # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
   cohesion_radius: 0.0
+  # neighbourhood of the alignment and cohesion means [m] (0: the fleet, the paper)
+  local_radius: 0.0
 
 dagger:
   # beta of the first epoch (1: the expert flies)
   start: 1.0
-  # factor applied to beta after a validation the learner passes
-  decay: 0.7
+  # factor applied to beta after a validation the learner passes (0.7: the learner flew
+  # alone only in the last epochs and never learned to answer crowding, measured)
+  decay: 0.5
   # lowest beta
   minimum: 0.0
   # median settled heading error [deg] the learner must reach alone to lower beta
   keep_up_heading_deg: 10.0
-  # fragments the learner may have (median) to lower beta (4 kept beta at 1 for 40 epochs)
-  keep_up_fragments: 8
+  # fragments the learner may have (median) to lower beta (4 kept beta at 1 for 40 epochs;
+  # the learner must fly its own splits to be relabelled on them)
+  keep_up_fragments: 16
 
 buffer:
   # fleet-steps kept per team size (oldest dropped)
@@ -144,7 +148,7 @@ train:
 
 eval:
   # validation every this many epochs (also when beta may drop)
-  every: 5
+  every: 2
   # robots per evaluation flight
   n_agents: 64
   # validation flight length [s]

@@ -76,6 +76,8 @@ expert:
   density: 0.25
   # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
   cohesion_radius: 0.0
+  # neighbourhood of the alignment and cohesion means [m] (0: the fleet, the paper)
+  local_radius: 0.0
 
 hydra:
   run:
