@@ -106,3 +106,22 @@ def test_metrics_on_real_expert_flight_match_settled_state():
     assert math.isclose(traj.times[-1], 20.0)
     m = flock_metrics(traj, settle_window=5)
     assert m["target_heading"] == 0.0 and m["heading_error_deg"] < 0.5
+
+
+def test_crowding_response_scores_the_answer_to_crowding():
+    from compass_rl.config import ExpertConfig
+    from compass_rl.diagnostics import crowding_response
+    from compass_rl.expert import CentralizedExpert
+
+    expert = CentralizedExpert(config=ExpertConfig(), a_max=5.0)
+    same = crowding_response(expert, expert, spacings=(1.0, 2.0))
+    assert [r["spacing"] for r in same] == [1.0, 2.0]
+    for row in same:
+        assert row["expert_norm"] > 0.5 and row["ratio"] == pytest.approx(1.0)
+        assert row["cosine"] == pytest.approx(1.0)
+    assert same[0]["expert_norm"] > same[1]["expert_norm"]  # denser pushes harder
+    # a policy blind to positions (alignment and tracking only) answers nothing at cruise
+    blind = CentralizedExpert(config=ExpertConfig(k_cohesion=0.0, k_repulsion=0.0), a_max=5.0)
+    assert all(r["policy_norm"] < 1e-5 for r in crowding_response(blind, expert))
+    with pytest.raises(ValueError, match="spacing=0.0"):
+        crowding_response(expert, expert, spacings=(0.0,))

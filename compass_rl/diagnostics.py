@@ -1,0 +1,88 @@
+"""Diagnostics that ask a trained policy one question each, against the expert.
+
+:func:`crowding_response`: a fleet already flying the command (every velocity at the
+target) on a jittered square lattice. The expert's label there is its repulsion (and
+cohesion) alone, so the question is whether the policy answers crowding from the relative
+positions it sees. Students trained with DAgger's β held near 1 answered with nothing:
+0.04 m/s^2 where the expert pushed 3.3 (README, the demo section).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModuleBase
+
+from compass_rl import keys
+from compass_rl.envs.dynamics import local_observation
+from compass_rl.headings import heading_to_velocity
+
+
+def cruising_lattice(*, spacing: float, side: int, heading: float, speed: float, r_c: float,
+                     jitter: float = 0.3, seed: int = 0) -> TensorDict:
+    """One fleet of ``side ** 2`` robots on a square lattice, every robot at the command.
+
+    Args:
+        spacing: lattice constant [m].
+        side: robots per row.
+        heading: commanded heading [deg], aeronautical; every velocity points there.
+        speed: commanded speed [m/s].
+        r_c: communication radius of the observation [m].
+        jitter: standard deviation of the position noise, as a fraction of ``spacing``.
+        seed: seed of the jitter.
+
+    Returns:
+        An env-style tensordict of batch ``[1]`` (free-text prompt index ``-1``, time 0).
+    """
+    if not (spacing > 0 and side >= 2 and r_c >= 0 and jitter >= 0):
+        raise ValueError(f"spacing={spacing}, side={side}, r_c={r_c}, jitter={jitter} are "
+                         "invalid: need spacing > 0, side >= 2, r_c >= 0 and jitter >= 0")
+    n = side * side
+    grid = torch.stack(torch.meshgrid(torch.arange(side, dtype=torch.float32),
+                                      torch.arange(side, dtype=torch.float32),
+                                      indexing="ij"), dim=-1).reshape(1, n, 2) * spacing
+    noise = torch.randn(1, n, 2, generator=torch.Generator().manual_seed(seed))
+    pos = grid + jitter * spacing * noise
+    heading_t = torch.full((1, n, 1), float(heading))
+    speed_t = torch.full((1, n, 1), float(speed))
+    vel = heading_to_velocity(heading_t.squeeze(-1), speed_t.squeeze(-1)).expand(1, n, 2).clone()
+    agents = TensorDict({
+        "observation": local_observation(pos, vel, r_c=r_c, sparse=False),
+        "position": pos, "velocity": vel, "target_heading": heading_t, "target_speed": speed_t,
+        "prompt_index": torch.full((1, n), -1, dtype=torch.long),
+    }, batch_size=(1, n))
+    return TensorDict({keys.AGENTS: agents, keys.TIME: torch.zeros(1, 1)}, batch_size=[1])
+
+
+@torch.no_grad()
+def crowding_response(policy: TensorDictModuleBase, expert: TensorDictModuleBase, *,
+                      spacings=(1.0, 2.0, 3.0), side: int = 8, heading: float = 90.0,
+                      speed: float = 5.0, r_c: float = 4.0, seed: int = 0) -> list[dict]:
+    """The policy's and the expert's accelerations on cruising lattices.
+
+    Args:
+        policy: writes ``("agents", "action")`` from the env's keys (for a language
+            policy, built for the free-text command of ``heading`` / ``speed``).
+        expert: the expert it imitates (writes ``("agents", "action")``).
+        spacings: lattice constants to probe [m].
+        side, heading, speed, r_c, seed: see :func:`cruising_lattice`.
+
+    Returns:
+        One row per spacing: ``expert_norm`` and ``policy_norm`` (mean acceleration norms,
+        m/s^2), ``cosine`` (median cosine between the two per robot) and ``ratio``
+        (``policy_norm / expert_norm``).
+    """
+    rows = []
+    for spacing in spacings:
+        td = cruising_lattice(spacing=spacing, side=side, heading=heading, speed=speed,
+                              r_c=r_c, seed=seed)
+        a = policy(td.clone()).get(keys.ACTION)
+        b = expert(td.clone()).get(keys.ACTION)
+        cos = torch.nn.functional.cosine_similarity(a, b, dim=-1)
+        expert_norm, policy_norm = float(b.norm(dim=-1).mean()), float(a.norm(dim=-1).mean())
+        rows.append({"spacing": float(spacing), "expert_norm": expert_norm,
+                     "policy_norm": policy_norm, "cosine": float(cos.median()),
+                     "ratio": policy_norm / expert_norm if expert_norm > 0 else math.nan})
+    return rows
