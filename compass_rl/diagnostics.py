@@ -4,7 +4,7 @@
 target) on a jittered square lattice. The expert's label there is its repulsion (and
 cohesion) alone, so the question is whether the policy answers crowding from the relative
 positions it sees. Students trained with DAgger's β held near 1 answered with nothing:
-0.04 m/s^2 where the expert pushed 3.3 (README, the demo section).
+0.03 m/s^2 where the expert pushed 4.2 on a 1 m lattice (README, the demo section).
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def cruising_lattice(*, spacing: float, side: int, heading: float, speed: float,
     pos = grid + jitter * spacing * noise
     heading_t = torch.full((1, n, 1), float(heading))
     speed_t = torch.full((1, n, 1), float(speed))
-    vel = heading_to_velocity(heading_t.squeeze(-1), speed_t.squeeze(-1)).expand(1, n, 2).clone()
+    vel = heading_to_velocity(heading_t.squeeze(-1), speed_t.squeeze(-1))
     agents = TensorDict({
         "observation": local_observation(pos, vel, r_c=r_c, sparse=False),
         "position": pos, "velocity": vel, "target_heading": heading_t, "target_speed": speed_t,

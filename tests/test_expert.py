@@ -14,7 +14,7 @@ from compass_rl.metrics import Trajectory, flock_metrics
 from tests.conftest import build_env
 
 
-#: The neighbour-only expert of the CPU demo (``recipes/config/dagger_bc.yaml``).
+#: The neighbour-only expert probed in README's demo section (not a default).
 LOCAL = ExpertConfig(k_cohesion=0.0, d_repulsion=3.5, local_radius=4.0)
 
 
