@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl.data import LazyMemmapStorage, SliceSampler, TensorDictReplayBuffer
+from torchrl.data import LazyMemmapStorage, RandomSampler, SliceSampler, TensorDictReplayBuffer
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
@@ -84,10 +84,15 @@ class BetaSchedule:
 
 def make_buffer(*, capacity: int, slice_steps: int, batch_slices: int, scratch_dir,
                 ) -> TensorDictReplayBuffer:
-    """A memory-mapped buffer of fleet-steps sampled as single-episode slices."""
+    """A memory-mapped buffer of fleet-steps sampled as single-episode slices
+    (``slice_steps=1``: independent fleet-steps, for a policy without recurrence)."""
+    if slice_steps < 1 or batch_slices < 1:
+        raise ValueError(f"slice_steps={slice_steps} and batch_slices={batch_slices} must both "
+                         "be >= 1")
+    sampler = (RandomSampler() if slice_steps == 1 else
+               SliceSampler(slice_len=slice_steps, traj_key=TRAJ_ID, strict_length=True))
     return TensorDictReplayBuffer(
-        storage=LazyMemmapStorage(capacity, scratch_dir=scratch_dir),
-        sampler=SliceSampler(slice_len=slice_steps, traj_key=TRAJ_ID, strict_length=True),
+        storage=LazyMemmapStorage(capacity, scratch_dir=scratch_dir), sampler=sampler,
         batch_size=slice_steps * batch_slices)
 
 

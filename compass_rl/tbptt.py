@@ -54,6 +54,8 @@ class SliceLoss(nn.Module):
         if p.stage != "oracle":  # the feedback of robots without any: the same at every step
             first = slices[:, 0]
             rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
+        if not p.z_changes:  # feed-forward: z (if any) is fixed per slice, one backbone call
+            return self._feed_forward(slices)
         for t in range(L):
             step = slices[:, t]
             if p.stage != "oracle":
@@ -81,6 +83,32 @@ class SliceLoss(nn.Module):
         if n_aux:
             self.last_aux = float(aux.detach()) / n_aux
             loss = loss + self.aux_weight * aux / n_aux
+        return loss
+
+
+    def _feed_forward(self, slices: TensorDictBase) -> torch.Tensor:
+        """The loss of a stage without recurrence (oracle, language): every step of the
+        ``[S, L]`` slices through the backbone at once (the same value as stepping through
+        them, measured 1.75x faster for 4 slices of 20 steps at N = 64 on 2 CPU cores)."""
+        p = self.policy
+        z, aux = None, None
+        if p.stage != "oracle":  # f at rest and a fixed program: z of the slice's first step
+            first = slices[:, 0]
+            rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
+            z = p.reason(rest, first.get(keys.PROMPT_INDEX), first)
+            if self.aux_weight > 0:
+                command = oracle_context(first.get(keys.TARGET_HEADING),
+                                         first.get(keys.TARGET_SPEED))
+                aux = (p.reader(z) - command).square().sum(-1).mean()
+            context = p.context(first, z).unsqueeze(1).expand(-1, slices.shape[1], -1, -1)
+        else:
+            context = p.context(slices, None)
+        pi = p.backbone.tokens(context, slices.get(keys.OBSERVATION), slices.get(keys.POSITION))
+        target = clip_norm(slices.get(keys.EXPERT_ACTION), self.a_max)
+        loss = (p.backbone.act(pi) - target).square().sum(-1).mean()
+        if aux is not None:
+            self.last_aux = float(aux.detach())
+            loss = loss + self.aux_weight * aux
         return loss
 
 

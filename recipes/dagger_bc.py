@@ -138,8 +138,11 @@ def main(cfg: DictConfig) -> None:
     rank_dir = f"rank{dist.rank}"
     shutil.rmtree(out_dir / "buffer" / rank_dir, ignore_errors=True)
     slice_steps = cfg.buffer.slice_reasoning_steps * cfg.env.reason_every
+    batch_slices = cfg.buffer.batch_slices
+    if cfg.stage == "oracle":  # no recurrence, no z: as many fleet-steps, each drawn alone
+        slice_steps, batch_slices = 1, batch_slices * slice_steps
     buffers = {n: make_buffer(capacity=cfg.buffer.capacity, slice_steps=slice_steps,
-                              batch_slices=cfg.buffer.batch_slices,
+                              batch_slices=batch_slices,
                               scratch_dir=out_dir / "buffer" / rank_dir / f"N{n}") for n in envs}
     store_feedback = cfg.stage == "loop"
     flown = balance_classes(train_prompts)  # every class as often (Hold has 13 prompts)

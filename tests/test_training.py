@@ -20,6 +20,7 @@ from compass_rl.dagger import BetaConfig, BetaSchedule, DAggerCollector, make_bu
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
+from compass_rl.envs.dynamics import clip_norm
 from compass_rl.flight import make_expert
 from compass_rl.modules import BACKBONES
 from compass_rl.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
@@ -115,6 +116,44 @@ def test_tbptt_gradients_cross_reasoning_steps_and_stop_at_the_slice_start(tiny,
                          scheduler=None, slice_steps=10, a_max=5.0)
     short.loss(buffer[:].reshape(4, 10)[:, :10].reshape(-1)).backward()
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in policy.feedback.parameters())
+
+
+def test_feed_forward_stages_score_every_step_at_once_as_stepping_would(tiny, prompts,
+                                                                        tmp_path):
+    programs = [tiny.prompt_ids(p.text) for p in prompts]
+    rows = {p.index: [i] for i, p in enumerate(prompts)}
+    language = build_policy(stage="language", policy_name="mast",
+                            policy_settings=small_settings("mast"), obs_dim=5, engine=tiny,
+                            programs=programs, rows=rows, context="command", reader_hidden=16)
+    oracle = build_policy(stage="oracle", policy_name="mast",
+                          policy_settings=small_settings("mast"), obs_dim=5)
+    for policy in (language, oracle):
+        buffer, _, _ = collect(policy, prompts, tmp_path / policy.stage, beta=0.5, steps=20)
+        batch = buffer[:]  # two 20-step episodes
+        slices = batch.reshape(2, 20)
+        z = None
+        if policy.stage == "language":
+            first = slices[:, 0]
+            rest = policy.rest_feedback(first.get(keys.POSITION),
+                                        first.get(keys.PROMPT_INDEX).shape)
+            z = policy.reason(rest, first.get(keys.PROMPT_INDEX), first)
+        stepped = 0.0
+        for t in range(20):  # the reference: one backbone call per step
+            step = slices[:, t]
+            pi = policy.backbone.tokens(policy.context(step, z), step.get(keys.OBSERVATION),
+                                        step.get(keys.POSITION))
+            target = clip_norm(step.get(keys.EXPERT_ACTION), 5.0)
+            stepped = stepped + (policy.backbone.act(pi) - target).square().sum(-1).mean() / 20
+        loss = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)(batch)
+        assert torch.allclose(loss, stepped, rtol=1e-5), policy.stage
+        loss.backward()
+        assert all(q.grad is not None for q in policy.backbone.parameters())
+    # the oracle's buffer draws fleet-steps one by one, from both episodes
+    steps = make_buffer(capacity=100, slice_steps=1, batch_slices=40, scratch_dir=tmp_path / "s")
+    steps.extend(batch)
+    assert set(steps.sample()["traj_id"].tolist()) == {0, 1}
+    with pytest.raises(ValueError, match="batch_slices=0"):
+        make_buffer(capacity=100, slice_steps=20, batch_slices=0, scratch_dir=tmp_path / "bad")
 
 
 def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):
@@ -239,8 +278,9 @@ def _weights(path):
 
 
 @pytest.mark.slow
-def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path):
-    common = ("stage=language", "train.epochs=4", "checkpoint.every=2", "eval.every=2")
+@pytest.mark.parametrize("stage", ["oracle", "language"])  # step sampler, slice sampler
+def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path, stage):
+    common = (f"stage={stage}", "train.epochs=4", "checkpoint.every=2", "eval.every=2")
     whole = run(recipe_args(tmp_path / "whole", tmp_path / "traces", *common))
     assert whole.returncode == 0, whole.stderr[-3000:]
     killed_dir = tmp_path / "killed"

@@ -114,7 +114,7 @@ buffer:
   capacity: 20000
   # reasoning steps per TBPTT slice (slice = this x env.reason_every control steps)
   slice_reasoning_steps: 2
-  # slices per update
+  # slices per update (stage=oracle draws as many fleet-steps one by one: no recurrence)
   batch_slices: 4
 
 train:
