@@ -4,7 +4,8 @@
 target) on a jittered square lattice. The expert's label there is its repulsion (and
 cohesion) alone, so the question is whether the policy answers crowding from the relative
 positions it sees. Students trained with DAgger's β held near 1 answered with nothing:
-0.03 m/s^2 where the expert pushed 4.2 on a 1 m lattice (README, the demo section).
+0.03 m/s^2 where the expert pushed 4.2 on a 1 m lattice; the oracle stage trained on
+independent fleet-steps answers 2.3 (README, Metrics).
 """
 
 from __future__ import annotations
