@@ -49,67 +49,67 @@ class SliceLoss(nn.Module):
         L = self.slice_steps
         slices = batch.reshape(-1, L)
         p = self.policy
-        z = pi = None
-        total, aux, n_aux = 0.0, 0.0, 0
-        if p.stage != "oracle":  # the feedback of robots without any: the same at every step
-            first = slices[:, 0]
-            rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
         if not p.z_changes:  # feed-forward: z (if any) is fixed per slice, one backbone call
             return self._feed_forward(slices)
+        first = slices[:, 0]  # the feedback of robots without any: the same at every step
+        rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
+        z = pi = None
+        total, aux, n_aux = 0.0, 0.0, 0
         for t in range(L):
             step = slices[:, t]
-            if p.stage != "oracle":
-                prompt = step.get(keys.PROMPT_INDEX)
-                fresh = False
-                if t == 0:
-                    f = step.get(keys.FEEDBACK) if p.stage == "loop" else rest
-                    z, fresh = p.reason(f, prompt, step), True
-                elif p.z_changes:  # with f at rest and a fixed program z stays what it was
-                    reason = p.is_reasoning_step(step.get(keys.TIME))
-                    if bool(reason.any()):
-                        f = p.feedback.adapt(pi) if p.stage == "loop" else rest
-                        z = torch.where(reason[:, None, None], p.reason(f, prompt, step), z)
-                        fresh = True
-                if fresh and self.aux_weight > 0:
-                    command = oracle_context(step.get(keys.TARGET_HEADING),
-                                             step.get(keys.TARGET_SPEED))
-                    aux = aux + (p.reader(z) - command).square().sum(-1).mean()
-                    n_aux += 1
-            pi = p.backbone.tokens(p.context(step, z), step.get(keys.OBSERVATION),
-                                   step.get(keys.POSITION))
-            target = clip_norm(step.get(keys.EXPERT_ACTION), self.a_max)
-            total = total + (p.backbone.act(pi) - target).square().sum(-1).mean()
+            prompt = step.get(keys.PROMPT_INDEX)
+            fresh = False
+            if t == 0:
+                f = step.get(keys.FEEDBACK) if p.stage == "loop" else rest
+                z, fresh = p.reason(f, prompt, step), True
+            else:
+                reason = p.is_reasoning_step(step.get(keys.TIME))
+                if bool(reason.any()):
+                    f = p.feedback.adapt(pi) if p.stage == "loop" else rest
+                    z = torch.where(reason[:, None, None], p.reason(f, prompt, step), z)
+                    fresh = True
+            if fresh and self.aux_weight > 0:
+                aux = aux + self._aux_error(step, z)
+                n_aux += 1
+            pi, error = self._bc_error(step, p.context(step, z))
+            total = total + error
         loss = total / L
         if n_aux:
             self.last_aux = float(aux.detach()) / n_aux
             loss = loss + self.aux_weight * aux / n_aux
         return loss
 
-
     def _feed_forward(self, slices: TensorDictBase) -> torch.Tensor:
         """The loss of a stage without recurrence (oracle, language): every step of the
         ``[S, L]`` slices through the backbone at once (the same value as stepping through
         them, measured 1.75x faster for 4 slices of 20 steps at N = 64 on 2 CPU cores)."""
         p = self.policy
-        z, aux = None, None
-        if p.stage != "oracle":  # f at rest and a fixed program: z of the slice's first step
-            first = slices[:, 0]
-            rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
-            z = p.reason(rest, first.get(keys.PROMPT_INDEX), first)
-            if self.aux_weight > 0:
-                command = oracle_context(first.get(keys.TARGET_HEADING),
-                                         first.get(keys.TARGET_SPEED))
-                aux = (p.reader(z) - command).square().sum(-1).mean()
-            context = p.context(first, z).unsqueeze(1).expand(-1, slices.shape[1], -1, -1)
-        else:
-            context = p.context(slices, None)
-        pi = p.backbone.tokens(context, slices.get(keys.OBSERVATION), slices.get(keys.POSITION))
-        target = clip_norm(slices.get(keys.EXPERT_ACTION), self.a_max)
-        loss = (p.backbone.act(pi) - target).square().sum(-1).mean()
-        if aux is not None:
+        if p.stage == "oracle":
+            _, loss = self._bc_error(slices, p.context(slices, None))
+            return loss
+        first = slices[:, 0]  # f at rest and a fixed program: z of the slice's first step
+        rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
+        z = p.reason(rest, first.get(keys.PROMPT_INDEX), first)
+        context = p.context(first, z).unsqueeze(1).expand(-1, slices.shape[1], -1, -1)
+        _, loss = self._bc_error(slices, context)
+        if self.aux_weight > 0:
+            aux = self._aux_error(first, z)
             self.last_aux = float(aux.detach())
             loss = loss + self.aux_weight * aux
         return loss
+
+    def _bc_error(self, td: TensorDictBase, context: torch.Tensor):
+        """π and the mean squared error of the backbone's accelerations against the
+        expert's labels (norm-clipped to ``a_max``, as executed) for the states ``td``."""
+        p = self.policy
+        pi = p.backbone.tokens(context, td.get(keys.OBSERVATION), td.get(keys.POSITION))
+        target = clip_norm(td.get(keys.EXPERT_ACTION), self.a_max)
+        return pi, (p.backbone.act(pi) - target).square().sum(-1).mean()
+
+    def _aux_error(self, td: TensorDictBase, z: torch.Tensor) -> torch.Tensor:
+        """The reader's mean squared error against the commanded velocity of ``td``."""
+        command = oracle_context(td.get(keys.TARGET_HEADING), td.get(keys.TARGET_SPEED))
+        return (self.policy.reader(z) - command).square().sum(-1).mean()
 
 
 class TBPTTTrainer:
