@@ -18,20 +18,27 @@ install: $(STAMP)
 
 # The main job on the embedded default (engine=smollm2, 2 CPU cores: see README "The
 # demo" for the measured wall time): the three training stages, each evaluated on the same
-# test flights (test-split prompts never trained on), the side-by-side table, and a flight
-# of the language-stage checkpoint. The oracle takes 50 updates per epoch (89 % one
-# fragment on 38 test flights against 82 % with 25, measured); the later stages start DAgger
-# at beta 0.5 (from beta 1 the language stage lost the oracle's lattice, measured), the loop
+# 38 test flights (16 test-split prompts per class, never trained on; Hold has 6), the
+# side-by-side table, and a flight of the language-stage checkpoint. Every stage imitates
+# the neighbour-only expert (the recipe's default `expert=neighbour`; measured: 38 of 38
+# oracle flights whole against 34 of 38 with `expert=paper`). The oracle takes 50 updates
+# per epoch (89 % against 82 % with 25, measured with the paper's expert). The later stages
+# keep the oracle's backbone fixed (`train.freeze_backbone=true`: fine-tuning it on misread
+# flights split 4 of 38 flights against 1 of 38 frozen, measured) and start DAgger at beta
+# 0.5 (from beta 1 the language stage lost the oracle's lattice, measured); the loop learns
 # at lr 1e-4 (3e-4 drifted: 16.9 deg, stop 0.8 m/s). Everything lands in outputs/demo/.
 DEMO := outputs/demo
+TEST_FLIGHTS := data.test_prompts_per_class=16
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40 \
-		train.updates_per_epoch=50
+		train.updates_per_epoch=50 $(TEST_FLIGHTS)
 	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=10 train.lr=3e-4 \
-		dagger.start=0.5 init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/language
+		dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) \
+		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/language
 	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 train.epochs=2 train.lr=1e-4 \
 		train.updates_per_epoch=10 buffer.batch_slices=2 dagger.start=0.5 \
+		train.freeze_backbone=true $(TEST_FLIGHTS) \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
 	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/language $(DEMO)/loop --out $(DEMO)/metrics.json
 	$(PY) recipes/fly.py checkpoint=$(DEMO)/language/checkpoints/last.pt command="head southeast" \

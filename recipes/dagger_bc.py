@@ -49,6 +49,9 @@ def main(cfg: DictConfig) -> None:
     if cfg.collector.workers < 0:
         raise SystemExit(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
                          "in this process) or the number of collector processes")
+    if cfg.train.freeze_backbone and (cfg.stage == "oracle" or not (cfg.init_from or cfg.resume)):
+        raise SystemExit("train.freeze_backbone=true keeps a trained backbone: use it with "
+                         "stage=language or loop and init_from=<an earlier stage's checkpoint>")
     dist = init_distributed(cfg.distributed.backend)  # rank 0 of 1 without torchrun
     main_rank = dist.is_main
     progress = cfg.progress and main_rank
@@ -58,7 +61,8 @@ def main(cfg: DictConfig) -> None:
     policy_settings = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "name"}
     env_keys = {"dt": cfg.env.dt, "a_max": cfg.env.a_max, "r_c": cfg.env.r_c,
                 "density": cfg.env.density, "init_speed": cfg.env.init_speed}
-    expert_config = dataclass_from_mapping(ExpertConfig, OmegaConf.to_container(cfg.expert))
+    expert_config = dataclass_from_mapping(
+        ExpertConfig, {k: v for k, v in OmegaConf.to_container(cfg.expert).items() if k != "name"})
     beta = BetaSchedule(dataclass_from_mapping(BetaConfig, OmegaConf.to_container(cfg.dagger)))
     corpus = build_corpus(cfg.data.corpus_seed)
     classes = list(cfg.data.classes)
@@ -69,12 +73,14 @@ def main(cfg: DictConfig) -> None:
     test_prompts = draw_prompts(corpus, classes=classes, split="test",
                                 per_class=cfg.data.test_prompts_per_class, seed=cfg.seed)
     fingerprint = {"stage": cfg.stage, "policy": OmegaConf.to_container(cfg.policy),
+                   "expert": OmegaConf.to_container(cfg.expert),
                    "classes": classes, "prompts_per_class": cfg.data.prompts_per_class,
                    "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
                    "engine": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.engine),
                    "traces": None if cfg.stage == "oracle" else OmegaConf.to_container(cfg.traces),
                    "context": None if cfg.stage == "oracle" else cfg.context,
                    "feedback_rest": None if cfg.stage == "oracle" else cfg.train.feedback_rest,
+                   "freeze_backbone": cfg.train.freeze_backbone,
                    "world_size": dist.world_size}
     resumed = load_checkpoint(ckpt_path, fingerprint=fingerprint) if cfg.resume else None
     if not cfg.resume and ckpt_path.exists():
@@ -112,16 +118,23 @@ def main(cfg: DictConfig) -> None:
                                         for p in train_prompts + val_prompts + test_prompts},
                           rose=cfg.traces.rose, cue=cfg.traces.cue,
                           feedback_rest=cfg.train.feedback_rest)
-    skipped = []
+    skipped, source = [], None
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)
+        source = load_checkpoint(cfg.init_from)["fingerprint"]
         if main_rank:
             print(f"initialised from {cfg.init_from}; not taken: {skipped}", file=sys.stderr)
+    if cfg.train.freeze_backbone:  # only g, the reader (and psi) learn; BC still flows through
+        # an oracle backbone takes the command: z can enter it only through the reader
+        if source is not None and (source["context"] or "command") != cfg.context:
+            raise SystemExit(f"train.freeze_backbone=true needs a backbone trained for "
+                             f"context={cfg.context}, and {cfg.init_from} does not hold one: "
+                             "use context=command or freeze_backbone=false")
+        policy.backbone.requires_grad_(False)
     # A fresh reasoner (not resumed, not taken from an earlier language stage) is calibrated
     # and its reader pretrained; a taken one keeps the statistics its reader was fitted on.
     fresh_reasoner = not cfg.init_from or "reasoner.z_mean" in skipped
-    if (cfg.stage == "loop" and cfg.init_from and resumed is None
-            and load_checkpoint(cfg.init_from)["fingerprint"]["stage"] == "language"):
+    if cfg.stage == "loop" and source is not None and source["stage"] == "language":
         policy.feedback.start_silent()  # continue the language stage exactly: f = 0 at first
     if cfg.stage != "oracle" and resumed is None and fresh_reasoner:
         calibrate_reasoner(policy)

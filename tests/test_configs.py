@@ -6,6 +6,9 @@ from pathlib import Path
 import pytest
 from hydra import compose, initialize_config_dir
 
+from compass_rl.config import ExpertConfig
+from compass_rl.expert import EXPERTS
+from compass_rl.flight import dataclass_from_mapping
 from compass_rl.modules import BACKBONES
 
 CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config"
@@ -29,15 +32,25 @@ def test_paper_scale_config_composes():
             cfg.train.epochs, cfg.train.lr, cfg.stage) == ("qwen3-1.7b", 27, 64, 160, 200, 1e-4,
                                                            "loop")
     assert list(cfg.env.team_sizes) == [32, 64] and cfg.policy.name == "mast"
+    assert cfg.expert.name == "paper"
     assert len(cfg.data.classes) == 7 and cfg.data.prompts_per_class is None
 
 
 @pytest.mark.parametrize("group, choices", [("engine", {"tiny", "smollm2", "qwen3-0.6b",
                                                          "qwen3-1.7b", "qwen3-4b", "hf"}),
-                                            ("policy", set(BACKBONES))])
+                                            ("policy", set(BACKBONES)),
+                                            ("expert", set(EXPERTS))])
 def test_config_groups_offer_the_registered_choices(group, choices):
     assert {p.stem for p in (CONFIG / group).glob("*.yaml")} == choices
     for choice in choices:
         with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
             cfg = compose(config_name="dagger_bc", overrides=[f"{group}={choice}"])
         assert cfg[group].name == choice
+
+
+@pytest.mark.parametrize("name", sorted(EXPERTS))
+def test_expert_yaml_holds_the_registered_gains(name):
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc", overrides=[f"expert={name}"])
+    gains = {k: v for k, v in cfg.expert.items() if k != "name"}
+    assert dataclass_from_mapping(ExpertConfig, gains) == EXPERTS[name]

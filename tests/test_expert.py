@@ -8,14 +8,14 @@ from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
-from compass_rl.expert import CentralizedExpert, expert_acceleration
+from compass_rl.expert import EXPERTS, CentralizedExpert, expert_acceleration
 from compass_rl.flight import fly, make_expert
 from compass_rl.metrics import Trajectory, flock_metrics
 from tests.conftest import build_env
 
 
-#: The neighbour-only expert probed in README's demo section (not a default).
-LOCAL = ExpertConfig(k_cohesion=0.0, d_repulsion=3.5, local_radius=4.0)
+#: The neighbour-only expert the recipe's default labels with.
+LOCAL = EXPERTS["neighbour"]
 
 
 def _flight(n_agents, *, stop_at=None, duration=60.0, seed=0, expert=ExpertConfig()):

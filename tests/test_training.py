@@ -316,6 +316,33 @@ def test_bad_runs_fail_clearly_and_overwrite_nothing(tmp_path):
 
 
 @pytest.mark.slow
+def test_a_frozen_backbone_keeps_the_oracle_and_the_reader_learns(tmp_path):
+    oracle = run(recipe_args(tmp_path / "oracle", tmp_path / "traces", "stage=oracle",
+                             "train.epochs=1"))
+    assert oracle.returncode == 0, oracle.stderr[-3000:]
+    start = f"init_from={tmp_path / 'oracle/checkpoints/last.pt'}"
+    frozen = run(recipe_args(tmp_path / "language", tmp_path / "traces", "stage=language",
+                             "context=command", "train.epochs=1", "train.freeze_backbone=true",
+                             start))
+    assert frozen.returncode == 0, frozen.stderr[-3000:]
+    before, after = _weights(tmp_path / "oracle/checkpoints/last.pt"), _weights(
+        tmp_path / "language/checkpoints/last.pt")
+    backbone = [k for k in before if k.startswith("backbone.")]
+    assert backbone and all(torch.equal(before[k], after[k]) for k in backbone)
+    # the optimiser holds g, the reader and psi, and nothing of the backbone
+    groups = load_checkpoint(tmp_path / "language/checkpoints/last.pt")["optimizer"]["param_groups"]
+    learned = [k for k in after if k.split(".")[0] in ("reader", "feedback") or k == "reasoner.goal"]
+    assert sum(len(g["params"]) for g in groups) == len(learned)
+    # nothing to keep: the oracle stage, no init_from, or a backbone init_from cannot fill
+    for extra, message in ((("stage=oracle", start), "stage=language or loop"),
+                           (("stage=language",), "init_from="),
+                           (("stage=language", "context=latent", start), "does not hold")):
+        bad = run(recipe_args(tmp_path / "bad", tmp_path / "traces", "train.epochs=1",
+                              "train.freeze_backbone=true", *extra))
+        assert bad.returncode != 0 and message in bad.stderr, bad.stderr[-2000:]
+
+
+@pytest.mark.slow
 def test_readme_training_commands_run(tmp_path):
     """The README's training block, verbatim but on the tiny engine, small and short."""
     readme = (ROOT / "README.md").read_text()

@@ -6,6 +6,9 @@ defaults:
   - engine: smollm2
   # backbone: mast | gnn | mlp | nocomm (ablation: r_c = 0) | language_only (ablation)
   - policy: mast
+  # expert that labels every state: neighbour (every term observable at r_c) | paper (the
+  # paper's centralised oracle)
+  - expert: neighbour
   - _self_
 
 # oracle (true command as context) | language (z with f = 0) | loop (full feedback loop)
@@ -77,24 +80,6 @@ env:
   # initial velocity components uniform in [-init_speed, init_speed] [m/s]
   init_speed: 5.0
 
-expert:
-  # alignment gain [1/s]
-  k_align: 1.0
-  # tracking gain [1/s]
-  k_track: 1.0
-  # cohesion pull at the nominal rim [m/s^2]
-  k_cohesion: 0.25
-  # peak repulsion [m/s^2]
-  k_repulsion: 6.0
-  # repulsion range [m]
-  d_repulsion: 3.0
-  # density of the nominal fleet radius [robots per m^2]
-  density: 0.25
-  # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
-  cohesion_radius: 0.0
-  # neighbourhood of the alignment and cohesion means [m] (0: the fleet, the paper)
-  local_radius: 0.0
-
 dagger:
   # beta of the first epoch (1: the expert flies)
   start: 1.0
@@ -130,6 +115,9 @@ train:
   grad_clip: 1.0
   # width of the feedback adapter's hidden layer
   feedback_hidden: 256
+  # keep the backbone of init_from fixed (stage language or loop): g, the reader and psi
+  # learn, the BC loss reaches them through it; false: the backbone learns too (the paper)
+  freeze_backbone: false
   # AdamW learning rate of the feedback adapter psi (cosine-annealed like train.lr)
   feedback_lr: 1.0e-5
   # text whose last token's embedding f rests at: f = rest + psi(pi), and f = rest in the

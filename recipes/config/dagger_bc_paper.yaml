@@ -4,6 +4,8 @@ defaults:
   - dagger_bc
   # the paper's reasoning engine, read at ell = 27
   - override engine: qwen3-1.7b
+  # the paper's centralised oracle
+  - override expert: paper
   - _self_
 
 # the full loop
