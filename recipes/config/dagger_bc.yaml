@@ -130,7 +130,7 @@ train:
   # weight of the auxiliary loss: reader(z) against the commanded velocity (0: off)
   aux_weight: 10.0
   # updates of g and the reader on the auxiliary task alone before the first flight (200:
-  # 12 of 32 moving test flights misread by > 10 deg, 1000: 7, measured; ~6 min on SmolLM2)
+  # 11 of 32 moving test flights misread by > 10 deg, 1000: 7, measured; ~6 min on SmolLM2)
   reader_pretrain_steps: 1000
   # AdamW learning rate of that pretraining
   reader_lr: 1.0e-3
