@@ -1,4 +1,4 @@
-"""One COMPASS flight at N = 1024 for 30 s on SmolLM2, broken down by component.
+"""One COMPASS flight at N = 1024 for 30 s on SmolLM2, float32 against bfloat16.
 
     python benchmarks/closed_loop.py                        # smollm2, N = 1024, 30 s
     python benchmarks/closed_loop.py --engine tiny --robots 64 --duration 5
@@ -10,13 +10,17 @@ they are the untrained initial ones. Each robot reads one of ``--traces`` progra
 wrapped prompt, ``--trace-tokens`` trace tokens, the cue). Rows: prefix computation (the
 programs through the first ℓ layers, once), latent updates (the two-token steps), the
 backbone (MAST tokens + action head), the env, and the rest of the policy (reader, ψ,
-bookkeeping). Baseline: the budget of 600 s on this machine's 2 CPU cores. The last line
-is ``closed_loop_N1024_30s_seconds=<s>`` (N and duration as flown).
+bookkeeping), the rollout overhead. The same flight runs once per ``--dtypes`` entry
+(``engine.dtype`` and ``compute_dtype`` both set to it), the first being the baseline, in
+one process. Last lines: the real-time factor of each (simulated s / wall s of the flight),
+``closed_loop_N1024_30s_seconds=<s>`` of the last dtype (prefix included) and
+``closed_loop_N1024_30s_bf16_speedup_vs_fp32=<x>``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 import time
 
@@ -29,9 +33,8 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.flight import fly
 from compass_rl.modules import unique_programs
+from compass_rl.precision import cpu_flags
 from compass_rl.training import build_policy
-
-BUDGET_S = 600.0
 
 
 def timed(fn, totals: dict, name: str):
@@ -46,28 +49,10 @@ def timed(fn, totals: dict, name: str):
     return wrapper
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--engine", default="smollm2")
-    parser.add_argument("--robots", type=int, default=1024)
-    parser.add_argument("--duration", type=float, default=30.0, help="seconds of flight")
-    parser.add_argument("--traces", type=int, default=1, help="distinct programs in the fleet")
-    parser.add_argument("--trace-tokens", type=int, default=0,
-                        help="trace tokens per program (the default config has none)")
-    parser.add_argument("--threads", type=int, default=None)
-    args = parser.parse_args(argv)
-    if args.robots < 1 or args.duration <= 0 or args.traces < 1 or args.trace_tokens < 0:
-        raise SystemExit("--robots and --traces must be >= 1, --duration > 0, "
-                         "--trace-tokens >= 0")
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    torch.manual_seed(0)
+def flight(args, dtype: str) -> dict:
+    """Seconds per component of one flight with the LM and the learned modules in ``dtype``."""
     totals: dict[str, float] = {}
-    t0 = time.perf_counter()
-    engine = make_engine(engine_config(args.engine))
-    t_engine = time.perf_counter() - t0
-
-    # the programs: wrapped prompt ‖ trace ‖ cue, as the recipe builds them
+    engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=dtype))
     gen = torch.Generator().manual_seed(0)
     vocab = engine.model.get_input_embeddings().weight.shape[0]
     prompt = engine.prompt_ids("go east")
@@ -80,10 +65,9 @@ def main(argv=None) -> None:
     t0 = time.perf_counter()
     policy = build_policy(stage="loop", policy_name="mast", policy_settings={}, obs_dim=OBS_DIM,
                           engine=engine, programs=programs, rows=rows, context="command",
-                          reader_anchors=8, feedback_rest=".")
+                          reader_anchors=8, feedback_rest=".", compute_dtype=dtype)
     totals["prefix computation"] = time.perf_counter() - t0
     policy.eval()
-
     env = make_env(config=EnvConfig(n_agents=args.robots, batch_size=1), schedule=schedule)
     policy.reasoner.step = timed(policy.reasoner.step, totals, "latent updates")
     policy.backbone.tokens = timed(policy.backbone.tokens, totals, "backbone")
@@ -94,29 +78,69 @@ def main(argv=None) -> None:
     rollout = fly(env, policy, duration=args.duration)
     t_flight = time.perf_counter() - t0
     env.close()
-    steps = rollout.shape[1]
-    reasoning = -(-steps // policy.reason_every)
     totals["rest of the policy"] = (totals.pop("policy") - totals["latent updates"]
                                     - totals["backbone"])
-    total = totals["prefix computation"] + t_flight
+    totals["rollout overhead (torchrl, tensordicts)"] = t_flight - sum(
+        totals[k] for k in totals if k != "prefix computation")
+    totals["total"] = totals["prefix computation"] + t_flight
+    totals["steps"] = rollout.shape[1]
+    totals["programs"] = (len(programs), len(programs[0]))
+    totals["ell"] = engine.ell
+    return totals
 
-    print(f"engine {engine.config.name} (ell={engine.ell}), N = {args.robots}, "
-          f"{args.duration:g} s: {steps} control and {reasoning} reasoning steps, "
-          f"{len(programs)} program(s) of {len(programs[0])} tokens, "
-          f"{torch.get_num_threads()} threads (engine load {t_engine:.1f} s, not counted); "
-          f"baseline: the {BUDGET_S:.0f} s budget")
-    print("| component | seconds | per step | share | of the budget |\n|---|---|---|---|---|")
-    per = {"prefix computation": 1, "latent updates": reasoning, "backbone": steps, "env": steps,
-           "rest of the policy": steps}
-    for name in ("prefix computation", "latent updates", "backbone", "env", "rest of the policy"):
-        t = totals[name]
-        print(f"| {name} | {t:.1f} | {t / per[name] * 1e3:.1f} ms | {t / total:.0%} | "
-              f"{t / BUDGET_S:.3f} |")
-    other = t_flight - sum(totals[k] for k in totals if k != "prefix computation")
-    print(f"| rollout overhead (torchrl, tensordicts) | {other:.1f} | {other / steps * 1e3:.1f} ms"
-          f" | {other / total:.0%} | {other / BUDGET_S:.3f} |")
-    print(f"| total | {total:.1f} | - | 100% | {total / BUDGET_S:.3f} |")
-    print(f"closed_loop_N{args.robots}_{args.duration:g}s_seconds={total:.1f}")
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--engine", default="smollm2")
+    parser.add_argument("--robots", type=int, default=1024)
+    parser.add_argument("--duration", type=float, default=30.0, help="seconds of flight")
+    parser.add_argument("--traces", type=int, default=1, help="distinct programs in the fleet")
+    parser.add_argument("--trace-tokens", type=int, default=0,
+                        help="trace tokens per program (the default config has none)")
+    parser.add_argument("--dtypes", default="float32,bfloat16",
+                        help="comma-separated; the first is the baseline")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    if args.robots < 1 or args.duration <= 0 or args.traces < 1 or args.trace_tokens < 0:
+        raise SystemExit("--robots and --traces must be >= 1, --duration > 0, "
+                         "--trace-tokens >= 0")
+    dtypes = args.dtypes.split(",")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    runs = {d: flight(args, d) for d in dtypes}
+    first = runs[dtypes[0]]
+    steps = first["steps"]
+    reasoning = -(-steps // 10)
+    n_prog, n_tok = first["programs"]
+    print(f"engine {args.engine} (ell={first['ell']}), N = {args.robots}, {args.duration:g} s: "
+          f"{steps} control and {reasoning} reasoning steps, {n_prog} program(s) of {n_tok} "
+          f"tokens, {torch.get_num_threads()} threads, CPU {cpu_flags()}; engine load not "
+          f"counted; baseline: {dtypes[0]} in the same process")
+    print("| component | " + " | ".join(f"{d} s (per step)" for d in dtypes) + " |")
+    print("|---|" + "---|" * len(dtypes))
+    per = {"prefix computation": 1, "latent updates": reasoning}
+    for name in ("prefix computation", "latent updates", "backbone", "env", "rest of the policy",
+                 "rollout overhead (torchrl, tensordicts)", "total"):
+        cells = []
+        for d in dtypes:
+            t = runs[d][name]
+            n = per.get(name, steps)
+            cells.append(f"{t:.1f}" + ("" if name in ("total", "prefix computation")
+                                       else f" ({t / n * 1e3:.1f} ms)"))
+        print(f"| {name} | " + " | ".join(cells) + " |")
+    rtf = {d: args.duration / (runs[d]["total"] - runs[d]["prefix computation"]) for d in dtypes}
+    print("| real-time factor (flight s / wall s, prefix excluded) | "
+          + " | ".join(f"{rtf[d]:.2f}" for d in dtypes) + " |")
+    tag = f"closed_loop_N{args.robots}_{args.duration:g}s"
+    for d in dtypes:
+        print(f"{tag}_{d}_real_time_factor={rtf[d]:.2f}")
+    last = dtypes[-1]
+    print(f"{tag}_seconds={runs[last]['total']:.1f}")
+    if len(dtypes) > 1:
+        short = {"bfloat16": "bf16", "float32": "fp32", "float16": "fp16"}
+        print(f"{tag}_{short.get(last, last)}_speedup_vs_{short.get(dtypes[0], dtypes[0])}="
+              f"{first['total'] / runs[last]['total']:.2f}")
 
 
 if __name__ == "__main__":

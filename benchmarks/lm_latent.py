@@ -9,8 +9,10 @@ two-token step against the cached prefix (no gradient, as executed on a robot; f
 backward as in training shown too), and the prefix cache's memory when every robot reads
 its own program and when ``--shared`` programs are shared by the fleet (deduplicated)
 against one cache row per robot. Prefixes are the engine's real wrapped prompt followed by
-random trace tokens (timing does not depend on their content). One process, one table; the
-last line is ``latent_update_speedup_vs_full_forward=<ratio>``.
+random trace tokens (timing does not depend on their content). Every measure runs once per
+``--dtypes`` entry (``engine.dtype``), in one process, one table. The last lines are
+``latent_update_speedup_vs_full_forward=<ratio>`` (in the last dtype) and
+``latent_update_bfloat16_speedup_vs_float32=<ratio>`` (the cached update, no grad).
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import torch
 
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
+from compass_rl.precision import cpu_flags
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -34,19 +37,10 @@ def _best_of(fn, repeats: int) -> float:
     return best
 
 
-def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--engine", default="smollm2")
-    parser.add_argument("--ell", type=int, default=None, help="extraction depth; default L")
-    parser.add_argument("--robots", type=int, default=64)
-    parser.add_argument("--prefix", type=int, default=200, help="tokens of P ‖ T")
-    parser.add_argument("--shared", type=int, default=8, help="distinct programs when shared")
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--threads", type=int, default=None)
-    args = parser.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    engine = make_engine(dataclasses.replace(engine_config(args.engine), ell=args.ell))
+def measure(args, dtype: str) -> dict:
+    """Timings and memory of the latent update with the LM in ``dtype``."""
+    engine = make_engine(dataclasses.replace(engine_config(args.engine), ell=args.ell,
+                                             dtype=dtype))
     reasoner = LMReasoner(engine=engine)
     prompt = engine.prompt_ids("go east")
     if len(prompt) >= args.prefix:
@@ -62,44 +56,79 @@ def main(argv=None) -> None:
     own = programs(args.robots)
     f = torch.randn(args.robots, engine.hidden_size, generator=gen) * 0.1
     index = torch.arange(args.robots)
+    out = {"name": f"{engine.config.name}, ell={engine.ell}/{engine.num_layers}"}
     t0 = time.perf_counter()
     reasoner.set_programs(own)
-    t_prefix = time.perf_counter() - t0
-    own_bytes = reasoner.prefix.nbytes
-
+    out["prefix"] = time.perf_counter() - t0
+    out["own_bytes"] = reasoner.prefix.nbytes
     with torch.no_grad():
-        t_full = _best_of(lambda: reasoner.full_forward(f, own), max(1, args.repeats - 1))
-        t_step = _best_of(lambda: reasoner.step(f, index), args.repeats)
-        err = float((reasoner.step(f, index) - reasoner.full_forward(f, own)).abs().max())
+        out["full"] = _best_of(lambda: reasoner.full_forward(f, own), max(1, args.repeats - 1))
+        out["step"] = _best_of(lambda: reasoner.step(f, index), args.repeats)
+        out["err"] = float((reasoner.step(f, index) - reasoner.full_forward(f, own)).abs().max())
+        shared_index = torch.arange(args.robots) % args.shared
+        reasoner.set_programs(own[: args.shared])
+        out["shared_step"] = _best_of(lambda: reasoner.step(f, shared_index), args.repeats)
+        reasoner.set_programs(own)
     f_grad = f.clone().requires_grad_(True)
 
     def train_step():
         reasoner.step(f_grad, index).square().mean().backward()
 
-    t_train = _best_of(train_step, args.repeats)
+    out["train"] = _best_of(train_step, args.repeats)
+    shared, shared_rows = unique_programs([p for p in programs(args.shared)
+                                           for _ in range(args.robots // args.shared)])
+    out["dedup_bytes"] = reasoner.encode(shared).nbytes
+    out["per_robot_bytes"] = out["dedup_bytes"] * len(shared_rows) // len(shared)
+    return out
 
-    shared, shared_index = unique_programs([p for p in programs(args.shared)
-                                            for _ in range(args.robots // args.shared)])
-    dedup_bytes = reasoner.encode(shared).nbytes
-    per_robot_bytes = dedup_bytes * len(shared_index) // len(shared)
 
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--engine", default="smollm2")
+    parser.add_argument("--ell", type=int, default=None, help="extraction depth; default L")
+    parser.add_argument("--robots", type=int, default=64)
+    parser.add_argument("--prefix", type=int, default=200, help="tokens of P ‖ T")
+    parser.add_argument("--shared", type=int, default=8, help="distinct programs when shared")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--dtypes", default="float32,bfloat16",
+                        help="comma-separated engine dtypes; the first is the dtype baseline")
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dtypes = args.dtypes.split(",")
+    runs = {d: measure(args, d) for d in dtypes}
+    base = runs[dtypes[0]]
     mib = 2 ** 20
-    name = f"{engine.config.name}, ell={engine.ell}/{engine.num_layers}"
-    print(f"engine {name}, {args.robots} robots, {args.prefix}-token prefixes, "
-          f"{torch.get_num_threads()} threads; baseline: full forward of the program")
-    print("| measure | value | ratio vs baseline |\n|---|---|---|")
-    print(f"| full forward [P‖T‖f‖g] (baseline) | {t_full * 1e3:.0f} ms | 1.0 |")
-    print(f"| cached 2-token update, no grad | {t_step * 1e3:.1f} ms | {t_full / t_step:.1f}× faster |")
-    print(f"| cached 2-token update, fwd + bwd | {t_train * 1e3:.1f} ms | "
-          f"{t_full / t_train:.1f}× faster |")
-    print(f"| prefix encoding (once per trace) | {t_prefix * 1e3:.0f} ms | - |")
-    print(f"| max abs difference cached vs full | {err:.2e} | - |")
-    print(f"| prefix cache, one program per robot | {own_bytes / mib:.1f} MiB | - |")
-    print(f"| prefix cache, {args.shared} shared programs, one row per robot | "
-          f"{per_robot_bytes / mib:.1f} MiB | 1.0 |")
-    print(f"| prefix cache, {args.shared} shared programs, deduplicated | "
-          f"{dedup_bytes / mib:.1f} MiB | {per_robot_bytes / dedup_bytes:.1f}× smaller |")
-    print(f"latent_update_speedup_vs_full_forward={t_full / t_step:.1f}")
+    print(f"engine {base['name']}, {args.robots} robots, {args.prefix}-token prefixes, "
+          f"{torch.get_num_threads()} threads, CPU {cpu_flags()}; baselines: the full forward "
+          f"of the program (within a dtype), {dtypes[0]} (across dtypes)")
+    print("| measure | " + " | ".join(dtypes) + " | ratio |\n|---|" + "---|" * (len(dtypes) + 1))
+
+    def row(label, key, fmt, unit, faster=True):
+        cells = [fmt(runs[d][key]) + unit for d in dtypes]
+        ratio = base[key] / runs[dtypes[-1]][key] if runs[dtypes[-1]][key] else float("nan")
+        word = "faster" if faster else "smaller"
+        print(f"| {label} | " + " | ".join(cells) + f" | {ratio:.1f}× {word} |")
+
+    ms = lambda t: f"{t * 1e3:.1f}"  # noqa: E731
+    row("full forward [P‖T‖f‖g]", "full", ms, " ms")
+    row("cached 2-token update, no grad, one program per robot", "step", ms, " ms")
+    row(f"cached 2-token update, no grad, {args.shared} programs shared", "shared_step", ms, " ms")
+    row("cached 2-token update, fwd + bwd", "train", ms, " ms")
+    row("prefix encoding (once per trace)", "prefix", ms, " ms")
+    row("prefix cache, one program per robot", "own_bytes", lambda b: f"{b / mib:.1f}", " MiB",
+        faster=False)
+    row(f"prefix cache, {args.shared} shared programs, deduplicated", "dedup_bytes",
+        lambda b: f"{b / mib:.1f}", " MiB", faster=False)
+    print("| cached update vs full forward | "
+          + " | ".join(f"{runs[d]['full'] / runs[d]['step']:.1f}× faster" for d in dtypes) + " | - |")
+    print("| max abs difference cached vs full | "
+          + " | ".join(f"{runs[d]['err']:.2e}" for d in dtypes) + " | - |")
+    last = runs[dtypes[-1]]
+    print(f"latent_update_speedup_vs_full_forward={last['full'] / last['step']:.1f}")
+    if len(dtypes) > 1:
+        print(f"latent_update_{dtypes[-1]}_speedup_vs_{dtypes[0]}={base['step'] / last['step']:.2f}")
 
 
 if __name__ == "__main__":

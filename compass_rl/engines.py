@@ -32,9 +32,9 @@ import torch
 from torch import nn
 
 from compass_rl.corpus import wrap_prompt
+from compass_rl.precision import DTYPE_CHOICES, dtype_name, resolve_dtype
 
 ENGINE_KINDS = ("tiny", "gguf", "pretrained")
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 #: Where dequantised GGUF engines are saved; ``$COMPASS_RL_CACHE`` overrides it.
 DEFAULT_CACHE = Path(os.environ.get("COMPASS_RL_CACHE", Path.home() / ".cache" / "compass_rl"))
 
@@ -50,7 +50,10 @@ class EngineConfig:
             GGUF file, or a folder (``gguf``); unused for ``tiny``.
         gguf_file: file name of the GGUF inside ``source`` (``gguf`` only).
         ell: extraction depth in ``[1, L]``; ``None`` means the last layer ``L``.
-        dtype: ``float32``, ``bfloat16`` or ``float16``.
+        dtype: ``auto``, ``float32``, ``bfloat16`` or ``float16``; ``auto`` is bfloat16 on
+            CUDA and on CPUs with AMX or AVX512-BF16, float32 elsewhere
+            (:func:`compass_rl.precision.resolve_dtype`). It covers the weights, the prefix cache and the
+            latent step.
         device: torch device string.
         max_context: the longest program (tokens) the engine accepts; ``None`` uses the
             model's ``max_position_embeddings``.
@@ -67,7 +70,7 @@ class EngineConfig:
     source: str | None = None
     gguf_file: str | None = None
     ell: int | None = None
-    dtype: str = "float32"
+    dtype: str = "auto"
     device: str = "cpu"
     max_context: int | None = None
     local_files_only: bool = False
@@ -79,8 +82,8 @@ class EngineConfig:
     def __post_init__(self):
         if self.kind not in ENGINE_KINDS:
             raise ValueError(f"engine kind {self.kind!r} is unknown: choose one of {ENGINE_KINDS}")
-        if self.dtype not in DTYPES:
-            raise ValueError(f"engine dtype {self.dtype!r} is unknown: choose one of {sorted(DTYPES)}")
+        if self.dtype not in DTYPE_CHOICES:
+            raise ValueError(f"engine.dtype={self.dtype!r} is unknown: choose one of {DTYPE_CHOICES}")
         if self.kind != "tiny" and not self.source:
             raise ValueError(f"engine {self.name!r} of kind {self.kind!r} needs a source: set "
                              "engine.source=<hub id or local folder>")
@@ -158,7 +161,8 @@ class Engine:
     def identity(self) -> dict:
         """What makes two engines produce the same traces (stored with every trace)."""
         c = self.config
-        ident = {"name": c.name, "kind": c.kind, "source": c.source, "dtype": c.dtype}
+        ident = {"name": c.name, "kind": c.kind, "source": c.source,
+                 "dtype": dtype_name(self.dtype)}
         if c.kind == "tiny":
             ident.update(num_layers=c.num_layers, hidden_size=c.hidden_size, seed=c.seed)
         if c.kind == "gguf":
@@ -241,7 +245,9 @@ def make_engine(config: EngineConfig) -> Engine:
         OSError: a hub engine is neither cached locally nor downloadable; the message
             says how to point ``engine.source`` at a local folder.
     """
-    dtype = DTYPES[config.dtype]
+    from compass_rl.modules.prefix_attention import ATTENTION_NAME  # registers it
+
+    dtype = resolve_dtype(config.dtype, config.device)
     if config.kind == "tiny":
         model, tokenizer = _build_tiny(config)
     elif config.kind == "gguf":
@@ -251,6 +257,8 @@ def make_engine(config: EngineConfig) -> Engine:
         model, tokenizer = _load_pretrained(config.source, config,
                                             local_files_only=config.local_files_only)
     model = model.to(device=config.device, dtype=dtype)
+    # SDPA everywhere, plus the grouped loop-token attention of the cached reasoning step
+    model.set_attn_implementation(ATTENTION_NAME)
     return Engine(config=config, model=model, tokenizer=tokenizer)
 
 
@@ -353,7 +361,8 @@ def _load_pretrained(source: str, config: EngineConfig, *, local_files_only: boo
 
     try:
         tokenizer = AutoTokenizer.from_pretrained(source, local_files_only=local_files_only)
-        model = AutoModelForCausalLM.from_pretrained(source, dtype=DTYPES[config.dtype],
+        model = AutoModelForCausalLM.from_pretrained(source, dtype=resolve_dtype(config.dtype,
+                                                                                 config.device),
                                                      local_files_only=local_files_only)
     except OSError as err:
         if Path(source).is_dir():

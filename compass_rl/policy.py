@@ -28,6 +28,7 @@ from compass_rl.modules.ablations import NeighbourText
 from compass_rl.modules.backbone import Backbone
 from compass_rl.modules.feedback import FeedbackAdapter
 from compass_rl.modules.reasoner import LMReasoner
+from compass_rl.precision import autocast
 
 STAGES = ("oracle", "language", "loop")
 #: How z enters the backbone (see :class:`CompassPolicy`).
@@ -114,6 +115,8 @@ class CommandReader(nn.Module):
             self.net = nn.Sequential(nn.Linear(embedding_dim, hidden), nn.GELU(),
                                      nn.Linear(hidden, out))
         self.anchors = anchors
+        #: dtype of the matmuls (autocast; weights stay float32).
+        self.compute_dtype = torch.float32
         if anchors:
             heading = torch.arange(anchors, dtype=torch.float32) * (360.0 / anchors)
             table = oracle_context(heading[:, None], torch.full((anchors, 1), CRUISE_SPEED))
@@ -121,7 +124,8 @@ class CommandReader(nn.Module):
                                  persistent=False)
 
     def forward(self, z: torch.Tensor) -> torch.Tensor:
-        out = self.net(z)
+        with autocast(self.compute_dtype, z.device):
+            out = self.net(z).float()
         if not self.anchors:
             return out
         return out.softmax(-1) @ self.table
@@ -187,6 +191,14 @@ class CompassPolicy(TensorDictModuleBase):
         self.in_keys = [keys.OBSERVATION, keys.POSITION, keys.TARGET_HEADING, keys.TARGET_SPEED,
                         keys.PROMPT_INDEX, keys.TIME]
         self.out_keys = [keys.ACTION, REC_Z, REC_FEEDBACK, REC_PI]
+
+    def set_compute_dtype(self, dtype: torch.dtype) -> "CompassPolicy":
+        """Run the backbone, the reader and ψ under autocast to ``dtype`` (their weights
+        stay float32; the LM's dtype is the engine's, ``engine.dtype``)."""
+        for part in (self.backbone, self.reader, self.feedback):
+            if part is not None:
+                part.compute_dtype = dtype
+        return self
 
     def is_reasoning_step(self, time: torch.Tensor) -> torch.Tensor:
         """``[B]`` whether the state at ``time`` (s) starts a reasoning period."""

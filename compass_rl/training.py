@@ -19,6 +19,7 @@ from compass_rl.flight import fly, score_rollout, summarise
 from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner, NeighbourText,
                                 make_backbone, unique_programs)
 from compass_rl.modules.registry import backbone_config
+from compass_rl.precision import resolve_dtype
 from compass_rl.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader, CompassPolicy,
                                ProgramTable, oracle_context)
 from compass_rl.traces import TraceStore, generate_traces, programs_for
@@ -58,7 +59,7 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                  context: str = "latent", reader_hidden: int = 256, reader_anchors: int = 0,
                  reason_every: int = 10, dt: float = 0.1, seed: int = 0,
                  prompt_texts: dict[int, str] | None = None, rose: int = 8, cue: str = "",
-                 feedback_rest: str = "") -> CompassPolicy:
+                 feedback_rest: str = "", compute_dtype: str = "float32") -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
     ``context`` says how z enters the backbone (see :class:`CompassPolicy`).
 
@@ -66,6 +67,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
     index: command text}), the wrapper ``rose`` and the ``cue``: its programs are written
     at every reasoning step from the robots' states. ``feedback_rest`` is the text whose
     last token's embedding is ψ's rest token (``""``: f rests at 0, the paper's ψ).
+    ``compute_dtype`` (``auto``, ``float32``, ``bfloat16``) is the autocast dtype of the
+    backbone, the reader and ψ (:meth:`CompassPolicy.set_compute_dtype`).
     """
     if stage not in STAGES:
         raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
@@ -83,7 +86,7 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
         backbone = make_backbone(config, context_dim=ORACLE_DIM, obs_dim=obs_dim)
         policy = CompassPolicy(backbone=backbone, stage=stage, reason_every=reason_every, dt=dt)
         policy.label = f"{stage}-{policy_name}"
-        return policy
+        return policy.set_compute_dtype(resolve_dtype(compute_dtype))
     if engine is None or programs is None or rows is None:
         raise ValueError(f"stage={stage!r} needs an engine and its programs")
     if context not in CONTEXTS:
@@ -106,7 +109,7 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                            programs=ProgramTable(rows), reader=reader, context=context,
                            reason_every=reason_every, dt=dt, describer=describer)
     policy.label = f"{stage}-{policy_name}"  # how flights and reports name it
-    return policy
+    return policy.set_compute_dtype(resolve_dtype(compute_dtype, engine.device))
 
 
 @torch.no_grad()
@@ -307,14 +310,16 @@ def make_logger(backend: str, *, out_dir: Path, project: str):
 
 
 def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
-                        rose: int | None = None) -> CompassPolicy:
+                        rose: int | None = None, engine_dtype: str | None = None,
+                        compute_dtype: str | None = None) -> CompassPolicy:
     """Rebuild a trained CompassPolicy from its checkpoint for flying ``commands``.
 
     The engine, backbone and stage come from the checkpoint's config; the thinking traces
     of every commanded prompt are read from the run's trace store, or sampled now (free
     text that is not in the corpus included: it is index -1 of the program table).
     ``rose`` overrides the multiple-choice wrapper the run trained with (16: the
-    zero-shot 16-point rose).
+    zero-shot 16-point rose). ``engine_dtype`` and ``compute_dtype`` fly it in another
+    precision than it trained in (None: the checkpoint's).
     """
     from compass_rl.corpus import build_corpus
     from compass_rl.engines import EngineConfig, make_engine
@@ -331,11 +336,13 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
                   reader_hidden=cfg["train"].get("reader_hidden", 256),
                   reader_anchors=cfg["train"].get("reader_anchors", 0),
                   feedback_rest=cfg["train"].get("feedback_rest", ""),
-                  reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"], seed=cfg["seed"])
+                  reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"], seed=cfg["seed"],
+                  compute_dtype=compute_dtype or cfg.get("compute_dtype", "float32"))
     if cfg["stage"] == "oracle":
         policy = build_policy(**common)
     else:
-        engine = make_engine(dataclass_from_mapping(EngineConfig, cfg["engine"]))
+        engine_cfg = {**cfg["engine"], **({"dtype": engine_dtype} if engine_dtype else {})}
+        engine = make_engine(dataclass_from_mapping(EngineConfig, engine_cfg))
         traces = {**cfg["traces"], **({"rose": rose} if rose else {})}
         store = TraceStore(traces["dir"], engine=engine.identity)
         corpus = build_corpus(cfg["data"]["corpus_seed"])

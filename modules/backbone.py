@@ -25,6 +25,7 @@ from torch import nn
 
 from compass_rl.graph import neighbor_candidates
 from compass_rl.keys import ACTION, OBSERVATION, PI, POSITION, Z
+from compass_rl.precision import autocast
 
 NEIGHBOR_MODES = ("auto", "dense", "sparse")
 
@@ -88,8 +89,9 @@ class Neighbourhood:
             that leaves every difference unchanged and keeps rotary angles small).
     """
 
-    #: Robots per chunk of the sparse attention (bounds its gathered tensors).
-    CHUNK = 512
+    #: Robots per chunk of the sparse attention: bounds its gathered tensors (128 robots x
+    #: 32 neighbours x 256 channels are small enough to be reused by the allocator).
+    CHUNK = 128
 
     def __init__(self, pos: torch.Tensor, *, r_c: float, max_neighbors: int, sparse: bool):
         B, N, _ = pos.shape
@@ -137,7 +139,8 @@ class Neighbourhood:
         """
         B, N, H, dh = q.shape
         if self.sparse:
-            q, k, v = (t.reshape(B * N, H, dh) for t in (q, k, v))
+            # gathers move memory, so they run in the compute dtype of q (bf16 under autocast)
+            q, k, v = (t.reshape(B * N, H, dh).to(q.dtype) for t in (q, k, v))
             # Rows in chunks: the gathered neighbour keys and values are the largest
             # tensors, [rows, k, H, dh]; chunking caps them without changing the result.
             outs = [self._attend_rows(q, k, v, rows)
@@ -155,11 +158,18 @@ class Neighbourhood:
         return out_v, out_e
 
     def _attend_rows(self, q, k, v, rows):
+        """Attention of robots ``rows`` over their neighbour lists. Neighbour keys and
+        values are gathered as embedding rows (the fastest gather here) and scored
+        elementwise, so no gathered tensor is permuted or copied again (1.6x faster than
+        batched matmuls on permuted gathers at N = 1024, float32)."""
         index, valid = self.index[rows], self.valid[rows]
-        logits = torch.einsum("nhd,nkhd->nhk", q[rows], k[index]) / math.sqrt(q.shape[-1])
-        att = logits.masked_fill(~valid[:, None, :], -math.inf).softmax(dim=-1)
-        return (torch.einsum("nhk,nkhd->nhd", att, v[index]),
-                torch.einsum("nhk,nkc->nhc", att, self.edge[rows]))
+        n, H, dh = len(rows), q.shape[1], q.shape[2]
+        keys = torch.nn.functional.embedding(index, k.reshape(k.shape[0], -1))
+        logits = (q[rows][:, None] * keys.view(n, -1, H, dh)).sum(-1).float() / math.sqrt(dh)
+        att = logits.masked_fill(~valid[..., None], -math.inf).softmax(dim=1)  # [n, k, H]
+        values = torch.nn.functional.embedding(index, v.reshape(v.shape[0], -1))
+        out_v = (att.to(v.dtype)[..., None] * values.view(n, -1, H, dh)).sum(1)
+        return out_v.float(), torch.einsum("nkh,nkc->nhc", att, self.edge[rows])
 
     def mean(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean_j x_j, mean_j e_ij)`` over each robot's neighbours; ``x`` ``[B, N, C]``."""
@@ -215,6 +225,8 @@ class Backbone(TensorDictModuleBase, ABC):
         #: How messages travel between robots: None is the perfect channel; e.g.
         #: :class:`compass_rl.faults.FaultyChannel` delays and drops them.
         self.channel = None
+        #: dtype of the matmuls (autocast; weights stay float32); outputs are float32.
+        self.compute_dtype = torch.float32
         d = config.hidden
         with torch.random.fork_rng():
             torch.manual_seed(config.seed)
@@ -276,17 +288,20 @@ class Backbone(TensorDictModuleBase, ABC):
         self.check_inputs(context, obs, pos)
         lead, n = pos.shape[:-2], pos.shape[-2]
         flat = (-1, n)
-        h = self.encode(context.reshape(*flat, self.context_dim), obs.reshape(*flat, self.obs_dim))
         hood = self.neighbourhood(pos.reshape(*flat, 2)) if self.communicates else None
-        if self.channel is not None and hood is not None:
-            h = self.channel.propagate(self, h, hood)
-        else:
-            h = self._propagate(h, hood)
-        return h.reshape(*lead, n, -1)
+        with autocast(self.compute_dtype, pos.device):
+            h = self.encode(context.reshape(*flat, self.context_dim),
+                            obs.reshape(*flat, self.obs_dim))
+            if self.channel is not None and hood is not None:
+                h = self.channel.propagate(self, h, hood)
+            else:
+                h = self._propagate(h, hood)
+        return h.reshape(*lead, n, -1).float()
 
     def act(self, pi: torch.Tensor) -> torch.Tensor:
         """Acceleration from π (the env clips it to ``a_max``)."""
-        return self.head(pi)
+        with autocast(self.compute_dtype, pi.device):
+            return self.head(pi).float()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         context, obs, pos = (tensordict.get(k) for k in self.in_keys)

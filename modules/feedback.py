@@ -8,6 +8,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from compass_rl.keys import FEEDBACK, PI
+from compass_rl.precision import autocast
 
 
 class FeedbackAdapter(TensorDictModuleBase):
@@ -57,6 +58,8 @@ class FeedbackAdapter(TensorDictModuleBase):
                              f"[{embedding_dim}] of the LM's embedding space")
         self.in_keys = [in_key]
         self.out_keys = [out_key]
+        #: dtype of the matmuls (autocast; weights stay float32).
+        self.compute_dtype = torch.float32
         # Not persistent: it is rebuilt from the config (train.feedback_rest).
         self.register_buffer("rest", torch.zeros(embedding_dim) if rest is None
                              else rest.detach().float().clone(), persistent=False)
@@ -83,8 +86,9 @@ class FeedbackAdapter(TensorDictModuleBase):
         self.net[-1].bias.zero_()
 
     def adapt(self, pi: torch.Tensor) -> torch.Tensor:
-        """f = rest + ψ(π)."""
-        return self.rest + self.net(pi)
+        """f = rest + ψ(π) (float32; the matmuls in :attr:`compute_dtype`)."""
+        with autocast(self.compute_dtype, pi.device):
+            return self.rest + self.net(pi).float()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.adapt(tensordict.get(self.in_keys[0])))

@@ -3,10 +3,9 @@
 The prefix P ‖ T (wrapped prompt and thinking trace) runs once through the first ℓ layers
 and its keys and values are kept (:class:`PrefixCache`, one entry per distinct program,
 shared by every robot that reads it). At every reasoning step only the two loop tokens run,
-as input embeddings, against a fresh cache built from those stored tensors (a transformers
-cache object is mutated by every call, so it is never reused across steps). Because of
-causal masking no language token attends to f or g, so the cached step equals a full
-forward of the whole program.
+as input embeddings; their attention reads the stored tensors, which are never modified
+(:mod:`compass_rl.modules.prefix_attention`). Because of causal masking no language token
+attends to f or g, so the cached step equals a full forward of the whole program.
 """
 
 from __future__ import annotations
@@ -19,11 +18,11 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
-from transformers import Cache, DynamicCache
-from transformers.cache_utils import DynamicLayer
+from transformers import DynamicCache
 
 from compass_rl.engines import Engine
 from compass_rl.keys import FEEDBACK, PROGRAM_INDEX, Z
+from compass_rl.modules.prefix_attention import PrefixGroups
 
 #: f and g.
 LOOP_TOKENS = 2
@@ -31,13 +30,11 @@ LOOP_TOKENS = 2
 
 @dataclass
 class PrefixCache:
-    """Keys and values of distinct programs after the first ℓ layers (left-padded).
-
-    Each buffer ends with ``LOOP_TOKENS`` free slots, where a step writes the loop tokens'
-    keys and values instead of concatenating them onto a copy of the prefix.
+    """Keys and values of distinct programs after the first ℓ layers (left-padded), in the
+    engine's dtype.
 
     Attributes:
-        keys: per layer ``[U, kv_heads, T + LOOP_TOKENS, head_dim]``.
+        keys: per layer ``[U, kv_heads, T, head_dim]``.
         values: per layer, as ``keys``.
         mask: ``[U, T]`` 1 on real tokens, 0 on left padding.
         lengths: ``[U]`` real tokens per program.
@@ -113,7 +110,8 @@ class LMReasoner(TensorDictModuleBase):
         direction = torch.randn(d, generator=gen)
         # On the scale of the LM's own tokens; it need not lie on the language manifold.
         goal = direction / direction.norm() * engine.embedding_norm()
-        self.goal = nn.Parameter(goal.to(device=engine.device, dtype=engine.dtype))
+        # float32 master copy (AdamW on bf16 weights loses small updates); cast per step
+        self.goal = nn.Parameter(goal.to(device=engine.device, dtype=torch.float32))
         self.register_buffer("z_mean", torch.zeros(d, device=engine.device))
         self.register_buffer("z_std", torch.ones(d, device=engine.device))
         self.prefix: PrefixCache | None = None
@@ -160,8 +158,8 @@ class LMReasoner(TensorDictModuleBase):
                     values.append([])
                 keys[layer].append(k)
                 values[layer].append(v)
-        return PrefixCache(keys=[_with_slots(k) for k in keys],
-                           values=[_with_slots(v) for v in values], mask=mask,
+        return PrefixCache(keys=[torch.cat(k) for k in keys],
+                           values=[torch.cat(v) for v in values], mask=mask,
                            lengths=mask.sum(-1))
 
     def set_programs(self, programs: list[list[int]]) -> None:
@@ -172,6 +170,11 @@ class LMReasoner(TensorDictModuleBase):
     def step(self, feedback: torch.Tensor, index: torch.Tensor,
              prefix: PrefixCache | None = None) -> torch.Tensor:
         """Reasoning states of robots reading programs ``index`` with feedback tokens.
+
+        Only f and g run through the first ℓ layers; their queries meet the stored keys and
+        values of each robot's program in grouped attention
+        (:class:`~compass_rl.modules.prefix_attention.PrefixGroups`): robots that read one
+        program share its stored row, which is never copied per robot.
 
         Args:
             feedback: ``[*, d_LM]`` feedback tokens f.
@@ -194,24 +197,17 @@ class LMReasoner(TensorDictModuleBase):
             raise IndexError(f"program_index must lie in [0, {len(prefix)}): the prefix cache "
                              f"holds {len(prefix)} programs")
         rows = flat.numel()
-        decoder = self.engine.decoder()
-        identity = rows == len(prefix) and torch.equal(flat, torch.arange(rows, device=flat.device))
-        if identity and not torch.is_grad_enabled():
-            select = _same  # robots read their own rows: write the loop slots in place
-        elif identity:
-            select = torch.clone  # a graph keeps the buffer: the next step must not overwrite it
-        else:
-            select = lambda t: t.index_select(0, flat)  # noqa: E731
-        length = prefix.mask.shape[-1]
-        cache = Cache(layers=[_LoopLayer(select(k), select(v), length)
-                              for k, v in zip(prefix.keys, prefix.values)])
-        f = feedback.reshape(rows, 1, -1).to(self.goal.dtype)
-        g = self.goal.expand(rows, 1, -1)
-        mask = torch.cat([prefix.mask[flat], prefix.mask.new_ones(rows, LOOP_TOKENS)], dim=-1)
-        positions = prefix.lengths[flat][:, None] + torch.arange(LOOP_TOKENS, device=mask.device)
-        with self._attention():
-            out = decoder(inputs_embeds=torch.cat([f, g], dim=1), attention_mask=mask,
-                          position_ids=positions, cache=cache, use_cache=True)
+        if rows == 0:
+            return feedback.new_zeros(*lead, self.embedding_dim, dtype=torch.float32)
+        groups = PrefixGroups.build(keys=prefix.keys, values=prefix.values, mask=prefix.mask,
+                                    lengths=prefix.lengths, index=flat)
+        dtype = self.engine.dtype
+        f = feedback.reshape(rows, 1, -1).to(dtype)
+        g = self.goal.to(dtype).expand(rows, 1, -1)
+        positions = prefix.lengths[flat][:, None] + torch.arange(LOOP_TOKENS, device=flat.device)
+        out = self.engine.decoder()(inputs_embeds=torch.cat([f, g], dim=1),
+                                    position_ids=positions, use_cache=False,
+                                    compass_prefix=groups)
         z = out.last_hidden_state[:, -1].float()
         return self._standardise(z).reshape(*lead, -1)
 
@@ -229,8 +225,9 @@ class LMReasoner(TensorDictModuleBase):
         ids, mask = _left_pad(programs, width, pad=self.engine.tokenizer.pad_token_id,
                               device=self.engine.device)
         rows = len(programs)
-        embeds = torch.cat([self.engine.embed(ids), feedback[:, None].to(self.goal.dtype),
-                            self.goal.expand(rows, 1, -1)], dim=1)
+        dtype = self.engine.dtype
+        embeds = torch.cat([self.engine.embed(ids), feedback[:, None].to(dtype),
+                            self.goal.to(dtype).expand(rows, 1, -1)], dim=1)
         mask = torch.cat([mask, mask.new_ones(rows, LOOP_TOKENS)], dim=-1)
         with self._attention():
             out = self.engine.decoder()(inputs_embeds=embeds, attention_mask=mask,
@@ -290,38 +287,3 @@ def _left_pad(programs, width, *, pad, device):
 def _positions(mask: torch.Tensor) -> torch.Tensor:
     """Position ids that start at 0 on each row's first real token."""
     return (mask.cumsum(-1) - 1).clamp_min(0)
-
-
-def _with_slots(chunks: list[torch.Tensor]) -> torch.Tensor:
-    """Concatenate per-chunk keys/values and append ``LOOP_TOKENS`` free slots."""
-    t = torch.cat(chunks)
-    out = t.new_zeros(*t.shape[:-2], t.shape[-2] + LOOP_TOKENS, t.shape[-1])
-    out[..., : t.shape[-2], :] = t
-    return out
-
-
-def _same(t: torch.Tensor) -> torch.Tensor:
-    return t
-
-
-class _LoopLayer(DynamicLayer):
-    """One layer's prefix keys/values; the loop tokens go into the free slots at its end.
-
-    The prefix part of the buffer is never written: only the last ``LOOP_TOKENS`` slots,
-    which every step overwrites before reading.
-    """
-
-    def __init__(self, keys: torch.Tensor, values: torch.Tensor, length: int):
-        super().__init__()
-        self.lazy_initialization(keys, values)
-        self.keys, self.values, self.length = keys, values, length
-
-    def update(self, key_states, value_states, *args, **kwargs):
-        if key_states.shape[-2] != LOOP_TOKENS:
-            raise RuntimeError(f"a reasoning step runs exactly {LOOP_TOKENS} loop tokens")
-        self.keys[..., self.length:, :] = key_states
-        self.values[..., self.length:, :] = value_states
-        return self.keys, self.values
-
-    def get_seq_length(self) -> int:
-        return self.length

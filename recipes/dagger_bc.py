@@ -81,7 +81,7 @@ def main(cfg: DictConfig) -> None:
                    "context": None if cfg.stage == "oracle" else cfg.context,
                    "feedback_rest": None if cfg.stage == "oracle" else cfg.train.feedback_rest,
                    "freeze_backbone": cfg.train.freeze_backbone,
-                   "world_size": dist.world_size}
+                   "compute_dtype": cfg.compute_dtype, "world_size": dist.world_size}
     resumed = load_checkpoint(ckpt_path, fingerprint=fingerprint) if cfg.resume else None
     if not cfg.resume and ckpt_path.exists():
         raise SystemExit(f"{out_dir} already holds a run: pass resume=true to continue it or "
@@ -117,7 +117,7 @@ def main(cfg: DictConfig) -> None:
                           prompt_texts={p.index: p.text
                                         for p in train_prompts + val_prompts + test_prompts},
                           rose=cfg.traces.rose, cue=cfg.traces.cue,
-                          feedback_rest=cfg.train.feedback_rest)
+                          feedback_rest=cfg.train.feedback_rest, compute_dtype=cfg.compute_dtype)
     skipped, source = [], None
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)

@@ -41,7 +41,8 @@ def main(cfg: DictConfig) -> None:
     env = make_env(config=env_config, schedule=schedule)
     if cfg.checkpoint:
         policy = load_trained_policy(cfg.checkpoint, commands=list(schedule.commands),
-                                     progress=bool(cfg.progress))
+                                     progress=bool(cfg.progress), engine_dtype=cfg.engine_dtype,
+                                     compute_dtype=cfg.compute_dtype)
     else:
         llm_config = (dataclass_from_mapping(LLMControllerConfig, OmegaConf.to_container(cfg.llm))
                       if cfg.policy == "centralized_llm" else None)

@@ -1,4 +1,10 @@
-"""LMReasoner and FeedbackAdapter: cached step = full program, gradients, frozen LM."""
+"""LMReasoner and FeedbackAdapter: cached step = full program, gradients, frozen LM.
+
+float32 is the reference (cached step = full program to 1e-4). In bfloat16 the cached step
+and the full program round differently, so they agree to the stated tolerance
+:data:`BF16_COSINE` / :data:`BF16_REL` (measured on SmolLM2: cosine >= 0.9995, max error
+1.2 % of the largest entry).
+"""
 
 import dataclasses
 
@@ -13,9 +19,28 @@ from compass_rl.modules.feedback import FeedbackAdapter
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
 
 
+#: bfloat16 tolerance of the cached step against the full program: cosine per robot, and
+#: the largest absolute error relative to the largest entry of the reference.
+BF16_COSINE, BF16_REL = 0.999, 0.02
+
+
+def tiny_engine(dtype="float32", **changes):
+    return make_engine(dataclasses.replace(engine_config("tiny"), dtype=dtype, **changes))
+
+
 @pytest.fixture(scope="module")
 def tiny():
-    return make_engine(engine_config("tiny"))
+    return tiny_engine()
+
+
+def assert_step_matches(z, reference, dtype):
+    """The cached step equals the full program: to 1e-4 in float32, to the bf16 tolerance."""
+    if dtype == "float32":
+        assert torch.allclose(z, reference, atol=1e-4)
+        return
+    cos = torch.nn.functional.cosine_similarity(z, reference, dim=-1)
+    assert cos.min() >= BF16_COSINE
+    assert (z - reference).abs().max() <= BF16_REL * reference.abs().max()
 
 
 def _programs(engine, n, *, seed=0):
@@ -31,26 +56,65 @@ def _feedback(engine, rows, seed=1):
     return torch.randn(rows, engine.hidden_size, generator=gen) * 0.2
 
 
-@pytest.mark.parametrize("pattern", ["own", "shared_one", "mixed"])
-def test_cached_step_equals_full_forward(tiny, pattern):
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+@pytest.mark.parametrize("pattern", ["own", "shared_one", "mixed", "uneven"])
+def test_cached_step_equals_full_forward(pattern, dtype):
+    tiny = tiny_engine(dtype)
+    assert tiny.dtype == getattr(torch, dtype)
     reasoner = LMReasoner(engine=tiny)
     programs = _programs(tiny, 5)
     if pattern == "own":
         index = torch.arange(5)
     elif pattern == "shared_one":
         programs, index = programs[:1], torch.zeros(7, dtype=torch.long)
-    else:
+    elif pattern == "mixed":  # grouped: robots of one program share its stored row
         index = torch.tensor([4, 0, 0, 2, 1, 4, 3, 3])
+    else:  # too uneven to group: each robot gathers its program's row
+        index = torch.tensor([0] * 9 + [1, 2, 3, 4])
     reasoner.set_programs(programs)
     f = _feedback(tiny, index.numel())
     z = reasoner.step(f, index)
     reference = reasoner.full_forward(f, [programs[i] for i in index])
-    assert torch.allclose(z, reference, atol=1e-4)
+    assert_step_matches(z, reference, dtype)
+
+
+def test_grouped_and_gathered_layouts_agree(tiny):
+    from compass_rl.modules import prefix_attention
+
+    reasoner = LMReasoner(engine=tiny)
+    reasoner.set_programs(_programs(tiny, 3))
+    index = torch.tensor([0, 0, 1, 2, 2, 2])
+    f = _feedback(tiny, index.numel())
+    grouped = reasoner.step(f, index)
+    limit = prefix_attention.MAX_PADDING
+    try:
+        prefix_attention.MAX_PADDING = 0.0  # never group
+        gathered = reasoner.step(f, index)
+    finally:
+        prefix_attention.MAX_PADDING = limit
+    assert torch.allclose(grouped, gathered, atol=1e-5)
+
+
+def test_sliding_window_engines_match_the_full_program():
+    # Gemma-style models pass a sliding window to attention: prefix keys further back than
+    # the window are masked in the cached step exactly as in the full program.
+    engine = tiny_engine()
+    engine.model.config.sliding_window = 8
+    engine.model.config.layer_types = ["sliding_attention"] * engine.num_layers
+    engine.model.model.has_sliding_layers = True
+    for layer in engine.model.model.layers:
+        layer.self_attn.sliding_window = 8
+    reasoner = LMReasoner(engine=engine)
+    programs = _programs(engine, 3)
+    reasoner.set_programs(programs)
+    f = _feedback(engine, 3)
+    z = reasoner.step(f, torch.arange(3))
+    assert torch.allclose(z, reasoner.full_forward(f, programs), atol=1e-4)
 
 
 def test_equivalence_holds_at_every_depth():
     for ell in (1, 3):
-        engine = make_engine(dataclasses.replace(engine_config("tiny"), ell=ell))
+        engine = tiny_engine(ell=ell)
         reasoner = LMReasoner(engine=engine)
         programs = _programs(engine, 3)
         reasoner.set_programs(programs)
@@ -74,8 +138,7 @@ def test_state_depends_on_program_and_feedback(tiny):
 def test_prefix_is_not_mutated_across_steps(tiny, grad, index):
     reasoner = LMReasoner(engine=tiny)
     reasoner.set_programs(_programs(tiny, 3))
-    width = reasoner.prefix.mask.shape[-1]
-    before = [k[..., :width, :].clone() for k in (*reasoner.prefix.keys, *reasoner.prefix.values)]
+    before = [k.clone() for k in (*reasoner.prefix.keys, *reasoner.prefix.values)]
     shapes = [k.shape for k in reasoner.prefix.keys]
     index = torch.tensor(index)
     f = _feedback(tiny, index.numel())
@@ -86,7 +149,7 @@ def test_prefix_is_not_mutated_across_steps(tiny, grad, index):
         again = reasoner.step(f, index)
     assert torch.equal(first, again)
     assert [k.shape for k in reasoner.prefix.keys] == shapes
-    after = [k[..., :width, :] for k in (*reasoner.prefix.keys, *reasoner.prefix.values)]
+    after = [*reasoner.prefix.keys, *reasoner.prefix.values]
     assert all(torch.equal(a, b) for a, b in zip(before, after))
 
 

@@ -67,9 +67,12 @@ def test_closed_loop_benchmark_runs():
                  "--duration", "2", "--traces", "2", "--trace-tokens", "4"])
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
-    for row in ("prefix computation", "latent updates", "backbone", "env"):
-        assert any(line.startswith(f"| {row} |") for line in lines), row
-    assert re.fullmatch(r"closed_loop_N16_2s_seconds=\d+(\.\d+)?", lines[-1])
+    for row in ("prefix computation", "latent updates", "backbone", "env", "real-time factor"):
+        assert any(line.startswith(f"| {row}") for line in lines), row
+    for dtype in ("float32", "bfloat16"):
+        assert f"closed_loop_N16_2s_{dtype}_real_time_factor=" in proc.stdout
+    assert re.fullmatch(r"closed_loop_N16_2s_seconds=\d+(\.\d+)?", lines[-2])
+    assert re.fullmatch(r"closed_loop_N16_2s_bf16_speedup_vs_fp32=\d+(\.\d+)?", lines[-1])
 
 
 def test_wheel_maps_envs_and_modules_into_the_package(tmp_path):
@@ -129,8 +132,9 @@ def test_lm_latent_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/lm_latent.py", "--engine", "tiny", "--robots", "8", "--prefix",
                  "240", "--shared", "2", "--repeats", "1"])
     assert proc.returncode == 0, proc.stderr[-2000:]
-    last = proc.stdout.strip().splitlines()[-1]
-    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", last)
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-2])
+    assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-1])
     assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated
 
 

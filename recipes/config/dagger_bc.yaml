@@ -24,6 +24,10 @@ resume: false
 out_dir: outputs/train/${stage}-${policy.name}-${engine.name}
 # seed of weights, prompts, initial conditions and mixing
 seed: 0
+# autocast dtype of the backbone, reader and psi (weights stay float32): auto (bfloat16 on
+# CUDA and on CPUs with AMX or AVX512-BF16, else float32) | float32 | bfloat16; the LM's
+# dtype is engine.dtype
+compute_dtype: auto
 # progress bars
 progress: true
 

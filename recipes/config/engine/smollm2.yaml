@@ -11,8 +11,9 @@ gguf_file: SmolLM2-135M-Instruct.Q4_1.gguf
 cache_dir: null
 # extraction depth ell in [1, L]: z is read after the first ell layers; null: the last layer
 ell: null
-# weights' dtype: float32 | bfloat16 | float16
-dtype: float32
+# dtype of the weights, prefix cache and latent step: auto (bfloat16 on CUDA and on CPUs
+# with AMX or AVX512-BF16, else float32) | float32 | bfloat16 | float16
+dtype: auto
 # torch device of the LM
 device: cpu
 # longest program accepted [tokens]; null: the model's max_position_embeddings

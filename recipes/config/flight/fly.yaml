@@ -7,6 +7,10 @@
 policy: expert
 # a trained COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt); null: policy
 checkpoint: null
+# precision of the checkpoint's LM (engine.dtype) and of its backbone, reader and psi:
+# auto | float32 | bfloat16; null: as the checkpoint trained
+engine_dtype: null
+compute_dtype: null
 # operator command; its ground-truth heading is looked up from the words
 command: go east
 # ground-truth heading [deg, North 0, East 90, clockwise] for free text; null: look it up

@@ -1,0 +1,70 @@
+"""Compute dtypes: what ``auto`` means on this machine, and autocast for the small modules.
+
+Two settings choose precision. ``engine.dtype`` covers the frozen LM: its weights, the prefix
+cache and the latent step (bf16 there is a module dtype: the weights are cast once).
+``compute_dtype`` covers the learned modules (backbone, reader, ψ), which keep float32
+master weights for the optimiser and run their matmuls under ``torch.autocast``. Both
+default to ``auto``: bfloat16 where the hardware multiplies it natively (CUDA with bf16,
+a CPU with AMX or AVX512-BF16), float32 elsewhere.
+
+Examples:
+    >>> resolve_dtype("float32")
+    torch.float32
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+#: Accepted settings; ``auto`` resolves through :func:`resolve_dtype`.
+DTYPE_CHOICES = ("auto", *DTYPES)
+
+
+def native_bf16(device: str | torch.device = "cpu") -> bool:
+    """Whether ``device`` multiplies bfloat16 natively: CUDA with bf16 support, or a CPU with
+    AMX tiles or AVX512-BF16."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device.type != "cpu":
+        return False
+    checks = (getattr(torch.cpu, "_is_amx_tile_supported", None),
+              getattr(torch.cpu, "_is_avx512_bf16_supported", None))
+    return any(bool(c()) for c in checks if c is not None)
+
+
+def resolve_dtype(name: str, device: str | torch.device = "cpu") -> torch.dtype:
+    """The torch dtype of a setting: ``auto`` is bfloat16 where :func:`native_bf16`, float32
+    elsewhere.
+
+    Raises:
+        ValueError: an unknown name.
+    """
+    if name == "auto":
+        return torch.bfloat16 if native_bf16(device) else torch.float32
+    if name not in DTYPES:
+        raise ValueError(f"dtype {name!r} is unknown: choose one of {DTYPE_CHOICES}")
+    return DTYPES[name]
+
+
+def dtype_name(dtype: torch.dtype) -> str:
+    """``torch.bfloat16`` -> ``"bfloat16"``."""
+    return str(dtype).removeprefix("torch.")
+
+
+def cpu_flags() -> str:
+    """The CPU's matrix features torch sees (for benchmark headers)."""
+    feats = [name for name, check in (("amx", "_is_amx_tile_supported"),
+                                      ("avx512_bf16", "_is_avx512_bf16_supported"))
+             if getattr(torch.cpu, check, lambda: False)()]
+    return f"{torch.backends.cpu.get_cpu_capability()} {'+'.join(feats) or 'no bf16 units'}"
+
+
+def autocast(dtype: torch.dtype, device: torch.device | str = "cpu"):
+    """``torch.autocast`` to ``dtype`` on ``device``'s type; a no-op for float32."""
+    if dtype == torch.float32:
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=dtype)

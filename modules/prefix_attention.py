@@ -1,0 +1,142 @@
+"""Attention of the two loop tokens against shared prefix keys and values.
+
+A reasoning step runs only f and g through the first ℓ layers; their queries attend to the
+stored keys/values of each robot's program P ‖ T and to each other. Robots that read the
+same program share one stored row: the queries of a program's robots are stacked and meet
+its keys in one matmul, so no per-robot copy of the prefix is ever made (at N = 1024 robots
+on one program that copy was the step's largest memory and bandwidth cost).
+
+The function is registered with transformers' ``AttentionInterface`` as
+:data:`ATTENTION_NAME`. Without the ``compass_prefix`` keyword it is exactly transformers'
+SDPA attention, so prefix encoding, full forwards and generation are unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from transformers import AttentionInterface
+from transformers.integrations.sdpa_attention import sdpa_attention_forward
+from transformers.masking_utils import ALL_MASK_ATTENTION_FUNCTIONS, sdpa_mask
+
+#: The attention implementation an engine's LM runs with.
+ATTENTION_NAME = "compass_prefix"
+#: Above this ratio of padded to real query rows, programs are not grouped (each robot
+#: then reads its program's keys through a gather, which costs the same as grouping).
+MAX_PADDING = 2.0
+
+
+@dataclass
+class PrefixGroups:
+    """Which robots read which stored program, laid out for grouped attention.
+
+    Robots are placed in ``G`` groups of ``width`` slots; group ``k`` reads stored program
+    ``programs[k]``, and robot ``r`` sits at flat slot ``slots[r]`` of the ``G * width``.
+
+    Attributes:
+        keys: per layer ``[U, kv_heads, T, head_dim]`` stored keys (rotated).
+        values: per layer, as ``keys``.
+        programs: ``[G]`` stored program of each group.
+        slots: ``[R]`` flat slot of each robot.
+        width: slots per group.
+        key_mask: ``[G, T]`` True on the real tokens of each group's program.
+        lengths: ``[G]`` real tokens of each group's program.
+    """
+
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
+    programs: torch.Tensor
+    slots: torch.Tensor
+    width: int
+    key_mask: torch.Tensor
+    lengths: torch.Tensor
+
+    @classmethod
+    def build(cls, *, keys, values, mask, lengths, index: torch.Tensor) -> "PrefixGroups":
+        """Group robots reading programs ``index`` ``[R]`` of a cache of ``mask`` ``[U, T]``."""
+        programs, inverse, counts = torch.unique(index, return_inverse=True, return_counts=True)
+        rows, width = index.numel(), int(counts.max())
+        if programs.numel() * width > MAX_PADDING * rows:
+            programs, slots, width = index, torch.arange(rows, device=index.device), 1
+        else:
+            order = torch.argsort(inverse, stable=True)
+            start = torch.cumsum(counts, 0) - counts
+            rank = torch.empty_like(inverse)
+            rank[order] = torch.arange(rows, device=index.device) - start[inverse[order]]
+            slots = inverse * width + rank
+        return cls(keys=keys, values=values, programs=programs, slots=slots, width=width,
+                   key_mask=mask[programs].bool(), lengths=lengths[programs])
+
+    def attend(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
+               *, scaling: float, sliding_window: int | None = None) -> torch.Tensor:
+        """Attention output ``[R, Q, H, D]`` of the loop tokens at ``layer``.
+
+        Args:
+            query: ``[R, H, Q, D]`` rotated queries of the Q loop tokens.
+            key: ``[R, kv, Q, D]`` their rotated keys.
+            value: ``[R, kv, Q, D]`` their values.
+        """
+        R, H, Q, D = query.shape
+        kv = key.shape[1]
+        gq = H // kv * Q  # query rows per key/value head and robot
+        G, W = self.programs.numel(), self.width
+        K = self.keys[layer].index_select(0, self.programs).to(query.dtype)
+        V = self.values[layer].index_select(0, self.programs).to(query.dtype)
+        T = K.shape[-2]
+
+        def spread(t):  # [R, kv, n, D] -> [G * W, kv, n, D], padding rows zero
+            return t.new_zeros(G * W, *t.shape[1:]).index_copy(0, self.slots, t)
+
+        q = spread(query.reshape(R, kv, gq, D))
+        k, v = spread(key), spread(value)
+        q_groups = q.view(G, W, kv, gq, D).transpose(1, 2).reshape(G, kv, W * gq, D)
+        s_prefix = (q_groups @ K.transpose(-1, -2)).view(G, kv, W, gq, T)
+        s_loop = (q @ k.transpose(-1, -2)).view(G, W, kv, gq, Q).transpose(1, 2)
+        scores = torch.cat([s_prefix, s_loop], dim=-1).float() * scaling
+        scores = scores.masked_fill(~self._visible(Q, gq, sliding_window), float("-inf"))
+        probs = scores.softmax(-1).to(query.dtype)
+        out = (probs[..., :T].reshape(G, kv, W * gq, T) @ V).view(G, kv, W, gq, D)
+        out = out.transpose(1, 2).reshape(G * W, kv, gq, D)
+        out = out + probs[..., T:].transpose(1, 2).reshape(G * W, kv, gq, Q) @ v
+        out = out.index_select(0, self.slots).view(R, H, Q, D)
+        return out.transpose(1, 2)
+
+    def _visible(self, Q: int, gq: int, sliding_window: int | None) -> torch.Tensor:
+        """``[G, 1, 1, gq, T + Q]`` which keys each query row may attend to."""
+        device = self.key_mask.device
+        q_tok = torch.arange(gq, device=device) % Q  # loop token of each query row
+        loop = torch.arange(Q, device=device)[None, :] <= q_tok[:, None]  # causal
+        prefix = self.key_mask[:, None, :].expand(-1, gq, -1)  # [G, gq, T]
+        if sliding_window is not None:
+            T = self.key_mask.shape[-1]
+            # position of padded slot t in its program, and of each loop token
+            key_pos = torch.arange(T, device=device)[None] - (T - self.lengths[:, None])
+            q_pos = self.lengths[:, None] + q_tok[None]  # [G, gq]
+            prefix = prefix & (q_pos[:, :, None] - key_pos[:, None, :] < sliding_window)
+            loop = loop & (q_tok[:, None] - torch.arange(Q, device=device)[None] < sliding_window)
+        both = torch.cat([prefix, loop[None].expand(prefix.shape[0], -1, -1)], dim=-1)
+        return both[:, None, None]
+
+
+def prefix_attention(module, query, key, value, attention_mask, *, scaling=None, dropout=0.0,
+                     compass_prefix: PrefixGroups | None = None, sliding_window=None,
+                     softcap=None, **kwargs):
+    """transformers' SDPA attention, or the grouped loop-token attention when a reasoning
+    step passes ``compass_prefix``."""
+    if compass_prefix is None:
+        return sdpa_attention_forward(module, query, key, value, attention_mask, scaling=scaling,
+                                      dropout=dropout, sliding_window=sliding_window,
+                                      softcap=softcap, **kwargs)
+    if softcap is not None:
+        raise NotImplementedError("the cached reasoning step does not support attention logit "
+                                  "soft-capping: use an engine without it")
+    if scaling is None:
+        scaling = query.shape[-1] ** -0.5
+    out = compass_prefix.attend(module.layer_idx, query, key, value, scaling=scaling,
+                                sliding_window=sliding_window)
+    return out, None
+
+
+AttentionInterface.register(ATTENTION_NAME, prefix_attention)
+ALL_MASK_ATTENTION_FUNCTIONS.register(ATTENTION_NAME, sdpa_mask)
