@@ -121,6 +121,9 @@ def main(argv=None) -> None:
         faster=False)
     row(f"prefix cache, {args.shared} shared programs, deduplicated", "dedup_bytes",
         lambda b: f"{b / mib:.1f}", " MiB", faster=False)
+    print(f"| prefix cache, {args.shared} shared programs: deduplicated vs one row per robot | "
+          + " | ".join(f"{runs[d]['per_robot_bytes'] / runs[d]['dedup_bytes']:.1f}× smaller"
+                       for d in dtypes) + " | - |")
     print("| cached update vs full forward | "
           + " | ".join(f"{runs[d]['full'] / runs[d]['step']:.1f}× faster" for d in dtypes) + " | - |")
     print("| max abs difference cached vs full | "

@@ -137,6 +137,7 @@ def flock_metrics(traj: Trajectory, *, r_c: float = 4.0, settle_window: float = 
     frags = [int(lab.max()) + 1 for lab in labels]
     return {
         "heading_error_deg": float(heading_error_deg(heading, target)) if moving else None,
+        "com_heading_deg": heading if moving else None,
         "heading_error_final_deg": (float(heading_error_deg(com_heading_deg(traj.vel[-1]), target))
                                     if moving else None),
         "fragments": frags[-1],

@@ -15,6 +15,7 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import resource
 
 import torch
 
@@ -68,3 +69,8 @@ def autocast(dtype: torch.dtype, device: torch.device | str = "cpu"):
     if dtype == torch.float32:
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=dtype)
+
+
+def peak_rss_gb() -> float:
+    """This process's peak resident memory so far, in GB (10^9 bytes)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9

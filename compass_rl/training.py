@@ -225,6 +225,29 @@ def set_rng_state(state: dict) -> None:
     random.setstate((py[0], tuple(state["python"]), py[2]))
 
 
+#: Evaluation flights are seeded apart from every training fleet.
+EVAL_SEED_OFFSET = 10_000
+
+
+def eval_env_config(env: dict, *, n_agents: int, seed: int) -> EnvConfig:
+    """The env of a run's validation and test flights from its ``env`` config section."""
+    keys = ("dt", "a_max", "r_c", "density", "init_speed")
+    return EnvConfig(n_agents=n_agents, batch_size=1, seed=EVAL_SEED_OFFSET + seed,
+                     **{k: env[k] for k in keys})
+
+
+def held_out_flights(cfg: dict) -> tuple[list[Prompt], EnvConfig]:
+    """A run's test prompts and the env they fly in, from its resolved config (the one a
+    checkpoint stores): the flights its final evaluation scored."""
+    from compass_rl.corpus import build_corpus
+
+    prompts = draw_prompts(build_corpus(cfg["data"]["corpus_seed"]),
+                           classes=list(cfg["data"]["classes"]), split="test",
+                           per_class=cfg["data"]["test_prompts_per_class"], seed=cfg["seed"])
+    return prompts, eval_env_config(cfg["env"], n_agents=cfg["eval"]["n_agents"],
+                                    seed=cfg["seed"])
+
+
 @torch.no_grad()
 def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvConfig,
              duration: float, settle_window: float, progress: bool = False) -> dict:
@@ -240,7 +263,8 @@ def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvCon
     per_flight = score_rollout(rollout, env_config=env.config, settle_window=settle_window)
     for p, m in zip(prompts, per_flight):
         m.update(prompt=p.text, klass=p.klass)
-    numeric = [{k: v for k, v in m.items() if not isinstance(v, str) and k != "target_heading"}
+    numeric = [{k: v for k, v in m.items()
+                if not isinstance(v, str) and k not in ("target_heading", "com_heading_deg")}
                for m in per_flight]
     moving = [m for m, p in zip(numeric, prompts) if p.speed > 0]
     summary = summarise(moving or numeric)

@@ -94,7 +94,7 @@ class PrefixGroups:
         s_prefix = (q_groups @ K.transpose(-1, -2)).view(G, kv, W, gq, T)
         s_loop = (q @ k.transpose(-1, -2)).view(G, W, kv, gq, Q).transpose(1, 2)
         scores = torch.cat([s_prefix, s_loop], dim=-1).float() * scaling
-        scores = scores.masked_fill(~self._visible(Q, gq, sliding_window), float("-inf"))
+        scores = scores.masked_fill(~self._visible(Q, gq, T, sliding_window), float("-inf"))
         probs = scores.softmax(-1).to(query.dtype)
         out = (probs[..., :T].reshape(G, kv, W * gq, T) @ V).view(G, kv, W, gq, D)
         out = out.transpose(1, 2).reshape(G * W, kv, gq, D)
@@ -102,16 +102,18 @@ class PrefixGroups:
         out = out.index_select(0, self.slots).view(R, H, Q, D)
         return out.transpose(1, 2)
 
-    def _visible(self, Q: int, gq: int, sliding_window: int | None) -> torch.Tensor:
-        """``[G, 1, 1, gq, T + Q]`` which keys each query row may attend to."""
+    def _visible(self, Q: int, gq: int, T: int, sliding_window: int | None) -> torch.Tensor:
+        """``[G, 1, 1, gq, T + Q]`` which keys each query row may attend to; a
+        sliding-window layer stores only its last ``T`` prefix slots."""
         device = self.key_mask.device
+        full = self.key_mask.shape[-1]
         q_tok = torch.arange(gq, device=device) % Q  # loop token of each query row
         loop = torch.arange(Q, device=device)[None, :] <= q_tok[:, None]  # causal
-        prefix = self.key_mask[:, None, :].expand(-1, gq, -1)  # [G, gq, T]
+        prefix = self.key_mask[:, None, full - T:].expand(-1, gq, -1)  # [G, gq, T]
         if sliding_window is not None:
-            T = self.key_mask.shape[-1]
-            # position of padded slot t in its program, and of each loop token
-            key_pos = torch.arange(T, device=device)[None] - (T - self.lengths[:, None])
+            # position of each stored slot in its program, and of each loop token
+            slot = torch.arange(full - T, full, device=device)[None]
+            key_pos = slot - (full - self.lengths[:, None])
             q_pos = self.lengths[:, None] + q_tok[None]  # [G, gq]
             prefix = prefix & (q_pos[:, :, None] - key_pos[:, None, :] < sliding_window)
             loop = loop & (q_tok[:, None] - torch.arange(Q, device=device)[None] < sliding_window)

@@ -23,6 +23,7 @@ COLUMNS = (
     ("mean_speed", "median speed", "{:.2f} m/s", "5 ± 0.5 m/s", lambda v: abs(v - 5) <= 0.5),
     ("stop_mean_speed", '"stop": speed', "{:.2f} m/s", "< 0.5 m/s", lambda v: v < 0.5),
     ("wall_s", "wall time", "{:.0f} s", "", None),
+    ("peak_rss_gb", "peak RSS", "{:.1f} GB", "≤ 8 GB", lambda v: v <= 8),
 )
 
 

@@ -32,12 +32,13 @@ from compass_rl.flight import dataclass_from_mapping, make_expert
 from compass_rl.io import write_json_atomic
 from compass_rl.keys import OBSERVATION
 from compass_rl.policy import STAGES
+from compass_rl.precision import dtype_name, peak_rss_gb
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
-                                 evaluate, init_weights_from, load_checkpoint, load_programs,
-                                 make_logger, pretrain_reader, rng_state, save_checkpoint,
-                                 set_rng_state)
+                                 eval_env_config, evaluate, init_weights_from, load_checkpoint,
+                                 load_programs, make_logger, pretrain_reader, rng_state,
+                                 save_checkpoint, set_rng_state)
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="dagger_bc")
@@ -93,8 +94,7 @@ def main(cfg: DictConfig) -> None:
                                          **env_keys), schedule=make_schedule(command="go east"))
             for n in cfg.env.team_sizes}
     obs_dim = next(iter(envs.values())).observation_spec[OBSERVATION].shape[-1]
-    eval_config = EnvConfig(n_agents=cfg.eval.n_agents, batch_size=1, seed=10_000 + cfg.seed,
-                            **env_keys)
+    eval_config = eval_env_config(env_keys, n_agents=cfg.eval.n_agents, seed=cfg.seed)
 
     # modules
     engine = programs = rows = None
@@ -279,7 +279,9 @@ def main(cfg: DictConfig) -> None:
                          progress=progress)
         summary = {"stage": cfg.stage, "policy": cfg.policy.name,
                    "engine": None if cfg.stage == "oracle" else cfg.engine.name,
-                   **final["summary"], "wall_s": time.time() - t_start}
+                   **final["summary"], "wall_s": time.time() - t_start,
+                   "peak_rss_gb": peak_rss_gb(), "engine_dtype": engine and dtype_name(engine.dtype),
+                   "compute_dtype": dtype_name(policy.backbone.compute_dtype)}
         write_json_atomic(out_dir / "metrics.json", {"summary": summary,
                                                      "per_flight": final["per_flight"]})
 

@@ -7,9 +7,11 @@
 policy: expert
 # a trained COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt); null: policy
 checkpoint: null
-# precision of the checkpoint's LM (engine.dtype) and of its backbone, reader and psi:
-# auto | float32 | bfloat16; null: as the checkpoint trained
+# precision of the checkpoint's LM (its engine.dtype): auto | float32 | bfloat16; null: as
+# the checkpoint trained
 engine_dtype: null
+# autocast dtype of the checkpoint's backbone, reader and psi: auto | float32 | bfloat16;
+# null: as the checkpoint trained
 compute_dtype: null
 # operator command; its ground-truth heading is looked up from the words
 command: go east

@@ -1,0 +1,110 @@
+"""The dtype switch: what ``auto`` resolves to, bf16 LMs and autocast backbones that still learn."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from compass_rl import precision
+from compass_rl.engines import EngineConfig, engine_config, make_engine
+from compass_rl.modules import backbone_config, make_backbone
+from compass_rl.modules.reasoner import LMReasoner
+from compass_rl.precision import DTYPE_CHOICES, native_bf16, resolve_dtype
+from compass_rl.training import build_policy
+
+
+def test_auto_is_bf16_exactly_where_the_hardware_has_it(monkeypatch):
+    assert resolve_dtype("auto") == (torch.bfloat16 if native_bf16() else torch.float32)
+    assert resolve_dtype("float32") == torch.float32
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    assert not native_bf16("cpu")
+    assert resolve_dtype("auto", "cpu") == torch.float32
+    assert not native_bf16("meta")
+
+
+def test_unknown_dtypes_are_refused_with_the_choices():
+    with pytest.raises(ValueError, match="choose one of"):
+        resolve_dtype("float8")
+    with pytest.raises(ValueError, match=r"engine.dtype='int4' is unknown"):
+        EngineConfig(name="x", kind="tiny", dtype="int4")
+    assert DTYPE_CHOICES[0] == "auto"
+    assert engine_config("smollm2").dtype == "auto"
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_engine_dtype_covers_weights_prefix_cache_and_step(dtype):
+    engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype=dtype))
+    want = getattr(torch, dtype)
+    assert {p.dtype for p in engine.model.parameters()} == {want}
+    assert engine.identity["dtype"] == dtype  # traces of another dtype are not mixed in
+    reasoner = LMReasoner(engine=engine)
+    reasoner.set_programs([engine.prompt_ids("go east"), engine.prompt_ids("stop")])
+    assert {t.dtype for t in (*reasoner.prefix.keys, *reasoner.prefix.values)} == {want}
+    assert reasoner.goal.dtype == torch.float32  # the optimiser's master copy
+    f = torch.zeros(3, engine.hidden_size, requires_grad=True)
+    z = reasoner.step(f, torch.tensor([0, 1, 1]))
+    assert z.dtype == torch.float32
+    z.square().sum().backward()
+    assert reasoner.goal.grad.dtype == torch.float32 and reasoner.goal.grad.abs().sum() > 0
+
+
+def _fit(backbone, dtype, steps=40):
+    """Regress a fixed target from a fixed scene; returns the loss before and after."""
+    gen = torch.Generator().manual_seed(0)
+    pos = torch.rand(4, 32, 2, generator=gen) * 12
+    obs, ctx = torch.randn(4, 32, 5, generator=gen), torch.randn(4, 32, 3, generator=gen)
+    target = torch.randn(4, 32, 2, generator=gen)
+    backbone.compute_dtype = dtype
+    opt = torch.optim.AdamW(backbone.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(steps):
+        loss = (backbone.act(backbone.tokens(ctx, obs, pos)) - target).square().mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses[0], losses[-1]
+
+
+@pytest.mark.parametrize("name", ["mast", "gnn", "mlp"])
+def test_autocast_backbones_match_fp32_and_learn_as_well(name):
+    settings = {"hidden": 64, "layers": 2, **({"heads": 4} if name == "mast" else {})}
+    gen = torch.Generator().manual_seed(1)
+    pos = torch.rand(2, 300, 2, generator=gen) * 35
+    obs, ctx = torch.randn(2, 300, 5, generator=gen), torch.randn(2, 300, 3, generator=gen)
+    backbone = make_backbone(backbone_config(name, settings), context_dim=3, obs_dim=5)
+    with torch.no_grad():
+        ref = backbone.act(backbone.tokens(ctx, obs, pos))
+        backbone.compute_dtype = torch.bfloat16
+        low = backbone.act(backbone.tokens(ctx, obs, pos))
+    assert low.dtype == torch.float32
+    assert (low - ref).abs().max() < 0.05 * ref.abs().max()
+    results = {}
+    for dtype in (torch.float32, torch.bfloat16):
+        fresh = make_backbone(backbone_config(name, settings), context_dim=3, obs_dim=5)
+        results[dtype] = _fit(fresh, dtype)
+        assert {p.dtype for p in fresh.parameters()} == {torch.float32}
+    for dtype, (first, last) in results.items():
+        assert last < 0.5 * first, (dtype, first, last)
+    assert results[torch.bfloat16][1] < 1.5 * results[torch.float32][1] + 1e-3
+
+
+def test_policy_sets_one_compute_dtype_on_every_learned_part():
+    engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
+    policy = build_policy(stage="loop", policy_name="mast",
+                          policy_settings={"hidden": 32, "layers": 1, "heads": 2}, obs_dim=5,
+                          engine=engine, programs=[engine.prompt_ids("go east")], rows={-1: [0]},
+                          context="command", reader_anchors=8, compute_dtype="bfloat16")
+    assert {policy.backbone.compute_dtype, policy.reader.compute_dtype,
+            policy.feedback.compute_dtype} == {torch.bfloat16}
+    f = policy.feedback.adapt(torch.randn(3, 32))
+    assert f.dtype == torch.float32 and policy.reader(torch.randn(3, 64)).dtype == torch.float32
+    with pytest.raises(ValueError, match="choose one of"):
+        build_policy(stage="oracle", policy_name="mlp", policy_settings={}, obs_dim=5,
+                     compute_dtype="half")
+
+
+def test_cpu_flags_name_the_capability():
+    flags = precision.cpu_flags()
+    assert torch.backends.cpu.get_cpu_capability() in flags
