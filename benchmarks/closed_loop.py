@@ -33,7 +33,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.flight import fly
 from compass_rl.modules import unique_programs
-from compass_rl.precision import cpu_flags
+from compass_rl.precision import cpu_flags, profiled
 from compass_rl.training import build_policy
 
 
@@ -75,7 +75,8 @@ def flight(args, dtype: str) -> dict:
     policy.forward = timed(policy.forward, totals, "policy")
     env._step = timed(env._step, totals, "env")
     t0 = time.perf_counter()
-    rollout = fly(env, policy, duration=args.duration)
+    with profiled(args.profile and dtype == args.dtypes.split(",")[-1], f"flight, {dtype}"):
+        rollout = fly(env, policy, duration=args.duration)
     t_flight = time.perf_counter() - t0
     env.close()
     totals["rest of the policy"] = (totals.pop("policy") - totals["latent updates"]
@@ -100,6 +101,8 @@ def main(argv=None) -> None:
     parser.add_argument("--dtypes", default="float32,bfloat16",
                         help="comma-separated; the first is the baseline")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--profile", action="store_true",
+                        help="print torch.profiler's top 10 ops of the last dtype's flight")
     args = parser.parse_args(argv)
     if args.robots < 1 or args.duration <= 0 or args.traces < 1 or args.trace_tokens < 0:
         raise SystemExit("--robots and --traces must be >= 1, --duration > 0, "

@@ -30,7 +30,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.expert import EXPERTS
 from compass_rl.flight import make_expert
-from compass_rl.precision import cpu_flags
+from compass_rl.precision import cpu_flags, profiled
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.training import balance_classes, build_policy, draw_prompts, load_programs
 from compass_rl.traces import SamplingConfig, TraceStore
@@ -68,8 +68,10 @@ def updates_per_second(stage: str, dtype: str, args, prompts, scratch) -> float:
                            aux_weight=0.0 if stage == "oracle" else 10.0)
     trainer.step(buffer.sample())  # warm-up
     t0 = time.perf_counter()
-    for _ in range(args.updates):
-        trainer.step(buffer.sample())
+    with profiled(args.profile == stage and dtype == args.dtypes.split(",")[-1],
+                  f"{args.updates} {stage} updates, {dtype}"):
+        for _ in range(args.updates):
+            trainer.step(buffer.sample())
     env.close()
     return args.updates / (time.perf_counter() - t0)
 
@@ -81,6 +83,9 @@ def main(argv=None) -> None:
     parser.add_argument("--updates", type=int, default=5)
     parser.add_argument("--dtypes", default="float32,bfloat16")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--profile", choices=sorted(BATCHES), default=None,
+                        help="print torch.profiler's top 10 ops of this stage's updates "
+                             "(last dtype)")
     args = parser.parse_args(argv)
     if args.updates < 1 or args.robots < 2:
         raise SystemExit("--updates must be >= 1 and --robots >= 2")

@@ -8,6 +8,7 @@ from typing import Callable
 import numpy as np
 import torch
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from compass_rl import keys
@@ -89,6 +90,11 @@ def make_flight_policy(name: str, setup: FlightSetup) -> TensorDictModuleBase:
 def fly(env, policy, *, duration: float, progress: bool = False):
     """Roll ``policy`` out in ``env`` for ``duration`` seconds from a fresh reset.
 
+    Like torchrl's ``env.rollout`` (each step's state with its ``next``), but the policy's
+    recurrent state (the ``"recurrent"`` group: z, f and π of every robot) is carried from
+    step to step without being stored, which keeps a 1024-robot flight's rollout to the
+    physical state (1.7 GB less at N = 1024 for 30 s). Fleets are never reset mid-flight.
+
     Returns:
         The rollout tensordict ``[B, T]``.
     """
@@ -96,13 +102,15 @@ def fly(env, policy, *, duration: float, progress: bool = False):
     if steps < 1:
         raise ValueError(f"duration={duration!r} is invalid: fly for at least one step "
                          f"({env.config.dt} s)")
-    bar = tqdm(total=steps, desc="flying", unit="step", disable=not progress)
+    records = []
     with torch.no_grad():
-        rollout = env.rollout(steps, policy, break_when_any_done=False,
-                              callback=lambda *_: bar.update(1))
-    bar.update(steps - bar.n)  # rollout's callback skips the last step
-    bar.close()
-    return rollout
+        td = env.reset()
+        for _ in tqdm(range(steps), desc="flying", unit="step", disable=not progress):
+            td = env.step(policy(td))
+            records.append(td.exclude(keys.RECURRENT))
+            td = step_mdp(td, keep_other=True, reward_keys=env.reward_keys,
+                          done_keys=env.done_keys, action_keys=env.action_keys)
+    return torch.stack(records, dim=1)
 
 
 def score_rollout(rollout, *, env_config: EnvConfig, settle_window: float) -> list[dict]:

@@ -34,3 +34,5 @@ FEEDBACK = (AGENTS, "feedback")
 Z = (AGENTS, "z")
 #: The backbone's output token ``π_i`` ``[B, N, d_backbone]`` (read by action head and ψ).
 PI = (AGENTS, "pi")
+#: Root group of a policy's recurrent state (z, f, π), carried between control steps.
+RECURRENT = "recurrent"

@@ -34,9 +34,9 @@ STAGES = ("oracle", "language", "loop")
 #: How z enters the backbone (see :class:`CompassPolicy`).
 CONTEXTS = ("latent", "command")
 #: Recurrent state carried between control steps.
-REC_Z = ("recurrent", "z")
-REC_FEEDBACK = ("recurrent", "feedback")
-REC_PI = ("recurrent", "pi")
+REC_Z = (keys.RECURRENT, "z")
+REC_FEEDBACK = (keys.RECURRENT, "feedback")
+REC_PI = (keys.RECURRENT, "pi")
 #: Width of the oracle context (east, north, speed), normalised by the cruise speed.
 ORACLE_DIM = 3
 

@@ -19,6 +19,11 @@ import resource
 
 import torch
 
+#: Stated tolerance of the cached bfloat16 reasoning step against the full program in
+#: bfloat16: the cosine of every robot's z, and the largest absolute error relative to the
+#: largest entry (measured on SmolLM2: cosine >= 0.9995, 1.2 %). float32 agrees to 1e-4.
+BF16_STEP_COSINE, BF16_STEP_REL = 0.999, 0.02
+
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 #: Accepted settings; ``auto`` resolves through :func:`resolve_dtype`.
 DTYPE_CHOICES = ("auto", *DTYPES)
@@ -74,3 +79,18 @@ def autocast(dtype: torch.dtype, device: torch.device | str = "cpu"):
 def peak_rss_gb() -> float:
     """This process's peak resident memory so far, in GB (10^9 bytes)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e9
+
+
+@contextlib.contextmanager
+def profiled(enabled: bool, title: str, *, top: int = 10):
+    """Run the block under ``torch.profiler`` and print its ``top`` ops by self CPU time
+    (a no-op when not ``enabled``)."""
+    if not enabled:
+        yield
+        return
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        yield
+    print(f"top {top} ops by self CPU time: {title}")
+    print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=top))

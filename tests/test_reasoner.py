@@ -1,9 +1,8 @@
 """LMReasoner and FeedbackAdapter: cached step = full program, gradients, frozen LM.
 
 float32 is the reference (cached step = full program to 1e-4). In bfloat16 the cached step
-and the full program round differently, so they agree to the stated tolerance
-:data:`BF16_COSINE` / :data:`BF16_REL` (measured on SmolLM2: cosine >= 0.9995, max error
-1.2 % of the largest entry).
+and the full program round differently, so they agree to the stated tolerance of
+:data:`compass_rl.precision.BF16_STEP_COSINE` / ``BF16_STEP_REL``.
 """
 
 import dataclasses
@@ -17,11 +16,7 @@ from compass_rl.engines import engine_config, make_engine
 from compass_rl.keys import FEEDBACK, PI, PROGRAM_INDEX, Z
 from compass_rl.modules.feedback import FeedbackAdapter
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
-
-
-#: bfloat16 tolerance of the cached step against the full program: cosine per robot, and
-#: the largest absolute error relative to the largest entry of the reference.
-BF16_COSINE, BF16_REL = 0.999, 0.02
+from compass_rl.precision import BF16_STEP_COSINE, BF16_STEP_REL
 
 
 def tiny_engine(dtype="float32", **changes):
@@ -39,8 +34,8 @@ def assert_step_matches(z, reference, dtype):
         assert torch.allclose(z, reference, atol=1e-4)
         return
     cos = torch.nn.functional.cosine_similarity(z, reference, dim=-1)
-    assert cos.min() >= BF16_COSINE
-    assert (z - reference).abs().max() <= BF16_REL * reference.abs().max()
+    assert cos.min() >= BF16_STEP_COSINE
+    assert (z - reference).abs().max() <= BF16_STEP_REL * reference.abs().max()
 
 
 def _programs(engine, n, *, seed=0):

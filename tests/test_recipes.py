@@ -172,5 +172,7 @@ def test_readme_trace_commands_run(tmp_path):
 def test_mast_scaling_benchmark_runs_small():
     proc = _run(["benchmarks/mast_scaling.py", "--sizes", "64", "300", "--repeats", "1"])
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert re.fullmatch(r"mast_sparse_N300_peak_mib=\d+\.\d", proc.stdout.strip().splitlines()[-1])
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"mast_sparse_N300_peak_mib=\d+\.\d", lines[-2])
+    assert re.fullmatch(r"mast_sparse_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
     assert "| 300 |" in proc.stdout

@@ -44,3 +44,51 @@ def test_real_traces_feed_the_reasoner_and_the_cache_matches_the_full_program(sm
     z.square().mean().backward()
     assert reasoner.goal.grad.abs().sum() > 0 and f.grad.abs().sum() > 0
     assert all(p.grad is None for p in smollm2.model.parameters())
+
+
+def test_bf16_reasoning_state_against_fp32(smollm2):
+    """z of SmolLM2 in bfloat16 (weights, prefix cache and step) against float32, on test
+    prompts of the seven training classes under the demo's cue and rest token. Measured:
+    raw cosine >= 0.998; after standardisation with the float32 corpus statistics the
+    per-robot cosine has median 0.97 (min 0.78) and the worst dimension is off by ~2 std,
+    while a reader trained on either reads the test split equally well (0.80° / 0.81°)."""
+    import dataclasses
+
+    from compass_rl.corpus import build_corpus
+
+    corpus = build_corpus(0)
+    prompts = [p for k in ("plain", "abbreviation", "opposite", "map", "clock", "numeric", "hold")
+               for p in corpus.select(split="test", klass=k)[:6]]
+    low = make_engine(dataclasses.replace(engine_config("smollm2"), dtype="bfloat16"))
+    states = {}
+    for engine in (smollm2, low):
+        cue = engine.tokenizer("The fleet should fly", add_special_tokens=False)["input_ids"]
+        reasoner = LMReasoner(engine=engine)
+        reasoner.set_programs([engine.prompt_ids(p.text) + cue for p in prompts])
+        rest = engine.token_embedding(".").expand(len(prompts), -1)
+        with torch.no_grad():
+            states[engine.dtype] = reasoner.step(rest, torch.arange(len(prompts)))
+    ref, z = states[torch.float32], states[torch.bfloat16]
+    assert torch.nn.functional.cosine_similarity(ref, z, dim=-1).min() > 0.995
+    mean, std = ref.mean(0), ref.std(0).clamp_min(1e-3)
+    cos = torch.nn.functional.cosine_similarity((ref - mean) / std, (z - mean) / std, dim=-1)
+    assert cos.median() > 0.95
+    assert ((ref - z) / std).abs().max() < 4.0
+
+
+def test_bf16_cached_step_matches_the_full_program(smollm2):
+    import dataclasses
+
+    from compass_rl.precision import BF16_STEP_COSINE, BF16_STEP_REL
+
+    low = make_engine(dataclasses.replace(engine_config("smollm2"), dtype="bfloat16"))
+    programs = [low.prompt_ids(t) for t in ("go east", "the opposite of South", "stop")]
+    reasoner = LMReasoner(engine=low)
+    reasoner.set_programs(programs)
+    index = torch.tensor([0, 0, 1, 2, 2, 2])
+    f = torch.randn(len(index), 576, generator=torch.Generator().manual_seed(0)) * 0.1
+    with torch.no_grad():
+        z = reasoner.step(f, index)
+        ref = reasoner.full_forward(f, [programs[i] for i in index])
+    assert torch.nn.functional.cosine_similarity(z, ref, dim=-1).min() >= BF16_STEP_COSINE
+    assert (z - ref).abs().max() <= BF16_STEP_REL * ref.abs().max()

@@ -413,3 +413,21 @@ def test_feedback_rests_at_a_token_through_both_stages(tiny, prompts):
         assert torch.allclose(out[REC_FEEDBACK], rest.expand(1, 6, -1))
     with pytest.raises(ValueError, match="has no token"):
         tiny.token_embedding("")
+
+
+@pytest.mark.slow
+def test_precision_flights_compare_a_trained_checkpoint_in_both_dtypes(tmp_path):
+    trained = run(recipe_args(tmp_path / "language", tmp_path / "traces", "stage=language",
+                              "train.epochs=1", "compute_dtype=float32", "engine.dtype=float32"))
+    assert trained.returncode == 0, trained.stderr[-3000:]
+    summary = json.loads(trained.stdout.strip().splitlines()[-1])
+    assert (summary["engine_dtype"], summary["compute_dtype"]) == ("float32", "float32")
+    assert summary["peak_rss_gb"] > 0
+    proc = run([sys.executable, "benchmarks/precision_flights.py",
+                str(tmp_path / "language/checkpoints/last.pt")])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"precision_max_heading_diff_deg=\d+\.\d+", lines[-3])
+    assert re.fullmatch(r"precision_fragments_differ=\d+", lines[-2])
+    assert re.fullmatch(r"precision_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
+    assert sum(line.startswith("| ") for line in lines) >= 2 + 3  # header, rule, 3 test flights
