@@ -26,7 +26,9 @@ install: $(STAMP)
 # keep the oracle's backbone fixed (`train.freeze_backbone=true`: fine-tuning it on misread
 # flights split 4 of 38 flights against 1 of 38 frozen, measured) and start DAgger at beta
 # 0.5 (from beta 1 the language stage lost the oracle's lattice, measured); the loop learns
-# at lr 1e-4 (3e-4 drifted: 16.9 deg, stop 0.8 m/s). Everything lands in outputs/demo/.
+# at lr 1e-4 (3e-4 drifted: 16.9 deg, stop 0.8 m/s) and keeps 4000 fleet-steps per team size
+# (its 2 epochs write 800; each stored step holds every robot's 576-wide feedback token, and a
+# checkpoint copies the whole buffer). Everything lands in outputs/demo/.
 DEMO := outputs/demo
 TEST_FLIGHTS := data.test_prompts_per_class=16
 demo: $(STAMP)
@@ -37,7 +39,7 @@ demo: $(STAMP)
 		dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) \
 		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/language
 	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 train.epochs=2 train.lr=1e-4 \
-		train.updates_per_epoch=10 buffer.batch_slices=2 dagger.start=0.5 \
+		train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 dagger.start=0.5 \
 		train.freeze_backbone=true $(TEST_FLIGHTS) \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
 	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/language $(DEMO)/loop --out $(DEMO)/metrics.json

@@ -9,8 +9,11 @@ two-token step against the cached prefix (no gradient, as executed on a robot; f
 backward as in training shown too), and the prefix cache's memory when every robot reads
 its own program and when ``--shared`` programs are shared by the fleet (deduplicated)
 against one cache row per robot. Prefixes are the engine's real wrapped prompt followed by
-random trace tokens (timing does not depend on their content). Every measure runs once per
-``--dtypes`` entry (``engine.dtype``), in one process, one table. The last lines are
+random trace tokens (timing does not depend on their content). With ``--shared`` programs
+the step groups the robots of each program (their queries meet its stored keys in one
+matmul); the row below it forces a per-robot gather of the stored keys, what a step costs
+without grouping. Every measure runs once per ``--dtypes`` entry (``engine.dtype``), in
+one process, one table. The last lines are
 ``latent_update_speedup_vs_full_forward=<ratio>`` (in the last dtype) and
 ``latent_update_bfloat16_speedup_vs_float32=<ratio>`` (the cached update, no grad).
 """
@@ -24,6 +27,7 @@ import time
 import torch
 
 from compass_rl.engines import engine_config, make_engine
+from compass_rl.modules import prefix_attention
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
 from compass_rl.precision import cpu_flags
 
@@ -68,6 +72,11 @@ def measure(args, dtype: str) -> dict:
         shared_index = torch.arange(args.robots) % args.shared
         reasoner.set_programs(own[: args.shared])
         out["shared_step"] = _best_of(lambda: reasoner.step(f, shared_index), args.repeats)
+        limit, prefix_attention.MAX_PADDING = prefix_attention.MAX_PADDING, 0.0  # never group
+        try:
+            out["gathered_step"] = _best_of(lambda: reasoner.step(f, shared_index), args.repeats)
+        finally:
+            prefix_attention.MAX_PADDING = limit
         reasoner.set_programs(own)
     f_grad = f.clone().requires_grad_(True)
 
@@ -114,7 +123,10 @@ def main(argv=None) -> None:
     ms = lambda t: f"{t * 1e3:.1f}"  # noqa: E731
     row("full forward [P‖T‖f‖g]", "full", ms, " ms")
     row("cached 2-token update, no grad, one program per robot", "step", ms, " ms")
-    row(f"cached 2-token update, no grad, {args.shared} programs shared", "shared_step", ms, " ms")
+    row(f"cached 2-token update, no grad, {args.shared} programs shared, grouped", "shared_step",
+        ms, " ms")
+    row("the same, each robot gathering its program's keys (no grouping)", "gathered_step", ms,
+        " ms")
     row("cached 2-token update, fwd + bwd", "train", ms, " ms")
     row("prefix encoding (once per trace)", "prefix", ms, " ms")
     row("prefix cache, one program per robot", "own_bytes", lambda b: f"{b / mib:.1f}", " MiB",

@@ -141,13 +141,20 @@ def _check_round(prompts: list[Prompt], episode_steps: int) -> None:
         raise ValueError(f"episode_steps={episode_steps} is invalid: it must be >= 1")
 
 
-def _records(td: TensorDictBase, traj: torch.Tensor, store_feedback: bool) -> TensorDict:
+def _feedback_dtype(learner: CompassPolicy) -> torch.dtype:
+    """The dtype feedback tokens are stored in: the LM's (a bf16 LM reads f in bf16, so
+    storing more is memory without information)."""
+    return learner.reasoner.engine.dtype if learner.reasoner is not None else torch.float32
+
+
+def _records(td: TensorDictBase, traj: torch.Tensor, store_feedback: bool,
+             feedback_dtype: torch.dtype = torch.float32) -> TensorDict:
     """What the buffer keeps of fleet-steps ``td`` (any leading batch shape ``S``)."""
     names = ["observation", "position", "velocity", "target_heading", "target_speed",
              "prompt_index", "expert_action"]
     agents = {k: td.get((keys.AGENTS, k)) for k in names}
     if store_feedback:
-        agents["feedback"] = td.get(REC_FEEDBACK)
+        agents["feedback"] = td.get(REC_FEEDBACK).to(feedback_dtype)
     S = td.get(keys.POSITION).shape[:-2]
     N = td.get(keys.POSITION).shape[-2]
     return TensorDict({keys.AGENTS: TensorDict(agents, batch_size=[*S, N]),
@@ -166,7 +173,7 @@ class DAggerCollector:
         prompts: the training prompts; each fleet draws one per round.
         episode_steps: control steps per episode (paper: 10 s = 100).
         store_feedback: also store the feedback token of every step (the loop stage's TBPTT
-            restarts from it at a slice start).
+            restarts from it at a slice start), in the LM's dtype.
     """
 
     def __init__(self, *, env, learner: CompassPolicy, expert, buffer, prompts: list[Prompt],
@@ -175,6 +182,7 @@ class DAggerCollector:
         self.env, self.buffer = env, buffer
         self.mixture = DAggerMixture(learner=learner, expert=expert)
         self.prompts, self.episode_steps, self.store_feedback = prompts, episode_steps, store_feedback
+        self.feedback_dtype = _feedback_dtype(learner)
         self.next_traj = 0
 
     @torch.no_grad()
@@ -196,7 +204,7 @@ class DAggerCollector:
             td = self.mixture(td)
             learner_share += float((td.get(keys.ACTION) != td.get(keys.EXPERT_ACTION))
                                    .any(-1).float().mean())
-            records.append(_records(td, traj, self.store_feedback))
+            records.append(_records(td, traj, self.store_feedback, self.feedback_dtype))
             td = step_mdp(env.step(td), keep_other=True)
         batch = torch.stack(records, dim=1).reshape(-1)  # [B * T], fleet-major
         self.buffer.extend(batch)
@@ -245,6 +253,7 @@ class MultiProcessDAggerCollector:
         _check_round(prompts, episode_steps)
         config = dataclasses.replace(config, max_steps=episode_steps)
         self.buffer, self.prompts, self.store_feedback = buffer, prompts, store_feedback
+        self.feedback_dtype = _feedback_dtype(learner)
         self.episode_steps, self.workers = episode_steps, workers
         self.mixture = DAggerMixture(learner=learner, expert=expert)
         self.collector = MultiSyncCollector(
@@ -268,7 +277,8 @@ class MultiProcessDAggerCollector:
         self.next_traj += F
         learner_share = float((batch.get(keys.ACTION) != batch.get(keys.EXPERT_ACTION))
                               .any(-1).float().mean())
-        records = _records(batch, traj, self.store_feedback).reshape(-1)  # fleet-major
+        records = _records(batch, traj, self.store_feedback,
+                           self.feedback_dtype).reshape(-1)  # fleet-major
         self.buffer.extend(records)
         text = {p.index: p.text for p in self.prompts}
         prompts = [text[i] for i in batch.get(keys.PROMPT_INDEX)[:, 0, 0].tolist()]

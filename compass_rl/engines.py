@@ -32,7 +32,7 @@ import torch
 from torch import nn
 
 from compass_rl.corpus import wrap_prompt
-from compass_rl.precision import DTYPE_CHOICES, dtype_name, resolve_dtype
+from compass_rl.precision import DTYPE_CHOICES, resolve_dtype
 
 ENGINE_KINDS = ("tiny", "gguf", "pretrained")
 #: Where dequantised GGUF engines are saved; ``$COMPASS_RL_CACHE`` overrides it.
@@ -159,10 +159,11 @@ class Engine:
 
     @property
     def identity(self) -> dict:
-        """What makes two engines produce the same traces (stored with every trace)."""
+        """Which LM writes a trace store's traces (stored with every trace). The compute
+        dtype is not part of it: a trace is token ids, and a checkpoint trained in one dtype
+        flies in another on the same traces."""
         c = self.config
-        ident = {"name": c.name, "kind": c.kind, "source": c.source,
-                 "dtype": dtype_name(self.dtype)}
+        ident = {"name": c.name, "kind": c.kind, "source": c.source}
         if c.kind == "tiny":
             ident.update(num_layers=c.num_layers, hidden_size=c.hidden_size, seed=c.seed)
         if c.kind == "gguf":

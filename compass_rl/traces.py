@@ -98,11 +98,16 @@ class TraceStore:
         if path.is_file():
             found = json.loads(path.read_text())
             if found != manifest:
+                theirs = found.get("engine", {})
+                differ = sorted(k for k in set(theirs) | set(self.engine)
+                                if theirs.get(k) != self.engine.get(k))
+                if found.get("wrapper_version") != wrapper_version:
+                    differ.append("wrapper_version")
                 raise ValueError(
-                    f"trace store {self.root} was written by engine "
-                    f"{found.get('engine', {}).get('name')!r} under wrapper "
-                    f"{found.get('wrapper_version')!r}, not engine {self.engine.get('name')!r} "
-                    f"under {wrapper_version!r}: point traces_dir at another folder")
+                    f"trace store {self.root} was written by engine {theirs.get('name')!r} "
+                    f"under wrapper {found.get('wrapper_version')!r}; this engine "
+                    f"{self.engine.get('name')!r} under {wrapper_version!r} differs in "
+                    f"{differ}: point traces_dir at another folder")
         else:
             write_json_atomic(path, manifest)
 

@@ -13,7 +13,7 @@ SDPA attention, so prefix encoding, full forwards and generation are unchanged.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 from transformers import AttentionInterface
@@ -42,6 +42,7 @@ class PrefixGroups:
         width: slots per group.
         key_mask: ``[G, T]`` True on the real tokens of each group's program.
         lengths: ``[G]`` real tokens of each group's program.
+        every_program: ``programs`` is ``0 .. U-1``, so the stored rows are read in place.
     """
 
     keys: list[torch.Tensor]
@@ -51,6 +52,8 @@ class PrefixGroups:
     width: int
     key_mask: torch.Tensor
     lengths: torch.Tensor
+    every_program: bool = False
+    _masks: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def build(cls, *, keys, values, mask, lengths, index: torch.Tensor) -> "PrefixGroups":
@@ -65,8 +68,11 @@ class PrefixGroups:
             rank = torch.empty_like(inverse)
             rank[order] = torch.arange(rows, device=index.device) - start[inverse[order]]
             slots = inverse * width + rank
+        every = programs.numel() == mask.shape[0] and torch.equal(
+            programs, torch.arange(mask.shape[0], device=programs.device))
         return cls(keys=keys, values=values, programs=programs, slots=slots, width=width,
-                   key_mask=mask[programs].bool(), lengths=lengths[programs])
+                   key_mask=mask[programs].bool(), lengths=lengths[programs],
+                   every_program=every)
 
     def attend(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
                *, scaling: float, sliding_window: int | None = None) -> torch.Tensor:
@@ -81,8 +87,10 @@ class PrefixGroups:
         kv = key.shape[1]
         gq = H // kv * Q  # query rows per key/value head and robot
         G, W = self.programs.numel(), self.width
-        K = self.keys[layer].index_select(0, self.programs).to(query.dtype)
-        V = self.values[layer].index_select(0, self.programs).to(query.dtype)
+        K, V = self.keys[layer], self.values[layer]
+        if not self.every_program:  # else group k reads program k: no copy
+            K, V = K.index_select(0, self.programs), V.index_select(0, self.programs)
+        K, V = K.to(query.dtype), V.to(query.dtype)
         T = K.shape[-2]
 
         def spread(t):  # [R, kv, n, D] -> [G * W, kv, n, D], padding rows zero
@@ -104,7 +112,15 @@ class PrefixGroups:
 
     def _visible(self, Q: int, gq: int, T: int, sliding_window: int | None) -> torch.Tensor:
         """``[G, 1, 1, gq, T + Q]`` which keys each query row may attend to; a
-        sliding-window layer stores only its last ``T`` prefix slots."""
+        sliding-window layer stores only its last ``T`` prefix slots. Built once per step
+        and layout (every layer of one kind shares it)."""
+        cached = self._masks.get((Q, gq, T, sliding_window))
+        if cached is None:
+            cached = self._masks[Q, gq, T, sliding_window] = self._build_visible(
+                Q, gq, T, sliding_window)
+        return cached
+
+    def _build_visible(self, Q: int, gq: int, T: int, sliding_window: int | None) -> torch.Tensor:
         device = self.key_mask.device
         full = self.key_mask.shape[-1]
         q_tok = torch.arange(gq, device=device) % Q  # loop token of each query row

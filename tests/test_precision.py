@@ -37,7 +37,7 @@ def test_engine_dtype_covers_weights_prefix_cache_and_step(dtype):
     engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype=dtype))
     want = getattr(torch, dtype)
     assert {p.dtype for p in engine.model.parameters()} == {want}
-    assert engine.identity["dtype"] == dtype  # traces of another dtype are not mixed in
+    assert "dtype" not in engine.identity  # one trace store serves every dtype
     reasoner = LMReasoner(engine=engine)
     reasoner.set_programs([engine.prompt_ids("go east"), engine.prompt_ids("stop")])
     assert {t.dtype for t in (*reasoner.prefix.keys, *reasoner.prefix.values)} == {want}
