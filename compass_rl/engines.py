@@ -133,8 +133,12 @@ class Engine:
     """
 
     def __init__(self, *, config: EngineConfig, model: nn.Module, tokenizer):
+        from compass_rl.modules.prefix_attention import ATTENTION_NAME  # registers it
+
         self.config = config
         model.eval().requires_grad_(False)
+        # SDPA everywhere, plus the grouped loop-token attention of the cached reasoning step
+        model.set_attn_implementation(ATTENTION_NAME)
         self.model = model
         self.tokenizer = tokenizer
         text_config = model.config.get_text_config(decoder=True)
@@ -246,8 +250,6 @@ def make_engine(config: EngineConfig) -> Engine:
         OSError: a hub engine is neither cached locally nor downloadable; the message
             says how to point ``engine.source`` at a local folder.
     """
-    from compass_rl.modules.prefix_attention import ATTENTION_NAME  # registers it
-
     dtype = resolve_dtype(config.dtype, config.device)
     if config.kind == "tiny":
         model, tokenizer = _build_tiny(config)
@@ -258,8 +260,6 @@ def make_engine(config: EngineConfig) -> Engine:
         model, tokenizer = _load_pretrained(config.source, config,
                                             local_files_only=config.local_files_only)
     model = model.to(device=config.device, dtype=dtype)
-    # SDPA everywhere, plus the grouped loop-token attention of the cached reasoning step
-    model.set_attn_implementation(ATTENTION_NAME)
     return Engine(config=config, model=model, tokenizer=tokenizer)
 
 
