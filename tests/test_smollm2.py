@@ -1,5 +1,7 @@
 """Integration on the real embedded engine, SmolLM2-135M-Instruct (slow: CI runs it)."""
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -12,7 +14,8 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def smollm2():
-    return make_engine(engine_config("smollm2"))
+    """The float32 reference engine (the bf16 tests build their own)."""
+    return make_engine(dataclasses.replace(engine_config("smollm2"), dtype="float32"))
 
 
 def test_smollm2_is_the_real_model(smollm2):
@@ -52,8 +55,6 @@ def test_bf16_reasoning_state_against_fp32(smollm2):
     raw cosine >= 0.998; after standardisation with the float32 corpus statistics the
     per-robot cosine has median 0.97 (min 0.78) and the worst dimension is off by ~2 std,
     while a reader trained on either reads the test split equally well (0.80° / 0.81°)."""
-    import dataclasses
-
     from compass_rl.corpus import build_corpus
 
     corpus = build_corpus(0)
@@ -76,9 +77,7 @@ def test_bf16_reasoning_state_against_fp32(smollm2):
     assert ((ref - z) / std).abs().max() < 4.0
 
 
-def test_bf16_cached_step_matches_the_full_program(smollm2):
-    import dataclasses
-
+def test_bf16_cached_step_matches_the_full_program():
     from compass_rl.precision import BF16_STEP_COSINE, BF16_STEP_REL
 
     low = make_engine(dataclasses.replace(engine_config("smollm2"), dtype="bfloat16"))
