@@ -136,14 +136,15 @@ def main(argv=None) -> None:
     print(f"| prefix cache, {args.shared} shared programs: deduplicated vs one row per robot | "
           + " | ".join(f"{runs[d]['per_robot_bytes'] / runs[d]['dedup_bytes']:.1f}× smaller"
                        for d in dtypes) + " | - |")
-    print("| cached update vs full forward | "
-          + " | ".join(f"{runs[d]['full'] / runs[d]['step']:.1f}× faster" for d in dtypes) + " | - |")
+    speedups = [f"{runs[d]['full'] / runs[d]['step']:.1f}× faster" for d in dtypes]
+    print("| cached update vs full forward | " + " | ".join(speedups) + " | - |")
     print("| max abs difference cached vs full | "
           + " | ".join(f"{runs[d]['err']:.2e}" for d in dtypes) + " | - |")
     last = runs[dtypes[-1]]
     print(f"latent_update_speedup_vs_full_forward={last['full'] / last['step']:.1f}")
     if len(dtypes) > 1:
-        print(f"latent_update_{dtypes[-1]}_speedup_vs_{dtypes[0]}={base['step'] / last['step']:.2f}")
+        ratio = base["step"] / last["step"]
+        print(f"latent_update_{dtypes[-1]}_speedup_vs_{dtypes[0]}={ratio:.2f}")
 
 
 if __name__ == "__main__":

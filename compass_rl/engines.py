@@ -52,8 +52,8 @@ class EngineConfig:
         ell: extraction depth in ``[1, L]``; ``None`` means the last layer ``L``.
         dtype: ``auto``, ``float32``, ``bfloat16`` or ``float16``; ``auto`` is bfloat16 on
             CUDA and on CPUs with AMX or AVX512-BF16, float32 elsewhere
-            (:func:`compass_rl.precision.resolve_dtype`). It covers the weights, the prefix cache and the
-            latent step.
+            (:func:`compass_rl.precision.resolve_dtype`). It covers the weights, the
+            prefix cache and the latent step.
         device: torch device string.
         max_context: the longest program (tokens) the engine accepts; ``None`` uses the
             model's ``max_position_embeddings``.
@@ -83,7 +83,8 @@ class EngineConfig:
         if self.kind not in ENGINE_KINDS:
             raise ValueError(f"engine kind {self.kind!r} is unknown: choose one of {ENGINE_KINDS}")
         if self.dtype not in DTYPE_CHOICES:
-            raise ValueError(f"engine.dtype={self.dtype!r} is unknown: choose one of {DTYPE_CHOICES}")
+            raise ValueError(f"engine.dtype={self.dtype!r} is unknown: choose one of "
+                             f"{DTYPE_CHOICES}")
         if self.kind != "tiny" and not self.source:
             raise ValueError(f"engine {self.name!r} of kind {self.kind!r} needs a source: set "
                              "engine.source=<hub id or local folder>")

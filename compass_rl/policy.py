@@ -263,7 +263,6 @@ class CompassPolicy(TensorDictModuleBase):
             reason = torch.ones(pos.shape[0], dtype=torch.bool, device=pos.device) if start \
                 else self.is_reasoning_step(td.get(keys.TIME))
             if start or bool(reason.any()):
-                d = self.reasoner.embedding_dim
                 new_f = self.rest_feedback(pos, pos.shape[:-1])
                 if self.stage == "loop" and not start:
                     # An episode's first state starts from f = rest even when a collector

@@ -280,7 +280,8 @@ def main(cfg: DictConfig) -> None:
         summary = {"stage": cfg.stage, "policy": cfg.policy.name,
                    "engine": None if cfg.stage == "oracle" else cfg.engine.name,
                    **final["summary"], "wall_s": time.time() - t_start,
-                   "peak_rss_gb": peak_rss_gb(), "engine_dtype": engine and dtype_name(engine.dtype),
+                   "peak_rss_gb": peak_rss_gb(),
+                   "engine_dtype": engine and dtype_name(engine.dtype),
                    "compute_dtype": dtype_name(policy.backbone.compute_dtype)}
         write_json_atomic(out_dir / "metrics.json", {"summary": summary,
                                                      "per_flight": final["per_flight"]})

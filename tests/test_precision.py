@@ -1,4 +1,4 @@
-"""The dtype switch: what ``auto`` resolves to, bf16 LMs and autocast backbones that still learn."""
+"""The dtype switch: what ``auto`` resolves to, bf16 LMs, autocast backbones that still learn."""
 
 import dataclasses
 
