@@ -52,7 +52,8 @@ def timed(fn, totals: dict, name: str):
 def flight(args, dtype: str) -> dict:
     """Seconds per component of one flight with the LM and the learned modules in ``dtype``."""
     totals: dict[str, float] = {}
-    engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=dtype))
+    engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=dtype,
+                                             ell=args.ell))
     gen = torch.Generator().manual_seed(0)
     vocab = engine.model.get_input_embeddings().weight.shape[0]
     prompt = engine.prompt_ids("go east")
@@ -93,6 +94,7 @@ def flight(args, dtype: str) -> dict:
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--engine", default="smollm2")
+    parser.add_argument("--ell", type=int, default=None, help="extraction depth; default L")
     parser.add_argument("--robots", type=int, default=1024)
     parser.add_argument("--duration", type=float, default=30.0, help="seconds of flight")
     parser.add_argument("--traces", type=int, default=1, help="distinct programs in the fleet")
