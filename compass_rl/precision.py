@@ -36,11 +36,18 @@ def native_bf16(device: str | torch.device = "cpu") -> bool:
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    if device.type != "cpu":
-        return False
-    checks = (getattr(torch.cpu, "_is_amx_tile_supported", None),
-              getattr(torch.cpu, "_is_avx512_bf16_supported", None))
-    return any(bool(c()) for c in checks if c is not None)
+    return device.type == "cpu" and bool(_cpu_bf16_units())
+
+
+#: The CPU's bf16 matrix units and the torch probes that detect them.
+_CPU_BF16_PROBES = (("amx", "_is_amx_tile_supported"),
+                    ("avx512_bf16", "_is_avx512_bf16_supported"))
+
+
+def _cpu_bf16_units() -> list[str]:
+    """Names of the bf16 matrix units torch detects on this CPU."""
+    return [name for name, probe in _CPU_BF16_PROBES
+            if getattr(torch.cpu, probe, lambda: False)()]
 
 
 def resolve_dtype(name: str, device: str | torch.device = "cpu") -> torch.dtype:
@@ -64,10 +71,8 @@ def dtype_name(dtype: torch.dtype) -> str:
 
 def cpu_flags() -> str:
     """The CPU's matrix features torch sees (for benchmark headers)."""
-    feats = [name for name, check in (("amx", "_is_amx_tile_supported"),
-                                      ("avx512_bf16", "_is_avx512_bf16_supported"))
-             if getattr(torch.cpu, check, lambda: False)()]
-    return f"{torch.backends.cpu.get_cpu_capability()} {'+'.join(feats) or 'no bf16 units'}"
+    units = "+".join(_cpu_bf16_units()) or "no bf16 units"
+    return f"{torch.backends.cpu.get_cpu_capability()} {units}"
 
 
 def autocast(dtype: torch.dtype, device: torch.device | str = "cpu"):

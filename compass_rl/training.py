@@ -229,23 +229,18 @@ def set_rng_state(state: dict) -> None:
 EVAL_SEED_OFFSET = 10_000
 
 
-def eval_env_config(env: dict, *, n_agents: int, seed: int) -> EnvConfig:
-    """The env of a run's validation and test flights from its ``env`` config section."""
-    keys = ("dt", "a_max", "r_c", "density", "init_speed")
-    return EnvConfig(n_agents=n_agents, batch_size=1, seed=EVAL_SEED_OFFSET + seed,
-                     **{k: env[k] for k in keys})
-
-
-def held_out_flights(cfg: dict) -> tuple[list[Prompt], EnvConfig]:
-    """A run's test prompts and the env they fly in, from its resolved config (the one a
-    checkpoint stores): the flights its final evaluation scored."""
+def held_out_flights(cfg) -> tuple[list[Prompt], EnvConfig]:
+    """A run's test prompts and the env its validation and test flights fly in, from its
+    config (the hydra config, or the resolved one a checkpoint stores): the flights its
+    final evaluation scored."""
     from compass_rl.corpus import build_corpus
 
     prompts = draw_prompts(build_corpus(cfg["data"]["corpus_seed"]),
                            classes=list(cfg["data"]["classes"]), split="test",
                            per_class=cfg["data"]["test_prompts_per_class"], seed=cfg["seed"])
-    return prompts, eval_env_config(cfg["env"], n_agents=cfg["eval"]["n_agents"],
-                                    seed=cfg["seed"])
+    env = {k: cfg["env"][k] for k in ("dt", "a_max", "r_c", "density", "init_speed")}
+    return prompts, EnvConfig(n_agents=cfg["eval"]["n_agents"], batch_size=1,
+                              seed=EVAL_SEED_OFFSET + cfg["seed"], **env)
 
 
 @torch.no_grad()

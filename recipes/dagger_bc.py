@@ -36,7 +36,7 @@ from compass_rl.precision import dtype_name, peak_rss_gb
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
-                                 eval_env_config, evaluate, init_weights_from, load_checkpoint,
+                                 evaluate, held_out_flights, init_weights_from, load_checkpoint,
                                  load_programs, make_logger, pretrain_reader, rng_state,
                                  save_checkpoint, set_rng_state)
 
@@ -71,8 +71,7 @@ def main(cfg: DictConfig) -> None:
                                  per_class=cfg.data.prompts_per_class, seed=cfg.seed)
     val_prompts = draw_prompts(corpus, classes=classes, split="val",
                                per_class=cfg.data.val_prompts_per_class, seed=cfg.seed)
-    test_prompts = draw_prompts(corpus, classes=classes, split="test",
-                                per_class=cfg.data.test_prompts_per_class, seed=cfg.seed)
+    test_prompts, eval_config = held_out_flights(cfg)  # also the validation flights' env
     fingerprint = {"stage": cfg.stage, "policy": OmegaConf.to_container(cfg.policy),
                    "expert": OmegaConf.to_container(cfg.expert),
                    "classes": classes, "prompts_per_class": cfg.data.prompts_per_class,
@@ -94,7 +93,6 @@ def main(cfg: DictConfig) -> None:
                                          **env_keys), schedule=make_schedule(command="go east"))
             for n in cfg.env.team_sizes}
     obs_dim = next(iter(envs.values())).observation_spec[OBSERVATION].shape[-1]
-    eval_config = eval_env_config(env_keys, n_agents=cfg.eval.n_agents, seed=cfg.seed)
 
     # modules
     engine = programs = rows = None
