@@ -21,6 +21,7 @@ Examples:
 from __future__ import annotations
 
 import copy
+import dataclasses
 import importlib.util
 import os
 import shutil
@@ -54,7 +55,7 @@ class EngineConfig:
             CUDA and on CPUs with AMX or AVX512-BF16, float32 elsewhere
             (:func:`compass_rl.precision.resolve_dtype`). It covers the weights, the
             prefix cache and the latent step.
-        device: torch device string.
+        device: torch device string, or ``auto`` (``cuda`` when available, else ``cpu``).
         max_context: the longest program (tokens) the engine accepts; ``None`` uses the
             model's ``max_position_embeddings``.
         local_files_only: never contact the hub (``pretrained`` only).
@@ -251,6 +252,8 @@ def make_engine(config: EngineConfig) -> Engine:
         OSError: a hub engine is neither cached locally nor downloadable; the message
             says how to point ``engine.source`` at a local folder.
     """
+    if config.device == "auto":
+        config = dataclasses.replace(config, device="cuda" if torch.cuda.is_available() else "cpu")
     dtype = resolve_dtype(config.dtype, config.device)
     if config.kind == "tiny":
         model, tokenizer = _build_tiny(config)

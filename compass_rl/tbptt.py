@@ -145,7 +145,8 @@ class TBPTTTrainer:
         Raises:
             FloatingPointError: a non-finite loss (nothing is updated).
         """
-        loss = self.loss(batch)
+        device = next(self.policy.parameters()).device
+        loss = self.loss(batch.to(device))
         finite = torch.isfinite(loss.detach()).reshape(1).to(torch.int32)
         if torch.distributed.is_available() and torch.distributed.is_initialized():
             # every rank stops together, or the others would wait forever in backward

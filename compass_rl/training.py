@@ -59,7 +59,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                  context: str = "latent", reader_hidden: int = 256, reader_anchors: int = 0,
                  reason_every: int = 10, dt: float = 0.1, seed: int = 0,
                  prompt_texts: dict[int, str] | None = None, rose: int = 8, cue: str = "",
-                 feedback_rest: str = "", compute_dtype: str = "float32") -> CompassPolicy:
+                 feedback_rest: str = "", compute_dtype: str = "float32",
+                 prefix_cache_gb: float | None = None) -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
     ``context`` says how z enters the backbone (see :class:`CompassPolicy`).
 
@@ -69,6 +70,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
     last token's embedding is ψ's rest token (``""``: f rests at 0, the paper's ψ).
     ``compute_dtype`` (``auto``, ``float32``, ``bfloat16``) is the autocast dtype of the
     backbone, the reader and ψ (:meth:`CompassPolicy.set_compute_dtype`).
+    ``prefix_cache_gb`` bounds the stored programs' keys and values (None: every program is
+    encoded up front; see :class:`~compass_rl.modules.prefix_cache.ProgramCache`).
     """
     if stage not in STAGES:
         raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
@@ -94,7 +97,11 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
     width = ORACLE_DIM if context == "command" else engine.hidden_size
     backbone = make_backbone(config, context_dim=width, obs_dim=obs_dim)
     reasoner = LMReasoner(engine=engine, seed=seed)
-    reasoner.set_programs(programs)
+    if prefix_cache_gb is not None and not prefix_cache_gb > 0:
+        raise ValueError(f"prefix_cache.budget_gb={prefix_cache_gb} is invalid: give a positive "
+                         "size in GB, or null to store every program")
+    reasoner.set_programs(programs, budget_bytes=None if prefix_cache_gb is None
+                          else int(prefix_cache_gb * 1e9))
     psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
                           token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed,
                           rest=engine.token_embedding(feedback_rest) if feedback_rest else None)
@@ -109,18 +116,25 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                            programs=ProgramTable(rows), reader=reader, context=context,
                            reason_every=reason_every, dt=dt, describer=describer)
     policy.label = f"{stage}-{policy_name}"  # how flights and reports name it
+    policy.to(engine.device)  # backbone, reader and psi beside the LM
     return policy.set_compute_dtype(resolve_dtype(compute_dtype, engine.device))
 
 
 @torch.no_grad()
-def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64) -> None:
-    """Standardise z per dimension with the statistics of every loaded program at f = rest."""
+def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64, sample: int = 2048,
+                       seed: int = 0) -> None:
+    """Standardise z per dimension with the statistics of the loaded programs at f = rest:
+    every program when all are stored, else ``sample`` of them (seeded), so that a bounded
+    prefix cache is not swept through the whole corpus."""
     reasoner = policy.reasoner
     reasoner.reset_standardisation()
-    n = len(reasoner.prefix)
+    n = reasoner.num_programs
+    picked = torch.arange(n)
+    if reasoner.cache.plan.budget_bytes is not None and n > sample:
+        picked = torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:sample]
+    chunk = min(chunk, reasoner.cache.plan.slots)
     f = policy.rest_feedback(torch.zeros(()), (min(chunk, n),))
-    raw = torch.cat([reasoner.step(f[: len(rows)], rows)
-                     for rows in torch.arange(n).split(chunk)])
+    raw = torch.cat([reasoner.step(f[: len(rows)], rows) for rows in picked.split(chunk)])
     if n < 2:
         raw = torch.cat([raw, raw + 1e-3])
     reasoner.calibrate(raw)
@@ -229,10 +243,10 @@ def set_rng_state(state: dict) -> None:
 EVAL_SEED_OFFSET = 10_000
 
 
-def held_out_flights(cfg) -> tuple[list[Prompt], EnvConfig]:
-    """A run's test prompts and the env its validation and test flights fly in, from its
-    config (the hydra config, or the resolved one a checkpoint stores): the flights its
-    final evaluation scored."""
+def held_out_flights(cfg, device: str = "cpu") -> tuple[list[Prompt], EnvConfig]:
+    """A run's test prompts and the env its validation and test flights fly in (on
+    ``device``), from its config (the hydra config, or the resolved one a checkpoint
+    stores): the flights its final evaluation scored."""
     from compass_rl.corpus import build_corpus
 
     prompts = draw_prompts(build_corpus(cfg["data"]["corpus_seed"]),
@@ -240,7 +254,7 @@ def held_out_flights(cfg) -> tuple[list[Prompt], EnvConfig]:
                            per_class=cfg["data"]["test_prompts_per_class"], seed=cfg["seed"])
     env = {k: cfg["env"][k] for k in ("dt", "a_max", "r_c", "density", "init_speed")}
     return prompts, EnvConfig(n_agents=cfg["eval"]["n_agents"], batch_size=1,
-                              seed=EVAL_SEED_OFFSET + cfg["seed"], **env)
+                              seed=EVAL_SEED_OFFSET + cfg["seed"], device=device, **env)
 
 
 @torch.no_grad()

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-from dataclasses import dataclass
-
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -23,35 +21,10 @@ from transformers import DynamicCache
 from compass_rl.engines import Engine
 from compass_rl.keys import FEEDBACK, PROGRAM_INDEX, Z
 from compass_rl.modules.prefix_attention import PrefixGroups
+from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
 
 #: f and g.
 LOOP_TOKENS = 2
-
-
-@dataclass
-class PrefixCache:
-    """Keys and values of distinct programs after the first ℓ layers (left-padded), in the
-    engine's dtype.
-
-    Attributes:
-        keys: per layer ``[U, kv_heads, T, head_dim]``.
-        values: per layer, as ``keys``.
-        mask: ``[U, T]`` 1 on real tokens, 0 on left padding.
-        lengths: ``[U]`` real tokens per program.
-    """
-
-    keys: list[torch.Tensor]
-    values: list[torch.Tensor]
-    mask: torch.Tensor
-    lengths: torch.Tensor
-
-    def __len__(self) -> int:
-        return int(self.lengths.numel())
-
-    @property
-    def nbytes(self) -> int:
-        """Memory held by the stored keys and values."""
-        return sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
 
 
 def unique_programs(programs: list[list[int]]) -> tuple[list[list[int]], torch.Tensor]:
@@ -114,7 +87,8 @@ class LMReasoner(TensorDictModuleBase):
         self.goal = nn.Parameter(goal.to(device=engine.device, dtype=torch.float32))
         self.register_buffer("z_mean", torch.zeros(d, device=engine.device))
         self.register_buffer("z_std", torch.ones(d, device=engine.device))
-        self.prefix: PrefixCache | None = None
+        #: the stored programs (:meth:`set_programs`)
+        self.cache: ProgramCache | None = None
         # Grouped-query attention inside SDPA instead of repeating K/V per query head: the
         # loop step is bound by K/V memory traffic, and on CPU this saves ~40% of it.
         self.sdpa_gqa = engine.device.type == "cpu"
@@ -162,9 +136,24 @@ class LMReasoner(TensorDictModuleBase):
                            values=[torch.cat(v) for v in values], mask=mask,
                            lengths=mask.sum(-1))
 
-    def set_programs(self, programs: list[list[int]]) -> None:
-        """Encode ``programs`` (distinct P ‖ T token lists) as :attr:`prefix`."""
-        self.prefix = self.encode(programs)
+    def set_programs(self, programs: list[list[int]], *, budget_bytes: int | None = None
+                     ) -> None:
+        """Load ``programs`` (distinct P ‖ T token lists; a step's ``index`` points into
+        them). Without ``budget_bytes`` every program is encoded now; with it, programs are
+        encoded when first read and the least recently read are evicted to stay within the
+        budget (:class:`~compass_rl.modules.prefix_cache.ProgramCache`)."""
+        self.cache = ProgramCache(programs, self.encode, budget_bytes=budget_bytes,
+                                  chunk=self.chunk_size)
+
+    @property
+    def prefix(self) -> PrefixCache | None:
+        """The pool of stored programs (without a budget, row i is program i)."""
+        return None if self.cache is None else self.cache.pool
+
+    @property
+    def num_programs(self) -> int:
+        """Programs loaded by :meth:`set_programs`."""
+        return 0 if self.cache is None else len(self.cache)
 
     # ----------------------------------------------------------------- the latent update
     def step(self, feedback: torch.Tensor, index: torch.Tensor,
@@ -184,21 +173,23 @@ class LMReasoner(TensorDictModuleBase):
         Returns:
             ``[*, d_LM]`` standardised reasoning states (float32).
         """
-        prefix = self.prefix if prefix is None else prefix
-        if prefix is None:
+        if prefix is None and self.cache is None:
             raise RuntimeError("the reasoner has no programs: call set_programs(...) first")
         lead = index.shape
         if feedback.shape != (*lead, self.embedding_dim):
             raise ValueError(f"feedback has shape {tuple(feedback.shape)}, expected "
                              f"{(*lead, self.embedding_dim)} (d_LM of engine "
                              f"{self.engine.config.name!r})")
-        flat = index.reshape(-1).to(prefix.mask.device)
-        if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= len(prefix)):
-            raise IndexError(f"program_index must lie in [0, {len(prefix)}): the prefix cache "
-                             f"holds {len(prefix)} programs")
+        count = self.num_programs if prefix is None else len(prefix)
+        flat = index.reshape(-1).to(self.engine.device)
+        if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= count):
+            raise IndexError(f"program_index must lie in [0, {count}): the reasoner holds "
+                             f"{count} programs")
         rows = flat.numel()
         if rows == 0:
             return feedback.new_zeros(*lead, self.embedding_dim, dtype=torch.float32)
+        if prefix is None:
+            flat, prefix = self.cache.slots(flat), self.cache.pool
         groups = PrefixGroups.build(keys=prefix.keys, values=prefix.values, mask=prefix.mask,
                                     lengths=prefix.lengths, index=flat)
         dtype = self.engine.dtype

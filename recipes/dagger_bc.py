@@ -71,7 +71,11 @@ def main(cfg: DictConfig) -> None:
                                  per_class=cfg.data.prompts_per_class, seed=cfg.seed)
     val_prompts = draw_prompts(corpus, classes=classes, split="val",
                                per_class=cfg.data.val_prompts_per_class, seed=cfg.seed)
-    test_prompts, eval_config = held_out_flights(cfg)  # also the validation flights' env
+    # the env flies on the LM's device (the oracle stage has no LM)
+    device = "cpu" if cfg.stage == "oracle" else cfg.engine.device
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    test_prompts, eval_config = held_out_flights(cfg, device)  # also the validation flights' env
     fingerprint = {"stage": cfg.stage, "policy": OmegaConf.to_container(cfg.policy),
                    "expert": OmegaConf.to_container(cfg.expert),
                    "classes": classes, "prompts_per_class": cfg.data.prompts_per_class,
@@ -90,7 +94,8 @@ def main(cfg: DictConfig) -> None:
 
     # env
     envs = {n: make_env(config=EnvConfig(n_agents=n, batch_size=cfg.env.fleets, seed=cfg.seed,
-                                         **env_keys), schedule=make_schedule(command="go east"))
+                                         device=device, **env_keys),
+                        schedule=make_schedule(command="go east"))
             for n in cfg.env.team_sizes}
     obs_dim = next(iter(envs.values())).observation_spec[OBSERVATION].shape[-1]
 
@@ -115,7 +120,10 @@ def main(cfg: DictConfig) -> None:
                           prompt_texts={p.index: p.text
                                         for p in train_prompts + val_prompts + test_prompts},
                           rose=cfg.traces.rose, cue=cfg.traces.cue,
-                          feedback_rest=cfg.train.feedback_rest, compute_dtype=cfg.compute_dtype)
+                          feedback_rest=cfg.train.feedback_rest, compute_dtype=cfg.compute_dtype,
+                          prefix_cache_gb=cfg.prefix_cache.budget_gb)
+    if policy.reasoner is not None and main_rank:
+        print(policy.reasoner.cache.plan.describe(), file=sys.stderr)
     skipped, source = [], None
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)

@@ -431,3 +431,23 @@ def test_precision_flights_compare_a_trained_checkpoint_in_both_dtypes(tmp_path)
     assert re.fullmatch(r"precision_fragments_differ=\d+", lines[-2])
     assert re.fullmatch(r"precision_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
     assert sum(line.startswith("| ") for line in lines) >= 2 + 3  # header, rule, 3 test flights
+
+
+@pytest.mark.slow
+def test_paper_config_runs_end_to_end_with_a_bounded_prefix_cache(tmp_path):
+    """``--config-name dagger_bc_paper`` itself (the full loop, z into MAST, seven classes,
+    k traces per prompt, BC alone), with only sizes overridden: the prefix cache holds fewer
+    programs than the run reads, so programs are encoded on demand and evicted."""
+    args = recipe_args(tmp_path / "run", tmp_path / "traces", "train.epochs=1",
+                       "prefix_cache.budget_gb=0.0035")
+    proc = run([*args[:2], "--config-name", "dagger_bc_paper", *args[2:]])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["stage"] == "loop" and summary["policy"] == "mast"
+    plan = next(line for line in proc.stderr.splitlines() if line.startswith("prefix cache:"))
+    programs, slots = (int(re.search(rf"(\d+) {w}", plan).group(1)) for w in ("programs", "slots"))
+    assert 0 < slots < programs, plan
+    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
+    cfg = saved["config"]
+    assert cfg["context"] == "latent" and cfg["train"]["aux_weight"] == 0.0
+    assert len(cfg["data"]["classes"]) == 7 and cfg["traces"]["k"] == 2

@@ -64,6 +64,12 @@ traces:
     # thinking length in tokens (paper: 160; 0: no thinking, measured best for SmolLM2-135M)
     max_new_tokens: 0
 
+prefix_cache:
+  # bound on the stored keys and values of the programs [GB]: programs are then encoded when
+  # first read and the least recently read give their slots up; null: every program is
+  # encoded up front (refused when that exceeds the device's memory)
+  budget_gb: null
+
 env:
   # team sizes trained on, one fleet batch each per epoch (paper: 32 and 64)
   team_sizes: [32, 64]

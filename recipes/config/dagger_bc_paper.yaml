@@ -28,6 +28,12 @@ traces:
     # the paper's thinking length
     max_new_tokens: 160
 
+prefix_cache:
+  # programs are encoded on demand: every program at once would be terabytes (7,255 prompts
+  # x 64 traces of ~220 tokens, ~24 MB each on qwen3-1.7b in bf16); one round flies 16 fleets
+  # of 32 and of 64 robots, each robot on its own trace: 1,536 programs, ~37 GB
+  budget_gb: 40
+
 env:
   # fleets per team size per epoch
   fleets: 16
@@ -45,5 +51,5 @@ train:
   reader_pretrain_steps: 0
 
 engine:
-  # on the GPU
-  device: cuda
+  # the GPU when there is one (the env, backbone, reader and psi follow the LM)
+  device: auto

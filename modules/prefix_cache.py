@@ -1,0 +1,183 @@
+"""Stored keys and values of programs: a fixed pool of slots with LRU eviction.
+
+Every program P ‖ T runs once through the first ℓ layers and its keys and values are kept
+in a slot of a pool (per layer ``[S, kv_heads, T, head_dim]``, left-padded to the longest
+program). Without a budget every program has its own slot, encoded up front. With a byte
+budget the pool holds as many slots as fit; programs are encoded when a reasoning step first
+reads them and the least recently read ones give their slots up, so the paper's corpus
+(thousands of prompts × 64 traces of ~220 tokens) runs in a bounded memory.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+
+@dataclass
+class PrefixCache:
+    """Keys and values of distinct programs after the first ℓ layers (left-padded), in the
+    engine's dtype.
+
+    Attributes:
+        keys: per layer ``[U, kv_heads, T, head_dim]``.
+        values: per layer, as ``keys``.
+        mask: ``[U, T]`` 1 on real tokens, 0 on left padding.
+        lengths: ``[U]`` real tokens per program.
+    """
+
+    keys: list[torch.Tensor]
+    values: list[torch.Tensor]
+    mask: torch.Tensor
+    lengths: torch.Tensor
+
+    def __len__(self) -> int:
+        return int(self.lengths.numel())
+
+    @property
+    def nbytes(self) -> int:
+        """Memory held by the stored keys and values."""
+        return sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
+
+
+@dataclass(frozen=True)
+class MemoryPlan:
+    """What storing every program would cost, against the budget.
+
+    Attributes:
+        programs: distinct programs.
+        tokens: the longest program (every slot is that wide).
+        layers: layers whose keys and values are stored (ℓ).
+        slot_bytes: bytes of one slot (keys and values of every layer).
+        budget_bytes: the byte budget (None: no bound).
+        slots: slots in the pool.
+    """
+
+    programs: int
+    tokens: int
+    layers: int
+    slot_bytes: int
+    budget_bytes: int | None
+    slots: int
+
+    @property
+    def all_bytes(self) -> int:
+        return self.programs * self.slot_bytes
+
+    def describe(self) -> str:
+        gb = 1e9
+        budget = "no budget" if self.budget_bytes is None else f"budget {self.budget_bytes / gb:.2f} GB"
+        return (f"prefix cache: {self.programs} programs x {self.tokens} tokens x {self.layers} "
+                f"layers x {self.slot_bytes / self.tokens / self.layers / 1e3:.2f} kB K/V per "
+                f"token and layer = {self.all_bytes / gb:.2f} GB for all; {budget}: "
+                f"{self.slots} slots ({self.slots * self.slot_bytes / gb:.2f} GB)")
+
+
+def device_memory(device: torch.device) -> int:
+    """Total memory of ``device`` in bytes (physical RAM for the CPU)."""
+    if device.type == "cuda":
+        return torch.cuda.get_device_properties(device).total_memory
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+class ProgramCache:
+    """Slots of stored programs, filled on demand and evicted least recently read first.
+
+    Args:
+        programs: token ids of every distinct program (the cache's program ids are their
+            positions).
+        encode: runs a list of programs through the first ℓ layers -> :class:`PrefixCache`.
+        budget_bytes: bound on the pool's keys and values; None: one slot per program,
+            every program encoded now.
+        chunk: programs encoded per call of ``encode``.
+    """
+
+    def __init__(self, programs: list[list[int]], encode: Callable[[list[list[int]]], PrefixCache],
+                 *, budget_bytes: int | None = None, chunk: int = 16):
+        if not programs:
+            raise ValueError("no programs given: pass one token-id list per distinct program")
+        if budget_bytes is not None and budget_bytes <= 0:
+            raise ValueError(f"budget_bytes={budget_bytes} is invalid: give a positive byte "
+                             "budget, or None for no bound")
+        self.programs, self._encode, self.chunk = programs, encode, chunk
+        self.width = max(len(p) for p in programs)
+        longest = max(range(len(programs)), key=lambda i: len(programs[i]))
+        probe = encode([programs[longest]])  # the layout of one slot, per layer
+        slot_bytes = probe.nbytes
+        slots = len(programs) if budget_bytes is None else min(len(programs),
+                                                                budget_bytes // slot_bytes)
+        self.plan = MemoryPlan(programs=len(programs), tokens=self.width,
+                               layers=len(probe.keys), slot_bytes=slot_bytes,
+                               budget_bytes=budget_bytes, slots=int(slots))
+        room = device_memory(probe.mask.device)
+        if budget_bytes is None and self.plan.all_bytes > room:
+            raise ValueError(f"storing every program needs {self.plan.all_bytes / 1e9:.1f} GB, "
+                             f"more than the {room / 1e9:.1f} GB of {probe.mask.device}: set "
+                             "prefix_cache.budget_gb to bound it")
+        if slots < 1:
+            raise ValueError(f"the prefix cache budget ({budget_bytes / 1e9:.3f} GB) holds no "
+                             f"program: one needs {slot_bytes / 1e9:.3f} GB; raise the budget")
+        self.pool = PrefixCache(
+            keys=[k.new_zeros(slots, *k.shape[1:]) for k in probe.keys],
+            values=[v.new_zeros(slots, *v.shape[1:]) for v in probe.values],
+            mask=probe.mask.new_zeros(slots, self.width),
+            lengths=probe.lengths.new_zeros(slots))
+        #: program id -> slot, least recently read first
+        self._slot_of: OrderedDict[int, int] = OrderedDict()
+        self._free = list(range(slots))[::-1]  # slot 0 is taken first
+        #: programs encoded so far (a program evicted and read again counts twice)
+        self.encoded = 0
+        self._slot_table = torch.full((len(programs),), -1, dtype=torch.long,
+                                      device=probe.mask.device)
+        if budget_bytes is None:
+            self.slots(torch.arange(len(programs), device=probe.mask.device))
+
+    def __len__(self) -> int:
+        return len(self.programs)
+
+    @property
+    def resident(self) -> int:
+        """Programs that hold a slot now."""
+        return len(self._slot_of)
+
+    def slots(self, index: torch.Tensor) -> torch.Tensor:
+        """Slots of programs ``index`` ``[R]`` (encoding the missing ones); the pool is then
+        :attr:`pool`."""
+        wanted = torch.unique(index).tolist()
+        if len(wanted) > len(self._free) + len(self._slot_of):
+            raise ValueError(f"one reasoning step reads {len(wanted)} distinct programs but the "
+                             f"prefix cache budget holds {self.plan.slots}: raise the budget "
+                             "(prefix_cache.budget_gb) or fly fewer programs at once")
+        keep = set(wanted)
+        missing = [p for p in wanted if p not in self._slot_of]
+        for p in wanted:
+            if p in self._slot_of:
+                self._slot_of.move_to_end(p)
+        while len(self._free) < len(missing):
+            victim = next(p for p in self._slot_of if p not in keep)
+            self._free.append(self._slot_of.pop(victim))
+            self._slot_table[victim] = -1
+        for start in range(0, len(missing), self.chunk):
+            self._store(missing[start:start + self.chunk])
+        return self._slot_table[index.to(self._slot_table.device)]
+
+    @torch.no_grad()
+    def _store(self, ids: list[int]) -> None:
+        enc = self._encode([self.programs[p] for p in ids])
+        for row, p in enumerate(ids):
+            slot = self._free.pop()
+            for pool, new in ((self.pool.keys, enc.keys), (self.pool.values, enc.values)):
+                for layer, t in enumerate(new):
+                    w = t.shape[-2]  # the chunk's width (a sliding-window layer may keep less)
+                    pool[layer][slot].zero_()
+                    pool[layer][slot, :, pool[layer].shape[-2] - w:] = t[row]
+            self.pool.mask[slot].zero_()
+            self.pool.mask[slot, self.width - enc.mask.shape[-1]:] = enc.mask[row]
+            self.pool.lengths[slot] = enc.lengths[row]
+            self._slot_of[p] = slot
+            self._slot_table[p] = slot
+        self.encoded += len(ids)

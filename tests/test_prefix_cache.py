@@ -1,0 +1,82 @@
+"""The bounded prefix cache: programs encoded on demand, least recently read evicted, the
+same z as storing every program."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.modules import prefix_cache
+from compass_rl.modules.reasoner import LMReasoner
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
+
+
+def _programs(engine, n):
+    gen = torch.Generator().manual_seed(0)
+    return [engine.prompt_ids(["go east", "stop", "head north"][k % 3])
+            + torch.randint(250, (k % 7,), generator=gen).tolist() for k in range(n)]
+
+
+def _reasoner(engine, programs, budget_slots=None):
+    reasoner = LMReasoner(engine=engine, chunk_size=3)
+    if budget_slots is None:
+        reasoner.set_programs(programs)
+    else:
+        probe = LMReasoner(engine=engine)
+        probe.set_programs(programs[:1])
+        longest = max(len(p) for p in programs)
+        slot = probe.prefix.nbytes * longest // len(programs[0])
+        reasoner.set_programs(programs, budget_bytes=slot * budget_slots + slot // 2)
+    return reasoner
+
+
+def test_bounded_cache_gives_the_same_z_and_evicts_least_recent(tiny):
+    programs = _programs(tiny, 12)
+    full = _reasoner(tiny, programs)
+    bounded = _reasoner(tiny, programs, budget_slots=4)
+    assert full.cache.plan.slots == 12 and bounded.cache.plan.slots == 4
+    assert bounded.cache.encoded == 0 and bounded.cache.resident == 0
+    gen = torch.Generator().manual_seed(3)
+    for step in range(6):
+        index = torch.randint(12, (4,), generator=gen)
+        f = torch.randn(4, tiny.hidden_size, generator=gen) * 0.2
+        torch.testing.assert_close(bounded.step(f, index), full.step(f, index), atol=1e-5,
+                                   rtol=1e-5)
+        assert bounded.cache.resident <= 4
+    assert bounded.cache.encoded > 4  # programs were evicted and encoded again
+    # least recently read goes first: read 0..3, then 0 again, then 4 -> 1 is evicted
+    fresh = _reasoner(tiny, programs, budget_slots=4)
+    f = torch.zeros(1, tiny.hidden_size)
+    for p in (0, 1, 2, 3, 0, 4):
+        fresh.step(f, torch.tensor([p]))
+    assert set(fresh.cache._slot_of) == {0, 2, 3, 4}
+
+
+def test_a_step_reading_more_programs_than_slots_is_refused(tiny):
+    bounded = _reasoner(tiny, _programs(tiny, 8), budget_slots=2)
+    with pytest.raises(ValueError, match="reads 3 distinct programs .* holds 2"):
+        bounded.step(torch.zeros(3, tiny.hidden_size), torch.tensor([0, 1, 2]))
+    with pytest.raises(ValueError, match="holds no program"):
+        LMReasoner(engine=tiny).set_programs(_programs(tiny, 2), budget_bytes=10)
+
+
+def test_storing_every_program_beyond_the_device_memory_is_refused(tiny, monkeypatch):
+    monkeypatch.setattr(prefix_cache, "device_memory", lambda device: 1000)
+    with pytest.raises(ValueError, match="set prefix_cache.budget_gb"):
+        LMReasoner(engine=tiny).set_programs(_programs(tiny, 4))
+
+
+def test_memory_plan_counts_programs_tokens_layers_and_bytes(tiny):
+    programs = _programs(tiny, 5)
+    plan = _reasoner(tiny, programs, budget_slots=2).cache.plan
+    longest = max(len(p) for p in programs)
+    kv = tiny.model.config.num_key_value_heads * tiny.model.config.head_dim
+    assert (plan.programs, plan.tokens, plan.layers, plan.slots) == (5, longest, tiny.ell, 2)
+    assert plan.slot_bytes == 2 * tiny.ell * longest * kv * 4  # keys + values, float32
+    assert plan.all_bytes == 5 * plan.slot_bytes
+    assert "5 programs" in plan.describe() and "2 slots" in plan.describe()
