@@ -92,6 +92,8 @@ class CommandReader(nn.Module):
     ``[v̂ / 5, ŝ / 5]``: the auxiliary head of the language stage (an MLP, since a linear
     read-out of LM states gave 11-13° median error, measured).
 
+    With ``hidden = 0`` it is one linear map z -> command: a backbone reading it can be
+    folded into a backbone reading z itself (:func:`compass_rl.training.init_weights_from`).
     With ``anchors = K > 0`` the MLP scores K + 1 anchor commands — K headings evenly round
     the rose at cruise speed, and stop — and returns their softmax-weighted mean: a
     confident read-out lands exactly on a compass point, and a mix of two neighbouring
@@ -99,21 +101,24 @@ class CommandReader(nn.Module):
 
     Args:
         embedding_dim: d_LM.
-        hidden: width of the hidden layer.
+        hidden: width of the hidden layer (0: linear).
         anchors: 0 (plain regression) or the number of anchor headings (8 or 16 usual).
         seed: seeds the initial weights.
     """
 
     def __init__(self, *, embedding_dim: int, hidden: int = 256, anchors: int = 0, seed: int = 0):
         super().__init__()
-        if embedding_dim < 1 or hidden < 1 or anchors < 0:
-            raise ValueError(f"CommandReader needs embedding_dim >= 1, hidden >= 1 and "
+        if embedding_dim < 1 or hidden < 0 or anchors < 0:
+            raise ValueError(f"CommandReader needs embedding_dim >= 1, hidden >= 0 and "
                              f"anchors >= 0, got {embedding_dim}, {hidden} and {anchors}")
+        if hidden == 0 and anchors:
+            raise ValueError("a linear reader (hidden=0) regresses the command: set anchors=0")
         out = anchors + 1 if anchors else ORACLE_DIM
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            self.net = nn.Sequential(nn.Linear(embedding_dim, hidden), nn.GELU(),
-                                     nn.Linear(hidden, out))
+            self.net = (nn.Sequential(nn.Linear(embedding_dim, out)) if hidden == 0 else
+                        nn.Sequential(nn.Linear(embedding_dim, hidden), nn.GELU(),
+                                      nn.Linear(hidden, out)))
         self.anchors = anchors
         #: dtype of the matmuls (autocast; weights stay float32).
         self.compute_dtype = torch.float32

@@ -311,16 +311,28 @@ def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
     the new context columns start at zero, so the backbone first flies as it learnt to with
     an all-zero command and the new context (z) gains influence as it learns. Random
     576-wide context columns drowned the observation and broke the flock apart (measured:
-    32-60 fragments at N = 64 after 10 epochs).
+    32-60 fragments at N = 64 after 10 epochs). When the checkpoint's backbone read the
+    command from a linear :class:`CommandReader` (``reader_hidden=0``) and this policy's
+    backbone reads z (``context=latent``), the reader is folded into the z columns
+    (``W_c W_r``, bias ``b + W_c b_r``): the paper's wiring then starts as the flown policy.
     """
     state = load_checkpoint(path)["policy"]
     own = policy.state_dict()
     taken = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
-    first = "backbone.encoder.0.weight"
+    first, bias = "backbone.encoder.0.weight", "backbone.encoder.0.bias"
     obs_dim = policy.backbone.obs_dim
     if first in state and first not in taken and state[first].shape[0] == own[first].shape[0]:
         weight = torch.zeros_like(own[first])
         weight[:, -obs_dim:] = state[first][:, -obs_dim:]
+        linear = state.get("reader.net.0.weight")
+        if (linear is not None and linear.shape[0] == ORACLE_DIM
+                and "reader.net.2.weight" not in state and state[first].shape[1] - obs_dim ==
+                ORACLE_DIM and own[first].shape[1] - obs_dim == linear.shape[1]):
+            # a backbone read the linear reader's command c = W_r z + b_r: fold it, so the
+            # backbone reads z and flies exactly as before
+            w_c = state[first][:, :ORACLE_DIM]
+            weight[:, :-obs_dim] = w_c @ linear
+            taken[bias] = state[bias] + w_c @ state["reader.net.0.bias"]
         taken[first] = weight
     policy.load_state_dict(taken, strict=False)
     return sorted(set(own) - set(taken))

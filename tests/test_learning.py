@@ -1,0 +1,116 @@
+"""Learning happens in the paper's wiring: z into MAST's input MLP, BC alone.
+
+A fixed tiny task (the tiny engine, two commands 180° apart, 8 robots, MAST 2 × 32): the
+language stage (f at rest) and the full loop (f = rest + ψ(π), TBPTT through the LM) each
+train from fresh weights on expert flights. The BC loss must fall by the stated margin
+within the stated updates, and a flight of the learner alone must be off the command by at
+most half the untrained policy's heading error (measured: 150° -> 5° and 125° -> 4° after
+150 updates; 125° -> 41° for the loop after 100).
+"""
+
+import pytest
+import torch
+
+from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.corpus import build_corpus
+from compass_rl.dagger import DAggerCollector, command_for, make_buffer
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.envs import make_env
+from compass_rl.envs.builders import make_schedule
+from compass_rl.flight import make_expert
+from compass_rl.tbptt import TBPTTTrainer
+from compass_rl.training import build_policy, calibrate_reasoner, evaluate
+
+#: The BC loss of the last 10 of UPDATES updates is at most this fraction of the first 5's
+#: (the floor is the expert's answer to the random initial velocities: ~0.55 after 150).
+LOSS_RATIO = 0.75
+UPDATES = 100
+STEPS = 20  # control steps per episode and per slice (2 reasoning steps)
+
+
+@pytest.fixture(scope="module")
+def task():
+    engine = make_engine(engine_config("tiny"))
+    plain = build_corpus(0).select(split="train", klass="plain")
+    east = next(p for p in plain if p.heading == 90.0)
+    west = next(p for p in plain if p.heading == 270.0)
+    return engine, [east, west]
+
+
+def _policy(engine, prompts, stage):
+    programs = [engine.prompt_ids(p.text) for p in prompts]
+    rows = {p.index: [i] for i, p in enumerate(prompts)}
+    policy = build_policy(stage=stage, policy_name="mast", obs_dim=5, engine=engine,
+                          policy_settings={"hidden": 32, "layers": 2, "heads": 2},
+                          programs=programs, rows=rows, context="latent", feedback_hidden=16,
+                          feedback_rest=".", compute_dtype="float32", seed=1)
+    calibrate_reasoner(policy)
+    return policy
+
+
+def _flight_error(policy, prompts) -> float:
+    """Median heading error [deg] of the learner alone, one fleet per command."""
+    result = evaluate(policy, prompts, env_config=EnvConfig(n_agents=8, batch_size=1, seed=5),
+                      duration=8.0, settle_window=3.0)
+    return float(result["summary"]["heading_error_deg"])
+
+
+def _train(policy, prompts, tmp_path) -> list[float]:
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=4, seed=0),
+                   schedule=make_schedule(command="go east"))
+    expert = make_expert(config=ExpertConfig(), env_config=env.config, relabel=True)
+    buffer = make_buffer(capacity=4000, slice_steps=STEPS, batch_slices=4, scratch_dir=tmp_path)
+    collector = DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer,
+                                prompts=prompts, episode_steps=STEPS,
+                                store_feedback=policy.stage == "loop")
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(4):  # expert flights: 16 episodes of both commands
+        collector.collect(beta=1.0, generator=gen)
+    params = [q for q in policy.parameters() if q.requires_grad]
+    trainer = TBPTTTrainer(policy=policy, optimizer=torch.optim.AdamW(params, lr=3e-3),
+                           scheduler=None, slice_steps=STEPS, a_max=5.0)
+    return [trainer.step(buffer.sample())["loss"] for _ in range(UPDATES)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("stage", ["language", "loop"])
+def test_bc_loss_falls_and_the_flight_improves_in_the_paper_wiring(task, stage, tmp_path):
+    engine, prompts = task
+    policy = _policy(engine, prompts, stage)
+    assert policy.context_mode == "latent" and policy.backbone.context_dim == engine.hidden_size
+    before = _flight_error(policy, prompts)
+    losses = _train(policy, prompts, tmp_path)
+    first, last = sum(losses[:5]) / 5, sum(losses[-10:]) / 10
+    assert last <= LOSS_RATIO * first, (stage, first, last)
+    after = _flight_error(policy, prompts)
+    assert after <= before / 2, (stage, before, after)
+
+
+def test_a_linear_reader_folds_into_the_paper_wiring_exactly(task, tmp_path):
+    """A backbone that read the command from a linear reader becomes, through init_from, a
+    backbone reading z itself (context=latent) that flies exactly the same actions."""
+    from compass_rl import keys
+    from compass_rl.training import init_weights_from, save_checkpoint
+
+    engine, prompts = task
+    programs = [engine.prompt_ids(p.text) for p in prompts]
+    rows = {p.index: [i] for i, p in enumerate(prompts)}
+    common = dict(stage="language", policy_name="mast", obs_dim=5, engine=engine,
+                  policy_settings={"hidden": 32, "layers": 2, "heads": 2}, programs=programs,
+                  rows=rows, reader_hidden=0, compute_dtype="float32")
+    command = build_policy(context="command", **common)
+    with torch.no_grad():
+        for q in command.reader.parameters():
+            q.normal_()
+    latent = build_policy(context="latent", **common, seed=3)
+    save_checkpoint(tmp_path / "command.pt", {"policy": command.state_dict()})
+    skipped = init_weights_from(latent, tmp_path / "command.pt")
+    assert not [k for k in skipped if k.startswith(("backbone.", "reasoner."))]
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=2, seed=0),
+                   schedule=[command_for(p) for p in prompts])
+    td = env.reset()
+    with torch.no_grad():
+        a = command(td.clone())[keys.ACTION]
+        b = latent(td.clone())[keys.ACTION]
+    torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
+    assert a.abs().max() > 0.1
