@@ -271,18 +271,46 @@ def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvCon
     rollout = fly(env, policy, duration=duration, progress=progress)
     per_flight = score_rollout(rollout, env_config=env.config, settle_window=settle_window)
     for p, m in zip(prompts, per_flight):
-        m.update(prompt=p.text, klass=p.klass)
+        m.update(prompt=p.text, klass=p.klass, heldout_template=p.heldout_template)
+    summary = summarise_flights(per_flight, prompts)
+    summary["by_class"] = {k: summarise_flights(*_where(per_flight, prompts, lambda p: p.klass == k))
+                           for k in dict.fromkeys(p.klass for p in prompts)}
+    summary["by_template"] = {
+        name: summarise_flights(*_where(per_flight, prompts, lambda p: p.heldout_template == held))
+        for name, held in (("in_training", False), ("held_out", True))
+        if any(p.heldout_template == held for p in prompts)}
+    env.close()
+    return {"summary": summary, "per_flight": per_flight}
+
+
+#: A moving flight is misread when its settled heading is further off than this [deg].
+MISREAD_DEG = 10.0
+
+
+def _where(per_flight, prompts, keep):
+    pairs = [(m, p) for m, p in zip(per_flight, prompts) if keep(p)]
+    return [m for m, _ in pairs], [p for _, p in pairs]
+
+
+def summarise_flights(per_flight: list[dict], prompts: list[Prompt]) -> dict:
+    """Medians over the moving flights, and the measures the demo's targets are stated in:
+    the share of moving flights misread (more than :data:`MISREAD_DEG` off), the share in
+    one fragment, and the median and the highest speed of the stop flights."""
     numeric = [{k: v for k, v in m.items()
-                if not isinstance(v, str) and k not in ("target_heading", "com_heading_deg")}
+                if not isinstance(v, (str, bool)) and k not in ("target_heading", "com_heading_deg")}
                for m in per_flight]
     moving = [m for m, p in zip(numeric, prompts) if p.speed > 0]
     summary = summarise(moving or numeric)
+    summary["flights"] = len(numeric)
     summary["one_fragment_rate"] = float(np.mean([m["fragments"] == 1 for m in numeric]))
+    if moving:
+        summary["misread_rate"] = float(np.mean([m["heading_error_deg"] > MISREAD_DEG
+                                                 for m in moving]))
     stops = [m for m, p in zip(numeric, prompts) if p.speed == 0]
     if stops:
         summary["stop_mean_speed"] = float(np.median([m["mean_speed"] for m in stops]))
-    env.close()
-    return {"summary": summary, "per_flight": per_flight}
+        summary["stop_max_speed"] = float(max(m["mean_speed"] for m in stops))
+    return summary
 
 
 def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | None,

@@ -44,6 +44,8 @@ class BackboneConfig:
         neighbor_mode: ``dense`` (N x N masks), ``sparse`` (neighbour lists) or ``auto``
             (sparse from ``sparse_from`` robots).
         sparse_from: N from which ``auto`` uses neighbour lists.
+        encoder_hidden: hidden widths of the input MLP ``h⁰ = MLP([c ‖ x])``; empty: one
+            hidden layer of width ``hidden``.
         seed: initialisation seed.
     """
 
@@ -53,9 +55,14 @@ class BackboneConfig:
     max_neighbors: int = 32
     neighbor_mode: str = "auto"
     sparse_from: int = 512
+    encoder_hidden: tuple[int, ...] = ()
     seed: int = 0
 
     def __post_init__(self):
+        object.__setattr__(self, "encoder_hidden", tuple(self.encoder_hidden))
+        if any(not isinstance(w, int) or w < 1 for w in self.encoder_hidden):
+            raise ValueError(f"encoder_hidden={list(self.encoder_hidden)} is invalid: give "
+                             "positive layer widths, or [] for one layer of width hidden")
         if self.hidden < 1 or self.layers < 1:
             raise ValueError(f"hidden={self.hidden}, layers={self.layers}: both must be >= 1")
         if not self.r_c >= 0:
@@ -230,7 +237,7 @@ class Backbone(TensorDictModuleBase, ABC):
         d = config.hidden
         with torch.random.fork_rng():
             torch.manual_seed(config.seed)
-            self.encoder = mlp([context_dim + obs_dim, d, d])
+            self.encoder = mlp([context_dim + obs_dim, *(config.encoder_hidden or (d,)), d])
             self.blocks = nn.ModuleList(self._build_layers())
             self.head = nn.Sequential(nn.LayerNorm(d), mlp([d, d, action_dim]))
 

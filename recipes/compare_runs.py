@@ -5,7 +5,7 @@
 
 Reads each run's ``metrics.json`` (written by ``recipes/dagger_bc.py``; every run of one
 config flies the same test prompts from the same initial conditions), prints a markdown
-table against the issue's demo targets, and writes the rows as one JSON file.
+table against the demo's targets (then per class and per template), and writes the rows as one JSON file.
 """
 
 import argparse
@@ -17,14 +17,39 @@ from compass_rl.io import write_json_atomic
 
 #: (metric, heading, format, target text, pass test)
 COLUMNS = (
-    ("heading_error_deg", "median heading error", "{:.2f}°", "≤ 5°", lambda v: v <= 5),
-    ("one_fragment_rate", "one fragment", "{:.0%}", "≥ 90 %", lambda v: v >= 0.9),
+    ("heading_error_deg", "median heading error", "{:.2f}°", "≤ 2°", lambda v: v <= 2),
+    ("misread_rate", "moving flights > 10° off", "{:.0%}", "≤ 5 %", lambda v: v <= 0.05),
+    ("one_fragment_rate", "one fragment", "{:.0%}", "≥ 95 %", lambda v: v >= 0.95),
     ("largest_fragment_share", "largest group (median)", "{:.0%}", "", None),
-    ("mean_speed", "median speed", "{:.2f} m/s", "5 ± 0.5 m/s", lambda v: abs(v - 5) <= 0.5),
-    ("stop_mean_speed", '"stop": speed', "{:.2f} m/s", "< 0.5 m/s", lambda v: v < 0.5),
+    ("mean_speed", "median speed", "{:.2f} m/s", "5 ± 0.25 m/s", lambda v: abs(v - 5) <= 0.25),
+    ("stop_max_speed", '"stop": fastest flight', "{:.3f} m/s", "< 0.1 m/s", lambda v: v < 0.1),
+    ("flights", "flights", "{}", "", None),
     ("wall_s", "wall time", "{:.0f} s", "", None),
     ("peak_rss_gb", "peak RSS", "{:.1f} GB", "≤ 8 GB", lambda v: v <= 8),
 )
+#: the per-class and per-template tables
+GROUP_COLUMNS = ("heading_error_deg", "misread_rate", "one_fragment_rate", "stop_max_speed",
+                 "flights")
+
+
+def _cells(row: dict, columns) -> list[str]:
+    cells = []
+    for key, _, fmt, _, ok in columns:
+        v = row.get(key)
+        cells.append("–" if v is None else fmt.format(v) + ("" if ok is None or ok(v) else " ✗"))
+    return cells
+
+
+def group_table(rows: list[dict], group: str) -> list[str]:
+    """One line per run and group (``by_class`` or ``by_template``) of the summaries."""
+    columns = [c for c in COLUMNS if c[0] in GROUP_COLUMNS]
+    lines = [f"| run | {group[3:]} | " + " | ".join(c[1] for c in columns) + " |",
+             "| --- | --- | " + " | ".join("---" for _ in columns) + " |"]
+    for row in rows:
+        for name, sub in row.get(group, {}).items():
+            lines.append(f"| {Path(row['run']).name} | {name} | "
+                         + " | ".join(_cells(sub, columns)) + " |")
+    return lines
 
 
 def main(argv=None) -> int:
@@ -41,12 +66,12 @@ def main(argv=None) -> int:
     lines = ["| run | stage | " + " | ".join(c[1] for c in COLUMNS) + " |",
              "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
     for row in rows:
-        cells = []
-        for key, _, fmt, _, ok in COLUMNS:
-            v = row.get(key)
-            cells.append("–" if v is None else fmt.format(v) + ("" if ok is None or ok(v) else " ✗"))
-        lines.append(f"| {Path(row['run']).name} | {row['stage']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {Path(row['run']).name} | {row['stage']} | "
+                     + " | ".join(_cells(row, COLUMNS)) + " |")
     lines.append("| target | | " + " | ".join(c[3] for c in COLUMNS) + " |")
+    for group in ("by_class", "by_template"):
+        if any(group in row for row in rows):
+            lines += ["", *group_table(rows, group)]
     print("\n".join(lines))
     if args.out is not None:
         write_json_atomic(args.out, {"runs": rows, "table": lines})

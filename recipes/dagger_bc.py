@@ -29,6 +29,7 @@ from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import dataclass_from_mapping, make_expert
+from compass_rl.fold import fold_reader_from
 from compass_rl.io import write_json_atomic
 from compass_rl.keys import OBSERVATION
 from compass_rl.policy import STAGES
@@ -130,6 +131,16 @@ def main(cfg: DictConfig) -> None:
         source = load_checkpoint(cfg.init_from)["fingerprint"]
         if main_rank:
             print(f"initialised from {cfg.init_from}; not taken: {skipped}", file=sys.stderr)
+    if cfg.train.fold_reader and resumed is None:  # the paper's wiring from the reader variant
+        if not cfg.init_from:
+            raise SystemExit("train.fold_reader=true needs init_from=<a context=command run's "
+                             "checkpoint>")
+        losses = fold_reader_from(policy, cfg.init_from, train_prompts,
+                                  student_hidden=cfg.train.fold_hidden, steps=cfg.train.fold_steps,
+                                  noise=cfg.train.fold_noise, seed=cfg.seed)
+        if main_rank:
+            print(f"reader folded into the input MLP: distillation loss {losses[0]:.4f} -> "
+                  f"{losses[-1]:.4f}", file=sys.stderr)
     if cfg.train.freeze_backbone:  # only g, the reader (and psi) learn; BC still flows through
         # an oracle backbone takes the command: z can enter it only through the reader
         if source is not None and (source["context"] or "command") != cfg.context:

@@ -114,3 +114,52 @@ def test_a_linear_reader_folds_into_the_paper_wiring_exactly(task, tmp_path):
         b = latent(td.clone())[keys.ACTION]
     torch.testing.assert_close(a, b, atol=1e-4, rtol=1e-4)
     assert a.abs().max() > 0.1
+
+
+def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tmp_path):
+    """The reader variant's E([R(z) ‖ x]) becomes one MLP on [z ‖ x]: exactly E([S(z) ‖ x])
+    for the distilled student S, and S fits R."""
+    from compass_rl import keys
+    from compass_rl.fold import distil_reader, fold_into_encoder, fold_reader_from, fold_widths
+    from compass_rl.modules.backbone import mlp
+    from compass_rl.training import init_weights_from, save_checkpoint
+
+    engine, prompts = task
+    programs = [engine.prompt_ids(p.text) for p in prompts]
+    rows = {p.index: [i] for i, p in enumerate(prompts)}
+    small = {"hidden": 32, "layers": 2, "heads": 2}
+    common = dict(stage="language", policy_name="mast", obs_dim=5, engine=engine,
+                  programs=programs, rows=rows, reader_hidden=16, reader_anchors=8,
+                  compute_dtype="float32")
+    command = build_policy(context="command", policy_settings=small, **common)
+    calibrate_reasoner(command)
+    widths = fold_widths(reader_hidden=16, student_hidden=24, obs_dim=5, hidden=32)
+    latent = build_policy(context="latent", policy_settings={**small, "encoder_hidden": widths},
+                          **common)
+    # the fold itself is exact for any student
+    student = distil_reader(command.reader, torch.randn(8, engine.hidden_size),
+                            student_hidden=24, steps=0, noise=1.0)[0]
+    enc = command.backbone.encoder
+    first, second = enc[0].state_dict(), enc[2].state_dict()
+    fold_into_encoder(latent.backbone.encoder, student=student, oracle_first=first,
+                      oracle_second=second, obs_dim=5)
+    z, x = torch.randn(10, engine.hidden_size) * 2, torch.randn(10, 5) * 6
+    with torch.no_grad():
+        torch.testing.assert_close(latent.backbone.encoder(torch.cat([z, x], -1)),
+                                   enc(torch.cat([student(z), x], -1)), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"set policy.encoder_hidden=\[26, 34, 32\]"):
+        fold_into_encoder(mlp([engine.hidden_size + 5, 32, 32]), student=student,
+                          oracle_first=first, oracle_second=second, obs_dim=5)
+    # from a checkpoint: the folded policy flies as the reader variant does
+    save_checkpoint(tmp_path / "command.pt", {"policy": command.state_dict(),
+                                             "fingerprint": {"context": "command"}})
+    init_weights_from(latent, tmp_path / "command.pt")
+    losses = fold_reader_from(latent, tmp_path / "command.pt", prompts, student_hidden=24,
+                              steps=300, noise=1.0)
+    assert losses[-1] < 0.2 * losses[0]
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=2, seed=0),
+                   schedule=[command_for(p) for p in prompts])
+    td = env.reset()
+    with torch.no_grad():
+        a, b = command(td.clone())[keys.ACTION], latent(td.clone())[keys.ACTION]
+    assert (a - b).abs().max() < 0.1 * a.abs().max()

@@ -366,9 +366,11 @@ def test_readme_training_commands_run(tmp_path):
 
 
 def test_compare_runs_tables_runs_against_the_targets(tmp_path):
-    for name, heading, stop in (("oracle", 0.5, 0.2), ("language", 12.0, 0.9)):
+    for name, heading, stop in (("oracle", 0.5, 0.05), ("language", 12.0, 0.9)):
         summary = {"stage": name, "heading_error_deg": heading, "one_fragment_rate": 0.95,
-                   "mean_speed": 5.1, "stop_mean_speed": stop, "wall_s": 60.0}
+                   "misread_rate": 0.0, "mean_speed": 5.1, "stop_max_speed": stop,
+                   "wall_s": 60.0, "by_class": {"plain": {"heading_error_deg": heading,
+                                                          "flights": 16}}}
         (tmp_path / name).mkdir()
         (tmp_path / name / "metrics.json").write_text(json.dumps({"summary": summary}))
     proc = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "oracle"),
@@ -376,7 +378,8 @@ def test_compare_runs_tables_runs_against_the_targets(tmp_path):
     assert proc.returncode == 0, proc.stderr
     rows = proc.stdout.strip().splitlines()
     assert "0.50°" in rows[2] and "✗" not in rows[2]
-    assert "12.00° ✗" in rows[3] and "0.90 m/s ✗" in rows[3]
+    assert "12.00° ✗" in rows[3] and "0.900 m/s ✗" in rows[3]
+    assert "| language | plain | 12.00° ✗ |" in proc.stdout
     assert len(json.loads((tmp_path / "all.json").read_text())["runs"]) == 2
     missing = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "nowhere")])
     assert missing.returncode != 0 and "train that run first" in missing.stderr

@@ -32,8 +32,8 @@ compute_dtype: auto
 progress: true
 
 data:
-  # corpus classes to train on (paper: the seven training classes)
-  classes: [plain, abbreviation, hold]
+  # corpus classes to train on (the paper's seven training classes)
+  classes: [plain, abbreviation, opposite, map, clock, numeric, hold]
   # training prompts drawn per class from the train split (seeded; Hold has 13); null: all
   prompts_per_class: 192
   # validation prompts per class (fixed; they steer beta)
@@ -144,6 +144,17 @@ train:
   reader_pretrain_steps: 1000
   # AdamW learning rate of that pretraining
   reader_lr: 1.0e-3
+  # start a context=latent run from the reader variant (init_from a context=command run): its
+  # anchor reader is distilled into an MLP and folded, with the oracle's input MLP, into this
+  # backbone's input MLP (compass_rl.fold); needs policy.encoder_hidden=[r + 2 obs,
+  # fold_hidden + 2 obs, hidden] (the recipe says the widths)
+  fold_reader: false
+  # second hidden width of the distilled reader
+  fold_hidden: 512
+  # distillation steps (batches of 512 noisy z)
+  fold_steps: 3000
+  # largest std of the noise added to z in distillation (z is standardised)
+  fold_noise: 1.0
 
 eval:
   # validation every this many epochs (also when beta may drop)

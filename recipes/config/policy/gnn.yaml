@@ -13,5 +13,7 @@ max_neighbors: 32
 neighbor_mode: auto
 # N from which auto uses neighbour lists
 sparse_from: 512
+# hidden widths of the input MLP h0 = MLP([z || x]); []: one layer of width hidden
+encoder_hidden: []
 # initialisation seed
 seed: 0

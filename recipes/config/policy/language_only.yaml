@@ -16,6 +16,8 @@ max_neighbors: 32
 neighbor_mode: auto
 # unused by the readout
 sparse_from: 512
+# hidden widths of the input MLP h0 = MLP([z || x]); []: one layer of width hidden
+encoder_hidden: []
 # initialisation seed
 seed: 0
 # neighbours within this distance [m] are written into the prompt (the env's r_c: 4)
