@@ -16,34 +16,36 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The main job on the embedded default (engine=smollm2, 2 CPU cores: see README "The
-# demo" for the measured wall time): the three training stages, each evaluated on the same
-# 38 test flights (16 test-split prompts per class, never trained on; Hold has 6), the
-# side-by-side table, and a flight of the language-stage checkpoint. Every stage imitates
-# the neighbour-only expert (the recipe's default `expert=neighbour`; measured: 38 of 38
-# oracle flights whole against 34 of 38 with `expert=paper`). The oracle takes 50 updates
-# per epoch (89 % against 82 % with 25, measured with the paper's expert). The later stages
-# keep the oracle's backbone fixed (`train.freeze_backbone=true`: fine-tuning it on misread
-# flights split 4 of 38 flights against 1 of 38 frozen, measured) and start DAgger at beta
-# 0.5 (from beta 1 the language stage lost the oracle's lattice, measured); the loop learns
-# at lr 1e-4 (3e-4 drifted: 16.9 deg, stop 0.8 m/s) and keeps 4000 fleet-steps per team size
-# (its 2 epochs write 800; each stored step holds every robot's 576-wide feedback token, and a
-# checkpoint copies the whole buffer). Everything lands in outputs/demo/.
+# The main job on the embedded default (engine=smollm2, 2 CPU cores; README "The demo" gives
+# the measured wall time), on the paper's seven training classes:
+#   oracle    MAST on the true command (the upper bound of the language channel);
+#   reader    the reader variant (context=command): g and an 8-anchor reader on z, the
+#             oracle's backbone frozen; its own row in the table, and the next stage's start;
+#   language  the paper's wiring (context=latent): the reader distilled and folded into the
+#             backbone's input MLP, then BC alone with every weight learning, f at rest;
+#   loop      the full loop f = rest + psi(pi) at 1 Hz, TBPTT, BC alone: the flown policy.
+# Every stage imitates the neighbour-only expert and is scored on the same test flights (16
+# test-split prompts per class, never trained on; Hold has 6). Everything lands in outputs/demo/.
 DEMO := outputs/demo
 TEST_FLIGHTS := data.test_prompts_per_class=16
+PAPER_WIRING := context=latent train.aux_weight=0
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40 \
 		train.updates_per_epoch=50 $(TEST_FLIGHTS)
-	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 train.epochs=10 train.lr=3e-4 \
-		dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) \
-		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/language
-	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 train.epochs=2 train.lr=1e-4 \
-		train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 dagger.start=0.5 \
-		train.freeze_backbone=true $(TEST_FLIGHTS) \
+	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 context=command train.epochs=10 \
+		train.lr=3e-4 dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) \
+		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/reader
+	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 $(PAPER_WIRING) train.fold_reader=true \
+		train.epochs=4 train.lr=1e-4 dagger.start=0.25 $(TEST_FLIGHTS) \
+		init_from=$(DEMO)/reader/checkpoints/last.pt out_dir=$(DEMO)/language
+	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 $(PAPER_WIRING) train.epochs=2 \
+		train.lr=1e-4 train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 \
+		dagger.start=0.5 $(TEST_FLIGHTS) \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
-	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/language $(DEMO)/loop --out $(DEMO)/metrics.json
-	$(PY) recipes/fly.py checkpoint=$(DEMO)/language/checkpoints/last.pt command="head southeast" \
+	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/reader $(DEMO)/language $(DEMO)/loop \
+		--out $(DEMO)/metrics.json
+	$(PY) recipes/fly.py checkpoint=$(DEMO)/loop/checkpoints/last.pt command="head southeast" \
 		n_agents=64 duration=30 out_dir=$(DEMO)/fly
 
 # The centralised expert with 1024 robots under "go east" (about 10 s).

@@ -29,7 +29,8 @@ from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import dataclass_from_mapping, make_expert
-from compass_rl.fold import fold_reader_from
+from compass_rl.envs.dynamics import OBS_DIM
+from compass_rl.fold import fold_reader_from, fold_widths
 from compass_rl.io import write_json_atomic
 from compass_rl.keys import OBSERVATION
 from compass_rl.policy import STAGES
@@ -60,6 +61,13 @@ def main(cfg: DictConfig) -> None:
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
     out_dir = Path(cfg.out_dir)
     ckpt_path = out_dir / "checkpoints" / "last.pt"
+    if cfg.init_from and not cfg.policy.encoder_hidden:
+        # the input MLP is the one of the checkpoint it starts from, or holds the folded reader
+        source_policy = load_checkpoint(cfg.init_from)["config"]["policy"]
+        cfg.policy.encoder_hidden = (
+            list(fold_widths(reader_hidden=cfg.train.reader_hidden, obs_dim=OBS_DIM,
+                             student_hidden=cfg.train.fold_hidden, hidden=cfg.policy.hidden))
+            if cfg.train.fold_reader else source_policy.get("encoder_hidden", []))
     policy_settings = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "name"}
     env_keys = {"dt": cfg.env.dt, "a_max": cfg.env.a_max, "r_c": cfg.env.r_c,
                 "density": cfg.env.density, "init_speed": cfg.env.init_speed}

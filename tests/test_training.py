@@ -43,7 +43,8 @@ def recipe_args(out_dir, traces_dir, *extra):
             "env.team_sizes=[8,16]", "env.episode_seconds=3", "policy.hidden=32",
             "policy.layers=2", "data.prompts_per_class=2", "data.val_prompts_per_class=1",
             "data.test_prompts_per_class=1", "traces.k=2", "traces.sampling.max_new_tokens=8",
-            "buffer.batch_slices=2", "train.reader_pretrain_steps=5", "progress=false",
+            "buffer.batch_slices=2", "train.reader_pretrain_steps=5", "train.fold_steps=100",
+            "progress=false",
             "logger.backend=csv", *extra]
 
 
@@ -348,7 +349,7 @@ def test_readme_training_commands_run(tmp_path):
     readme = (ROOT / "README.md").read_text()
     block = re.search(r"## Training.*?```bash\n(.*?)```", readme, re.S).group(1)
     lines = [line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
-    assert [line.split()[1] for line in lines] == ["recipes/dagger_bc.py"] * 3 + ["recipes/fly.py"]
+    assert [line.split()[1] for line in lines] == ["recipes/dagger_bc.py"] * 4 + ["recipes/fly.py"]
     small = recipe_args("X", tmp_path / "traces", "train.epochs=1")[3:]
     small.remove("out_dir=X")
     for line in lines:

@@ -13,10 +13,12 @@ defaults:
 
 # oracle (true command as context) | language (z with f = 0) | loop (full feedback loop)
 stage: language
-# how z enters the backbone: latent (the paper: z into its input MLP) | command (z -> the
-# reader's estimate of the commanded velocity -> a backbone of the oracle's shape)
-context: command
-# checkpoint of an earlier stage to start from (weights only); null: fresh weights
+# how z enters the backbone: latent (the paper: z into its input MLP) | command (the reader
+# variant: z -> the reader's estimate of the commanded velocity -> a backbone of the oracle's
+# shape)
+context: latent
+# checkpoint of an earlier stage to start from (weights only; an empty policy.encoder_hidden
+# takes its input MLP's widths); null: fresh weights
 init_from: null
 # continue this run (out_dir) from its last checkpoint
 resume: false
@@ -146,8 +148,8 @@ train:
   reader_lr: 1.0e-3
   # start a context=latent run from the reader variant (init_from a context=command run): its
   # anchor reader is distilled into an MLP and folded, with the oracle's input MLP, into this
-  # backbone's input MLP (compass_rl.fold); needs policy.encoder_hidden=[r + 2 obs,
-  # fold_hidden + 2 obs, hidden] (the recipe says the widths)
+  # backbone's input MLP (compass_rl.fold), whose widths are then set to hold it
+  # (policy.encoder_hidden: [reader_hidden + 2 obs, fold_hidden + 2 obs, hidden])
   fold_reader: false
   # second hidden width of the distilled reader
   fold_hidden: 512
