@@ -1,7 +1,7 @@
 """Side-by-side table of training runs evaluated on the same test flights.
 
-    python recipes/compare_runs.py outputs/demo/oracle outputs/demo/language outputs/demo/loop \
-        --out outputs/demo/metrics.json
+    python recipes/compare_runs.py outputs/demo/oracle outputs/demo/reader \
+        outputs/demo/language outputs/demo/loop --out outputs/demo/metrics.json
 
 Reads each run's ``metrics.json`` (written by ``recipes/dagger_bc.py``; every run of one
 config flies the same test prompts from the same initial conditions), prints a markdown

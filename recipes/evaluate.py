@@ -1,6 +1,6 @@
 """The paper's experiments: CSV, PNG figures and a markdown report, side by side with the paper.
 
-    python recipes/evaluate.py experiment=scalability checkpoint=outputs/demo/language/checkpoints/last.pt
+    python recipes/evaluate.py experiment=scalability checkpoint=outputs/demo/loop/checkpoints/last.pt
     python recipes/evaluate.py experiment=all checkpoint=<path> baselines.nocomm=<path> scale=paper
 
 Every policy flies from the same seeded initial conditions. Each experiment writes into

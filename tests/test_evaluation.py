@@ -136,7 +136,7 @@ def test_readme_evaluation_commands_run(tiny_runs, tmp_path):
     for k, line in enumerate(l for l in block.splitlines() if l.strip()):
         args = line.split()
         assert args[:2] == ["python", "recipes/evaluate.py"]
-        args = [a.replace("outputs/demo/language/checkpoints/last.pt", str(tiny_runs["compass"]))
+        args = [a.replace("outputs/demo/loop/checkpoints/last.pt", str(tiny_runs["compass"]))
                 .replace("outputs/baselines/nocomm/checkpoints/last.pt", str(tiny_runs["nocomm"]))
                 for a in args[2:]]
         if "experiment=all" in args:
