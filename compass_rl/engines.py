@@ -245,6 +245,13 @@ class Engine:
         return self._decoder
 
 
+def resolve_device(device: str) -> str:
+    """``auto`` -> ``cuda`` when available, else ``cpu``; any other device as given."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return device
+
+
 def make_engine(config: EngineConfig) -> Engine:
     """Build the engine ``config`` describes, frozen, on its device and dtype.
 
@@ -252,8 +259,7 @@ def make_engine(config: EngineConfig) -> Engine:
         OSError: a hub engine is neither cached locally nor downloadable; the message
             says how to point ``engine.source`` at a local folder.
     """
-    if config.device == "auto":
-        config = dataclasses.replace(config, device="cuda" if torch.cuda.is_available() else "cpu")
+    config = dataclasses.replace(config, device=resolve_device(config.device))
     dtype = resolve_dtype(config.dtype, config.device)
     if config.kind == "tiny":
         model, tokenizer = _build_tiny(config)

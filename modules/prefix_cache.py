@@ -133,8 +133,8 @@ class ProgramCache:
         self.encoded = 0
         self._slot_table = torch.full((len(programs),), -1, dtype=torch.long,
                                       device=probe.mask.device)
-        if budget_bytes is None:
-            self.slots(torch.arange(len(programs), device=probe.mask.device))
+        if budget_bytes is None:  # program p in slot p (free slots are taken from 0 up)
+            self._load(torch.arange(len(programs), device=probe.mask.device))
 
     def __len__(self) -> int:
         return len(self.programs)
@@ -147,6 +147,11 @@ class ProgramCache:
     def slots(self, index: torch.Tensor) -> torch.Tensor:
         """Slots of programs ``index`` ``[R]`` (encoding the missing ones); the pool is then
         :attr:`pool`."""
+        if self.plan.budget_bytes is None:  # every program holds its own slot: slot p is p
+            return index
+        return self._load(index)
+
+    def _load(self, index: torch.Tensor) -> torch.Tensor:
         wanted = torch.unique(index).tolist()
         if len(wanted) > len(self._free) + len(self._slot_of):
             raise ValueError(f"one reasoning step reads {len(wanted)} distinct programs but the "

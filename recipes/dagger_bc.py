@@ -25,7 +25,7 @@ from compass_rl.corpus import build_corpus
 from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector,
                                MultiProcessDAggerCollector, make_buffer)
 from compass_rl.distributed import barrier, init_distributed, shutdown, wrap_ddp
-from compass_rl.engines import EngineConfig, make_engine
+from compass_rl.engines import EngineConfig, make_engine, resolve_device
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import dataclass_from_mapping, make_expert
@@ -81,9 +81,7 @@ def main(cfg: DictConfig) -> None:
     val_prompts = draw_prompts(corpus, classes=classes, split="val",
                                per_class=cfg.data.val_prompts_per_class, seed=cfg.seed)
     # the env flies on the LM's device (the oracle stage has no LM)
-    device = "cpu" if cfg.stage == "oracle" else cfg.engine.device
-    if device == "auto":
-        device = "cuda" if torch.cuda.is_available() else "cpu"
+    device = "cpu" if cfg.stage == "oracle" else resolve_device(cfg.engine.device)
     test_prompts, eval_config = held_out_flights(cfg, device)  # also the validation flights' env
     fingerprint = {"stage": cfg.stage, "policy": OmegaConf.to_container(cfg.policy),
                    "expert": OmegaConf.to_container(cfg.expert),
