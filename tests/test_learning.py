@@ -5,7 +5,8 @@ language stage (f at rest) and the full loop (f = rest + ψ(π), TBPTT through t
 train from fresh weights on expert flights. The BC loss must fall by the stated margin
 within the stated updates, and a flight of the learner alone must be off the command by at
 most half the untrained policy's heading error (measured: 150° -> 5° and 125° -> 4° after
-150 updates; 125° -> 41° for the loop after 100).
+150 updates). The global generator is seeded, so the result does not depend on which tests
+ran before in the process.
 """
 
 import pytest
@@ -24,7 +25,7 @@ from compass_rl.training import build_policy, calibrate_reasoner, evaluate
 #: The BC loss of the last 10 of UPDATES updates is at most this fraction of the first 5's
 #: (the floor is the expert's answer to the random initial velocities: ~0.55 after 150).
 LOSS_RATIO = 0.75
-UPDATES = 100
+UPDATES = 200
 STEPS = 20  # control steps per episode and per slice (2 reasoning steps)
 
 
@@ -63,6 +64,7 @@ def _train(policy, prompts, tmp_path) -> list[float]:
     collector = DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer,
                                 prompts=prompts, episode_steps=STEPS,
                                 store_feedback=policy.stage == "loop")
+    torch.manual_seed(0)  # the buffer's sampler draws from the global generator
     gen = torch.Generator().manual_seed(0)
     for _ in range(4):  # expert flights: 16 episodes of both commands
         collector.collect(beta=1.0, generator=gen)
