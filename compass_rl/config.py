@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 from compass_rl.corpus import build_corpus
-from compass_rl.headings import CRUISE_SPEED, lookup_command
+from compass_rl.headings import CRUISE_SPEED, check_command_text, lookup_command, wrap_heading
 
 
 def _check(ok: bool, name: str, value, allowed: str) -> None:
@@ -94,8 +94,10 @@ class Command:
     """One operator command with its human-decoded ground truth.
 
     Attributes:
-        text: the operator's words, e.g. ``"go east"``.
-        heading: ground-truth heading in degrees (aeronautical); ``None`` only for stop.
+        text: the operator's words, e.g. ``"go east"``; at most
+            :data:`compass_rl.headings.MAX_COMMAND_CHARS` characters.
+        heading: ground-truth heading in degrees (aeronautical), stored wrapped into
+            ``[0, 360)`` (400 is kept as 40); ``None`` only for stop.
         speed: target speed in m/s (5 for directions, 0 for stop).
         prompt_index: index into the command corpus, one int for every robot or one per
             robot (tiled over the fleet); -1 when the prompt is not in the corpus.
@@ -114,6 +116,8 @@ class Command:
                    "given (degrees, North 0, East 90) for a command with speed > 0")
         else:
             _check(math.isfinite(self.heading), "heading", self.heading, "a finite number (deg)")
+            object.__setattr__(self, "heading", wrap_heading(self.heading))
+        check_command_text(self.text)
 
     @classmethod
     def from_text(cls, text: str, *, heading: float | None = None, speed: float | None = None,
@@ -124,8 +128,11 @@ class Command:
         index; other text is read by :func:`compass_rl.headings.lookup_command`.
 
         Raises:
-            ValueError: when ``text`` has no known heading and ``heading`` is ``None``.
+            ValueError: ``text`` is too long, or ``heading`` is ``None`` and ``text`` is not
+                a corpus prompt and has no heading, or an ambiguous one (see
+                :func:`compass_rl.headings.lookup_command`).
         """
+        check_command_text(text)
         prompt = build_corpus().find(text)
         if prompt is not None and prompt_index == -1:
             prompt_index = prompt.index

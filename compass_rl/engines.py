@@ -24,6 +24,7 @@ import copy
 import dataclasses
 import importlib.util
 import os
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -36,6 +37,8 @@ from compass_rl.corpus import wrap_prompt
 from compass_rl.precision import DTYPE_CHOICES, resolve_dtype
 
 ENGINE_KINDS = ("tiny", "gguf", "pretrained")
+#: A Hugging Face hub id, ``owner/name``.
+HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 #: Where dequantised GGUF engines are saved; ``$COMPASS_RL_CACHE`` overrides it.
 DEFAULT_CACHE = Path(os.environ.get("COMPASS_RL_CACHE", Path.home() / ".cache" / "compass_rl"))
 
@@ -256,8 +259,9 @@ def make_engine(config: EngineConfig) -> Engine:
     """Build the engine ``config`` describes, frozen, on its device and dtype.
 
     Raises:
-        OSError: a hub engine is neither cached locally nor downloadable; the message
-            says how to point ``engine.source`` at a local folder.
+        OSError: a hub engine is neither cached locally nor downloadable (the message says
+            how to point ``engine.source`` at a local folder), or ``engine.source`` is a
+            path with no folder there (``FileNotFoundError``).
     """
     config = dataclasses.replace(config, device=resolve_device(config.device))
     dtype = resolve_dtype(config.dtype, config.device)
@@ -367,9 +371,25 @@ def _dequantised_folder(config: EngineConfig) -> Path:
     return folder
 
 
+def looks_like_local_path(source: str) -> bool:
+    """Whether ``source`` names a folder rather than a hub id: absolute, starting with
+    ``./``, ``../`` or ``~``, or holding a path separator without being ``owner/name``."""
+    if os.path.isabs(source) or source in (".", "..") or source.startswith(("./", "../", "~")):
+        return True
+    return ("/" in source or os.sep in source) and not HUB_ID.match(source)
+
+
 def _load_pretrained(source: str, config: EngineConfig, *, local_files_only: bool):
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
+    if looks_like_local_path(source):
+        folder = Path(source).expanduser()
+        if not folder.is_dir():
+            raise FileNotFoundError(
+                f"engine {config.name!r}: no model folder at {source}: set engine.source to a "
+                "folder holding the model's config.json, tokenizer and weights (`hf download "
+                "<owner/name> --local-dir DIR` writes one) or to a hub id owner/name")
+        source = str(folder)
     try:
         tokenizer = AutoTokenizer.from_pretrained(source, local_files_only=local_files_only)
         model = AutoModelForCausalLM.from_pretrained(source, dtype=resolve_dtype(config.dtype,

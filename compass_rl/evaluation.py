@@ -101,11 +101,26 @@ def comparison_table(comparisons: list[Comparison]) -> str:
 
 @dataclass(frozen=True)
 class Section:
-    """One experiment's part of ``report.md``."""
+    """One experiment's part of ``report.md``.
+
+    Attributes:
+        name: the experiment's name (its folder).
+        title: the section's heading.
+        body: the section's markdown.
+        no_data: why the experiment produced no data although it was asked to fly (every
+            flight failed); empty when it did. ``evaluate.py`` then exits with an error.
+    """
 
     name: str
     title: str
     body: str
+    no_data: str = ""
+
+
+def no_data_message(sections: list[Section]) -> str | None:
+    """One line naming the experiments that produced no data, or ``None`` when all did."""
+    empty = [f"{s.name} ({s.no_data})" for s in sections if s.no_data]
+    return f"no data from {'; '.join(empty)}" if empty else None
 
 
 @dataclass(kw_only=True)

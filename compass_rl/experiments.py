@@ -238,9 +238,9 @@ def generalization(ctx: EvalContext) -> Section:
 
 
 def _trained_classes(ctx: EvalContext) -> list[str]:
-    from compass_rl.training import load_checkpoint
+    from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 
-    return list(load_checkpoint(ctx.require_checkpoint())["config"]["data"]["classes"])
+    return list(load_checkpoint(ctx.require_checkpoint(), expect=RUN_KEYS)["config"]["data"]["classes"])
 
 
 # ----------------------------------------------------------------------------- 16-point rose
@@ -442,7 +442,10 @@ def centralized_llm(ctx: EvalContext) -> Section:
             f"retries; \"go east\", {s['duration']:g} s.\n\n{table}\n\n"
             "![centralised LLM](centralized_llm/centralized_llm.png)\n\n"
             + reference_block("centralized_llm"))
-    return Section("centralized_llm", "Centralised LLM controller", body)
+    failed = [r["error"] for r in rows if r["policy"] != "compass" and r["nn_cv"] is None]
+    flown = [r for r in rows if r["policy"] != "compass" and r["nn_cv"] is not None]
+    no_data = "" if flown or not failed else f"every LLM flight failed: {failed[0][:160]}"
+    return Section("centralized_llm", "Centralised LLM controller", body, no_data=no_data)
 
 # ----------------------------------------------------------------------------- engines
 def _layer_states(engine, prompts, *, batch: int = 16) -> torch.Tensor:

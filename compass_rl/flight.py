@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass, fields
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -140,3 +142,40 @@ def dataclass_from_mapping(cls, mapping) -> object:
     if unknown:
         raise ValueError(f"unknown {cls.__name__} keys {unknown}: allowed are {sorted(names)}")
     return cls(**dict(mapping))
+
+
+#: The files ``fly.py`` writes into its ``out_dir``; any of them marks an earlier flight.
+FLIGHT_FILES = ("metrics.json", "headline.png", "llm_queries.csv")
+
+
+def read_command(command: str, command_file: str | None) -> str:
+    """The operator command: the text of ``command_file`` when one is given, else ``command``.
+
+    A file takes any text, commas and quotes included (hydra's override parser reads a bare
+    comma as a sweep); its line breaks and runs of spaces become single spaces.
+
+    Args:
+        command: the command as given on the command line.
+        command_file: a text file holding the command, ``"-"`` for stdin, or ``None``.
+
+    Raises:
+        ValueError: the file does not exist or holds no text.
+    """
+    if command_file is None:
+        return str(command)
+    if command_file == "-":
+        raw = sys.stdin.read()
+    elif Path(command_file).is_file():
+        raw = Path(command_file).read_text()
+    else:
+        raise ValueError(f"command_file={command_file!r} is not a file: give the path of a text "
+                         "file holding the command, or - to read it from stdin")
+    text = " ".join(raw.split())
+    if not text:
+        raise ValueError(f"command_file={command_file!r} holds no text: write the command into it")
+    return text
+
+
+def earlier_flight(out_dir: Path) -> list[Path]:
+    """The files of an earlier flight in ``out_dir`` (:data:`FLIGHT_FILES` that exist)."""
+    return [out_dir / name for name in FLIGHT_FILES if (out_dir / name).exists()]

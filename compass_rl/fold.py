@@ -119,9 +119,10 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
     Returns:
         The distillation loss per step.
     """
-    from compass_rl.training import balance_classes, load_checkpoint
+    from compass_rl.checkpoint import load_checkpoint
+    from compass_rl.training import balance_classes
 
-    source = load_checkpoint(path)
+    source = load_checkpoint(path, expect=("policy", "fingerprint"))
     state, context = source["policy"], source.get("fingerprint", {}).get("context")
     if policy.context_mode != "latent" or context != "command" or "reader.net.2.weight" not in state:
         raise ValueError(f"train.fold_reader=true folds the anchor reader of a context=command "

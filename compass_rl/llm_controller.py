@@ -43,6 +43,21 @@ PROMPTS = ("baseline", "no_uniform", "image")
 #: Kinds of malformed reply, in the order they are checked.
 FAILURE_KINDS = ("json", "schema", "count", "value")
 LOCAL_HOSTS = ("127.0.0.1", "localhost", "::1", "0.0.0.0")
+#: What the name of an environment variable looks like.
+ENV_VAR_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+#: Prefixes of common API keys.
+KEY_PREFIXES = ("sk-", "sk_live_", "sk_test_")
+
+
+def looks_like_a_key(value: str) -> bool:
+    """Whether ``value`` looks like an API key rather than an environment variable's name:
+    not a valid name, a key prefix, or 20+ characters mixing lower case, upper case and
+    digits (names are conventionally upper case: ``OPENAI_API_KEY``)."""
+    if not ENV_VAR_NAME.match(value) or value.startswith(KEY_PREFIXES):
+        return True
+    mixed = (any(c.islower() for c in value) and any(c.isupper() for c in value)
+             and any(c.isdigit() for c in value))
+    return len(value) >= 20 and mixed
 
 
 class ReplyError(ValueError):
@@ -70,7 +85,9 @@ class LLMControllerConfig:
         model: model id the server knows (for ``transformers serve``: the folder path).
         api_key_env: name of the environment variable holding the API key; required for
             a hosted (non-local) endpoint, ``None`` for a local server. The key itself is
-            never part of the config, so it is never logged.
+            never part of the config, so it is never logged: a value that looks like a key
+            is refused without being shown, and so is a key sent over plain ``http://`` to
+            a host other than this machine.
         prompt: ``baseline`` (flock with uniform spacing), ``no_uniform`` (flock, no
             spacing request) or ``image`` (baseline + a rendered picture of the fleet).
         control_every: control steps per LLM query; actions are held in between.
@@ -115,6 +132,15 @@ class LLMControllerConfig:
             raise ValueError(f"llm.timeout_s={self.timeout_s} is invalid: it must be > 0 s")
         if self.max_tokens is not None and self.max_tokens < 1:
             raise ValueError(f"llm.max_tokens={self.max_tokens} is invalid: use >= 1 or null")
+        if self.api_key_env and looks_like_a_key(self.api_key_env):
+            raise ValueError("llm.api_key_env looks like an API key, not the name of an "
+                             "environment variable (the value is not shown): export the key "
+                             "(export OPENAI_API_KEY=<key>) and pass its name "
+                             "(llm.api_key_env=OPENAI_API_KEY)")
+        if self.api_key_env and urlparse(self.base_url).scheme == "http" and not self.is_local:
+            raise ValueError(f"llm.base_url={self.base_url!r} is plain http to another host: "
+                             "the key in llm.api_key_env would travel unencrypted; use https:// "
+                             "(or a server on this machine, 127.0.0.1)")
 
     @property
     def is_local(self) -> bool:

@@ -15,15 +15,18 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-from collections import Counter
 import json
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
+from transformers import (LogitsProcessor, LogitsProcessorList, TemperatureLogitsWarper,
+                          TopKLogitsWarper, TopPLogitsWarper)
 
 from compass_rl.corpus import CLASS_SPECS, WRAPPER_VERSION, build_corpus
+from compass_rl.errors import ConfigError
 from compass_rl.io import write_json_atomic
 
 
@@ -96,7 +99,7 @@ class TraceStore:
         manifest = {"engine": self.engine, "wrapper_version": wrapper_version}
         path = self.root / "manifest.json"
         if path.is_file():
-            found = json.loads(path.read_text())
+            found = read_manifest(path)
             if found != manifest:
                 theirs = found.get("engine", {})
                 differ = sorted(k for k in set(theirs) | set(self.engine)
@@ -171,10 +174,13 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
                     batch_size: int = 16, progress: bool = True) -> dict:
     """Make sure ``store`` holds ``k`` traces of every prompt; sample the missing ones.
 
-    Rows (prompt, trace) are sampled in batches of ``batch_size`` with the full LM. A
-    prompt's entry is written as soon as its traces are complete, so an interrupted run
-    loses at most the prompts of the batch in flight. Each batch is seeded from
-    ``(seed, its first prompt, its first trace index)``.
+    Traces are sampled with the full LM, up to ``batch_size`` traces of one prompt per
+    generate call, and each trace from its own seed, :func:`trace_seed` ``(seed, prompt,
+    trace index)``. No prompt shares a batch with another (padding to a longer prompt
+    changes the rounding of bfloat16 logits, hence the samples), so an entry regenerated
+    after a corruption or an interruption holds exactly the traces the first run sampled,
+    whatever the other prompts. A prompt's entry is written as soon as its traces are
+    complete, so an interrupted run loses at most the prompt in flight.
 
     Returns:
         Counts: ``prompts``, ``reused``, ``sampled`` (traces), ``corrupt`` (regenerated).
@@ -187,7 +193,7 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
         raise ValueError("no prompts selected: widen the selection (prompts.classes / split)")
     stats = {"prompts": len(prompts), "reused": 0, "sampled": 0, "corrupt": 0}
     have: dict[str, TraceSet] = {}
-    rows: list[tuple[str, int]] = []
+    batches: list[list[tuple[str, int]]] = []
     for prompt in dict.fromkeys(prompts):
         key = store.key(prompt, rose=rose, sampling=sampling, seed=seed)
         try:
@@ -198,14 +204,14 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
         have[prompt] = found
         if len(found) >= k:
             stats["reused"] += 1
-        rows += [(prompt, j) for j in range(len(found), k)]
-    remaining = Counter(prompt for prompt, _ in rows)
-    bar = tqdm(total=len(rows), desc=f"traces ({engine.config.name})", unit="trace",
-               disable=not progress)
-    for start in range(0, len(rows), batch_size):
-        batch = rows[start:start + batch_size]
+        missing = [(prompt, j) for j in range(len(found), k)]
+        batches += [missing[i:i + batch_size] for i in range(0, len(missing), batch_size)]
+    remaining = Counter(prompt for batch in batches for prompt, _ in batch)
+    bar = tqdm(total=sum(remaining.values()), desc=f"traces ({engine.config.name})",
+               unit="trace", disable=not progress)
+    for batch in batches:
         new_ids = sample_traces(engine, [p for p, _ in batch], sampling=sampling, rose=rose,
-                                seed=int(_digest([seed, batch[0][0], batch[0][1]])[:8], 16))
+                                seeds=[trace_seed(seed, p, j) for p, j in batch])
         for (prompt, _), ids in zip(batch, new_ids):
             ts = have[prompt]
             ts.token_ids.append(ids)
@@ -219,10 +225,61 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
     return stats
 
 
+def trace_seed(seed: int, prompt: str, index: int) -> int:
+    """The seed of trace ``index`` of ``prompt`` under the store seed ``seed``."""
+    return int(_digest([seed, prompt, index])[:8], 16)
+
+
+class _RowSampler(LogitsProcessor):
+    """Samples every row's next token with that row's own uniform draws.
+
+    Each row draws its ``max_new_tokens`` uniforms up front from a generator seeded by its
+    own seed. Per step it applies the sampling warpers (temperature, top-k, top-p, in
+    ``generate``'s order), picks by inverse CDF with the step's uniform, and leaves only
+    that token's score finite, so greedy decoding emits it. A row's draws depend on its
+    seed alone, never on the rows that share its batch.
+    """
+
+    def __init__(self, sampling: SamplingConfig, seeds: list[int], device):
+        self.warpers = [TemperatureLogitsWarper(sampling.temperature),
+                        TopKLogitsWarper(top_k=sampling.top_k)]
+        if sampling.top_p < 1.0:
+            self.warpers.append(TopPLogitsWarper(top_p=sampling.top_p))
+        self.uniforms = torch.stack([  # [step, row]
+            torch.rand(sampling.max_new_tokens, generator=torch.Generator().manual_seed(s),
+                       dtype=torch.float64) for s in seeds], dim=1).to(device)
+        self.step = 0
+
+    def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
+        for warper in self.warpers:
+            scores = warper(input_ids, scores)
+        cdf = torch.softmax(scores.double(), dim=-1).cumsum(-1)
+        cdf = cdf / cdf[:, -1:]
+        u = self.uniforms[self.step].unsqueeze(1)
+        self.step += 1
+        picks = torch.searchsorted(cdf, u, right=True).clamp_(max=scores.shape[-1] - 1)
+        only = torch.full_like(scores, float("-inf"))
+        return only.scatter_(1, picks, 0.0)
+
+
 @torch.no_grad()
-def sample_traces(engine, prompts: list[str], *, sampling: SamplingConfig, rose: int = 8,
-                  seed: int = 0) -> list[list[int]]:
-    """One sampled trace per entry of ``prompts`` (one batched generate call)."""
+def sample_traces(engine, prompts: list[str], *, sampling: SamplingConfig,
+                  seeds: list[int] | None = None, rose: int = 8) -> list[list[int]]:
+    """One sampled trace per entry of ``prompts`` (one batched generate call).
+
+    Args:
+        engine: the reasoning engine.
+        prompts: the commands, one per trace.
+        sampling: temperature, top-p, top-k and length.
+        seeds: one seed per entry of ``prompts``; a row's random draws depend on its seed
+            only, whatever the batch. ``None``: row ``r`` draws from
+            ``trace_seed(0, prompts[r], r)``.
+        rose: the wrapper's options (8 or 16).
+    """
+    if seeds is None:
+        seeds = [trace_seed(0, p, r) for r, p in enumerate(prompts)]
+    if len(seeds) != len(prompts):
+        raise ValueError(f"{len(seeds)} seeds for {len(prompts)} prompts: give one seed per prompt")
     if sampling.max_new_tokens == 0:
         return [[] for _ in prompts]
     prompt_ids = [engine.prompt_ids(p, rose=rose) for p in prompts]
@@ -235,12 +292,12 @@ def sample_traces(engine, prompts: list[str], *, sampling: SamplingConfig, rose:
     for row, p in enumerate(prompt_ids):
         ids[row, width - len(p):] = torch.tensor(p)
         mask[row, width - len(p):] = 1
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        out = engine.model.generate(
-            input_ids=ids.to(engine.device), attention_mask=mask.to(engine.device),
-            do_sample=True, temperature=sampling.temperature, top_p=sampling.top_p,
-            top_k=sampling.top_k, max_new_tokens=sampling.max_new_tokens, pad_token_id=pad)
+    sampler = _RowSampler(sampling, list(seeds), engine.device)
+    out = engine.model.generate(
+        input_ids=ids.to(engine.device), attention_mask=mask.to(engine.device),
+        do_sample=False, temperature=None, top_p=None, top_k=None,
+        logits_processor=LogitsProcessorList([sampler]),
+        max_new_tokens=sampling.max_new_tokens, pad_token_id=pad)
     stops = {engine.tokenizer.eos_token_id, pad, *_as_list(engine.model.generation_config.eos_token_id)}
     traces = []
     for row in out[:, width:].tolist():
@@ -300,12 +357,25 @@ def select_prompts(*, split: str = "train", classes: list[str] | None = None,
     return out
 
 
+def read_manifest(path: Path) -> dict:
+    """A trace store's ``manifest.json``, or one line saying it cannot be read."""
+    try:
+        found = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"trace store manifest {path} is unreadable ({err}): delete it and "
+                          "rerun (the store rewrites it; entries keep their own keys and "
+                          "checksums)") from None
+    if not isinstance(found, dict):
+        raise ConfigError(f"trace store manifest {path} is not a JSON object: delete it and rerun")
+    return found
+
+
 def _read_manifest(root: Path) -> dict:
     path = root / "manifest.json"
     if not path.is_file():
         raise SystemExit(f"{root} is not a trace store (no manifest.json): pass the folder "
                          "generate_traces wrote (traces_dir)")
-    return json.loads(path.read_text())
+    return read_manifest(path)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import random
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 from compass_rl.config import EnvConfig
 from compass_rl.corpus import Prompt
 from compass_rl.dagger import command_for
@@ -190,55 +189,6 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     return losses
 
 
-def save_checkpoint(path: str | Path, state: dict) -> Path:
-    """``torch.save`` through a temp file and a rename: a crash keeps the previous file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
-def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None) -> dict:
-    """Load a checkpoint (``weights_only=True``), optionally checking its fingerprint.
-
-    Raises:
-        FileNotFoundError: no checkpoint at ``path``.
-        ValueError: it was written by another engine, backbone, stage or config.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}: train first (recipes/dagger_bc.py) "
-                                "or pass the path of a saved one")
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if fingerprint is not None and state.get("fingerprint") != fingerprint:
-        theirs = state.get("fingerprint", {})
-        diff = sorted(k for k in set(theirs) | set(fingerprint)
-                      if theirs.get(k) != fingerprint.get(k))
-        raise ValueError(f"checkpoint {path} was written with different {diff}: resume with the "
-                         "same config, or use a new out_dir (nothing was overwritten)")
-    return state
-
-
-def rng_state() -> dict:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state()[1].tolist(),
-            "python": list(random.getstate()[1])}
-
-
-def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
-    np_state = np.random.get_state()
-    np.random.set_state((np_state[0], np.array(state["numpy"], dtype=np.uint32), *np_state[2:]))
-    py = random.getstate()
-    random.setstate((py[0], tuple(state["python"]), py[2]))
-
-
 #: Evaluation flights are seeded apart from every training fleet.
 EVAL_SEED_OFFSET = 10_000
 
@@ -400,7 +350,7 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
     from compass_rl.flight import dataclass_from_mapping
     from compass_rl.traces import SamplingConfig
 
-    state = load_checkpoint(path)
+    state = load_checkpoint(path, expect=RUN_KEYS)
     cfg = state["config"]
     settings = {k: v for k, v in cfg["policy"].items() if k != "name"}
     common = dict(stage=cfg["stage"], policy_name=cfg["policy"]["name"], policy_settings=settings,

@@ -17,9 +17,12 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
+from compass_rl.checkpoint import (RunCheckpoints, load_buffer, load_checkpoint, rng_state,
+                                   save_buffer, save_checkpoint, set_rng_state)
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector,
@@ -30,23 +33,27 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import dataclass_from_mapping, make_expert
 from compass_rl.envs.dynamics import OBS_DIM
+from compass_rl.errors import one_line_errors
 from compass_rl.fold import fold_reader_from, fold_widths
 from compass_rl.io import write_json_atomic
+from compass_rl.runs import (check_counts, check_resumed_epochs, claim_run_folder,
+                             plan_resumed_schedule, resume_changes)
 from compass_rl.keys import OBSERVATION
 from compass_rl.policy import STAGES
 from compass_rl.precision import dtype_name, peak_rss_gb
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
-                                 evaluate, held_out_flights, init_weights_from, load_checkpoint,
-                                 load_programs, make_logger, pretrain_reader, rng_state,
-                                 save_checkpoint, set_rng_state)
+                                 evaluate, held_out_flights, init_weights_from, load_programs,
+                                 make_logger, pretrain_reader)
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="dagger_bc")
+@one_line_errors
 def main(cfg: DictConfig) -> None:
     # config
     t_start = time.time()
+    check_counts(cfg)
     if cfg.stage not in STAGES:
         raise SystemExit(f"stage={cfg.stage!r} is unknown: choose one of {STAGES}")
     if cfg.collector.workers < 0:
@@ -59,11 +66,14 @@ def main(cfg: DictConfig) -> None:
     main_rank = dist.is_main
     progress = cfg.progress and main_rank
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
-    out_dir = Path(cfg.out_dir)
-    ckpt_path = out_dir / "checkpoints" / "last.pt"
+    out_dir = Path(HydraConfig.get().runtime.output_dir)  # out_dir, or out_dir/<job> under -m
+    cfg.out_dir = str(out_dir)
+    rank_dir = f"rank{dist.rank}"
+    checkpoints = RunCheckpoints(out_dir / "checkpoints", rank_dir=rank_dir)
+    ckpt_path = checkpoints.last
     if cfg.init_from and not cfg.policy.encoder_hidden:
         # the input MLP is the one of the checkpoint it starts from, or holds the folded reader
-        source_policy = load_checkpoint(cfg.init_from)["config"]["policy"]
+        source_policy = load_checkpoint(cfg.init_from, expect=("config",))["config"]["policy"]
         cfg.policy.encoder_hidden = (
             list(fold_widths(reader_hidden=cfg.train.reader_hidden, obs_dim=OBS_DIM,
                              student_hidden=cfg.train.fold_hidden, hidden=cfg.policy.hidden))
@@ -93,10 +103,23 @@ def main(cfg: DictConfig) -> None:
                    "feedback_rest": None if cfg.stage == "oracle" else cfg.train.feedback_rest,
                    "freeze_backbone": cfg.train.freeze_backbone,
                    "compute_dtype": cfg.compute_dtype, "world_size": dist.world_size}
-    resumed = load_checkpoint(ckpt_path, fingerprint=fingerprint) if cfg.resume else None
-    if not cfg.resume and ckpt_path.exists():
+    resumed = None
+    if cfg.resume and not checkpoints.exists():  # killed before its first checkpoint
+        print(f"no checkpoint in {out_dir} yet: starting the run", file=sys.stderr)
+    elif cfg.resume:
+        resumed = checkpoints.resume(fingerprint=fingerprint, team_sizes=cfg.env.team_sizes)
+        check_resumed_epochs(done=resumed["epoch"], epochs=cfg.train.epochs,
+                             planned=resumed["config"]["train"]["epochs"])
+        changed = resume_changes(resumed["config"], OmegaConf.to_container(cfg, resolve=True))
+        if changed:
+            raise SystemExit(f"resume=true with settings that differ from the run's: {changed}; "
+                             "resume with the run's settings (train.epochs may change) or start "
+                             "a new out_dir with init_from= (nothing was overwritten)")
+    elif checkpoints.exists():
         raise SystemExit(f"{out_dir} already holds a run: pass resume=true to continue it or "
                          "choose another out_dir (nothing was overwritten)")
+    if main_rank:
+        claim_run_folder(out_dir, cfg, resumed=resumed is not None)
     steps = int(round(cfg.env.episode_seconds / cfg.env.dt))
 
     # env
@@ -134,7 +157,7 @@ def main(cfg: DictConfig) -> None:
     skipped, source = [], None
     if cfg.init_from and resumed is None:
         skipped = init_weights_from(policy, cfg.init_from)
-        source = load_checkpoint(cfg.init_from)["fingerprint"]
+        source = load_checkpoint(cfg.init_from, expect=("fingerprint",))["fingerprint"]
         if main_rank:
             print(f"initialised from {cfg.init_from}; not taken: {skipped}", file=sys.stderr)
     if cfg.train.fold_reader and resumed is None:  # the paper's wiring from the reader variant
@@ -171,7 +194,6 @@ def main(cfg: DictConfig) -> None:
 
     # collector and buffer, one per team size and rank (the scratch memmaps are rebuilt;
     # checkpoints hold the durable copy)
-    rank_dir = f"rank{dist.rank}"
     shutil.rmtree(out_dir / "buffer" / rank_dir, ignore_errors=True)
     slice_steps = cfg.buffer.slice_reasoning_steps * cfg.env.reason_every
     batch_slices = cfg.buffer.batch_slices
@@ -216,14 +238,21 @@ def main(cfg: DictConfig) -> None:
         optimizer.load_state_dict(resumed["optimizer"])
         scheduler.load_state_dict(resumed["scheduler"])
         beta.load_state_dict(resumed["beta"])
-        folder = out_dir / "checkpoints" / resumed["buffer_dir"] / rank_dir
-        local = resumed if main_rank else load_checkpoint(folder / "state.pt")
+        folder = checkpoints.buffer_folder(resumed["buffer_dir"])
+        local = resumed if main_rank else load_checkpoint(folder / "state.pt",
+                                                          expect=("generator", "rng"))
         gen.set_state(local["generator"])
         set_rng_state(local["rng"])
         for n, c in collectors.items():
             c.next_traj = local["next_traj"][str(n)]
-            buffers[n].loads(str(folder / f"N{n}"))
+            load_buffer(buffers[n], folder / f"N{n}.safetensors")
         start_epoch = resumed["epoch"]
+        if cfg.train.epochs != resumed["config"]["train"]["epochs"]:
+            scheduler = plan_resumed_schedule(
+                optimizer, done=start_epoch, epochs=cfg.train.epochs,
+                planned=resumed["config"]["train"]["epochs"],
+                updates_per_epoch=cfg.train.updates_per_epoch)
+            trainer.scheduler = scheduler
         if main_rank:
             print(f"resumed {out_dir} at epoch {start_epoch}", file=sys.stderr)
     logger = (make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project)
@@ -238,24 +267,20 @@ def main(cfg: DictConfig) -> None:
         # Every rank writes its buffers and RNG state into buffer-<epoch>/rank<r>; rank 0's
         # atomic rename of last.pt, after all of them, is what commits the checkpoint.
         name = f"buffer-{epoch:05d}"
-        folder = out_dir / "checkpoints" / name / rank_dir
-        folder.mkdir(parents=True, exist_ok=True)
+        folder = checkpoints.buffer_folder(name)
         for n, b in buffers.items():
-            b.dumps(str(folder / f"N{n}"))
+            save_buffer(b, folder / f"N{n}.safetensors")
         local = {"generator": gen.get_state(), "rng": rng_state(),
                  "next_traj": {str(n): c.next_traj for n, c in collectors.items()}}
         if not main_rank:
             save_checkpoint(folder / "state.pt", local)
         barrier(dist)
         if main_rank:
-            save_checkpoint(ckpt_path, {
+            checkpoints.commit({
                 "fingerprint": fingerprint, "epoch": epoch, "policy": policy.state_dict(),
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "beta": beta.state_dict(), **local, "buffer_dir": name,
                 "config": OmegaConf.to_container(cfg, resolve=True)})
-            for old in (out_dir / "checkpoints").glob("buffer-*"):
-                if old.name != name:
-                    shutil.rmtree(old, ignore_errors=True)
         barrier(dist)
 
     # training loop

@@ -6,7 +6,9 @@
 Every policy flies from the same seeded initial conditions. Each experiment writes into
 ``<out_dir>/<experiment>/``; ``report.md`` in ``out_dir`` holds every section run, each
 with the paper's published numbers beside ours. The last line of output is one JSON
-object: the sections written and the report's path.
+object: the sections written and the report's path. An experiment that produced no data
+(every centralised-LLM flight failed) is written into the report, then the run exits with
+an error naming it.
 """
 
 import json
@@ -18,16 +20,18 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
+from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 from compass_rl.config import ExpertConfig
-from compass_rl.evaluation import EvalContext
+from compass_rl.errors import one_line_errors
+from compass_rl.evaluation import EvalContext, no_data_message
 from compass_rl.experiments import EXPERIMENTS
 from compass_rl.flight import dataclass_from_mapping
 from compass_rl.io import write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig
-from compass_rl.training import load_checkpoint
 
 
 @hydra.main(version_base="1.3", config_path="config/evaluate", config_name="evaluate")
+@one_line_errors
 def main(cfg: DictConfig) -> None:
     # config
     names = list(EXPERIMENTS) if cfg.experiment == "all" else [str(cfg.experiment)]
@@ -40,7 +44,7 @@ def main(cfg: DictConfig) -> None:
     engines = {}
     for key, path in checkpoints.items():
         if path:  # fail before flying: a missing file, or a checkpoint of another engine
-            state = load_checkpoint(path)
+            state = load_checkpoint(path, expect=RUN_KEYS)
             engines[key] = (state["fingerprint"].get("engine") or {}).get("name")  # oracle: None
     wrong = {k: e for k, e in engines.items() if cfg.engine and e and e != cfg.engine}
     if wrong:
@@ -86,6 +90,9 @@ def main(cfg: DictConfig) -> None:
     for s in sections:
         write_text_atomic(out_dir / s.name / f"{s.name}.md", f"## {s.title}\n\n{s.body}")
     print(f"wrote {report}", file=sys.stderr)
+    missing = no_data_message(sections)
+    if missing:
+        raise SystemExit(f"{missing}: see {report}")
     print(json.dumps({"sections": [s.name for s in sections], "report": str(report),
                       "wall_s": timings}))
 

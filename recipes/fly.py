@@ -1,6 +1,7 @@
 """Fly a policy under a language command: metrics.json, headline.png, metrics as JSON.
 
     python recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30
+    echo "everyone, bear east now" | python recipes/fly.py command_file=-
     python recipes/fly.py checkpoint=outputs/train/<run>/checkpoints/last.pt command="head north"
     python recipes/fly.py policy=centralized_llm llm.base_url=http://127.0.0.1:8000/v1 llm.model=<id>
 
@@ -18,25 +19,40 @@ from omegaconf import DictConfig, OmegaConf
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
-from compass_rl.flight import (FlightSetup, dataclass_from_mapping, fly, make_flight_policy,
-                               score_rollout, summarise)
+from compass_rl.errors import one_line_errors
+from compass_rl.flight import (FlightSetup, dataclass_from_mapping, earlier_flight, fly,
+                               make_flight_policy, read_command, score_rollout, summarise)
 from compass_rl.io import write_json_atomic, write_text_atomic
-from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable
+from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
 from compass_rl.metrics import Trajectory
 from compass_rl.plots import headline_figure, save_figure
 from compass_rl.training import load_trained_policy
 
 
 @hydra.main(version_base="1.3", config_path="config/flight", config_name="fly")
+@one_line_errors
 def main(cfg: DictConfig) -> None:
     # config
+    if cfg.llm.api_key_env and looks_like_a_key(str(cfg.llm.api_key_env)):  # before recording it
+        raise SystemExit("llm.api_key_env looks like an API key, not the name of an environment "
+                         "variable (the value is not shown): pass the variable's name")
+    out_dir = Path(cfg.out_dir)
+    earlier = earlier_flight(out_dir)
+    if earlier and not cfg.overwrite:
+        raise SystemExit(f"out_dir={str(out_dir)!r} holds an earlier flight "
+                         f"({', '.join(p.name for p in earlier)}): give another out_dir, or "
+                         "overwrite=true to replace it")
     env_config = dataclass_from_mapping(EnvConfig, {
         **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": cfg.fleets,
         "seed": cfg.seed})
     expert_config = dataclass_from_mapping(ExpertConfig, OmegaConf.to_container(cfg.expert))
-    schedule = make_schedule(command=str(cfg.command), heading=cfg.heading, speed=cfg.speed,
-                             switch_to=cfg.switch_to, switch_at=cfg.switch_at)
-    out_dir = Path(cfg.out_dir)
+    schedule = make_schedule(command=read_command(cfg.command, cfg.command_file),
+                             heading=cfg.heading, speed=cfg.speed, switch_to=cfg.switch_to,
+                             switch_at=cfg.switch_at)
+    command = schedule.commands[0]
+    # the config as flown: the command read from command_file, the heading in [0, 360)
+    flown = {**OmegaConf.to_container(cfg), "command": command.text,
+             "heading": None if cfg.heading is None else command.heading}
     # env and policy
     env = make_env(config=env_config, schedule=schedule)
     if cfg.checkpoint:
@@ -50,6 +66,8 @@ def main(cfg: DictConfig) -> None:
             env_config=env_config, expert_config=expert_config, schedule=schedule,
             llm_config=llm_config))
     name = policy.label if cfg.checkpoint else str(cfg.policy)
+    for path in earlier:  # overwrite=true: the new flight replaces every file of the old one
+        path.unlink()
     # flight and evaluation
     try:
         rollout = fly(env, policy, duration=float(cfg.duration), progress=bool(cfg.progress))
@@ -59,17 +77,17 @@ def main(cfg: DictConfig) -> None:
         env.close()
         raise SystemExit(f"flight stopped: {err}") from None
     per_fleet = score_rollout(rollout, env_config=env_config, settle_window=float(cfg.settle_window))
-    summary = {"policy": name, "command": str(cfg.command), **summarise(per_fleet)}
+    summary = {"policy": name, "command": command.text, **summarise(per_fleet)}
     extra = {}
     if hasattr(policy, "report"):  # the LLM controller: retries, failures, latency, tokens
         extra["llm"] = policy.report()
         summary |= {f"llm_{k}": v for k, v in extra["llm"].items()}
         write_llm_records(policy, out_dir)
     write_json_atomic(out_dir / "metrics.json", {"summary": summary, "per_fleet": per_fleet,
-                                                 "config": OmegaConf.to_container(cfg), **extra})
+                                                 "config": flown, **extra})
     traj = Trajectory.from_rollout(rollout, dt=env_config.dt, fleet=0)
     save_figure(headline_figure(traj, r_c=env_config.r_c,
-                                title=f"{name}: \"{cfg.command}\", N = {env_config.n_agents}"),
+                                title=f"{name}: \"{command.text}\", N = {env_config.n_agents}"),
                 out_dir / "headline.png")
     # shutdown
     env.close()

@@ -3,6 +3,8 @@
 import pytest
 
 from compass_rl.config import Command
+from compass_rl.envs.builders import make_schedule
+from compass_rl.headings import MAX_COMMAND_CHARS
 from compass_rl.corpus import (CLASS_SPECS, ROSE8, ROSE16, WRAPPER_VERSION, build_corpus,
                                wrap_prompt)
 
@@ -87,6 +89,18 @@ def test_command_from_text_uses_the_corpus(corpus):
     cmd = Command.from_text("fly the opposite of South")
     assert cmd.heading == 0.0 and corpus[cmd.prompt_index].text == "fly the opposite of South"
     assert Command.from_text("stop").speed == 0.0
+
+
+@pytest.mark.parametrize("split", ["train", "val", "test"])
+def test_every_corpus_prompt_is_flown_with_its_ground_truth(corpus, split):
+    """Corpus prompts are exempt from the free-text refusals (two directions in "north by
+    northeast", a negation in "do not move"): each takes its own heading, speed and index."""
+    prompts = corpus.select(split=split)
+    assert prompts
+    for p in prompts:
+        assert len(p.text) <= MAX_COMMAND_CHARS, p.text
+        cmd = make_schedule(command=p.text).commands[0]
+        assert (cmd.heading, cmd.speed, cmd.prompt_index) == (p.heading, p.speed, p.index), p.text
 
 
 def test_wrapper_lists_options_without_the_bearing_convention():

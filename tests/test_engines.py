@@ -1,13 +1,15 @@
 """Reasoning engines: registry, config yamls, frozen LMs, bad input."""
 
 import dataclasses
+import re
 from pathlib import Path
 
 import pytest
 import torch
 import yaml
 
-from compass_rl.engines import ENGINES, EngineConfig, engine_config, make_engine
+from compass_rl.engines import (ENGINES, EngineConfig, engine_config, looks_like_local_path,
+                                make_engine)
 
 ROOT = Path(__file__).resolve().parents[1]
 ENGINE_YAMLS = ROOT / "recipes" / "config" / "engine"
@@ -90,6 +92,23 @@ def test_missing_hub_engine_says_how_to_use_a_local_folder():
     config = dataclasses.replace(engine_config("qwen3-1.7b"), local_files_only=True)
     with pytest.raises(OSError, match="engine.source=DIR"):
         make_engine(config)
+
+
+@pytest.mark.parametrize("source", ["/nonexistent", "./models/qwen", "../qwen", "~/no/such/model",
+                                    "models/qwen/v2"])
+def test_missing_local_folder_says_there_is_no_folder(source):
+    config = EngineConfig(name="hf", kind="pretrained", source=source)
+    with pytest.raises(FileNotFoundError, match=f"no model folder at {re.escape(source)}: set "
+                                                "engine.source to a folder") as err:
+        make_engine(config)
+    assert f"hf download {source}" not in str(err.value) and "\n" not in str(err.value)
+
+
+def test_hub_ids_are_not_local_paths():
+    assert not any(looks_like_local_path(c.source) for c in ENGINES.values()
+                   if c.kind == "pretrained")
+    assert not looks_like_local_path("HuggingFaceTB/SmolLM2-135M-Instruct")
+    assert looks_like_local_path("/abs/Qwen3") and looks_like_local_path("a/b/c")
 
 
 def test_empty_and_over_context_prompts_are_rejected():

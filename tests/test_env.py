@@ -184,6 +184,25 @@ def test_unknown_command_without_heading():
     assert make_schedule(command="do a barrel roll", heading=33.0).commands[0].heading == 33.0
 
 
+def test_schedule_headings_are_wrapped_into_0_360():
+    schedule = make_schedule(command="do a barrel roll", heading=400, switch_to="head for the hills",
+                             switch_at=1.0, switch_heading=-90.0)
+    assert [c.heading for c in schedule.commands] == [40.0, 270.0]
+    assert Command(text="go", heading=720.0).heading == 0.0
+    env = make_env(config=EnvConfig(n_agents=3), schedule=schedule)
+    assert env.reset()["agents", "target_heading"].unique().tolist() == [40.0]
+
+
+def test_ambiguous_or_long_command_needs_a_heading():
+    with pytest.raises(ValueError, match="is ambiguous .*: give heading=<degrees>"):
+        make_schedule(command="do not go north")
+    with pytest.raises(ValueError, match="is ambiguous"):
+        make_schedule(command="go east", switch_to="never stop", switch_at=1.0)
+    assert make_schedule(command="do not go north", heading=180.0).commands[0].heading == 180.0
+    with pytest.raises(ValueError, match="capped at 200"):
+        make_schedule(command="x" * 100_000, heading=0.0)  # a heading does not lift the cap
+
+
 def test_nan_action_names_the_robots(small_env):
     td = small_env.reset()
     u = torch.zeros(2, 16, 2)

@@ -3,13 +3,18 @@ reference table, and bad input."""
 
 import json
 import re
+import socket
 import sys
 
 import pytest
 from test_training import ROOT, recipe_args, run
 
-from compass_rl.evaluation import PAPER_REFERENCE, Comparison, check_memory
+from compass_rl import evaluation, experiments
+from compass_rl.config import ExpertConfig
+from compass_rl.evaluation import (PAPER_REFERENCE, Comparison, EvalContext, Section,
+                                   check_memory, no_data_message)
 from compass_rl.experiments import EXPERIMENTS
+from compass_rl.llm_controller import LLMControllerConfig
 
 PAPER = ROOT.parent / "shared" / "seed" / "000_9b238de4727905b9.txt"
 
@@ -170,3 +175,44 @@ def test_centralized_llm_experiment_against_a_real_local_server(tiny_runs, smoll
     assert float(rows[2].split(",")[5]) > 0  # the LLM's latency was measured
     assert (out / "centralized_llm" / "centralized_llm.png").is_file()
     assert "llm/baseline" in (out / "report.md").read_text()
+
+
+def _closed_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]  # nothing listens here once the socket closes
+
+
+def test_no_data_message_names_the_empty_experiments():
+    full = Section("scalability", "Scalability", "a table")
+    empty = Section("centralized_llm", "Centralised LLM", "errors", no_data="every LLM flight failed")
+    assert no_data_message([full]) is None
+    assert no_data_message([full, empty]) == ("no data from centralized_llm (every LLM flight "
+                                              "failed)")
+
+
+def test_centralized_llm_with_every_flight_failed_has_no_data(tmp_path, monkeypatch):
+    real = evaluation.fly_policy
+
+    def expert_for_compass(ctx, name, *args, **kwargs):  # no checkpoint needed
+        return real(ctx, "expert" if name == "compass" else name, *args, **kwargs)
+
+    monkeypatch.setattr(experiments, "fly_policy", expert_for_compass)
+    llm = LLMControllerConfig(model="m", base_url=f"http://127.0.0.1:{_closed_port()}/v1",
+                              timeout_s=5)
+    ctx = EvalContext(out_dir=tmp_path, checkpoint=None, baselines={}, llm_config=llm,
+                      llm_max_agents=8, env={"dt": 0.1}, expert_config=ExpertConfig(),
+                      settings={"sizes": [2], "prompts": ["baseline"], "duration": 0.5})
+    section = experiments.centralized_llm(ctx)
+    assert section.no_data.startswith("every LLM flight failed: the LLM server at")
+    assert "cannot be reached" in section.body  # the report still says what failed
+
+
+@pytest.mark.slow
+def test_evaluate_exits_with_an_error_when_an_experiment_has_no_data(tiny_runs, tmp_path):
+    proc = evaluate("experiment=centralized_llm", f"checkpoint={tiny_runs['compass']}",
+                    "llm.enabled=true", f"llm.base_url=http://127.0.0.1:{_closed_port()}/v1",
+                    "llm.model=m", "llm.timeout_s=5", f"out_dir={tmp_path}")
+    assert proc.returncode != 0
+    assert "no data from centralized_llm (every LLM flight failed" in proc.stderr
+    assert (tmp_path / "report.md").is_file()  # written first, so the failure can be read

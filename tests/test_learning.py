@@ -92,7 +92,8 @@ def test_a_linear_reader_folds_into_the_paper_wiring_exactly(task, tmp_path):
     """A backbone that read the command from a linear reader becomes, through init_from, a
     backbone reading z itself (context=latent) that flies exactly the same actions."""
     from compass_rl import keys
-    from compass_rl.training import init_weights_from, save_checkpoint
+    from compass_rl.checkpoint import save_checkpoint
+    from compass_rl.training import init_weights_from
 
     engine, prompts = task
     programs = [engine.prompt_ids(p.text) for p in prompts]
@@ -124,7 +125,8 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     from compass_rl import keys
     from compass_rl.fold import distil_reader, fold_into_encoder, fold_reader_from, fold_widths
     from compass_rl.modules.backbone import mlp
-    from compass_rl.training import init_weights_from, save_checkpoint
+    from compass_rl.checkpoint import save_checkpoint
+    from compass_rl.training import init_weights_from
 
     engine, prompts = task
     programs = [engine.prompt_ids(p.text) for p in prompts]

@@ -103,6 +103,35 @@ def test_bad_settings_and_missing_key(monkeypatch):
     assert "sk-secret" not in repr(named)  # the key never lives in the config
 
 
+@pytest.mark.parametrize("base_url", ["http://api.example.com/v1", "http://10.0.0.7:8000/v1"])
+def test_key_over_plain_http_to_another_host_is_refused(base_url):
+    with pytest.raises(ValueError, match="plain http to another host: the key in "
+                                         "llm.api_key_env would travel unencrypted") as err:
+        LLMControllerConfig(model="m", base_url=base_url, api_key_env="PROVIDER_API_KEY")
+    assert "\n" not in str(err.value)
+    LLMControllerConfig(model="m", base_url=base_url)  # no key, nothing to leak
+
+
+@pytest.mark.parametrize("base_url", ["http://127.0.0.1:8000/v1", "http://localhost:8000/v1",
+                                      "http://[::1]:8000/v1", "https://api.example.com/v1"])
+def test_key_over_loopback_or_https_is_allowed(base_url):
+    LLMControllerConfig(model="m", base_url=base_url, api_key_env="PROVIDER_API_KEY")
+
+
+@pytest.mark.parametrize("value", ["sk-proj-4f9Qx7LmZ2", "sk_live_abc", "AbCdEf1234567890GhIjKl",
+                                   "hf_XyZ12AbC34dEf56GhI78jK", "key with spaces", "9KEY"])
+def test_api_key_env_holding_a_key_is_refused_without_showing_it(value):
+    with pytest.raises(ValueError, match="llm.api_key_env looks like an API key") as err:
+        LLMControllerConfig(model="m", base_url="https://api.example.com/v1", api_key_env=value)
+    assert value not in str(err.value)
+
+
+@pytest.mark.parametrize("name", ["OPENAI_API_KEY", "PROVIDER_API_KEY", "my_key", "HF_TOKEN"])
+def test_api_key_env_variable_names_are_accepted(name):
+    assert LLMControllerConfig(model="m", base_url="https://x.example/v1",
+                               api_key_env=name).api_key_env == name
+
+
 class ScriptedClient:
     """Replays fixed replies (the protocol is tested against a real server below)."""
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from compass_rl.headings import heading_to_velocity, lookup_command, velocity_to_heading
+from compass_rl.headings import (MAX_COMMAND_CHARS, heading_to_velocity, lookup_command,
+                                 velocity_to_heading, wrap_heading)
 from compass_rl.metrics import (Trajectory, com_heading_deg, flock_metrics, fragments,
                                 heading_error_deg, largest_fragment_share, nn_cv,
                                 velocity_variance)
@@ -90,6 +91,49 @@ def test_aeronautical_convention():
 ])
 def test_lookup_command(text, heading, speed):
     assert lookup_command(text) == (heading, speed)
+
+
+@pytest.mark.parametrize("text, why", [
+    ("do not go north, go south", "a negation: not"),
+    ("never stop, keep going east", "a negation: never"),
+    ("don't head west", "a negation: don't"),
+    ("go north, then south", "different directions: north, south"),
+    ("head NE or SW", "different directions: NE, SW"),
+    ("east toward nine o'clock", "different directions: east, nine o'clock"),
+    ("stop, then go east", "a move and a stop: east, go and stop"),
+    ("hold a bearing of 90", "a move and a stop: 90 and hold"),
+])
+def test_ambiguous_command_is_refused_not_guessed(text, why):
+    with pytest.raises(ValueError) as err:
+        lookup_command(text)
+    message = str(err.value)
+    assert f"is ambiguous ({why}): give heading=<degrees>" in message and "\n" not in message
+
+
+def test_one_direction_said_twice_is_not_ambiguous():
+    assert lookup_command("go east (E)") == (90.0, 5.0)
+    assert lookup_command("head north-east, NE") == (45.0, 5.0)
+
+
+def test_long_command_is_refused_without_echoing_it():
+    assert lookup_command("go north" + " " * (MAX_COMMAND_CHARS - 8)) == (0.0, 5.0)
+    text = "go north " * 11_000  # ~100 kB
+    with pytest.raises(ValueError, match=f"capped at {MAX_COMMAND_CHARS}") as err:
+        lookup_command(text)
+    assert len(str(err.value)) < 300 and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("heading, wrapped", [
+    (400.0, 40.0), (-90.0, 270.0), (360.0, 0.0), (720.0, 0.0), (-1e-20, 0.0), (359.5, 359.5),
+])
+def test_headings_wrap_into_0_360(heading, wrapped):
+    assert wrap_heading(heading) == wrapped
+    assert 0.0 <= wrap_heading(heading) < 360.0
+
+
+def test_numeric_bearing_is_read_in_0_360():
+    assert lookup_command("head 400") == (40.0, 5.0)
+    assert lookup_command("bearing -90") == (270.0, 5.0)
 
 
 def test_metrics_on_real_expert_flight_match_settled_state():

@@ -42,6 +42,9 @@ def test_fly_free_text_with_heading_and_stop_switch(tmp_path):
 
 @pytest.mark.parametrize("override, message", [
     ("command=do a barrel roll", "unknown command 'do a barrel roll'"),
+    ("command=do not go north", "command 'do not go north' is ambiguous (a negation: not)"),
+    ("command=north then south", "is ambiguous (different directions: north, south)"),
+    ("command=" + "go north " * 40, "capped at 200"),
     ("n_agents=0", "n_agents=0 is invalid"),
     ("env.r_c=-1", "r_c=-1"),
     ("env.dt=0", "dt=0"),
@@ -52,6 +55,72 @@ def test_fly_bad_input_fails_before_flying(tmp_path, override, message):
     assert proc.returncode != 0
     assert message in proc.stderr
     assert not (tmp_path / "metrics.json").exists()
+
+
+def _fly(out_dir, *args, **kwargs):
+    return _run(["recipes/fly.py", "n_agents=8", "duration=1", "settle_window=1", "progress=false",
+                 f"out_dir={out_dir}", *args], **kwargs)
+
+
+def test_fly_records_the_heading_in_0_360(tmp_path):
+    proc = _fly(tmp_path, "command=head for the hills", "heading=400")
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    saved = json.loads((tmp_path / "metrics.json").read_text())
+    assert summary["target_heading"] == 40.0 and saved["per_fleet"][0]["target_heading"] == 40.0
+    assert saved["config"]["heading"] == 40.0
+
+
+@pytest.mark.parametrize("how", ["file", "stdin", "quoted"])
+def test_fly_takes_a_command_with_a_comma(tmp_path, how):
+    text = "everyone, bear east now"
+    (tmp_path / "command.txt").write_text(text + "\n")
+    out = tmp_path / "fly"
+    if how == "quoted":  # hydra's own quoting, as a shell passes it
+        line = f"{shlex.quote(sys.executable)} recipes/fly.py n_agents=8 duration=1 " \
+               f"progress=false out_dir={out} 'command=\"{text}\"'"
+        proc = subprocess.run(["bash", "-c", line], cwd=ROOT, capture_output=True, text=True,
+                              timeout=600)
+    elif how == "file":
+        proc = _fly(out, f"command_file={tmp_path / 'command.txt'}")
+    else:
+        proc = _fly(out, "command_file=-", input=text)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert summary["command"] == text and summary["target_heading"] == 90.0
+    assert json.loads((out / "metrics.json").read_text())["config"]["command"] == text
+
+
+def test_fly_command_file_must_exist(tmp_path):
+    proc = _fly(tmp_path, f"command_file={tmp_path / 'nope.txt'}")
+    assert proc.returncode != 0 and "is not a file: give the path of a text file" in proc.stderr
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_fly_refuses_an_earlier_flight_unless_told_to_overwrite(tmp_path):
+    assert _fly(tmp_path).returncode == 0
+    before = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in tmp_path.iterdir()}
+    refused = _fly(tmp_path, "command=go west")
+    assert refused.returncode != 0
+    assert "holds an earlier flight (metrics.json, headline.png): give another out_dir, or " \
+           "overwrite=true" in refused.stderr
+    assert {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in tmp_path.iterdir()} == before
+    replaced = _fly(tmp_path, "command=go west", "overwrite=true")
+    assert replaced.returncode == 0, replaced.stderr
+    assert json.loads((tmp_path / "metrics.json").read_text())["summary"]["command"] == "go west"
+
+
+def test_readme_command_file_example_runs(tmp_path):
+    """README "Flying": the command_file block, run by the shell (a short flight)."""
+    readme = (ROOT / "README.md").read_text()
+    block = re.search(r"## Flying.*?```bash\n.*?```.*?```bash\n(.*?)```", readme, re.S).group(1)
+    script = block.replace("python recipes/fly.py", f"{shlex.quote(sys.executable)} "
+                           f"{ROOT / 'recipes' / 'fly.py'}").replace("duration=30", "duration=1")
+    proc = subprocess.run(["bash", "-c", f"{script.strip()} n_agents=8 progress=false "
+                           f"out_dir={tmp_path / 'fly'}"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout.strip().splitlines()[-1])["command"] == "everyone, bear east now"
 
 
 def test_env_step_benchmark_runs():

@@ -10,7 +10,7 @@ import pytest
 from compass_rl import traces as traces_mod
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.traces import (CorruptTraceError, SamplingConfig, TraceStore, generate_traces,
-                               programs_for, sample_traces, select_prompts)
+                               programs_for, sample_traces, select_prompts, trace_seed)
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = SamplingConfig(max_new_tokens=12)
@@ -52,15 +52,15 @@ def test_interrupted_run_resumes_without_duplicates(tiny, store, monkeypatch):
     calls = {"n": 0}
     real = traces_mod.sample_traces
 
-    def dies_on_second_batch(*args, **kwargs):
+    def dies_on_third_batch(*args, **kwargs):
         calls["n"] += 1
-        if calls["n"] == 2:
+        if calls["n"] == 3:
             raise KeyboardInterrupt
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(traces_mod, "sample_traces", dies_on_second_batch)
+    monkeypatch.setattr(traces_mod, "sample_traces", dies_on_third_batch)
     with pytest.raises(KeyboardInterrupt):
-        _generate(tiny, store, 2)  # batch 1 = rows 0-3: "go east" x2, "steer to SE" x2
+        _generate(tiny, store, 2)  # one batch per prompt: "go east" x2, "steer to SE" x2, ...
     monkeypatch.setattr(traces_mod, "sample_traces", real)
     assert [e["prompt"] for e in store.entries()] and len(store.entries()) == 2
     resumed = _generate(tiny, store, 2)
@@ -76,6 +76,31 @@ def test_same_seed_same_traces_other_seed_other_key(tiny, tmp_path):
     assert a.get(_key(a, "go east")).token_ids == b.get(_key(b, "go east")).token_ids
     _generate(tiny, a, 2, seed=1)
     assert a.get(_key(a, "go east", seed=1)).token_ids != a.get(_key(a, "go east")).token_ids
+
+
+def test_traces_do_not_depend_on_the_prompts_sharing_a_batch(tiny, tmp_path):
+    together = TraceStore(tmp_path / "together", engine=tiny.identity)
+    apart = TraceStore(tmp_path / "apart", engine=tiny.identity)
+    generate_traces(tiny, together, PROMPTS, k=3, sampling=SHORT, progress=False, batch_size=16)
+    for prompt in reversed(PROMPTS):  # other prompts, other order, one at a time
+        generate_traces(tiny, apart, [prompt], k=3, sampling=SHORT, progress=False, batch_size=16)
+    for prompt in PROMPTS:
+        a, b = together.get(_key(together, prompt)), apart.get(_key(apart, prompt))
+        assert a.texts == b.texts and a.token_ids == b.token_ids
+    # a row's draws are its own: the same prompt and seed give the same trace in any batch
+    alone = sample_traces(tiny, ["stop"], sampling=SHORT, seeds=[trace_seed(0, "stop", 1)])
+    assert alone == [together.get(_key(together, "stop")).token_ids[1]]
+
+
+def test_regenerated_entry_reproduces_the_original(tiny, store):
+    _generate(tiny, store, 3)
+    original = store.get(_key(store, "steer to SE"))
+    store.path(_key(store, "steer to SE")).write_text("{}")
+    again = generate_traces(tiny, store, ["steer to SE", "a new prompt"], k=3, sampling=SHORT,
+                            progress=False, batch_size=2)
+    assert again["corrupt"] == 1
+    regenerated = store.get(_key(store, "steer to SE"))
+    assert regenerated.texts == original.texts and regenerated.token_ids == original.token_ids
 
 
 def test_corrupt_entry_is_detected_and_regenerated(tiny, store):
@@ -103,10 +128,14 @@ def test_store_of_another_engine_or_wrapper_is_refused(tiny, store):
 
 
 def test_traces_stop_at_end_of_text_and_form_programs(tiny, store):
-    ids = sample_traces(tiny, ["go east"] * 4, sampling=SHORT, seed=3)
+    ids = sample_traces(tiny, ["go east"] * 4, sampling=SHORT, seeds=[3, 4, 5, 6])
     stops = {tiny.tokenizer.eos_token_id, tiny.tokenizer.pad_token_id}
     assert all(len(t) <= 12 and not stops & set(t) for t in ids)
-    assert sample_traces(tiny, ["go east"], sampling=SamplingConfig(max_new_tokens=0)) == [[]]
+    assert len({tuple(t) for t in ids}) > 1  # each row from its own seed
+    assert sample_traces(tiny, ["go east"], sampling=SamplingConfig(max_new_tokens=0),
+                         seeds=[0]) == [[]]
+    with pytest.raises(ValueError, match="2 seeds for 1 prompts"):
+        sample_traces(tiny, ["go east"], sampling=SHORT, seeds=[0, 1])
     _generate(tiny, store, 2)
     programs = programs_for(tiny, store.get(_key(store, "go east")))
     prompt = tiny.prompt_ids("go east")

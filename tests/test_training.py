@@ -25,8 +25,9 @@ from compass_rl.flight import make_expert
 from compass_rl.modules import BACKBONES
 from compass_rl.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
+from compass_rl.checkpoint import load_checkpoint, save_checkpoint
 from compass_rl.training import (balance_classes, build_policy, draw_prompts, init_weights_from,
-                                 load_checkpoint, pretrain_reader, save_checkpoint)
+                                 pretrain_reader)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"hidden": 32, "layers": 2}

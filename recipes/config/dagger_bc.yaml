@@ -9,6 +9,7 @@ defaults:
   # expert that labels every state: neighbour (every term observable at r_c) | paper (the
   # paper's centralised oracle)
   - expert: neighbour
+  - override hydra/job_logging: stdout
   - _self_
 
 # oracle (true command as context) | language (z with f = 0) | loop (full feedback loop)
@@ -20,7 +21,7 @@ context: latent
 # checkpoint of an earlier stage to start from (weights only; an empty policy.encoder_hidden
 # takes its input MLP's widths); null: fresh weights
 init_from: null
-# continue this run (out_dir) from its last checkpoint
+# continue this run (out_dir) from its newest readable checkpoint (none yet: start it)
 resume: false
 # run folder: checkpoints, logs, buffer, final metrics
 out_dir: outputs/train/${stage}-${policy.name}-${engine.name}
@@ -190,8 +191,16 @@ logger:
 
 hydra:
   run:
-    # hydra's own files go to the run folder
+    # the run folder is out_dir; hydra writes no file into it (output_subdir: null, job
+    # logging to stdout only), the recipe records its config in .hydra/ once the run is accepted
     dir: ${out_dir}
+  sweep:
+    # -m: the jobs' parent folder
+    dir: ${out_dir}
+    # -m: each job's folder under it, out_dir/<job number>
+    subdir: ${hydra.job.num}
+  # no .hydra/ from hydra itself
+  output_subdir: null
   job:
     # run in the folder it was started from (paths stay relative to it)
     chdir: false

@@ -11,7 +11,8 @@ k: 4
 seed: 0
 # multiple-choice wrapper: 8 (8-point rose + Stop) or 16 (16-point rose, zero-shot)
 rose: 8
-# rows (prompt, trace) sampled per generate call
+# traces of one prompt sampled per generate call (prompts never share one, so a
+# regenerated entry reproduces the original)
 batch_size: 16
 # the store's folder; one folder per engine and wrapper version
 traces_dir: outputs/traces/${engine.name}

@@ -3,6 +3,7 @@
 defaults:
   # sizes, trials and durations per experiment: cpu (this machine) | paper | tiny (smoke tests)
   - scale: cpu
+  - override hydra/job_logging: stdout
   - _self_
 
 # scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | engines |
@@ -81,8 +82,16 @@ expert:
 
 hydra:
   run:
-    # hydra's own files go to the run folder
+    # the output folder is out_dir; hydra writes no file into it (output_subdir: null,
+    # job logging to stdout only)
     dir: ${out_dir}
+  sweep:
+    # -m: the jobs' parent folder
+    dir: ${out_dir}
+    # -m: each job's folder under it, out_dir/<job number>
+    subdir: ${hydra.job.num}
+  # no .hydra/ from hydra itself
+  output_subdir: null
   job:
-    # run in the folder it was started from
+    # run in the folder it was started from (paths stay relative to it)
     chdir: false

@@ -2,6 +2,10 @@
 # (Its own folder: here `policy=` is a plain key, not the training recipe's backbone group.)
 # Every key can be overridden on the command line: python recipes/fly.py n_agents=1024 command="go east"
 
+defaults:
+  - override hydra/job_logging: stdout
+  - _self_
+
 # controller that flies: expert (the centralised oracle) | centralized_llm (one LLM for the
 # whole fleet, settings under llm:); ignored when checkpoint is set
 policy: expert
@@ -13,9 +17,14 @@ engine_dtype: null
 # autocast dtype of the checkpoint's backbone, reader and psi: auto | float32 | bfloat16;
 # null: as the checkpoint trained
 compute_dtype: null
-# operator command; its ground-truth heading is looked up from the words
+# operator command (at most 200 characters); its ground-truth heading is looked up from the
+# words, and a command with two directions, a negation or a move and a stop is refused
 command: go east
-# ground-truth heading [deg, North 0, East 90, clockwise] for free text; null: look it up
+# a text file holding the command, - for stdin; it replaces command and takes any text
+# (commas too, which hydra's command line reads as a sweep); null: use command
+command_file: null
+# ground-truth heading [deg, North 0, East 90, clockwise] for free text, recorded in
+# [0, 360) (400 flies and records 40); null: look it up
 heading: null
 # target speed [m/s]; null: 5 for directions, 0 for stop
 speed: null
@@ -35,6 +44,8 @@ fleets: 1
 seed: 0
 # folder for metrics.json and headline.png
 out_dir: outputs/fly/${now:%Y-%m-%d_%H-%M-%S}
+# replace an earlier flight in out_dir; false: refuse to fly into it
+overwrite: false
 # show a progress bar
 progress: true
 
@@ -104,8 +115,16 @@ llm:
 
 hydra:
   run:
-    # hydra's own files go to the output folder, not ./outputs/<date>
+    # the output folder is out_dir; hydra writes no file into it (output_subdir: null,
+    # job logging to stdout only)
     dir: ${out_dir}
+  sweep:
+    # -m: the jobs' parent folder
+    dir: ${out_dir}
+    # -m: each job's folder under it, out_dir/<job number>
+    subdir: ${hydra.job.num}
+  # no .hydra/ from hydra itself
+  output_subdir: null
   job:
     # run in the folder it was started from (paths stay relative to it)
     chdir: false

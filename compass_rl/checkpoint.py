@@ -1,0 +1,246 @@
+"""Checkpoints of a training run: atomic files, the last two kept, nothing unpickled.
+
+A run folder's ``checkpoints/`` holds::
+
+    last.pt                      the newest checkpoint (torch file, read with weights_only=True)
+    previous.pt                  the one before it
+    buffer-<epoch>/rank<r>/      the replay buffers of each of them (one folder per checkpoint)
+        N<n>.safetensors         one team size's buffer: tensors and JSON metadata, no pickle
+        state.pt                 a rank's RNG state (ranks other than 0; weights_only=True)
+
+``last.pt`` is replaced by an atomic rename, after the buffers it names are written, so a
+kill at any point leaves at least one complete checkpoint. A ``last.pt`` that cannot be read
+(truncated, emptied, overwritten) falls back to ``previous.pt``.
+"""
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+from tensordict import TensorDict, TensorDictBase
+from torchrl.checkpoint import GlobalRNGState
+
+from compass_rl.errors import CheckpointError, one_line
+
+LAST, PREVIOUS = "last.pt", "previous.pt"
+BUFFER_FORMAT = "compass_rl.buffer/1"
+#: What every run checkpoint written by recipes/dagger_bc.py holds.
+RUN_KEYS = ("fingerprint", "epoch", "policy", "config")
+
+
+def save_checkpoint(path: str | Path, state: dict) -> Path:
+    """``torch.save`` through a temp file and a rename: a crash keeps the previous file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,
+                    expect: tuple[str, ...] = ("policy",)) -> dict:
+    """Load a checkpoint (``weights_only=True``), optionally checking its fingerprint.
+
+    Raises:
+        FileNotFoundError: no checkpoint at ``path``.
+        CheckpointError: the file is not a readable checkpoint holding ``expect``, or it was
+            written by another engine, backbone, stage or config.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}: train first (recipes/dagger_bc.py) "
+                                "or pass the path of a saved one")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as err:  # truncated, empty, random bytes, text, or a pickle of objects
+        reason = "empty file" if path.stat().st_size == 0 else one_line(err).split(". ")[0]
+        raise CheckpointError(f"{path} is not a readable checkpoint ({reason[:160]}): pass "
+                              "a checkpoint written by recipes/dagger_bc.py") from None
+    missing = [k for k in expect if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise CheckpointError(f"{path} is a torch file but not a compass_rl checkpoint (no "
+                              f"{missing}): pass a checkpoint written by recipes/dagger_bc.py")
+    if fingerprint is not None and state.get("fingerprint") != fingerprint:
+        theirs = state.get("fingerprint", {})
+        diff = sorted(k for k in set(theirs) | set(fingerprint)
+                      if theirs.get(k) != fingerprint.get(k))
+        raise CheckpointError(f"checkpoint {path} was written with different {diff}: resume "
+                              "with the same config, or use a new out_dir (nothing was "
+                              "overwritten)")
+    return state
+
+
+def rng_state() -> dict:
+    """Python's, NumPy's, torch's and every initialised accelerator's global RNG state."""
+    return GlobalRNGState().state_dict()
+
+
+def set_rng_state(state: dict) -> None:
+    GlobalRNGState().load_state_dict(state)
+
+
+# ---------------------------------------------------------------------------- buffers
+
+
+def save_buffer(buffer, path: str | Path) -> Path:
+    """Write a replay buffer's content and writer position as one safetensors file."""
+    path = Path(path)
+    storage = buffer.storage
+    n = len(storage)
+    tensors, key_list, nested = {}, [], []
+    if n:
+        data = storage[:n]
+        for key, value in data.items(include_nested=True):
+            key = (key,) if isinstance(key, str) else tuple(key)
+            if isinstance(value, TensorDictBase):  # a namespace and its batch shape
+                nested.append([list(key), list(value.batch_size)])
+            else:
+                key_list.append(list(key))
+                tensors["/".join(key)] = value.contiguous()
+    writer = buffer.writer.state_dict()
+    meta = {"format": BUFFER_FORMAT, "len": str(n), "keys": json.dumps(key_list),
+            "nested": json.dumps(nested),
+            "writer": json.dumps({"_cursor": int(writer["_cursor"]),
+                                  "_write_count": int(writer["_write_count"])})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+    return path
+
+
+def _read_buffer(path: Path) -> tuple[dict, dict]:
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            if meta.get("format") != BUFFER_FORMAT:
+                raise CheckpointError(f"{path} is not a compass_rl buffer file")
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        return meta, tensors
+    except (SafetensorError, OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{path} is not a readable buffer ({one_line(err)[:160]})") from None
+
+
+def check_buffer(path: str | Path) -> None:
+    """Raise :class:`CheckpointError` unless ``path`` is a complete buffer file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path} is missing")
+    _read_buffer(path)
+
+
+def load_buffer(buffer, path: str | Path) -> None:
+    """Refill an empty replay buffer from :func:`save_buffer`'s file."""
+    path = Path(path)
+    meta, tensors = _read_buffer(path)
+    n = int(meta["len"])
+    if n:
+        keys = [tuple(k) for k in json.loads(meta["keys"])]
+        data = TensorDict({}, batch_size=[n])
+        for key, shape in sorted(json.loads(meta["nested"]), key=lambda e: len(e[0])):
+            data.set(tuple(key), TensorDict({}, batch_size=shape))
+        for key in keys:
+            data.set(key, tensors["/".join(key)])
+        buffer.storage.set(torch.arange(n), data)
+    buffer.writer.load_state_dict(json.loads(meta["writer"]))
+
+
+# ------------------------------------------------------------------ a run's checkpoints
+
+
+class RunCheckpoints:
+    """The last two checkpoints of a run folder and the buffers each of them names.
+
+    Args:
+        folder: ``<out_dir>/checkpoints``.
+        rank_dir: this process's sub-folder of a buffer folder (``rank<r>``).
+    """
+
+    def __init__(self, folder: str | Path, *, rank_dir: str = "rank0"):
+        self.folder = Path(folder)
+        self.rank_dir = rank_dir
+        self.kept: list[str] = []  # buffer folders of previous.pt and last.pt, oldest first
+        self.last_readable = True
+
+    @property
+    def last(self) -> Path:
+        return self.folder / LAST
+
+    def exists(self) -> bool:
+        return self.last.exists() or (self.folder / PREVIOUS).exists()
+
+    def buffer_folder(self, name: str) -> Path:
+        return self.folder / name / self.rank_dir
+
+    def resume(self, *, fingerprint: dict, team_sizes) -> dict:
+        """The newest complete checkpoint: ``last.pt``, or ``previous.pt`` when ``last.pt``
+        or its buffers cannot be read (said on stderr, with the epochs that costs).
+
+        Raises:
+            CheckpointError: neither can be read, or they belong to another config.
+        """
+        failures = []
+        for name in (LAST, PREVIOUS):
+            path = self.folder / name
+            if not path.exists():
+                failures.append(f"{path} is missing")
+                continue
+            try:
+                state = load_checkpoint(path, fingerprint=fingerprint, expect=RUN_KEYS)
+                for n in team_sizes:
+                    check_buffer(self.buffer_folder(state["buffer_dir"]) / f"N{n}.safetensors")
+            except CheckpointError as err:
+                if "different" in str(err):  # another config: a refusal, not a fallback
+                    raise
+                failures.append(one_line(err))
+                continue
+            if failures:
+                lost = self._newest_epoch() - state["epoch"]
+                print(f"warning: {failures[0]}; resuming from {path} at epoch {state['epoch']} "
+                      f"({max(lost, 0)} epoch(s) trained again)", file=sys.stderr)
+            self.last_readable = name == LAST
+            older = sorted(p.name for p in self.folder.glob("buffer-*")
+                           if p.name < state["buffer_dir"])
+            self.kept = [*older[-1:], state["buffer_dir"]] if name == LAST else [state["buffer_dir"]]
+            return state
+        raise CheckpointError(f"no readable checkpoint in {self.folder}: {'; '.join(failures)}; "
+                              "start a new out_dir (nothing was changed)")
+
+    def _newest_epoch(self) -> int:
+        epochs = [int(p.name.split("-")[1]) for p in self.folder.glob("buffer-*")
+                  if p.name.split("-")[1].isdigit()]
+        return max(epochs, default=0)
+
+    def commit(self, state: dict) -> None:
+        """Make ``state`` (whose buffers are written) ``last.pt``; the old one becomes
+        ``previous.pt``; buffer folders of older checkpoints are removed."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=f".{LAST}.", suffix=".tmp")
+        os.close(fd)
+        try:
+            torch.save(state, tmp)
+            if self.last.exists() and self.last_readable:
+                os.replace(self.last, self.folder / PREVIOUS)
+            os.replace(tmp, self.last)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+        if self.last_readable:
+            self.kept = self.kept[-1:]
+        self.last_readable = True
+        self.kept = [*self.kept, state["buffer_dir"]]
+        for old in self.folder.glob("buffer-*"):
+            if old.name not in self.kept:
+                shutil.rmtree(old, ignore_errors=True)
