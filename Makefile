@@ -19,8 +19,9 @@ install: $(STAMP)
 # The main job on the embedded default (engine=smollm2, 2 CPU cores; README "The demo" gives
 # the measured wall time), on the paper's seven training classes:
 #   oracle    MAST on the true command (the upper bound of the language channel);
-#   reader    the reader variant (context=command): g and an 8-anchor reader on z, the
-#             oracle's backbone frozen; its own row in the table, and the next stage's start;
+#   reader    the reader variant (context=command): g and a 16-anchor reader on z (2000
+#             pretraining steps), the oracle's backbone frozen; its own row in the table, and
+#             the next stage's start;
 #   language  the paper's wiring (context=latent): the reader distilled and folded into the
 #             backbone's input MLP, then BC alone with every weight learning, f at rest;
 #   loop      the full loop f = rest + psi(pi) at 1 Hz, TBPTT, BC alone: the flown policy.

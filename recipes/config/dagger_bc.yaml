@@ -138,13 +138,13 @@ train:
   feedback_rest: "."
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256
-  # reader output: 0 (regress the command) | K (softmax mix of K rose headings and stop)
-  reader_anchors: 8
+  # reader output: 0 (regress the command) | K (softmax mix of K headings 360/K apart and
+  # stop; 16 resolves Clock's 30 deg steps)
+  reader_anchors: 16
   # weight of the auxiliary loss: reader(z) against the commanded velocity (0: off)
   aux_weight: 10.0
-  # updates of g and the reader on the auxiliary task alone before the first flight (200:
-  # 11 of 32 moving test flights misread by > 10 deg, 1000: 7, measured; ~6 min on SmolLM2)
-  reader_pretrain_steps: 1000
+  # updates of g and the reader on the auxiliary task alone before the first flight
+  reader_pretrain_steps: 2000
   # AdamW learning rate of that pretraining
   reader_lr: 1.0e-3
   # start a context=latent run from the reader variant (init_from a context=command run): its
