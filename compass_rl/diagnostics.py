@@ -87,3 +87,79 @@ def crowding_response(policy: TensorDictModuleBase, expert: TensorDictModuleBase
                      "policy_norm": policy_norm, "cosine": float(cos.median()),
                      "ratio": policy_norm / expert_norm if expert_norm > 0 else math.nan})
     return rows
+
+
+def _median(x: torch.Tensor) -> float:
+    return float(x.float().median())
+
+
+@torch.no_grad()
+def feedback_sensitivity(policy, env, *, duration: float = 10.0, eps: float = 0.01,
+                         seed: int = 0) -> dict:
+    """How far the feedback loop moves z, and through z the action, in a flight of ``env``.
+
+    At every reasoning step after the first, for every robot with output token π:
+    z_loop = z(rest + ψ(π)) (what the loop reads), z_rest = z(rest) (the language stage's
+    z) and z(rest + ψ(π + δ)) for a random δ of norm ``eps`` |π|.
+
+    Args:
+        policy: a ``loop``-stage :class:`~compass_rl.policy.CompassPolicy`.
+        env: the env to fly (its schedule holds the command).
+        duration: flight length [s].
+        eps: relative size of the perturbation δ of π.
+        seed: seed of δ.
+
+    Returns:
+        Medians over robots and reasoning steps: ``pi_norm``; ``feedback_norm`` (|ψ(π)|,
+        the part of f that π sets) against ``rest_norm``; ``dz_feedback`` (|z_loop - z_rest|)
+        against ``z_norm``; ``dz_dpi`` (|Δz| / |δ|); ``action_change`` (|a(z_loop) -
+        a(z_rest)| in the same state, m/s^2); ``steps`` probed.
+    """
+    from torchrl.envs.utils import step_mdp
+
+    from compass_rl.policy import REC_PI
+
+    if policy.stage != "loop":
+        raise ValueError(f"feedback_sensitivity probes a loop-stage policy, not {policy.stage!r}")
+    gen = torch.Generator().manual_seed(seed)
+    rest = policy.feedback.rest
+    stats = {k: [] for k in ("pi_norm", "feedback_norm", "dz_feedback", "z_norm", "dz_dpi",
+                             "action_change")}
+    td = env.reset()
+    for step in range(int(round(duration / env.config.dt))):
+        pi = td.get(REC_PI, None)
+        if pi is not None and step % policy.reason_every == 0:
+            rows = policy.programs.lookup(td.get(keys.PROMPT_INDEX))
+            f = policy.feedback.adapt(pi)
+            z_loop = policy.reasoner.step(f, rows)
+            z_rest = policy.reasoner.step(policy.rest_feedback(pi, pi.shape[:-1]), rows)
+            delta = torch.randn(pi.shape, generator=gen).to(pi)
+            delta *= eps * pi.norm(dim=-1, keepdim=True) / delta.norm(dim=-1, keepdim=True)
+            z_moved = policy.reasoner.step(policy.feedback.adapt(pi + delta), rows)
+            obs, pos = td.get(keys.OBSERVATION), td.get(keys.POSITION)
+            act = [policy.backbone.act(policy.backbone.tokens(policy.context(td, z), obs, pos))
+                   for z in (z_loop, z_rest)]
+            stats["pi_norm"].append(pi.norm(dim=-1).flatten())
+            stats["feedback_norm"].append((f - rest).norm(dim=-1).flatten())
+            stats["dz_feedback"].append((z_loop - z_rest).norm(dim=-1).flatten())
+            stats["z_norm"].append(z_rest.norm(dim=-1).flatten())
+            stats["dz_dpi"].append(((z_moved - z_loop).norm(dim=-1)
+                                    / delta.norm(dim=-1)).flatten())
+            stats["action_change"].append((act[0] - act[1]).norm(dim=-1).flatten())
+        td = env.step(policy(td))
+        td = step_mdp(td, keep_other=True, reward_keys=env.reward_keys, done_keys=env.done_keys,
+                      action_keys=env.action_keys)
+    out = {k: _median(torch.cat(v)) for k, v in stats.items() if v}
+    return out | {"rest_norm": float(rest.norm()), "steps": len(stats["pi_norm"])}
+
+
+@torch.no_grad()
+def command_spread(policy, prompt_indices: list[int]) -> float:
+    """Median distance between the z (at f = rest) of different prompts: the scale on
+    which z tells commands apart, to set :func:`feedback_sensitivity`'s ``dz_feedback``
+    against."""
+    index = torch.tensor(prompt_indices).reshape(1, -1)
+    z = policy.reasoner.step(policy.rest_feedback(policy.feedback.rest, index.shape),
+                             policy.programs.lookup(index))[0].float()
+    d = torch.cdist(z, z)
+    return _median(d[~torch.eye(len(prompt_indices), dtype=torch.bool)])

@@ -1,17 +1,18 @@
 """A training run's folder and settings: what a run may start with, what a resume may
 change, and the config record written once a run is accepted."""
 
+import math
 import sys
 from pathlib import Path
 
-import torch
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.errors import ConfigError
 from compass_rl.io import write_text_atomic
 
-#: Settings a resumed run may change (a moved run folder included): they steer no training step (``train.epochs`` changes
-#: the schedule explicitly, see :func:`plan_resumed_schedule`).
+#: Settings a resumed run may change (``out_dir``: a moved run folder). They steer no
+#: training step, but ``train.epochs``, which re-plans the schedule
+#: (:func:`plan_resumed_schedule`).
 RESUME_MAY_CHANGE = ("resume", "progress", "out_dir", "train.epochs", "logger.")
 
 #: Counts of a training run that must be at least 1.
@@ -53,35 +54,29 @@ def resume_changes(saved: dict, now: dict) -> list[str]:
     return changed
 
 
-def check_resumed_epochs(*, done: int, epochs: int, planned: int) -> None:
-    """Refuse a resume whose ``train.epochs`` (``planned`` in the run) cannot be honoured.
+def check_resumed_epochs(*, done: int, epochs: int) -> None:
+    """Refuse a resume whose ``train.epochs`` is below the ``done`` epochs it has trained.
 
     Raises:
-        ConfigError: ``epochs`` is below ``done``, or it changes a finished schedule.
+        ConfigError: ``epochs`` < ``done``.
     """
-    if epochs == planned:
-        return
     if epochs < done:
         raise ConfigError(f"train.epochs={epochs} is below the {done} epochs the checkpoint "
                           "has trained: resume with train.epochs >= that")
-    if done >= planned:
-        raise ConfigError(f"the run finished its {planned} epochs and its learning rate is 0: "
-                          "start a new out_dir with init_from=<its checkpoint> to train on")
 
 
-def plan_resumed_schedule(optimizer, *, done: int, epochs: int, planned: int,
-                          updates_per_epoch: int):
-    """A cosine schedule for a resumed run whose ``train.epochs`` changed from ``planned``
-    to ``epochs`` after ``done`` epochs: the learning rate anneals from where it is to 0
-    over the remaining updates, so it never rises."""
-    check_resumed_epochs(done=done, epochs=epochs, planned=planned)
-    for group in optimizer.param_groups:
-        group["initial_lr"] = group["lr"]
-    remaining = max(1, (epochs - done) * updates_per_epoch)
-    lr = optimizer.param_groups[0]["lr"]
-    print(f"train.epochs {planned} -> {epochs}: the learning rate anneals from {lr:.3g} to 0 "
-          f"over the remaining {remaining} updates", file=sys.stderr)
-    return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=remaining)
+def plan_resumed_schedule(optimizer, scheduler, *, done: int, total: int) -> None:
+    """Put a resumed run's cosine schedule (``torch.optim.lr_scheduler.CosineAnnealingLR``)
+    on the curve over a new number of updates ``total``, after ``done`` updates: each
+    learning rate steps to that curve's value at ``done``, and follows it from there, down
+    to 0 at ``total`` (it never rises again)."""
+    for group, base in zip(optimizer.param_groups, scheduler.base_lrs):
+        group["lr"] = scheduler.eta_min + (base - scheduler.eta_min) * (
+            1 + math.cos(math.pi * done / total)) / 2
+    before = scheduler.T_max
+    scheduler.T_max = total
+    print(f"the cosine schedule now spans {total} updates (was {before}): the learning rate "
+          f"continues at {optimizer.param_groups[0]['lr']:.3g} and falls to 0", file=sys.stderr)
 
 
 def claim_run_folder(out_dir: Path, cfg: DictConfig, *, resumed: bool) -> None:

@@ -108,8 +108,7 @@ def main(cfg: DictConfig) -> None:
         print(f"no checkpoint in {out_dir} yet: starting the run", file=sys.stderr)
     elif cfg.resume:
         resumed = checkpoints.resume(fingerprint=fingerprint, team_sizes=cfg.env.team_sizes)
-        check_resumed_epochs(done=resumed["epoch"], epochs=cfg.train.epochs,
-                             planned=resumed["config"]["train"]["epochs"])
+        check_resumed_epochs(done=resumed["epoch"], epochs=cfg.train.epochs)
         changed = resume_changes(resumed["config"], OmegaConf.to_container(cfg, resolve=True))
         if changed:
             raise SystemExit(f"resume=true with settings that differ from the run's: {changed}; "
@@ -248,11 +247,8 @@ def main(cfg: DictConfig) -> None:
             load_buffer(buffers[n], folder / f"N{n}.safetensors")
         start_epoch = resumed["epoch"]
         if cfg.train.epochs != resumed["config"]["train"]["epochs"]:
-            scheduler = plan_resumed_schedule(
-                optimizer, done=start_epoch, epochs=cfg.train.epochs,
-                planned=resumed["config"]["train"]["epochs"],
-                updates_per_epoch=cfg.train.updates_per_epoch)
-            trainer.scheduler = scheduler
+            plan_resumed_schedule(optimizer, scheduler, total=max(1, total_updates),
+                                  done=start_epoch * cfg.train.updates_per_epoch)
         if main_rank:
             print(f"resumed {out_dir} at epoch {start_epoch}", file=sys.stderr)
     logger = (make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project)

@@ -148,7 +148,7 @@ def test_readme_ablation_commands_train_and_fly(tmp_path):
         out = next(a.split("=", 1)[1] for a in line if a.startswith("out_dir="))
         fly = run([sys.executable, "recipes/fly.py", f"checkpoint={out}/checkpoints/last.pt",
                    "command=go east", "n_agents=8", "duration=2", "progress=false",
-                   f"out_dir={tmp_path / 'fly'}"])
+                   f"out_dir={tmp_path / ('fly-' + summary['policy'])}"])
         assert fly.returncode == 0, fly.stderr[-3000:]
         assert json.loads(fly.stdout.strip().splitlines()[-1])["policy"] == \
             f"language-{summary['policy']}"

@@ -167,3 +167,21 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     with torch.no_grad():
         a, b = command(td.clone())[keys.ACTION], latent(td.clone())[keys.ACTION]
     assert (a - b).abs().max() < 0.1 * a.abs().max()
+
+
+def test_feedback_sensitivity_measures_what_the_loop_moves(task):
+    from compass_rl.diagnostics import command_spread, feedback_sensitivity
+
+    engine, prompts = task
+    policy = _policy(engine, prompts, "loop")
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=1, seed=5),
+                   schedule=command_for(prompts[0]))
+    loud = feedback_sensitivity(policy, env, duration=3.0)
+    assert loud["steps"] == 2 and loud["dz_feedback"] > 0 and loud["dz_dpi"] > 0
+    assert loud["feedback_norm"] > 0.1 * loud["rest_norm"]
+    policy.feedback.start_silent()  # f = rest: the loop then reads the language stage's z
+    silent = feedback_sensitivity(policy, env, duration=3.0)
+    assert silent["feedback_norm"] == 0 and silent["dz_feedback"] == 0
+    assert silent["action_change"] == 0 and command_spread(policy, [p.index for p in prompts]) > 0
+    with pytest.raises(ValueError, match="loop-stage"):
+        feedback_sensitivity(_policy(engine, prompts, "language"), env)

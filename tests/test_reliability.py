@@ -2,6 +2,7 @@
 
 import csv
 import hashlib
+import math
 import os
 import pickle
 import random
@@ -110,19 +111,19 @@ def test_resume_changes_name_every_setting_but_the_ones_it_may_change():
     assert resume_changes(saved, now) == ["policy.extra: None -> 1", "train.lr: 0.001 -> 1000000000000.0"]
 
 
-def test_a_longer_schedule_on_resume_anneals_from_where_it_is():
+@pytest.mark.parametrize("done", [20, 40])  # mid-run, finished
+def test_a_longer_schedule_on_resume_follows_the_cosine_over_the_new_total(done):
     w = torch.nn.Parameter(torch.ones(1))
     opt = torch.optim.AdamW([w], lr=1.0)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=40)
-    for _ in range(20):  # half of 4 epochs x 10 updates
+    for _ in range(done):  # of 4 epochs x 10 updates
         opt.step(), sched.step()
-    at_resume = opt.param_groups[0]["lr"]
-    sched = plan_resumed_schedule(opt, done=2, epochs=6, planned=4, updates_per_epoch=10)
+    plan_resumed_schedule(opt, sched, done=done, total=60)
     lrs = [opt.param_groups[0]["lr"]]
-    for _ in range(40):
+    for _ in range(60 - done):
         opt.step(), sched.step()
         lrs.append(opt.param_groups[0]["lr"])
-    assert lrs[0] == pytest.approx(at_resume)
+    assert lrs[0] == pytest.approx(0.5 * (1 + math.cos(math.pi * done / 60)))  # the new curve
     assert all(b <= a + 1e-12 for a, b in zip(lrs, lrs[1:])) and lrs[-1] == pytest.approx(0)
 
 
@@ -149,8 +150,8 @@ def test_refused_commands_change_nothing_in_the_run_folder(finished, tmp_path):
     lr = run(recipe_args(folder, finished / "traces", *COMMON, "train.epochs=3", "resume=true",
                          "train.lr=1e12"))
     assert "train.lr: 0.001 -> 1000000000000.0" in one_error_line(lr)
-    more = run(recipe_args(folder, finished / "traces", *COMMON, "train.epochs=5", "resume=true"))
-    assert "finished its 3 epochs" in one_error_line(more)
+    fewer = run(recipe_args(folder, finished / "traces", *COMMON, "train.epochs=2", "resume=true"))
+    assert "below the 3 epochs" in one_error_line(fewer)
     assert folder_hash(folder) == before
     zero = run(recipe_args(tmp_path / "zero", finished / "traces", *COMMON, "train.epochs=0"))
     assert "train.epochs=0" in one_error_line(zero)
@@ -181,19 +182,20 @@ def test_a_truncated_last_checkpoint_falls_back_to_the_previous_one(finished, tm
 
 
 @pytest.mark.slow
-def test_more_epochs_on_resume_never_raise_the_learning_rate(finished, tmp_path):
+def test_more_epochs_on_resume_never_raise_the_learning_rate_again(finished, tmp_path):
     folder = _copy_run(finished / "run", tmp_path / "run")
     (folder / "checkpoints" / "last.pt").unlink()  # back to epoch 2 of 3
     proc = run(recipe_args(folder, finished / "traces", *COMMON, "train.epochs=5", "resume=true"))
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "train.epochs 3 -> 5: the learning rate anneals from" in proc.stderr
+    assert "the cosine schedule now spans 15 updates (was 9)" in proc.stderr
     with open(folder / "logs" / "scalars" / "train" / "lr.csv") as f:
         rows = [r for r in csv.reader(f) if r and r[0].replace(".", "").isdigit()]
     by_step = {}
     for row in rows:  # the retrained epoch is logged twice; the newest value counts
         by_step[int(float(row[0]))] = float(row[1])
-    lrs = [by_step[s] for s in sorted(by_step)]
-    assert len(lrs) == 5 and all(b <= a for a, b in zip(lrs, lrs[1:])), lrs
+    after = [by_step[s] for s in sorted(by_step) if s > 6]  # from the resume on
+    assert len(after) == 3 and all(b <= a for a, b in zip(after, after[1:])), by_step
+    assert after[-1] == pytest.approx(0, abs=1e-12)
     assert load_checkpoint(folder / "checkpoints" / "last.pt")["epoch"] == 5
 
 

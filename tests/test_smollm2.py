@@ -43,7 +43,8 @@ def test_real_traces_feed_the_reasoner_and_the_cache_matches_the_full_program(sm
     f.requires_grad_(True)
     z = reasoner.step(f, index)
     reference = reasoner.full_forward(f.detach(), [unique[i] for i in index])
-    assert (z - reference).abs().max().item() < 1e-4
+    # float32 sums over 30 layers in another order: agreement to 1e-4 of the largest entry
+    assert (z - reference).abs().max().item() < 1e-4 * reference.abs().max().item()
     z.square().mean().backward()
     assert reasoner.goal.grad.abs().sum() > 0 and f.grad.abs().sum() > 0
     assert all(p.grad is None for p in smollm2.model.parameters())
