@@ -83,3 +83,43 @@ def save_figure(fig, path: str | Path) -> Path:
     tmp.replace(path)
     plt.close(fig)
     return path
+
+
+#: The panels of :func:`training_curves`: (scalar name, axis label).
+CURVES = (("train/loss", "BC loss"), ("eval/heading_error_deg", "val heading error [deg]"),
+          ("eval/fragments", "val fragments"), ("train/beta", "DAgger beta"),
+          ("train/lr", "learning rate"))
+
+
+def read_scalars(folder: str | Path) -> dict[str, list[tuple[float, float]]]:
+    """torchrl CSVLogger scalars under ``folder`` (``<out_dir>/logs/scalars``):
+    ``{"train/loss": [(step, value), ...]}``, the newest value per step kept (a resumed
+    run logs its retrained epochs again)."""
+    out = {}
+    for path in sorted(Path(folder).glob("*/*.csv")):
+        by_step = {}
+        for line in path.read_text().splitlines():
+            parts = line.split(",")
+            try:
+                by_step[float(parts[0])] = float(parts[1])
+            except (IndexError, ValueError):
+                continue  # a header or a line cut by a kill
+        out[f"{path.parent.name}/{path.stem}"] = sorted(by_step.items())
+    return out
+
+
+def training_curves(series: dict[str, list[tuple[float, float]]], *, title: str = ""):
+    """One panel per :data:`CURVES` entry the run logged, against the update step."""
+    shown = [(k, label) for k, label in CURVES if series.get(k)]
+    fig, axes = plt.subplots(len(shown) or 1, 1, figsize=(6, 1.8 * max(len(shown), 1)),
+                             sharex=True, squeeze=False)
+    for ax, (key, label) in zip(axes[:, 0], shown):
+        steps, values = zip(*series[key])
+        ax.plot(steps, values, marker="." if len(steps) < 50 else None)
+        ax.set_ylabel(label, fontsize=8)
+        if key == "train/lr":
+            ax.ticklabel_format(axis="y", style="sci", scilimits=(0, 0))
+    axes[-1, 0].set_xlabel("update")
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return fig

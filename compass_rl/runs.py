@@ -32,11 +32,12 @@ def check_counts(cfg: DictConfig) -> None:
         raise ConfigError(f"env.team_sizes={sizes} must list fleet sizes of at least 1 robot")
 
 
-def _flatten(tree, prefix: str = "") -> dict:
+def flat_config(tree, prefix: str = "") -> dict:
+    """A nested config as ``{"train.lr": 0.001, ...}`` (lists stay values)."""
     if isinstance(tree, dict):
         out = {}
         for k, v in tree.items():
-            out |= _flatten(v, f"{prefix}{k}.")
+            out |= flat_config(v, f"{prefix}{k}.")
         return out
     return {prefix[:-1]: tree}
 
@@ -44,7 +45,7 @@ def _flatten(tree, prefix: str = "") -> dict:
 def resume_changes(saved: dict, now: dict) -> list[str]:
     """The settings ``now`` changes against a checkpoint's ``saved`` config, as
     ``key: old -> new``, leaving out :data:`RESUME_MAY_CHANGE`."""
-    old, new = _flatten(saved), _flatten(now)
+    old, new = flat_config(saved), flat_config(now)
     changed = []
     for key in sorted(set(old) | set(new)):
         if any(key == k or (k.endswith(".") and key.startswith(k)) for k in RESUME_MAY_CHANGE):

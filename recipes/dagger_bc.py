@@ -36,9 +36,10 @@ from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.errors import one_line_errors
 from compass_rl.fold import fold_reader_from, fold_widths
 from compass_rl.io import write_json_atomic
-from compass_rl.runs import (check_counts, check_resumed_epochs, claim_run_folder,
+from compass_rl.runs import (check_counts, check_resumed_epochs, claim_run_folder, flat_config,
                              plan_resumed_schedule, resume_changes)
 from compass_rl.keys import OBSERVATION
+from compass_rl.plots import read_scalars, save_figure, training_curves
 from compass_rl.policy import STAGES
 from compass_rl.precision import dtype_name, peak_rss_gb
 from compass_rl.tbptt import TBPTTTrainer
@@ -253,10 +254,14 @@ def main(cfg: DictConfig) -> None:
             print(f"resumed {out_dir} at epoch {start_epoch}", file=sys.stderr)
     logger = (make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project)
               if main_rank else None)
+    if logger is not None and resumed is None:
+        logger.log_hparams(flat_config(OmegaConf.to_container(cfg, resolve=True)))
+    history = {}  # this process's scalars, for training_curves.png without a CSV log
 
     def log(metrics: dict, step: int) -> None:
-        if logger is not None:
-            for k, v in metrics.items():
+        for k, v in metrics.items():
+            history.setdefault(k, []).append((step, float(v)))
+            if logger is not None:
                 logger.log_scalar(k, float(v), step=step)
 
     def checkpoint(epoch: int) -> None:
@@ -329,6 +334,10 @@ def main(cfg: DictConfig) -> None:
                    "compute_dtype": dtype_name(policy.backbone.compute_dtype)}
         write_json_atomic(out_dir / "metrics.json", {"summary": summary,
                                                      "per_flight": final["per_flight"]})
+        scalars = out_dir / "logs" / "scalars"  # the CSV log spans every resume of the run
+        save_figure(training_curves(read_scalars(scalars) if scalars.is_dir() else history,
+                                    title=f"{out_dir.name}: {cfg.stage}, {cfg.policy.name}"),
+                    out_dir / "training_curves.png")
 
     # shutdown
     for env in envs.values():

@@ -169,3 +169,13 @@ def test_crowding_response_scores_the_answer_to_crowding():
     assert all(r["policy_norm"] < 1e-5 for r in crowding_response(blind, expert))
     with pytest.raises(ValueError, match="spacing=0.0"):
         crowding_response(expert, expert, spacings=(0.0,))
+
+
+def test_training_curves_read_the_newest_value_of_each_logged_step(tmp_path):
+    from compass_rl.plots import read_scalars, save_figure, training_curves
+
+    (tmp_path / "train").mkdir()
+    (tmp_path / "train" / "loss.csv").write_text("3,2.0\n6,1.5\n6,1.25\n9,1.")  # resumed; cut
+    series = read_scalars(tmp_path)
+    assert series == {"train/loss": [(3.0, 2.0), (6.0, 1.25), (9.0, 1.0)]}
+    assert save_figure(training_curves(series), tmp_path / "c.png").stat().st_size > 5_000

@@ -265,6 +265,9 @@ def test_recipe_smoke_run_per_backbone(tmp_path, name):
     assert summary["stage"] == stage and summary["policy"] == name
     assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
     assert (tmp_path / "run" / "logs" / "scalars" / "train" / "loss.csv").is_file()
+    assert (tmp_path / "run" / "training_curves.png").stat().st_size > 10_000
+    hparams = next((tmp_path / "run" / "logs" / "texts").glob("hparams*")).read_text()
+    assert "train.lr: 0.001" in hparams and f"policy.name: {name}" in hparams
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert state["epoch"] == 2 and state["fingerprint"]["policy"]["name"] == name
     # fly.py flies the checkpoint on a command it never saw, thinking on the spot.
