@@ -54,6 +54,20 @@ def headline_figure(traj: Trajectory, *, r_c: float = 4.0, title: str = "",
     com = traj.pos.mean(axis=1)
     ax.plot(com[:, 0], com[:, 1], color="red", linewidth=1.5, zorder=4, label="centre of mass")
     ax.plot(com[idx, 0], com[idx, 1], "x", color="red", zorder=5)
+    # where the commanded heading and speed would have taken the centre of mass
+    heading = np.radians(np.nan_to_num(np.asarray(traj.target_heading, dtype=float)))
+    speed = np.asarray(traj.target_speed, dtype=float)
+    dt = np.diff(times, prepend=times[0])
+    commanded = com[0] + np.cumsum(np.stack([speed * np.sin(heading), speed * np.cos(heading)],
+                                            axis=-1) * dt[:, None], axis=0)
+    ax.plot(commanded[:, 0], commanded[:, 1], "--", color="tab:green", linewidth=1.2, zorder=4,
+            label=f"commanded ({_heading_text(traj.target_heading[-1])}, "
+                  f"{traj.target_speed[-1]:.1f} m/s)")
+    flown = (com[-1] - com[max(0, len(com) - 1 - int(round(1.0 / max(dt[-1], 1e-9))))])
+    ax.annotate(f"flown {np.degrees(np.arctan2(flown[0], flown[1])) % 360:.0f}°, "
+                f"{np.linalg.norm(flown) / min(1.0, times[-1] or 1.0):.1f} m/s (last 1 s)",
+                (com[-1, 0], com[-1, 1]), fontsize=8, color="red", xytext=(4, -10),
+                textcoords="offset points")
     ax.set_aspect("equal")
     ax.autoscale()
     ax.margins(0.05, 0.12)
@@ -72,6 +86,10 @@ def headline_figure(traj: Trajectory, *, r_c: float = 4.0, title: str = "",
     ax_c.set_ylabel("NN-distance CV")
     ax_c.set_xlabel("time [s]")
     return fig
+
+
+def _heading_text(heading) -> str:
+    return "stop" if heading is None or not np.isfinite(heading) else f"{float(heading):.0f}°"
 
 
 def save_figure(fig, path: str | Path) -> Path:
