@@ -211,34 +211,43 @@ def test_a_checkpoint_that_is_no_checkpoint_gives_one_line_in_every_recipe(tmp_p
     assert str(bad) in one_error_line(start)
 
 
+def _checkpointed_epoch(last: Path) -> int:
+    try:
+        return load_checkpoint(last)["epoch"]
+    except (FileNotFoundError, CheckpointError):
+        return 0
+
+
 @pytest.mark.slow
 def test_a_run_killed_at_five_random_points_ends_as_an_uninterrupted_one(tmp_path):
-    common = (*COMMON, "train.epochs=6")
-    t0 = time.time()
+    """Each kill lands at a random instant of a random epoch: after the run has checkpointed
+    a randomly drawn epoch, a random 0-1 s later (within the next epoch's collection,
+    update or checkpoint write)."""
+    common = (*COMMON, "train.epochs=8")
     whole = run(recipe_args(tmp_path / "whole", tmp_path / "traces", *common))
     assert whole.returncode == 0, whole.stderr[-3000:]
-    wall = time.time() - t0
     rng = random.Random(0)
     folder = tmp_path / "killed"
     last = RunCheckpoints(folder / "checkpoints").last
-    reached = []  # the checkpointed epoch at each kill
-    while len(reached) < 5:
+    targets = sorted(rng.sample(range(1, 7), 5))  # the epochs after which the kills land
+    reached = []
+    for target in targets:
         proc = subprocess.Popen(recipe_args(folder, tmp_path / "traces", *common, "resume=true"),
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        try:
-            proc.wait(timeout=rng.uniform(0.15, 0.45) * wall)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.wait()
-            reached.append(load_checkpoint(last)["epoch"] if last.exists() else 0)
-            continue
-        break
+        deadline = time.time() + 600
+        while _checkpointed_epoch(last) < target and proc.poll() is None \
+                and time.time() < deadline:
+            time.sleep(0.1)
+        time.sleep(rng.uniform(0.0, 1.0))
+        assert proc.poll() is None, "the run ended before it could be killed"
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        reached.append(_checkpointed_epoch(last))
     final = run(recipe_args(folder, tmp_path / "traces", *common, "resume=true"))
     assert final.returncode == 0, final.stderr[-3000:]
-    print(f"killed at checkpointed epochs {reached} of 6")
+    print(f"killed at checkpointed epochs {reached} of 8")
     a = load_checkpoint(tmp_path / "whole/checkpoints/last.pt")["policy"]
     b = load_checkpoint(last)["policy"]
-    assert len(reached) == 5, f"the run finished after {len(reached)} kills"
     assert all(torch.equal(a[k], b[k]) for k in a), "the killed run's weights differ"
 
 
