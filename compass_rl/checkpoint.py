@@ -121,14 +121,16 @@ def save_buffer(buffer, path: str | Path) -> Path:
     return path
 
 
-def _read_buffer(path: Path) -> tuple[dict, dict]:
+def _read_buffer(path: Path, *, tensors: bool = True) -> tuple[dict, dict]:
+    """The metadata and (``tensors``) the tensors of a buffer file; opening it checks that
+    the file is complete."""
     try:
         with safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
             if meta.get("format") != BUFFER_FORMAT:
                 raise CheckpointError(f"{path} is not a compass_rl buffer file")
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-        return meta, tensors
+            data = {k: f.get_tensor(k) for k in f.keys()} if tensors else {}
+        return meta, data
     except (SafetensorError, OSError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{path} is not a readable buffer ({one_line(err)[:160]})") from None
 
@@ -138,7 +140,7 @@ def check_buffer(path: str | Path) -> None:
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path} is missing")
-    _read_buffer(path)
+    _read_buffer(path, tensors=False)
 
 
 def load_buffer(buffer, path: str | Path) -> None:
@@ -226,17 +228,10 @@ class RunCheckpoints:
     def commit(self, state: dict) -> None:
         """Make ``state`` (whose buffers are written) ``last.pt``; the old one becomes
         ``previous.pt``; buffer folders of older checkpoints are removed."""
-        self.folder.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=self.folder, prefix=f".{LAST}.", suffix=".tmp")
-        os.close(fd)
-        try:
-            torch.save(state, tmp)
-            if self.last.exists() and self.last_readable:
-                os.replace(self.last, self.folder / PREVIOUS)
-            os.replace(tmp, self.last)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        staged = save_checkpoint(self.folder / f".{LAST}.next", state)
+        if self.last.exists() and self.last_readable:
+            os.replace(self.last, self.folder / PREVIOUS)
+        os.replace(staged, self.last)
         if self.last_readable:
             self.kept = self.kept[-1:]
         self.last_readable = True
