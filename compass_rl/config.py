@@ -132,7 +132,6 @@ class Command:
                 a corpus prompt and has no heading, or an ambiguous one (see
                 :func:`compass_rl.headings.lookup_command`).
         """
-        check_command_text(text)
         prompt = build_corpus().find(text)
         if prompt is not None and prompt_index == -1:
             prompt_index = prompt.index
