@@ -33,7 +33,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.flight import fly
 from compass_rl.modules import unique_programs
-from compass_rl.precision import cpu_flags, profiled
+from compass_rl.precision import cpu_flags, keep_freed_memory, profiled
 from compass_rl.training import build_policy
 
 
@@ -106,6 +106,7 @@ def main(argv=None) -> None:
     parser.add_argument("--profile", action="store_true",
                         help="print torch.profiler's top 10 ops of the last dtype's flight")
     args = parser.parse_args(argv)
+    keep_freed_memory()
     if args.robots < 1 or args.duration <= 0 or args.traces < 1 or args.trace_tokens < 0:
         raise SystemExit("--robots and --traces must be >= 1, --duration > 0, "
                          "--trace-tokens >= 0")

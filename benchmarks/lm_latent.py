@@ -29,7 +29,7 @@ import torch
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules import prefix_attention
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
-from compass_rl.precision import cpu_flags
+from compass_rl.precision import cpu_flags, keep_freed_memory
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -103,6 +103,7 @@ def main(argv=None) -> None:
                         help="comma-separated engine dtypes; the first is the dtype baseline")
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args(argv)
+    keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
     dtypes = args.dtypes.split(",")

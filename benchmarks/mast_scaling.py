@@ -24,7 +24,7 @@ from tensordict import TensorDict
 
 from compass_rl.memory import PeakTensorMemory
 from compass_rl.modules import MastConfig, make_backbone
-from compass_rl.precision import cpu_flags
+from compass_rl.precision import cpu_flags, keep_freed_memory
 
 
 def fleet(n: int, context_dim: int, seed: int = 0) -> TensorDict:
@@ -57,6 +57,7 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--context-dim", type=int, default=576)
     args = parser.parse_args(argv)
+    keep_freed_memory()
     base = MastConfig()
     dense = make_backbone(dataclasses.replace(base, neighbor_mode="dense"),
                           context_dim=args.context_dim, obs_dim=5)

@@ -20,7 +20,7 @@ import torch
 
 from compass_rl.dagger import command_for
 from compass_rl.metrics import heading_error_deg
-from compass_rl.precision import cpu_flags
+from compass_rl.precision import cpu_flags, keep_freed_memory
 from compass_rl.training import evaluate, held_out_flights, load_checkpoint, load_trained_policy
 
 
@@ -45,6 +45,7 @@ def main(argv=None) -> None:
     parser.add_argument("--limit", type=int, default=None, help="fly only the first flights")
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args(argv)
+    keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
     base, t_base = fly_in(args.checkpoint, "float32", limit=args.limit)

@@ -30,7 +30,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.expert import EXPERTS
 from compass_rl.flight import make_expert
-from compass_rl.precision import cpu_flags, profiled
+from compass_rl.precision import cpu_flags, keep_freed_memory, profiled
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.training import balance_classes, build_policy, draw_prompts, load_programs
 from compass_rl.traces import SamplingConfig, TraceStore
@@ -87,6 +87,7 @@ def main(argv=None) -> None:
                         help="print torch.profiler's top 10 ops of this stage's updates "
                              "(last dtype)")
     args = parser.parse_args(argv)
+    keep_freed_memory()
     if args.updates < 1 or args.robots < 2:
         raise SystemExit("--updates must be >= 1 and --robots >= 2")
     if args.threads:

@@ -9,6 +9,7 @@ reductions, so callers never branch on the representation.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import torch
@@ -34,21 +35,91 @@ def neighbor_candidates(pos: torch.Tensor, radius: float) -> tuple[torch.Tensor,
     """
     B, N, _ = pos.shape
     device = pos.device
-    flat = pos.reshape(B * N, 2).detach()
-    cell = torch.floor(flat / radius).long()
-    cell = cell - cell.min(dim=0).values + 1  # >= 1 so the stencil never goes negative
-    width = int(cell.max()) + 2
-    fleet = torch.arange(B, device=device).repeat_interleave(N)
-    key = (fleet * width + cell[:, 0]) * width + cell[:, 1]
-    sorted_key, order = torch.sort(key)
-    strips = key.unsqueeze(1) + torch.tensor([-width, 0, width], device=device)  # [BN, 3]
-    lo = torch.searchsorted(sorted_key, strips - 1)
-    hi = torch.searchsorted(sorted_key, strips + 2)
+    key, sorted_key, order, width = _cell_order(pos, radius)
+    lo, hi = _strip_ranges(key, sorted_key, width)  # [BN, 3]
     length = int((hi - lo).max())
     slot = lo.unsqueeze(-1) + torch.arange(length, device=device)  # [BN, 3, L]
     valid = slot < hi.unsqueeze(-1)
     cand = order[slot.clamp_max(B * N - 1)]
     return cand.reshape(B * N, 3 * length), valid.reshape(B * N, 3 * length)
+
+
+def _cell_order(pos: torch.Tensor, radius: float):
+    """Robots binned into square cells of side ``radius`` and sorted by (fleet, cell x,
+    cell y): ``(key, sorted_key, order, width)``; the 3 x 3 cells around key ``c`` are the
+    key ranges ``c + s * width + [-1, 1]`` for ``s`` in -1, 0, 1."""
+    B, N, _ = pos.shape
+    flat = pos.reshape(B * N, 2).detach()
+    cell = torch.floor(flat / radius).long()
+    cell = cell - cell.min(dim=0).values + 1  # >= 1 so the stencil never goes negative
+    width = int(cell.max()) + 2
+    fleet = torch.arange(B, device=pos.device).repeat_interleave(N)
+    key = (fleet * width + cell[:, 0]) * width + cell[:, 1]
+    sorted_key, order = torch.sort(key)
+    return key, sorted_key, order, width
+
+
+def _strip_ranges(keys: torch.Tensor, sorted_key: torch.Tensor, width: int):
+    """``(lo, hi)`` ``[*, 3]``: the three strips of 3 x 3 cells around cell ``keys`` as
+    ranges ``[lo, hi)`` of the sorted order."""
+    strips = keys.unsqueeze(-1) + torch.tensor([-width, 0, width], device=keys.device)
+    return torch.searchsorted(sorted_key, strips - 1), torch.searchsorted(sorted_key, strips + 2)
+
+
+@dataclass
+class CellBlocks:
+    """Robots in blocks of ``size`` consecutive robots of the cell order, with every robot
+    any of them may hear: dense attention per block instead of per-robot neighbour lists.
+
+    A block's keys are the union of its robots' 3 x 3 cells of side ``radius``: three
+    contiguous ranges of the cell order (made disjoint), so every neighbour within
+    ``radius`` of a block member is among them and no robot appears twice.
+
+    Attributes:
+        query: ``[nb, size]`` flat index ``b * N + i`` of each block's robots (padding
+            slots repeat the last robot).
+        query_valid: ``[nb, size]`` real slots.
+        key: ``[nb, L]`` flat index of each block's keys (padding slots repeat one).
+        key_valid: ``[nb, L]`` real slots.
+        slot_of: ``[B * N]`` each robot's slot in ``query`` flattened.
+    """
+
+    query: torch.Tensor
+    query_valid: torch.Tensor
+    key: torch.Tensor
+    key_valid: torch.Tensor
+    slot_of: torch.Tensor
+
+    def unblock(self, t: torch.Tensor) -> torch.Tensor:
+        """Per-slot values ``[nb, size, ...]`` -> per-robot values ``[B * N, ...]``."""
+        return t.flatten(0, 1)[self.slot_of]
+
+    @classmethod
+    def build(cls, pos: torch.Tensor, radius: float, *, size: int) -> "CellBlocks":
+        """Blocks of the fleets ``pos`` ``[B, N, 2]`` (cells of side ``radius`` > 0)."""
+        total = pos.shape[0] * pos.shape[1]
+        device = pos.device
+        _, sorted_key, order, width = _cell_order(pos, radius)
+        blocks = -(-total // size)
+        slot = torch.arange(blocks * size, device=device).view(blocks, size)
+        query_valid = slot < total
+        slot = slot.clamp_max(total - 1)
+        # the sorted order is monotone, so a block's ranges run from its first robot's
+        # lower bounds to its last robot's upper bounds
+        lo, _ = _strip_ranges(sorted_key[slot[:, 0]], sorted_key, width)
+        _, hi = _strip_ranges(sorted_key[slot[:, -1]], sorted_key, width)
+        start = torch.maximum(lo, torch.cat([lo[:, :1], hi[:, :-1]], dim=1))
+        length = (hi - start).clamp_min(0)  # [nb, 3] disjoint ranges
+        ends = length.cumsum(1)
+        span = int(ends[:, -1].max())
+        j = torch.arange(span, device=device)
+        strip = (j[None, :, None] >= ends[:, None, :]).sum(-1).clamp_max(2)  # [nb, L]
+        offset = j[None] - (ends - length).gather(1, strip)
+        position = (start.gather(1, strip) + offset).clamp_max(total - 1)
+        slot_of = torch.empty_like(order)
+        slot_of[order] = torch.arange(total, device=device)
+        return cls(query=order[slot], query_valid=query_valid, key=order[position],
+                   key_valid=j[None] < ends[:, -1:], slot_of=slot_of)
 
 
 class RadiusGraph:

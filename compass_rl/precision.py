@@ -15,6 +15,8 @@ Examples:
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import resource
 
 import torch
@@ -100,3 +102,28 @@ def profiled(enabled: bool, title: str, *, top: int = 10):
         yield
     print(f"top {top} ops by self CPU time: {title}")
     print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=top))
+
+
+#: glibc ``mallopt`` parameters: ``M_TRIM_THRESHOLD`` and ``M_MMAP_THRESHOLD``.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+def keep_freed_memory(mmap_threshold_mb: int = 256, trim_threshold_mb: int = 1024) -> bool:
+    """Let glibc's allocator keep freed blocks for reuse instead of returning them to the
+    system after every tensor.
+
+    By default glibc serves blocks above 128 kB-32 MB with ``mmap`` and unmaps them on
+    ``free``, so every activation of a fleet-sized tensor page-faults its memory in again;
+    on 2 cores that costs 10-25 % of a reasoning step and of a MAST forward
+    (``benchmarks/closed_loop.py``). Raising both thresholds keeps such blocks in the heap.
+    Peak memory is unchanged; memory freed at the top of the heap is returned once more
+    than ``trim_threshold_mb`` is free. Returns False where the C library is not glibc.
+    """
+    name = ctypes.util.find_library("c")
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError, TypeError):
+        return False
+    return bool(mallopt(_M_MMAP_THRESHOLD, mmap_threshold_mb << 20)
+                and mallopt(_M_TRIM_THRESHOLD, trim_threshold_mb << 20))

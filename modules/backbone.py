@@ -23,11 +23,11 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from compass_rl.graph import neighbor_candidates
+from compass_rl.graph import CellBlocks, neighbor_candidates
 from compass_rl.keys import ACTION, OBSERVATION, PI, POSITION, Z
 from compass_rl.precision import autocast
 
-NEIGHBOR_MODES = ("auto", "dense", "sparse")
+NEIGHBOR_MODES = ("auto", "dense", "sparse", "block")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -41,9 +41,11 @@ class BackboneConfig:
         max_neighbors: neighbours a robot listens to (itself included), the nearest first;
             the sparse path keeps ``O(N k)`` memory with it. At the paper's density a robot
             has ~13 neighbours within 4 m, so 32 leaves room for compressed flocks.
-        neighbor_mode: ``dense`` (N x N masks), ``sparse`` (neighbour lists) or ``auto``
-            (sparse from ``sparse_from`` robots).
-        sparse_from: N from which ``auto`` uses neighbour lists.
+        neighbor_mode: ``dense`` (N x N masks), ``sparse`` (per-robot neighbour lists),
+            ``block`` (dense attention within blocks of nearby robots, the fastest at large
+            N) or ``auto`` (``block`` from ``sparse_from`` robots, else ``dense``). All four
+            compute the same function.
+        sparse_from: N from which ``auto`` leaves the dense path.
         encoder_hidden: hidden widths of the input MLP ``h⁰ = MLP([c ‖ x])``; empty: one
             hidden layer of width ``hidden``.
         seed: initialisation seed.
@@ -85,11 +87,14 @@ class BackboneConfig:
 
 
 class Neighbourhood:
-    """Each robot's neighbours within ``r_c`` (itself included), dense or as lists.
+    """Each robot's neighbours within ``r_c`` (itself included), dense, as lists or in
+    blocks.
 
     Dense: ``mask`` ``[B, N, N]``. Sparse: ``index`` ``[B*N, k]`` flat indices of the
     ``k`` nearest robots within ``r_c`` (``valid`` marks real slots) with their
-    displacements; memory ``O(B N k)``. Both give the same reductions.
+    displacements; memory ``O(B N k)``. Block: :class:`~compass_rl.graph.CellBlocks` of
+    nearby robots with a ``[nb, size, L]`` mask, so attention is a batched matmul per block
+    (no per-robot gathers). All give the same reductions.
 
     Attributes:
         pos: positions ``[B, N, 2]`` relative to each fleet's centroid (a translation
@@ -99,13 +104,20 @@ class Neighbourhood:
     #: Robots per chunk of the sparse attention: bounds its gathered tensors (128 robots x
     #: 32 neighbours x 256 channels are small enough to be reused by the allocator).
     CHUNK = 128
+    #: Robots per block of the block path.
+    BLOCK = 32
 
-    def __init__(self, pos: torch.Tensor, *, r_c: float, max_neighbors: int, sparse: bool):
+    def __init__(self, pos: torch.Tensor, *, r_c: float, max_neighbors: int, mode: str):
         B, N, _ = pos.shape
-        self.shape, self.r_c, self.sparse = (B, N), float(r_c), sparse
+        if mode == "block" and not r_c > 0:
+            mode = "sparse"  # nobody hears anybody: the lists hold only the robot itself
+        self.shape, self.r_c, self.mode = (B, N), float(r_c), mode
+        self.sparse = mode != "dense"
         self.pos = pos - pos.mean(dim=1, keepdim=True)
         scale = max(self.r_c, 1e-6)
-        if sparse:
+        if mode == "block":
+            self._build_blocks(max_neighbors)
+        elif mode == "sparse":
             flat = self.pos.reshape(B * N, 2)
             if r_c > 0:
                 cand, ok = neighbor_candidates(self.pos, r_c)
@@ -134,6 +146,44 @@ class Neighbourhood:
                 self.mask &= self.dist <= limit
         self._scale = scale
 
+    def _build_blocks(self, max_neighbors: int) -> None:
+        """The block layout and its ``[nb, size, L]`` mask: keys within ``r_c`` of the same
+        fleet, at most the ``max_neighbors`` nearest."""
+        B, N = self.shape
+        flat = self.pos.reshape(B * N, 2)
+        self.blocks = blocks = CellBlocks.build(self.pos, self.r_c, size=self.BLOCK)
+        self.block_pos = flat[blocks.key]  # [nb, L, 2]
+        self.query_pos = flat[blocks.query]  # [nb, S, 2]
+        dist = (self.block_pos[:, None] - self.query_pos[:, :, None]).norm(dim=-1)
+        same = (blocks.key // N)[:, None] == (blocks.query // N)[:, :, None]
+        mask = same & blocks.key_valid[:, None] & (dist <= self.r_c)
+        if max_neighbors < mask.shape[-1] and bool((mask.sum(-1) > max_neighbors).any()):
+            kth = torch.where(mask, dist, torch.full_like(dist, math.inf))
+            limit = kth.topk(max_neighbors, dim=-1, largest=False).values[..., -1:]
+            mask &= dist <= limit
+        self.block_mask, self.block_dist = mask, dist
+        # additive float32 mask: adding it to the scores also promotes them to float32
+        self.block_bias = torch.zeros(mask.shape, device=mask.device).masked_fill(
+            ~mask, -math.inf)[:, None]  # [nb, 1, S, L]
+
+    def _attend_blocks(self, q, k, v):
+        """:meth:`attend` on the block layout: one masked batched matmul per block."""
+        B, N, H, dh = q.shape
+        blocks = self.blocks
+        nb, S = blocks.query.shape
+        q, k, v = (t.reshape(B * N, H, dh).to(q.dtype) for t in (q, k, v))
+        qb = (q / math.sqrt(dh))[blocks.query].transpose(1, 2)  # [nb, H, S, dh]
+        kb, vb = k[blocks.key].transpose(1, 2), v[blocks.key].transpose(1, 2)  # [nb, H, L, dh]
+        att = (qb @ kb.transpose(-1, -2) + self.block_bias).softmax(dim=-1)  # [nb, H, S, L]
+        out_v = (att.to(vb.dtype) @ vb).transpose(1, 2)  # [nb, S, H, dh]
+        # Σ_j A_ij (p_j - p_i) = A p - p_i because each row of A sums to one.
+        mean_pos = (att.view(nb, H * S, -1) @ self.block_pos).view(nb, H, S, 2)
+        mean_disp = mean_pos.transpose(1, 2) - self.query_pos[:, :, None]
+        mean_dist = (att * self.block_dist[:, None]).sum(-1).transpose(1, 2)  # [nb, S, H]
+        out_e = torch.cat([mean_disp, mean_dist[..., None]], dim=-1) / self._scale
+        return (blocks.unblock(out_v).float().reshape(B, N, H, dh),
+                blocks.unblock(out_e).reshape(B, N, H, 3))
+
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:
         """Masked softmax attention over neighbours, per head.
@@ -145,6 +195,8 @@ class Neighbourhood:
             ``(Σ_j A_ij v_j, Σ_j A_ij e_ij)``: ``[B, N, H, dh]`` and ``[B, N, H, 3]``.
         """
         B, N, H, dh = q.shape
+        if self.mode == "block":
+            return self._attend_blocks(q, k, v)
         if self.sparse:
             # gathers move memory, so they run in the compute dtype of q (bf16 under autocast)
             q, k, v = (t.reshape(B * N, H, dh).to(q.dtype) for t in (q, k, v))
@@ -181,6 +233,15 @@ class Neighbourhood:
     def mean(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(mean_j x_j, mean_j e_ij)`` over each robot's neighbours; ``x`` ``[B, N, C]``."""
         B, N, C = x.shape
+        if self.mode == "block":
+            w = self.block_mask.to(x.dtype)
+            w = w / w.sum(-1, keepdim=True).clamp_min(1)
+            out_x = w @ x.reshape(B * N, C)[self.blocks.key]
+            mean_disp = w @ self.block_pos - self.query_pos
+            mean_dist = (w * self.block_dist).sum(-1, keepdim=True)
+            out_e = torch.cat([mean_disp, mean_dist], dim=-1) / self._scale
+            return (self.blocks.unblock(out_x).reshape(B, N, C),
+                    self.blocks.unblock(out_e).reshape(B, N, 3))
         if self.sparse:
             w = self.valid.to(x.dtype)
             w = w / w.sum(-1, keepdim=True)
@@ -253,14 +314,22 @@ class Backbone(TensorDictModuleBase, ABC):
     #: Whether the backbone exchanges messages with neighbours.
     communicates: bool = True
 
-    def use_sparse(self, n_agents: int) -> bool:
+    def neighbor_path(self, n_agents: int) -> str:
+        """The neighbour path at ``n_agents`` robots: ``auto`` is ``block`` from
+        ``sparse_from`` robots, ``dense`` below."""
         mode = self.config.neighbor_mode
-        return mode == "sparse" or (mode == "auto" and n_agents >= self.config.sparse_from)
+        if mode == "auto":
+            return "block" if n_agents >= self.config.sparse_from else "dense"
+        return mode
+
+    def use_sparse(self, n_agents: int) -> bool:
+        """Whether ``n_agents`` robots avoid the N x N path."""
+        return self.neighbor_path(n_agents) != "dense"
 
     def neighbourhood(self, pos: torch.Tensor) -> Neighbourhood:
         c = self.config
         return Neighbourhood(pos, r_c=c.r_c, max_neighbors=c.max_neighbors,
-                             sparse=self.use_sparse(pos.shape[1]))
+                             mode=self.neighbor_path(pos.shape[1]))
 
     def observe(self, obs: torch.Tensor) -> torch.Tensor:
         """The observation the backbone uses. With ``r_c = 0`` a robot sees only itself: the

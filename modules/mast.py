@@ -78,7 +78,7 @@ class Rotary2D(nn.Module):
         """Rotate channel pairs of ``x`` ``[*, H, d_h]`` by ``theta`` ``[*, H, d_h/2]``."""
         a, b = x[..., 0::2], x[..., 1::2]
         cos, sin = theta.cos(), theta.sin()
-        return torch.stack([a * cos - b * sin, a * sin + b * cos], dim=-1).flatten(-2)
+        return torch.stack([a * cos - b * sin, a * sin + b * cos], dim=-1).flatten(-2).to(x.dtype)
 
 
 class HeadLinear(nn.Module):

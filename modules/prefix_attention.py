@@ -6,6 +6,11 @@ same program share one stored row: the queries of a program's robots are stacked
 its keys in one matmul, so no per-robot copy of the prefix is ever made (at N = 1024 robots
 on one program that copy was the step's largest memory and bandwidth cost).
 
+Without gradients on the CPU (flights, DAgger collection, evaluation) the prefix part runs
+in one fused flash-attention call per layer, whose log-sum-exp merges it exactly with the
+two loop keys; with gradients (training through the LM) the scores are formed explicitly,
+since the fused kernel's log-sum-exp carries none.
+
 The function is registered with transformers' ``AttentionInterface`` as
 :data:`ATTENTION_NAME`. Without the ``compass_prefix`` keyword it is exactly transformers'
 SDPA attention, so prefix encoding, full forwards and generation are unchanged.
@@ -43,6 +48,8 @@ class PrefixGroups:
         key_mask: ``[G, T]`` True on the real tokens of each group's program.
         lengths: ``[G]`` real tokens of each group's program.
         every_program: ``programs`` is ``0 .. U-1``, so the stored rows are read in place.
+        in_place: robot ``r`` sits at slot ``r`` and no slot is padding, so queries need no
+            copy into the group layout.
     """
 
     keys: list[torch.Tensor]
@@ -53,6 +60,7 @@ class PrefixGroups:
     key_mask: torch.Tensor
     lengths: torch.Tensor
     every_program: bool = False
+    in_place: bool = False
     _masks: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -70,9 +78,11 @@ class PrefixGroups:
             slots = inverse * width + rank
         every = programs.numel() == mask.shape[0] and torch.equal(
             programs, torch.arange(mask.shape[0], device=programs.device))
+        in_place = programs.numel() * width == rows and torch.equal(
+            slots, torch.arange(rows, device=slots.device))
         return cls(keys=keys, values=values, programs=programs, slots=slots, width=width,
                    key_mask=mask[programs].bool(), lengths=lengths[programs],
-                   every_program=every)
+                   every_program=every, in_place=in_place)
 
     def attend(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
                *, scaling: float, sliding_window: int | None = None) -> torch.Tensor:
@@ -92,10 +102,12 @@ class PrefixGroups:
             K, V = K.index_select(0, self.programs), V.index_select(0, self.programs)
         K, V = K.to(query.dtype), V.to(query.dtype)
         T = K.shape[-2]
+        if query.device.type == "cpu" and not (torch.is_grad_enabled() and (
+                query.requires_grad or key.requires_grad or value.requires_grad)):
+            return self._attend_fused(query, key, value, K, V, scaling=scaling,
+                                      sliding_window=sliding_window)
 
-        def spread(t):  # [R, kv, n, D] -> [G * W, kv, n, D], padding rows zero
-            return t.new_zeros(G * W, *t.shape[1:]).index_copy(0, self.slots, t)
-
+        spread = self._spread
         q = spread(query.reshape(R, kv, gq, D))
         k, v = spread(key), spread(value)
         q_groups = q.view(G, W, kv, gq, D).transpose(1, 2).reshape(G, kv, W * gq, D)
@@ -107,8 +119,74 @@ class PrefixGroups:
         out = (probs[..., :T].reshape(G, kv, W * gq, T) @ V).view(G, kv, W, gq, D)
         out = out.transpose(1, 2).reshape(G * W, kv, gq, D)
         out = out + probs[..., T:].transpose(1, 2).reshape(G * W, kv, gq, Q) @ v
-        out = out.index_select(0, self.slots).view(R, H, Q, D)
+        out = self._gather(out).reshape(R, H, Q, D)
         return out.transpose(1, 2)
+
+    def _spread(self, t: torch.Tensor) -> torch.Tensor:
+        """``[R, ...]`` -> ``[G * W, ...]`` in group layout, padding rows zero."""
+        if self.in_place:
+            return t
+        rows = self.programs.numel() * self.width
+        return t.new_zeros(rows, *t.shape[1:]).index_copy(0, self.slots, t)
+
+    def _gather(self, t: torch.Tensor) -> torch.Tensor:
+        """``[G * W, ...]`` in group layout -> ``[R, ...]``."""
+        return t if self.in_place else t.index_select(0, self.slots)
+
+    def _attend_fused(self, query, key, value, K, V, *, scaling: float,
+                      sliding_window: int | None) -> torch.Tensor:
+        """:meth:`attend` without gradients: the prefix part in torch's fused CPU flash
+        attention, merged with the loop part through its log-sum-exp (float32)."""
+        R, H, Q, D = query.shape
+        kv = key.shape[1]
+        gq = H // kv * Q
+        G, W, T = self.programs.numel(), self.width, K.shape[-2]
+        q = query.reshape(R, kv, gq, D)
+        q_groups = self._spread(q).view(G, W, kv, gq, D).transpose(1, 2).reshape(
+            G, kv, W * gq, D)
+        visible = self._visible(Q, gq, T, sliding_window)[:, 0, 0]  # [G, gq, T + Q]
+        bias = self._prefix_bias(visible[..., :T], query.dtype)
+        out_p, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(
+            q_groups, K, V, 0.0, False, attn_mask=bias, scale=scaling)
+        out_p = self._gather(out_p.view(G, kv, W, gq, D).transpose(1, 2).reshape(
+            G * W, kv, gq, D))
+        lse = self._gather(lse.view(G, kv, W, gq).transpose(1, 2).reshape(G * W, kv, gq))
+        # the loop part is small ([R, kv, gq, Q] scores): weights in float32
+        s_loop = (q @ key.transpose(-1, -2)).float() * scaling
+        # the loop tokens' mask does not depend on the program
+        s_loop = s_loop.masked_fill(~visible[0, :, T:], float("-inf"))
+        top = torch.maximum(lse, s_loop.amax(-1))
+        w_prefix = (lse - top).exp()
+        w_loop = (s_loop - top[..., None]).exp()
+        total = w_prefix + w_loop.sum(-1)
+        if bias is not None:  # a row whose prefix is all masked has an undefined out_p
+            out_p = torch.where(w_prefix[..., None] > 0, out_p, out_p.new_zeros(()))
+        # out = (w_p out_p + Σ_j w_j v_j) / (w_p + Σ_j w_j) in float32: one pass over out_p,
+        # one bmm, one cast back
+        out = torch.mul(out_p, (w_prefix / total)[..., None],
+                        out=lse.new_empty(R, kv, gq, D))
+        out = torch.baddbmm(out.view(R * kv, gq, D), (w_loop / total[..., None]).view(
+            R * kv, gq, Q), value.reshape(R * kv, Q, D).float())
+        return out.to(query.dtype).view(R, H, Q, D).transpose(1, 2)
+
+    def _prefix_bias(self, visible: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | None:
+        """The flash kernel's additive mask for prefix visibility ``[G, gq, T]``: None when
+        every key is visible, ``[G, 1, 1, T]`` when every query row sees the same keys,
+        else ``[G, 1, W * gq, T]``. Built once per step and layout."""
+        cache_key = ("bias", visible.shape, visible.data_ptr(), dtype)
+        if cache_key in self._masks:
+            return self._masks[cache_key]
+        bias = None
+        if not bool(visible.all()):
+            G, gq, T = visible.shape
+            if bool((visible == visible[:, :1]).all()):
+                visible = visible[:, :1]
+            else:
+                visible = visible[:, None].expand(G, self.width, gq, T).reshape(G, -1, T)
+            bias = torch.zeros(visible.shape, dtype=dtype, device=visible.device)
+            bias = bias.masked_fill(~visible, float("-inf"))[:, None]
+        self._masks[cache_key] = bias
+        return bias
 
     def _visible(self, Q: int, gq: int, T: int, sliding_window: int | None) -> torch.Tensor:
         """``[G, 1, 1, gq, T + Q]`` which keys each query row may attend to; a

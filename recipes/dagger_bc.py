@@ -41,7 +41,7 @@ from compass_rl.runs import (check_counts, check_resumed_epochs, claim_run_folde
 from compass_rl.keys import OBSERVATION
 from compass_rl.plots import read_scalars, save_figure, training_curves
 from compass_rl.policy import STAGES
-from compass_rl.precision import dtype_name, peak_rss_gb
+from compass_rl.precision import dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
@@ -52,6 +52,7 @@ from compass_rl.training import (balance_classes, build_policy, calibrate_reason
 @hydra.main(version_base="1.3", config_path="config", config_name="dagger_bc")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
+    keep_freed_memory()
     # config
     t_start = time.time()
     check_counts(cfg)

@@ -28,11 +28,13 @@ from compass_rl.experiments import EXPERIMENTS
 from compass_rl.flight import dataclass_from_mapping
 from compass_rl.io import write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig
+from compass_rl.precision import keep_freed_memory
 
 
 @hydra.main(version_base="1.3", config_path="config/evaluate", config_name="evaluate")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
+    keep_freed_memory()
     # config
     names = list(EXPERIMENTS) if cfg.experiment == "all" else [str(cfg.experiment)]
     unknown = [n for n in names if n not in EXPERIMENTS]

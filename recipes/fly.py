@@ -26,12 +26,14 @@ from compass_rl.io import write_json_atomic, write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
 from compass_rl.metrics import Trajectory
 from compass_rl.plots import headline_figure, save_figure
+from compass_rl.precision import keep_freed_memory
 from compass_rl.training import load_trained_policy
 
 
 @hydra.main(version_base="1.3", config_path="config/flight", config_name="fly")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
+    keep_freed_memory()
     # config
     if cfg.llm.api_key_env and looks_like_a_key(str(cfg.llm.api_key_env)):  # before recording it
         raise SystemExit("llm.api_key_env looks like an API key, not the name of an environment "

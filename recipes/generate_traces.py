@@ -15,12 +15,14 @@ from omegaconf import DictConfig, OmegaConf
 from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.errors import one_line_errors
 from compass_rl.flight import dataclass_from_mapping
+from compass_rl.precision import keep_freed_memory
 from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, select_prompts
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="generate_traces")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
+    keep_freed_memory()
     # config
     engine_config = dataclass_from_mapping(EngineConfig, OmegaConf.to_container(cfg.engine))
     sampling = dataclass_from_mapping(SamplingConfig, OmegaConf.to_container(cfg.sampling))

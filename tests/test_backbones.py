@@ -98,7 +98,7 @@ def test_weights_run_at_any_n(name):
     bb = small(name)  # built once
     small_out, large_out = actions(bb, fleet(8)), actions(bb, fleet(1024))
     assert small_out.shape == (1, 8, 2) and large_out.shape == (1, 1024, 2)
-    assert bb.use_sparse(1024) and not bb.use_sparse(8)
+    assert bb.neighbor_path(1024) == "block" and bb.neighbor_path(8) == "dense"
     assert large_out.isfinite().all()
 
 
@@ -109,17 +109,47 @@ def test_dense_and_sparse_paths_agree(name, r_c):
         pytest.skip(f"the {name} ablation fixes r_c = 0")
     td = fleet(300, batch=2)
     dense = actions(small(name, neighbor_mode="dense", r_c=r_c), td)
-    sparse = actions(small(name, neighbor_mode="sparse", r_c=r_c), td)
-    assert torch.allclose(dense, sparse, atol=1e-5)
+    for mode in ("sparse", "block"):
+        assert torch.allclose(dense, actions(small(name, neighbor_mode=mode, r_c=r_c), td),
+                              atol=1e-5), mode
 
 
-def test_neighbour_cap_keeps_the_nearest_on_both_paths():
+def test_neighbour_cap_keeps_the_nearest_on_every_path():
     td = fleet(200, spread=6.0)  # crowded: many robots have more than 8 neighbours
     dense = actions(small("mast", neighbor_mode="dense", max_neighbors=8), td)
     sparse = actions(small("mast", neighbor_mode="sparse", max_neighbors=8), td)
+    block = actions(small("mast", neighbor_mode="block", max_neighbors=8), td)
     uncapped = actions(small("mast", neighbor_mode="sparse", max_neighbors=64), td)
     assert torch.allclose(dense, sparse, atol=1e-5)
+    assert torch.allclose(dense, block, atol=1e-5)
     assert not torch.allclose(sparse, uncapped, atol=1e-4)
+
+
+def test_block_path_gradients_match_the_dense_path():
+    td = fleet(120, batch=2)
+    grads = {}
+    for mode in ("dense", "block"):
+        bb = small("mast", neighbor_mode=mode)
+        bb(td.clone())[ACTION].square().sum().backward()
+        grads[mode] = torch.cat([p.grad.flatten() for p in bb.parameters()])
+    assert torch.allclose(grads["dense"], grads["block"], atol=1e-4)
+
+
+def test_cell_blocks_hold_every_neighbour_once():
+    from compass_rl.graph import CellBlocks
+
+    pos = fleet(300, batch=2, seed=3)["agents", "position"]
+    blocks = CellBlocks.build(pos, 4.0, size=16)
+    flat = pos.reshape(-1, 2)
+    fleet_of = torch.arange(flat.shape[0]) // pos.shape[1]
+    assert torch.equal(blocks.query[blocks.query_valid].sort().values, torch.arange(600))
+    assert torch.equal(blocks.unblock(blocks.query), torch.arange(600))
+    for b in range(blocks.query.shape[0]):
+        keys = blocks.key[b][blocks.key_valid[b]]
+        assert keys.unique().numel() == keys.numel()  # no robot twice
+        for i in blocks.query[b][blocks.query_valid[b]]:
+            near = ((flat - flat[i]).norm(dim=-1) <= 4.0) & (fleet_of == fleet_of[i])
+            assert set(near.nonzero().flatten().tolist()) <= set(keys.tolist())
 
 
 @pytest.mark.parametrize("name", sorted(BACKBONES))

@@ -108,3 +108,13 @@ def test_policy_sets_one_compute_dtype_on_every_learned_part():
 def test_cpu_flags_name_the_capability():
     flags = precision.cpu_flags()
     assert torch.backends.cpu.get_cpu_capability() in flags
+
+
+def test_allocator_setting_takes_on_glibc():
+    import platform
+
+    from compass_rl.precision import keep_freed_memory
+
+    if platform.libc_ver()[0] != "glibc":
+        pytest.skip("mallopt is glibc's")
+    assert keep_freed_memory() is True

@@ -51,9 +51,20 @@ def _feedback(engine, rows, seed=1):
     return torch.randn(rows, engine.hidden_size, generator=gen) * 0.2
 
 
+@pytest.mark.parametrize("grad", [True, False], ids=["explicit", "fused"])
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
 @pytest.mark.parametrize("pattern", ["own", "shared_one", "mixed", "uneven"])
-def test_cached_step_equals_full_forward(pattern, dtype):
+def test_cached_step_equals_full_forward(pattern, dtype, grad):
+    # with gradients the step forms its scores explicitly; without (flights) the prefix
+    # runs in the fused flash kernel and is merged through its log-sum-exp
+    torch.set_grad_enabled(grad)
+    try:
+        _check_cached_step(pattern, dtype)
+    finally:
+        torch.set_grad_enabled(True)
+
+
+def _check_cached_step(pattern, dtype):
     tiny = tiny_engine(dtype)
     assert tiny.dtype == getattr(torch, dtype)
     reasoner = LMReasoner(engine=tiny)
@@ -103,8 +114,24 @@ def test_sliding_window_engines_match_the_full_program():
     programs = _programs(engine, 3)
     reasoner.set_programs(programs)
     f = _feedback(engine, 3)
-    z = reasoner.step(f, torch.arange(3))
-    assert torch.allclose(z, reasoner.full_forward(f, programs), atol=1e-4)
+    reference = reasoner.full_forward(f, programs)
+    for grad in (True, False):  # explicit scores, and the fused kernel
+        with torch.set_grad_enabled(grad):
+            z = reasoner.step(f, torch.arange(3))
+        assert torch.allclose(z, reference, atol=1e-4)
+
+
+def test_fused_and_explicit_attention_agree_on_many_programs(tiny):
+    reasoner = LMReasoner(engine=tiny)
+    programs = _programs(tiny, 6)
+    reasoner.set_programs(programs)
+    index = torch.tensor([5, 0, 0, 2, 1, 4, 3, 3, 0, 2])
+    f = _feedback(tiny, index.numel())
+    explicit = reasoner.step(f, index)
+    assert explicit.requires_grad
+    with torch.no_grad():
+        fused = reasoner.step(f, index)
+    assert torch.allclose(fused, explicit.detach(), atol=1e-5)
 
 
 def test_equivalence_holds_at_every_depth():

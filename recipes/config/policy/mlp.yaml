@@ -9,9 +9,10 @@ layers: 4
 r_c: 4.0
 # neighbours a robot listens to, nearest first, itself included (sparse path: O(N k) memory)
 max_neighbors: 32
-# neighbour structure: auto | dense (N x N) | sparse (neighbour lists)
+# neighbour structure: auto | dense (N x N) | sparse (neighbour lists) | block (dense attention
+# within blocks of nearby robots, the fastest at large N); all compute the same function
 neighbor_mode: auto
-# N from which auto uses neighbour lists
+# N from which auto uses block (below it: dense)
 sparse_from: 512
 # hidden widths of the input MLP h0 = MLP([z || x]); []: one layer of width hidden
 encoder_hidden: []
