@@ -1,16 +1,18 @@
-"""MAST forward time and peak memory against N, dense (N x N) against sparse (neighbour lists).
+"""MAST forward time and peak memory against N on its three neighbour paths.
 
     python benchmarks/mast_scaling.py
     python benchmarks/mast_scaling.py --sizes 64 256 --dense-up-to 256
 
 The paper's MAST (4 layers, hidden 256, 8 heads, λ = 96 m, r_c = 4 m, at most 32
 neighbours) on one fleet at the paper's initial density (0.25 robots/m² on a disk), with a
-576-wide z (SmolLM2's d_LM), forward only, no gradient (as executed). Baseline: the dense
-path at the same N; the sparse path also runs under bfloat16 autocast (``compute_dtype``),
-against its float32 time. Peak memory is the peak of live tensor storage during the
-forward (compass_rl.memory.PeakTensorMemory; weights and inputs excluded). One process; the
-last lines are ``mast_sparse_N4096_peak_mib=<MiB>`` and
-``mast_sparse_N4096_bf16_speedup_vs_fp32=<x>``.
+576-wide z (SmolLM2's d_LM), forward only, no gradient (as executed). Paths: dense (N x N
+masks), sparse (per-robot neighbour lists) and block (dense attention within blocks of
+nearby robots, what ``auto`` runs from ``sparse_from``). Baselines: the dense path at the
+same N; the sparse path for the block path; each path in float32 for its bfloat16
+autocast (``compute_dtype``) column. Peak memory is the peak of live tensor storage during
+the forward (compass_rl.memory.PeakTensorMemory; weights and inputs excluded). One
+process; the last lines are ``mast_block_N4096_peak_mib=<MiB>``,
+``mast_block_N4096_speedup_vs_sparse=<x>`` and the bf16 speed-up of each path at N = 4096.
 """
 
 from __future__ import annotations
@@ -59,37 +61,47 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     keep_freed_memory()
     base = MastConfig()
-    dense = make_backbone(dataclasses.replace(base, neighbor_mode="dense"),
-                          context_dim=args.context_dim, obs_dim=5)
-    sparse = make_backbone(dataclasses.replace(base, neighbor_mode="sparse"),
-                           context_dim=args.context_dim, obs_dim=5)
-    sparse.load_state_dict(dense.state_dict())
+    paths = {mode: make_backbone(dataclasses.replace(base, neighbor_mode=mode),
+                                 context_dim=args.context_dim, obs_dim=5)
+             for mode in ("dense", "sparse", "block")}
+    for bb in paths.values():
+        bb.load_state_dict(paths["dense"].state_dict())
     print(f"MAST {base.layers} layers, hidden {base.hidden}, {base.heads} heads, r_c {base.r_c} m, "
           f"k <= {base.max_neighbors}; {torch.get_num_threads()} threads, CPU {cpu_flags()}; "
-          "baselines: the dense path (float32), the sparse path in float32 (bf16 column)")
-    print("| N | dense ms | sparse ms | time ratio | dense peak MiB | sparse peak MiB | "
-          "memory ratio | max abs diff | sparse bf16 ms | bf16 speed-up | bf16 max abs diff |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+          "baselines: the dense path (float32), the sparse path (block column), float32 "
+          "(bf16 columns)")
+    print("| N | dense ms | sparse ms | block ms | block vs sparse | dense peak MiB | "
+          "sparse peak MiB | block peak MiB | memory ratio dense/block | max abs diff | "
+          "sparse bf16 ms | block bf16 ms | block bf16 speed-up | bf16 max abs diff |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     last = None
     for n in args.sizes:
         td = fleet(n, args.context_dim)
-        t_s, m_s, out_s = measure(sparse, td, args.repeats)
-        sparse.compute_dtype = torch.bfloat16
-        t_b, _, out_b = measure(sparse, td, args.repeats)
-        sparse.compute_dtype = torch.float32
-        low = (f"{t_b * 1e3:.1f} | {t_s / t_b:.2f}× | "
-               f"{float((out_b - out_s).abs().max()):.1e}")
-        last = (n, m_s, t_s / t_b)
+        row = {}
+        for mode in ("sparse", "block"):
+            row[mode] = measure(paths[mode], td, args.repeats)
+            paths[mode].compute_dtype = torch.bfloat16
+            row[mode, "bf16"] = measure(paths[mode], td, args.repeats)
+            paths[mode].compute_dtype = torch.float32
+        (t_s, m_s, out_s), (t_k, m_k, out_k) = row["sparse"], row["block"]
+        t_sb, t_kb, out_kb = row["sparse", "bf16"][0], *row["block", "bf16"][::2]
+        diff = float((out_k - out_s).abs().max())
         if n <= args.dense_up_to:
-            t_d, m_d, out_d = measure(dense, td, max(1, args.repeats - 1))
-            diff = float((out_d - out_s).abs().max())
-            print(f"| {n} | {t_d * 1e3:.1f} | {t_s * 1e3:.1f} | {t_d / t_s:.1f}× | {m_d:.1f} | "
-                  f"{m_s:.1f} | {m_d / m_s:.1f}× | {diff:.1e} | {low} |")
+            t_d, m_d, out_d = measure(paths["dense"], td, max(1, args.repeats - 1))
+            diff = max(diff, float((out_d - out_s).abs().max()))
+            dense = f"{t_d * 1e3:.1f}", f"{m_d:.1f}", f"{m_d / m_k:.1f}×"
         else:
-            print(f"| {n} | - | {t_s * 1e3:.1f} | - | - | {m_s:.1f} | - | - | {low} |")
-    n, peak, speedup = last
-    print(f"mast_sparse_N{n}_peak_mib={peak:.1f}")
-    print(f"mast_sparse_N{n}_bf16_speedup_vs_fp32={speedup:.2f}")
+            dense = "-", "-", "-"
+        print(f"| {n} | {dense[0]} | {t_s * 1e3:.1f} | {t_k * 1e3:.1f} | {t_s / t_k:.2f}× | "
+              f"{dense[1]} | {m_s:.1f} | {m_k:.1f} | {dense[2]} | {diff:.1e} | "
+              f"{t_sb * 1e3:.1f} | {t_kb * 1e3:.1f} | {t_k / t_kb:.2f}× | "
+              f"{float((out_kb - out_k).abs().max()):.1e} |")
+        last = (n, m_k, t_s / t_k, t_s / t_sb, t_k / t_kb)
+    n, peak, vs_sparse, sparse_bf16, block_bf16 = last
+    print(f"mast_block_N{n}_peak_mib={peak:.1f}")
+    print(f"mast_block_N{n}_speedup_vs_sparse={vs_sparse:.2f}")
+    print(f"mast_sparse_N{n}_bf16_speedup_vs_fp32={sparse_bf16:.2f}")
+    print(f"mast_block_N{n}_bf16_speedup_vs_fp32={block_bf16:.2f}")
 
 
 if __name__ == "__main__":

@@ -136,53 +136,60 @@ class PrefixGroups:
     def _attend_fused(self, query, key, value, K, V, *, scaling: float,
                       sliding_window: int | None) -> torch.Tensor:
         """:meth:`attend` without gradients: the prefix part in torch's fused CPU flash
-        attention, merged with the loop part through its log-sum-exp (float32)."""
+        attention, merged with the loop part through its log-sum-exp (float32).
+
+        Queries stay in the projections' robot-major layout ``[rows, Q, H, D]``: the kernel
+        reads them as ``[G, H, W * Q, D]`` through strides and writes its output in the
+        same layout, so no query or output is copied; the stored keys are repeated over
+        the query heads of their group instead (``T`` rows per program)."""
         R, H, Q, D = query.shape
         kv = key.shape[1]
-        gq = H // kv * Q
+        rep = H // kv
         G, W, T = self.programs.numel(), self.width, K.shape[-2]
-        q = query.reshape(R, kv, gq, D)
-        q_groups = self._spread(q).view(G, W, kv, gq, D).transpose(1, 2).reshape(
-            G, kv, W * gq, D)
-        visible = self._visible(Q, gq, T, sliding_window)[:, 0, 0]  # [G, gq, T + Q]
-        bias = self._prefix_bias(visible[..., :T], query.dtype)
+        rows = self._spread(query.transpose(1, 2)).contiguous()  # [G * W, Q, H, D]
+        q_heads = rows.view(G, W * Q, H, D).transpose(1, 2)  # [G, H, W * Q, D], a view
+        visible = self._visible(Q, rep * Q, T, sliding_window)[:, 0, 0, :Q]  # [G, Q, T + Q]
         out_p, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(
-            q_groups, K, V, 0.0, False, attn_mask=bias, scale=scaling)
-        out_p = self._gather(out_p.view(G, kv, W, gq, D).transpose(1, 2).reshape(
-            G * W, kv, gq, D))
-        lse = self._gather(lse.view(G, kv, W, gq).transpose(1, 2).reshape(G * W, kv, gq))
-        # the loop part is small ([R, kv, gq, Q] scores): weights in float32
-        s_loop = (q @ key.transpose(-1, -2)).float() * scaling
-        # the loop tokens' mask does not depend on the program
-        s_loop = s_loop.masked_fill(~visible[0, :, T:], float("-inf"))
+            q_heads, K.repeat_interleave(rep, dim=1), V.repeat_interleave(rep, dim=1), 0.0,
+            False, attn_mask=self._prefix_bias(visible[..., :T], query.dtype), scale=scaling)
+        out_p = self._gather(out_p.transpose(1, 2).reshape(G * W, Q, H, D))  # [R, Q, H, D]
+        lse = self._gather(lse.view(G, H, W, Q).permute(0, 2, 3, 1).reshape(G * W, Q, H))
+        # loop scores [R, Q, H, Q]: every (query head, loop key head) pair in one small bmm,
+        # then each query head's own key head
+        pairs = query.transpose(1, 2).reshape(R, Q * H, D) @ key.transpose(1, 2).reshape(
+            R, Q * kv, D).transpose(1, 2)
+        pairs = pairs.view(R, Q, kv, rep, Q, kv).diagonal(dim1=2, dim2=5)  # [R,Q,rep,Q,kv]
+        s_loop = pairs.permute(0, 1, 4, 2, 3).reshape(R, Q, H, Q).float() * scaling
+        s_loop = s_loop.masked_fill(~visible[0, :, None, T:], float("-inf"))
         top = torch.maximum(lse, s_loop.amax(-1))
         w_prefix = (lse - top).exp()
         w_loop = (s_loop - top[..., None]).exp()
         total = w_prefix + w_loop.sum(-1)
-        if bias is not None:  # a row whose prefix is all masked has an undefined out_p
+        if not bool(visible[..., :T].all()):  # a row whose prefix is all masked: no out_p
             out_p = torch.where(w_prefix[..., None] > 0, out_p, out_p.new_zeros(()))
-        # out = (w_p out_p + Σ_j w_j v_j) / (w_p + Σ_j w_j) in float32: one pass over out_p,
-        # one bmm, one cast back
-        out = torch.mul(out_p, (w_prefix / total)[..., None],
-                        out=lse.new_empty(R, kv, gq, D))
-        out = torch.baddbmm(out.view(R * kv, gq, D), (w_loop / total[..., None]).view(
-            R * kv, gq, Q), value.reshape(R * kv, Q, D).float())
-        return out.to(query.dtype).view(R, H, Q, D).transpose(1, 2)
+        # out = (w_p out_p + Σ_j w_j v_j) / (w_p + Σ_j w_j) in float32, then one cast back
+        out = out_p * (w_prefix / total)[..., None]
+        weights = (w_loop / total[..., None]).view(R, Q, kv, rep, Q)
+        per_group = out.view(R, Q, kv, rep, D)
+        loop_values = value.transpose(1, 2)  # [R, Q, kv, D]
+        for j in range(Q):
+            per_group.addcmul_(weights[..., j, None], loop_values[:, None, j, :, None, :])
+        return out.to(query.dtype)
 
     def _prefix_bias(self, visible: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | None:
-        """The flash kernel's additive mask for prefix visibility ``[G, gq, T]``: None when
-        every key is visible, ``[G, 1, 1, T]`` when every query row sees the same keys,
-        else ``[G, 1, W * gq, T]``. Built once per step and layout."""
+        """The flash kernel's additive mask for prefix visibility ``[G, Q, T]`` (per loop
+        token): None when every key is visible, ``[G, 1, 1, T]`` when both loop tokens see
+        the same keys, else ``[G, 1, W * Q, T]``. Built once per step and layout."""
         cache_key = ("bias", visible.shape, visible.data_ptr(), dtype)
         if cache_key in self._masks:
             return self._masks[cache_key]
         bias = None
         if not bool(visible.all()):
-            G, gq, T = visible.shape
+            G, Q, T = visible.shape
             if bool((visible == visible[:, :1]).all()):
                 visible = visible[:, :1]
             else:
-                visible = visible[:, None].expand(G, self.width, gq, T).reshape(G, -1, T)
+                visible = visible[:, None].expand(G, self.width, Q, T).reshape(G, -1, T)
             bias = torch.zeros(visible.shape, dtype=dtype, device=visible.device)
             bias = bias.masked_fill(~visible, float("-inf"))[:, None]
         self._masks[cache_key] = bias
