@@ -6,10 +6,11 @@ same program share one stored row: the queries of a program's robots are stacked
 its keys in one matmul, so no per-robot copy of the prefix is ever made (at N = 1024 robots
 on one program that copy was the step's largest memory and bandwidth cost).
 
-Without gradients on the CPU (flights, DAgger collection, evaluation) the prefix part runs
-in one fused flash-attention call per layer, whose log-sum-exp merges it exactly with the
-two loop keys; with gradients (training through the LM) the scores are formed explicitly,
-since the fused kernel's log-sum-exp carries none.
+Without gradients on the CPU (flights, DAgger collection, evaluation) and where robots share
+programs, the prefix part runs in one fused flash-attention call per layer, whose
+log-sum-exp merges it exactly with the two loop keys; with gradients (training through the
+LM) the scores are formed explicitly, since the fused kernel's log-sum-exp carries none, and
+so they are where every robot reads its own program.
 
 The function is registered with transformers' ``AttentionInterface`` as
 :data:`ATTENTION_NAME`. Without the ``compass_prefix`` keyword it is exactly transformers'
@@ -30,6 +31,10 @@ ATTENTION_NAME = "compass_prefix"
 #: Above this ratio of padded to real query rows, programs are not grouped (each robot
 #: then reads its program's keys through a gather, which costs the same as grouping).
 MAX_PADDING = 2.0
+#: Without gradients on the CPU, the fused kernel runs where the stored key rows it repeats
+#: over the query heads (programs x tokens) are at most this many times the query rows
+#: (robots x loop tokens), i.e. where robots share programs.
+FUSED_KEY_RATIO = 1.0
 
 
 @dataclass
@@ -102,8 +107,7 @@ class PrefixGroups:
             K, V = K.index_select(0, self.programs), V.index_select(0, self.programs)
         K, V = K.to(query.dtype), V.to(query.dtype)
         T = K.shape[-2]
-        if query.device.type == "cpu" and not (torch.is_grad_enabled() and (
-                query.requires_grad or key.requires_grad or value.requires_grad)):
+        if self._fused_pays(query, key, value, T):
             return self._attend_fused(query, key, value, K, V, scaling=scaling,
                                       sliding_window=sliding_window)
 
@@ -121,6 +125,16 @@ class PrefixGroups:
         out = out + probs[..., T:].transpose(1, 2).reshape(G * W, kv, gq, Q) @ v
         out = self._gather(out).reshape(R, H, Q, D)
         return out.transpose(1, 2)
+
+    def _fused_pays(self, query, key, value, T: int) -> bool:
+        """Whether :meth:`_attend_fused` runs: on the CPU, without gradients, and where the
+        stored keys it repeats over the query heads (``G * T`` rows) are at most
+        :data:`FUSED_KEY_RATIO` times the query rows (``R * Q``); with a program per robot
+        the explicit scores cost less (``benchmarks/lm_latent.py``)."""
+        if query.device.type != "cpu" or (torch.is_grad_enabled() and (
+                query.requires_grad or key.requires_grad or value.requires_grad)):
+            return False
+        return self.programs.numel() * T <= FUSED_KEY_RATIO * query.shape[0] * query.shape[2]
 
     def _spread(self, t: torch.Tensor) -> torch.Tensor:
         """``[R, ...]`` -> ``[G * W, ...]`` in group layout, padding rows zero."""

@@ -7,6 +7,8 @@ and the full program round differently, so they agree to the stated tolerance of
 
 import dataclasses
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -54,9 +56,13 @@ def _feedback(engine, rows, seed=1):
 @pytest.mark.parametrize("grad", [True, False], ids=["explicit", "fused"])
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
 @pytest.mark.parametrize("pattern", ["own", "shared_one", "mixed", "uneven"])
-def test_cached_step_equals_full_forward(pattern, dtype, grad):
+def test_cached_step_equals_full_forward(pattern, dtype, grad, monkeypatch):
     # with gradients the step forms its scores explicitly; without (flights) the prefix
-    # runs in the fused flash kernel and is merged through its log-sum-exp
+    # runs in the fused flash kernel (forced here for every layout) and is merged through
+    # its log-sum-exp
+    from compass_rl.modules import prefix_attention
+
+    monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
     torch.set_grad_enabled(grad)
     try:
         _check_cached_step(pattern, dtype)
@@ -115,13 +121,22 @@ def test_sliding_window_engines_match_the_full_program():
     reasoner.set_programs(programs)
     f = _feedback(engine, 3)
     reference = reasoner.full_forward(f, programs)
-    for grad in (True, False):  # explicit scores, and the fused kernel
-        with torch.set_grad_enabled(grad):
-            z = reasoner.step(f, torch.arange(3))
-        assert torch.allclose(z, reference, atol=1e-4)
+    from compass_rl.modules import prefix_attention
+
+    limit, prefix_attention.FUSED_KEY_RATIO = prefix_attention.FUSED_KEY_RATIO, math.inf
+    try:
+        for grad in (True, False):  # explicit scores, and the fused kernel
+            with torch.set_grad_enabled(grad):
+                z = reasoner.step(f, torch.arange(3))
+            assert torch.allclose(z, reference, atol=1e-4)
+    finally:
+        prefix_attention.FUSED_KEY_RATIO = limit
 
 
-def test_fused_and_explicit_attention_agree_on_many_programs(tiny):
+def test_fused_and_explicit_attention_agree_on_many_programs(tiny, monkeypatch):
+    from compass_rl.modules import prefix_attention
+
+    monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
     reasoner = LMReasoner(engine=tiny)
     programs = _programs(tiny, 6)
     reasoner.set_programs(programs)
@@ -271,3 +286,23 @@ def test_reasoner_bad_input(tiny):
         reasoner.set_programs([[]])
     with pytest.raises(TypeError, match="make_engine"):
         LMReasoner(engine="tiny")
+
+
+def test_fused_kernel_runs_only_where_robots_share_programs(tiny):
+    from compass_rl.modules.prefix_attention import PrefixGroups
+
+    reasoner = LMReasoner(engine=tiny)
+    reasoner.set_programs(_programs(tiny, 4))
+    prefix = reasoner.prefix
+    T = prefix.mask.shape[-1]
+
+    def pays(index, grad=False):
+        groups = PrefixGroups.build(keys=prefix.keys, values=prefix.values, mask=prefix.mask,
+                                    lengths=prefix.lengths, index=index)
+        q = torch.zeros(index.numel(), 4, 2, 8, requires_grad=grad)
+        with torch.set_grad_enabled(grad):
+            return groups._fused_pays(q, q, q, T)
+
+    shared = torch.zeros(T, dtype=torch.long)  # T robots on one program: T <= 2 T rows
+    assert pays(shared) and not pays(shared, grad=True)
+    assert not pays(torch.arange(4))  # a program per robot
