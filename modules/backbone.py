@@ -322,10 +322,6 @@ class Backbone(TensorDictModuleBase, ABC):
             return "block" if n_agents >= self.config.sparse_from else "dense"
         return mode
 
-    def use_sparse(self, n_agents: int) -> bool:
-        """Whether ``n_agents`` robots avoid the N x N path."""
-        return self.neighbor_path(n_agents) != "dense"
-
     def neighbourhood(self, pos: torch.Tensor) -> Neighbourhood:
         c = self.config
         return Neighbourhood(pos, r_c=c.r_c, max_neighbors=c.max_neighbors,

@@ -242,6 +242,10 @@ def test_mast_scaling_benchmark_runs_small():
     proc = _run(["benchmarks/mast_scaling.py", "--sizes", "64", "300", "--repeats", "1"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
-    assert re.fullmatch(r"mast_sparse_N300_peak_mib=\d+\.\d", lines[-2])
-    assert re.fullmatch(r"mast_sparse_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
-    assert "| 300 |" in proc.stdout
+    assert re.fullmatch(r"mast_block_N300_peak_mib=\d+\.\d", lines[-4])
+    assert re.fullmatch(r"mast_block_N300_speedup_vs_sparse=\d+\.\d+", lines[-3])
+    assert re.fullmatch(r"mast_sparse_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-2])
+    assert re.fullmatch(r"mast_block_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
+    # the paths agree: the max abs difference column (float32) is at float32 rounding
+    row = next(line for line in lines if line.startswith("| 300 |"))
+    assert float(row.strip("|").split("|")[9]) < 1e-4
