@@ -163,9 +163,10 @@ class PrefixGroups:
         rows = self._spread(query.transpose(1, 2)).contiguous()  # [G * W, Q, H, D]
         q_heads = rows.view(G, W * Q, H, D).transpose(1, 2)  # [G, H, W * Q, D], a view
         visible = self._visible(Q, rep * Q, T, sliding_window)[:, 0, 0, :Q]  # [G, Q, T + Q]
+        bias = self._prefix_bias(visible[..., :T], (Q, T, sliding_window), query.dtype)
         out_p, lse = torch.ops.aten._scaled_dot_product_flash_attention_for_cpu(
             q_heads, K.repeat_interleave(rep, dim=1), V.repeat_interleave(rep, dim=1), 0.0,
-            False, attn_mask=self._prefix_bias(visible[..., :T], query.dtype), scale=scaling)
+            False, attn_mask=bias, scale=scaling)
         out_p = self._gather(out_p.transpose(1, 2).reshape(G * W, Q, H, D))  # [R, Q, H, D]
         lse = self._gather(lse.view(G, H, W, Q).permute(0, 2, 3, 1).reshape(G * W, Q, H))
         # loop scores [R, Q, H, Q]: every (query head, loop key head) pair in one small bmm,
@@ -179,7 +180,7 @@ class PrefixGroups:
         w_prefix = (lse - top).exp()
         w_loop = (s_loop - top[..., None]).exp()
         total = w_prefix + w_loop.sum(-1)
-        if not bool(visible[..., :T].all()):  # a row whose prefix is all masked: no out_p
+        if bias is not None:  # a row whose prefix is all masked has no out_p
             out_p = torch.where(w_prefix[..., None] > 0, out_p, out_p.new_zeros(()))
         # out = (w_p out_p + Σ_j w_j v_j) / (w_p + Σ_j w_j) in float32, then one cast back
         out = out_p * (w_prefix / total)[..., None]
@@ -190,11 +191,13 @@ class PrefixGroups:
             per_group.addcmul_(weights[..., j, None], loop_values[:, None, j, :, None, :])
         return out.to(query.dtype)
 
-    def _prefix_bias(self, visible: torch.Tensor, dtype: torch.dtype) -> torch.Tensor | None:
+    def _prefix_bias(self, visible: torch.Tensor, layout: tuple, dtype: torch.dtype
+                     ) -> torch.Tensor | None:
         """The flash kernel's additive mask for prefix visibility ``[G, Q, T]`` (per loop
-        token): None when every key is visible, ``[G, 1, 1, T]`` when both loop tokens see
-        the same keys, else ``[G, 1, W * Q, T]``. Built once per step and layout."""
-        cache_key = ("bias", visible.shape, visible.data_ptr(), dtype)
+        token) of ``layout`` ``(Q, T, sliding_window)``: None when every key is visible,
+        ``[G, 1, 1, T]`` when both loop tokens see the same keys, else ``[G, 1, W * Q, T]``.
+        Built once per step and layout."""
+        cache_key = ("bias", *layout, dtype)
         if cache_key in self._masks:
             return self._masks[cache_key]
         bias = None
