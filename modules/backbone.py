@@ -162,24 +162,42 @@ class Neighbourhood:
             limit = kth.topk(max_neighbors, dim=-1, largest=False).values[..., -1:]
             mask &= dist <= limit
         self.block_mask, self.block_dist = mask, dist
-        # additive float32 mask: adding it to the scores also promotes them to float32
-        self.block_bias = torch.zeros(mask.shape, device=mask.device).masked_fill(
-            ~mask, -math.inf)[:, None]  # [nb, 1, S, L]
+        # Keys and queries relative to their block's centre: small numbers, exact enough in
+        # bf16 (the fleet-centred positions reach tens of metres).
+        centre = self.query_pos.mean(dim=1, keepdim=True)
+        self.query_rel, self.key_rel = self.query_pos - centre, self.block_pos - centre
+        self._block_consts: dict[torch.dtype, tuple] = {}
+
+    def _block_inputs(self, dtype: torch.dtype) -> tuple:
+        """The block path's additive mask ``[nb, 1, S, L]``, key offsets and distances in
+        the scores' dtype (built once per dtype)."""
+        if dtype not in self._block_consts:
+            bias = torch.zeros(self.block_mask.shape, device=self.block_mask.device,
+                               dtype=dtype).masked_fill(~self.block_mask, -math.inf)[:, None]
+            self._block_consts[dtype] = (bias, self.key_rel.to(dtype),
+                                         self.block_dist.to(dtype)[:, None])
+        return self._block_consts[dtype]
 
     def _attend_blocks(self, q, k, v):
-        """:meth:`attend` on the block layout: one masked batched matmul per block."""
+        """:meth:`attend` on the block layout: one masked batched matmul per block, the
+        mask added inside it (``baddbmm``), everything in the dtype of ``q``."""
         B, N, H, dh = q.shape
         blocks = self.blocks
         nb, S = blocks.query.shape
         q, k, v = (t.reshape(B * N, H, dh).to(q.dtype) for t in (q, k, v))
-        qb = (q / math.sqrt(dh))[blocks.query].transpose(1, 2)  # [nb, H, S, dh]
+        bias, key_rel, dist = self._block_inputs(q.dtype)
+        qb = (q * (1 / math.sqrt(dh)))[blocks.query].transpose(1, 2)  # [nb, H, S, dh]
         kb, vb = k[blocks.key].transpose(1, 2), v[blocks.key].transpose(1, 2)  # [nb, H, L, dh]
-        att = (qb @ kb.transpose(-1, -2) + self.block_bias).softmax(dim=-1)  # [nb, H, S, L]
-        out_v = (att.to(vb.dtype) @ vb).transpose(1, 2)  # [nb, S, H, dh]
+        L = kb.shape[2]
+        att = torch.baddbmm(bias.expand(nb, H, S, L).reshape(nb * H, S, L),
+                            qb.reshape(nb * H, S, dh),
+                            kb.reshape(nb * H, L, dh).transpose(1, 2)).softmax(dim=-1)
+        att = att.view(nb, H, S, L)
+        out_v = (att @ vb).transpose(1, 2)  # [nb, S, H, dh]
         # Σ_j A_ij (p_j - p_i) = A p - p_i because each row of A sums to one.
-        mean_pos = (att.view(nb, H * S, -1) @ self.block_pos).view(nb, H, S, 2)
-        mean_disp = mean_pos.transpose(1, 2) - self.query_pos[:, :, None]
-        mean_dist = (att * self.block_dist[:, None]).sum(-1).transpose(1, 2)  # [nb, S, H]
+        mean_pos = (att.view(nb, H * S, L) @ key_rel).view(nb, H, S, 2).float()
+        mean_disp = mean_pos.transpose(1, 2) - self.query_rel[:, :, None]
+        mean_dist = (att * dist).sum(-1, dtype=torch.float32).transpose(1, 2)  # [nb, S, H]
         out_e = torch.cat([mean_disp, mean_dist[..., None]], dim=-1) / self._scale
         return (blocks.unblock(out_v).float().reshape(B, N, H, dh),
                 blocks.unblock(out_e).reshape(B, N, H, 3))
