@@ -23,9 +23,10 @@ import torch
 
 #: Stated tolerance of the cached bfloat16 reasoning step against the full program in
 #: bfloat16: the cosine of every robot's z, and the largest absolute error relative to the
-#: largest entry (measured on SmolLM2: cosine 0.9988-0.9995, 1.2-1.3 %). float32 agrees
-#: to 1e-4.
-BF16_STEP_COSINE, BF16_STEP_REL = 0.998, 0.02
+#: largest entry (measured: SmolLM2 cosine 0.9988-0.9995 and 1.2-1.3 %; Gemma 3 270M,
+#: whose states are twice as large, cosine 0.9995 and 2.8 %, i.e. 4 bf16 steps of its
+#: largest entries). float32 agrees to 1e-4.
+BF16_STEP_COSINE, BF16_STEP_REL = 0.998, 0.04
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 #: Accepted settings; ``auto`` resolves through :func:`resolve_dtype`.

@@ -36,8 +36,9 @@ def test_paper_scale_config_composes():
     assert len(cfg.data.classes) == 7 and cfg.data.prompts_per_class is None
 
 
-@pytest.mark.parametrize("group, choices", [("engine", {"tiny", "smollm2", "qwen3-0.6b",
-                                                         "qwen3-1.7b", "qwen3-4b", "hf"}),
+@pytest.mark.parametrize("group, choices", [("engine", {"tiny", "smollm2", "gemma3-270m",
+                                                         "qwen3-0.6b", "qwen3-1.7b", "qwen3-4b",
+                                                         "hf"}),
                                             ("policy", set(BACKBONES)),
                                             ("expert", set(EXPERTS))])
 def test_config_groups_offer_the_registered_choices(group, choices):

@@ -2,7 +2,7 @@
 #   python recipes/dagger_bc.py stage=oracle policy=mast
 #   python recipes/dagger_bc.py stage=language engine=smollm2 init_from=<oracle run>/checkpoints/last.pt
 defaults:
-  # reasoning engine: tiny | smollm2 | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf
+  # reasoning engine: tiny | smollm2 | gemma3-270m | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf
   - engine: smollm2
   # backbone: mast | gnn | mlp | nocomm (ablation: r_c = 0) | language_only (ablation)
   - policy: mast

@@ -1,7 +1,7 @@
 # Sample K thinking traces per selected corpus prompt with a reasoning engine and store them.
 #   python recipes/generate_traces.py engine=smollm2 k=8 prompts.per_class=4
 defaults:
-  # reasoning engine: tiny | smollm2 | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf (engine.source=...)
+  # reasoning engine: tiny | smollm2 | gemma3-270m | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf (engine.source=...)
   - engine: smollm2
   - _self_
 

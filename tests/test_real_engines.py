@@ -1,4 +1,5 @@
-"""Integration on the real embedded engine, SmolLM2-135M-Instruct (slow: CI runs it)."""
+"""Integration on the real embedded engines, SmolLM2-135M-Instruct and Gemma 3 270M (slow:
+CI runs it). The engine tests run on every real engine; the bf16 z measurement on SmolLM2."""
 
 import dataclasses
 
@@ -11,43 +12,61 @@ from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, progr
 
 pytestmark = pytest.mark.slow
 
+#: Real engines and what each must be: (layers L, width d_LM, parameter range).
+REAL_ENGINES = {
+    "smollm2": (30, 576, (134e6, 136e6)),
+    "gemma3-270m": (18, 640, (267e6, 269e6)),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(REAL_ENGINES))
+def real(request):
+    """A float32 reference engine (the bf16 tests build their own)."""
+    return make_engine(dataclasses.replace(engine_config(request.param), dtype="float32"))
+
 
 @pytest.fixture(scope="module")
 def smollm2():
-    """The float32 reference engine (the bf16 tests build their own)."""
     return make_engine(dataclasses.replace(engine_config("smollm2"), dtype="float32"))
 
 
-def test_smollm2_is_the_real_model(smollm2):
-    assert (smollm2.num_layers, smollm2.hidden_size, smollm2.ell) == (30, 576, 30)
-    n_params = sum(p.numel() for p in smollm2.model.parameters())
-    assert 134e6 < n_params < 136e6
-    reply = smollm2.tokenizer.decode(smollm2.prompt_ids("go east"))
-    assert "<|im_start|>assistant" in reply and "Options: North, Northeast" in reply
+def test_real_engine_is_the_real_model(real):
+    layers, width, (low, high) = REAL_ENGINES[real.config.name]
+    assert (real.num_layers, real.hidden_size, real.ell) == (layers, width, layers)
+    n_params = sum(p.numel() for p in real.model.parameters())
+    assert low < n_params < high
+    text = real.tokenizer.decode(real.prompt_ids("go east"))
+    assert "Options: North, Northeast" in text and text.count("go east") == 1
+    if real.config.name == "smollm2":  # an instruct model: the prompt is a user turn
+        assert "<|im_start|>assistant" in text
+    # the scale learned tokens start at is the scale the first layer reads
+    ids = torch.arange(0, 2000, 7, device=real.device)
+    assert real.embed(ids).norm(dim=-1).mean().item() == pytest.approx(real.embedding_norm(),
+                                                                        rel=0.25)
 
 
-def test_real_traces_feed_the_reasoner_and_the_cache_matches_the_full_program(smollm2, tmp_path):
-    store = TraceStore(tmp_path, engine=smollm2.identity)
+def test_real_traces_feed_the_reasoner_and_the_cache_matches_the_full_program(real, tmp_path):
+    store = TraceStore(tmp_path, engine=real.identity)
     sampling = SamplingConfig(max_new_tokens=48)
-    stats = generate_traces(smollm2, store, ["go east", "stop"], k=3, sampling=sampling,
+    stats = generate_traces(real, store, ["go east", "stop"], k=3, sampling=sampling,
                             progress=False)
     assert stats["sampled"] == 6
     traces = store.get(store.key("go east", rose=8, sampling=sampling, seed=0))
     assert all(text.strip() for text in traces.texts)  # the LM wrote something
-    programs = programs_for(smollm2, traces) + programs_for(
-        smollm2, store.get(store.key("stop", rose=8, sampling=sampling, seed=0)))
+    programs = programs_for(real, traces) + programs_for(
+        real, store.get(store.key("stop", rose=8, sampling=sampling, seed=0)))
     unique, index = unique_programs(programs + programs[:2])
-    reasoner = LMReasoner(engine=smollm2)
+    reasoner = LMReasoner(engine=real)
     reasoner.set_programs(unique)
-    f = (torch.randn(len(index), 576, generator=torch.Generator().manual_seed(0)) * 0.1)
-    f.requires_grad_(True)
+    f = torch.randn(len(index), real.hidden_size, generator=torch.Generator().manual_seed(0))
+    f = (f * 0.1).requires_grad_(True)
     z = reasoner.step(f, index)
     reference = reasoner.full_forward(f.detach(), [unique[i] for i in index])
-    # float32 sums over 30 layers in another order: agreement to 1e-4 of the largest entry
+    # float32 sums over every layer in another order: agreement to 1e-4 of the largest entry
     assert (z - reference).abs().max().item() < 1e-4 * reference.abs().max().item()
     z.square().mean().backward()
     assert reasoner.goal.grad.abs().sum() > 0 and f.grad.abs().sum() > 0
-    assert all(p.grad is None for p in smollm2.model.parameters())
+    assert all(p.grad is None for p in real.model.parameters())
 
 
 def test_bf16_reasoning_state_against_fp32(smollm2):
@@ -78,15 +97,17 @@ def test_bf16_reasoning_state_against_fp32(smollm2):
     assert ((ref - z) / std).abs().max() < 4.0
 
 
-def test_bf16_cached_step_matches_the_full_program():
+@pytest.mark.parametrize("name", sorted(REAL_ENGINES))
+def test_bf16_cached_step_matches_the_full_program(name):
     from compass_rl.precision import BF16_STEP_COSINE, BF16_STEP_REL
 
-    low = make_engine(dataclasses.replace(engine_config("smollm2"), dtype="bfloat16"))
+    low = make_engine(dataclasses.replace(engine_config(name), dtype="bfloat16"))
     programs = [low.prompt_ids(t) for t in ("go east", "the opposite of South", "stop")]
     reasoner = LMReasoner(engine=low)
     reasoner.set_programs(programs)
     index = torch.tensor([0, 0, 1, 2, 2, 2])
-    f = torch.randn(len(index), 576, generator=torch.Generator().manual_seed(0)) * 0.1
+    f = torch.randn(len(index), low.hidden_size,
+                    generator=torch.Generator().manual_seed(0)) * 0.1
     with torch.no_grad():
         z = reasoner.step(f, index)
         ref = reasoner.full_forward(f, [programs[i] for i in index])
