@@ -203,11 +203,12 @@ def check_memory(*, n_agents: int, fleets: int, steps: int, width: int = 1500) -
 
 def fly_policy(ctx: EvalContext, name: str, schedules: list[CommandSchedule], *, n_agents: int,
                duration: float, settle: float, commands: list[Command] | None = None,
-               rose: int | None = None):
+               rose: int | None = None, checkpoint: str | None = None):
     """Fly policy ``name`` with one fleet per schedule, from the shared seeded initial
     conditions (fleet ``b`` starts from seed ``(seed, b)`` whatever the policy).
 
-    ``name``: ``compass``, ``expert``, ``centralized_llm`` or a baseline of ``ctx``.
+    ``name``: ``compass``, ``expert``, ``centralized_llm`` or a baseline of ``ctx``;
+    ``checkpoint`` flies that COMPASS checkpoint in place of ``ctx.checkpoint``.
 
     Returns:
         ``(rollout, per-fleet metrics, policy)``.
@@ -225,7 +226,10 @@ def fly_policy(ctx: EvalContext, name: str, schedules: list[CommandSchedule], *,
         policy = CentralizedLLMController(config=ctx.llm_config, schedule=schedules[0],
                                           n_agents=n_agents, a_max=config.a_max, dt=config.dt)
     else:
-        path = ctx.require_checkpoint() if name == "compass" else ctx.baselines[name]
+        if name == "compass":
+            path = checkpoint or ctx.require_checkpoint()
+        else:
+            path = ctx.baselines[name]
         policy = ctx.trained(path, commands, rose=rose)
     env = make_env(config=config, schedule=schedules)
     env.set_seed(ctx.seed)

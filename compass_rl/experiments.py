@@ -6,15 +6,14 @@ folder; every policy is flown from the same seeded initial conditions.
 from __future__ import annotations
 
 import dataclasses
-import time
 from typing import Callable
 
 import numpy as np
-import torch
 
 from compass_rl.config import Command, CommandSchedule
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import command_for
+from compass_rl.engine_table import cardinal_pick, engines
 from compass_rl.envs.builders import make_schedule
 from compass_rl.evaluation import (Comparison, EvalContext, Section, available_baselines,
                                    mean_speed_series, comparison_table, fly_policy,
@@ -24,7 +23,6 @@ from compass_rl.llm_controller import LLMUnavailable
 from compass_rl.metrics import Trajectory, nn_cv_series
 from compass_rl.plots import plt, save_figure
 
-CARDINALS = (0.0, 90.0, 180.0, 270.0)
 DIRECTION_COLOURS = {0.0: "tab:blue", 90.0: "tab:orange", 180.0: "tab:green", 270.0: "tab:red"}
 
 
@@ -169,13 +167,6 @@ def stop_switch(ctx: EvalContext) -> Section:
 
 
 # ----------------------------------------------------------------------------- generalization
-def _cardinal_pick(prompts, per_direction: int, seed: int):
-    out = []
-    for h in CARDINALS:
-        out += seeded_pick([p for p in prompts if p.heading == h], per_direction, seed)
-    return out
-
-
 def generalization(ctx: EvalContext) -> Section:
     """Per-class median settled heading error at N = 64 on cardinal commands."""
     s = ctx.settings
@@ -192,7 +183,7 @@ def generalization(ctx: EvalContext) -> Section:
     }
     rows = []
     for category, pool in pools.items():
-        prompts = _cardinal_pick(pool, s["per_direction"], ctx.seed)
+        prompts = cardinal_pick(pool, s["per_direction"], ctx.seed)
         commands = [command_for(p).commands[0] for p in prompts]
         rollout, metrics, _ = fly_policy(ctx, "compass", [command_for(p) for p in prompts],
                                          n_agents=s["n_agents"], duration=s["duration"],
@@ -446,106 +437,6 @@ def centralized_llm(ctx: EvalContext) -> Section:
     flown = [r for r in rows if r["policy"] != "compass" and r["nn_cv"] is not None]
     no_data = "" if flown or not failed else f"every LLM flight failed: {failed[0][:160]}"
     return Section("centralized_llm", "Centralised LLM controller", body, no_data=no_data)
-
-# ----------------------------------------------------------------------------- engines
-def _layer_states(engine, prompts, *, batch: int = 16) -> torch.Tensor:
-    """``[L + 1, P, d]`` hidden state of every layer at each wrapped prompt's last token."""
-    from compass_rl.modules.reasoner import _left_pad
-
-    out = []
-    for start in range(0, len(prompts), batch):
-        ids = [engine.prompt_ids(p.text) for p in prompts[start:start + batch]]
-        tokens, mask = _left_pad(ids, max(len(i) for i in ids),
-                                 pad=engine.tokenizer.pad_token_id, device=engine.device)
-        with torch.no_grad():
-            hidden = engine.model(input_ids=tokens, attention_mask=mask,
-                                  output_hidden_states=True).hidden_states
-        out.append(torch.stack([h[:, -1].float() for h in hidden]))
-    return torch.cat(out, dim=1)
-
-
-def _bearing_head_error(train_x, train_h, test_x, test_h, ridge: float = 1e-2) -> np.ndarray:
-    """Fit a linear head z -> (cos θ, sin θ) on train (ridge least squares on standardised
-    z) and return the test errors [deg]."""
-    mean, std = train_x.mean(0), train_x.std(0).clamp_min(1e-3)
-    a = torch.cat([(train_x - mean) / std, torch.ones(len(train_x), 1)], dim=1).double()
-    rad = torch.tensor(np.radians(train_h), dtype=torch.float64)
-    y = torch.stack([rad.cos(), rad.sin()], dim=1)
-    w = torch.linalg.solve(a.T @ a + ridge * torch.eye(a.shape[1], dtype=torch.float64), a.T @ y)
-    b = torch.cat([(test_x - mean) / std, torch.ones(len(test_x), 1)], dim=1).double()
-    pred = b @ w
-    heading = np.degrees(np.arctan2(pred[:, 1].numpy(), pred[:, 0].numpy()))
-    return np.abs(np.mod(heading - np.asarray(test_h) + 180.0, 360.0) - 180.0)
-
-
-def engines(ctx: EvalContext) -> Section:
-    """The reasoning-engine trade-off: a linear head on z regressing the bearing (cos θ,
-    sin θ) of cardinal commands, fitted on training prompts and scored zero-shot on vague
-    ones (the paper reads z at the last layer; N = 1); latency and memory; an ℓ sweep."""
-    from compass_rl.engines import engine_config, make_engine
-
-    s = ctx.settings
-    out = ctx.folder("engines")
-    corpus = build_corpus(0)
-    train = seeded_pick([p for p in corpus.select(split="train", klass="plain")
-                         if p.heading in CARDINALS], s["train_prompts"], ctx.seed)
-    test = seeded_pick([p for p in corpus.select(split="test", klass="vague")
-                        if p.heading in CARDINALS], s["test_prompts"], ctx.seed)
-    rows, skipped, sweep = [], [], None
-    for name in s["engines"]:
-        config = engine_config(name)
-        if config.kind == "pretrained":  # never download here: use what is cached
-            config = dataclasses.replace(config, local_files_only=True)
-        try:
-            engine = make_engine(config)
-        except (OSError, FileNotFoundError, ValueError) as err:
-            skipped.append(f"{name} ({str(err).splitlines()[0][:120]})")
-            continue
-        t0 = time.perf_counter()
-        states_train = _layer_states(engine, train)
-        states_test = _layer_states(engine, test)
-        latency = (time.perf_counter() - t0) / (len(train) + len(test))
-        errors = _bearing_head_error(states_train[-1], [p.heading for p in train],
-                                     states_test[-1], [p.heading for p in test])
-        fit = _bearing_head_error(states_train[-1], [p.heading for p in train],
-                                  states_train[-1], [p.heading for p in train])
-        params = sum(t.numel() * t.element_size() for t in engine.model.parameters())
-        rows.append({"engine": name, "ell": engine.num_layers, "d_lm": engine.hidden_size,
-                     "median_error_deg": float(np.median(errors)),
-                     "train_fit_deg": float(np.median(fit)),
-                     "latency_s_per_prompt": latency, "weights_gb": params / 1e9})
-        if name == s["sweep_engine"]:
-            sweep = [(layer, float(np.median(_bearing_head_error(
-                states_train[layer], [p.heading for p in train], states_test[layer],
-                [p.heading for p in test])))) for layer in range(1, states_train.shape[0])]
-        del engine
-    ref = rows[0]["median_error_deg"] if rows else None
-    for r in rows:
-        r["error_vs_ref"] = r["median_error_deg"] / ref if ref else None
-    write_csv(out / "engines.csv", rows)
-    if sweep:
-        write_csv(out / "ell_sweep.csv", [{"ell": a, "median_error_deg": b} for a, b in sweep])
-    fig, ax = plt.subplots(figsize=(6, 3.5), constrained_layout=True)
-    if sweep:
-        ax.plot(*zip(*sweep), "o-")
-        ax.set_title(f"ℓ sweep: {s['sweep_engine']}")
-    ax.set_xlabel("ℓ (layer read)")
-    ax.set_ylabel("median zero-shot error [deg]")
-    save_figure(fig, out / "engines.png")
-    table = markdown_table(["engine", "ℓ", "d_LM", "error [deg]", "err. (v. ref)", "train fit [deg]",
-                            "latency / prompt", "weights"],
-                           [[r["engine"], r["ell"], r["d_lm"], r["median_error_deg"],
-                             r["error_vs_ref"], r["train_fit_deg"],
-                             f"{r['latency_s_per_prompt'] * 1e3:.0f} ms",
-                             f"{r['weights_gb']:.2f} GB"] for r in rows])
-    body = (f"A linear head (ridge) on the last layer's state at each wrapped prompt's last "
-            f"token, fitted on {len(train)} training prompts of the plain class (cardinal "
-            f"directions) and scored on {len(test)} held-out vague prompts (zero-shot); the "
-            f"reference is the first engine. Latency: the forward of one prompt, here on "
-            f"{ctx.hardware}.\n\n{table}\n\n![engines](engines/engines.png)\n\n"
-            + _skipped(skipped) + reference_block("engines"))
-    return Section("engines", "Reasoning engines", body)
-
 
 # ----------------------------------------------------------------------------- delays
 def delays(ctx: EvalContext) -> Section:

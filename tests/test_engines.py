@@ -46,7 +46,7 @@ def test_offline_engine_is_frozen_and_reads_at_ell(engines, name):
 
 
 def test_registry_covers_the_issue_engines():
-    assert {"tiny", "smollm2", "qwen3-0.6b", "qwen3-1.7b", "qwen3-4b"} <= set(ENGINES)
+    assert {"tiny", "smollm2", "gemma3-270m", "qwen3-0.6b", "qwen3-1.7b", "qwen3-4b"} <= set(ENGINES)
     assert ENGINES["qwen3-1.7b"].ell == 27  # the paper's default readout
 
 
@@ -127,3 +127,32 @@ def test_local_folder_loads_as_a_pretrained_engine(tmp_path, engines):
                                       local_files_only=True))
     ids = torch.tensor([tiny.prompt_ids("go east")])
     assert torch.allclose(engine.model(ids).logits, tiny.model(ids).logits, atol=1e-5)
+
+
+def test_assemble_needs_a_gguf_engine():
+    with pytest.raises(ValueError, match="engine.assemble=true needs kind=gguf"):
+        EngineConfig(name="x", kind="pretrained", source="a/b", assemble=True)
+
+
+def test_missing_gguf_package_says_how_to_install_it(tmp_path):
+    config = dataclasses.replace(engine_config("gemma3-270m"), source="no_such_gguf_package",
+                                 cache_dir=str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="make install.*no-such-gguf-package"):
+        make_engine(config)
+
+
+def test_a_failed_assembly_leaves_no_gguf_behind(tmp_path, monkeypatch):
+    """A package whose assemble() dies half-way: nothing is left under the final name, so the
+    next run assembles again instead of reading a truncated file."""
+    package = tmp_path / "pkg" / "broken_gguf_chunks"
+    package.mkdir(parents=True)
+    (package / "__init__.py").write_text(
+        "def assemble(output_path, overwrite=False):\n"
+        "    open(output_path, 'wb').write(b'GGUF' * 100)\n"
+        "    raise ValueError('Assembled file sha256 did not match expected value')\n")
+    monkeypatch.syspath_prepend(str(tmp_path / "pkg"))
+    config = EngineConfig(name="broken", kind="gguf", source="broken_gguf_chunks",
+                          gguf_file="m.gguf", assemble=True, cache_dir=str(tmp_path / "cache"))
+    with pytest.raises(ValueError, match="sha256"):
+        make_engine(config)
+    assert list((tmp_path / "cache" / "gguf").iterdir()) == []

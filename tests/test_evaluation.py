@@ -1,6 +1,7 @@
 """recipes/evaluate.py: every experiment end to end on tiny checkpoints, the report and its
 reference table, and bad input."""
 
+import csv
 import json
 import re
 import socket
@@ -58,6 +59,11 @@ def test_every_experiment_writes_csv_figures_and_its_report_section(tiny_runs, t
     scal = (out / "scalability" / "scalability.csv").read_text()
     assert {line.split(",")[0] for line in scal.splitlines()[1:]} == {"compass", "expert", "nocomm"}
     assert "language_only (no checkpoint given" in report
+    # the engine table: COMPASS-MLP trained on the engine by the recipe and flown at N = 1
+    engine_row = next(csv.DictReader((out / "engines" / "engines.csv").open()))
+    assert engine_row["engine"] == "tiny" and int(engine_row["flights"]) == 4
+    assert float(engine_row["median_error_deg"]) >= 0 and float(engine_row["latency_ms"]) > 0
+    assert (out / "engines" / "runs" / "tiny" / "metrics.json").is_file()
     # ours against the paper's, cell by cell, with a verdict
     assert report.count("Ours against the paper:") == 4
     assert re.search(r"\| COMPASS median heading error, N = 8 \| [\d.]+° \| 2.79° \| ", report)

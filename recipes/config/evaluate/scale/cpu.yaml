@@ -59,13 +59,26 @@ rose16:
   trials: {cardinals: 8, intercardinals: 8, secondary intercardinals: 16, numeric bearings: 8}
 engines:
   # engines compared, the reference first (hub engines are skipped when not cached locally)
-  engines: [smollm2, tiny, qwen3-0.6b, qwen3-1.7b, qwen3-4b]
+  engines: [smollm2, gemma3-270m, tiny, qwen3-0.6b, qwen3-1.7b, qwen3-4b]
   # engine whose layers are swept
   sweep_engine: smollm2
-  # training prompts of the head (plain class, cardinal directions)
+  # training prompts of the probe's linear head (plain class, cardinal directions)
   train_prompts: 128
-  # held-out vague prompts it is scored on
+  # test-split prompts per probe test set (in-training templates, held-out templates, concepts)
   test_prompts: 64
+  # COMPASS-MLP flights per cardinal direction (N = 1, test-split plain prompts)
+  per_direction: 4
+  # flight length [s]
+  duration: 20.0
+  # settling window the error is measured over [s]
+  settle: 10.0
+  # checkpoint per engine ({engine: path}) flown in place of training one
+  checkpoints: {}
+  # recipes/dagger_bc.py overrides of every engine's run ({folder}: this experiment's runs/);
+  # every engine gets the same recipe and budget
+  train: [stage=language, policy=mlp, context=latent, "data.classes=[plain]",
+    data.prompts_per_class=64, "env.team_sizes=[8]", env.fleets=4, train.epochs=6,
+    train.updates_per_epoch=25, train.reader_pretrain_steps=500, data.test_prompts_per_class=8]
 delays:
   # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
   n_agents: 128

@@ -62,10 +62,25 @@ engines:
   engines: [tiny]
   # engine whose layers are swept
   sweep_engine: tiny
-  # training prompts of the head (plain class, cardinal directions)
+  # training prompts of the probe's linear head (plain class, cardinal directions)
   train_prompts: 16
-  # held-out vague prompts it is scored on
+  # test-split prompts per probe test set (in-training templates, held-out templates, concepts)
   test_prompts: 8
+  # COMPASS-MLP flights per cardinal direction (N = 1, test-split plain prompts)
+  per_direction: 1
+  # flight length [s]
+  duration: 2.0
+  # settling window the error is measured over [s]
+  settle: 1.0
+  # checkpoint per engine ({engine: path}) flown in place of training one
+  checkpoints: {}
+  # recipes/dagger_bc.py overrides of every engine's run ({folder}: this experiment's runs/)
+  train: [stage=language, policy=mlp, context=latent, "data.classes=[plain]", train.epochs=1,
+    train.updates_per_epoch=3, eval.every=1, eval.duration=2, eval.final_duration=2,
+    eval.n_agents=8, env.fleets=2, "env.team_sizes=[8]", env.episode_seconds=3,
+    policy.hidden=32, policy.layers=2, data.prompts_per_class=2, data.val_prompts_per_class=1,
+    data.test_prompts_per_class=1, traces.k=1, buffer.batch_slices=2,
+    train.reader_pretrain_steps=5, logger.backend=csv, "traces.dir={folder}/traces"]
 delays:
   # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
   n_agents: 8

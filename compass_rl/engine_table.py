@@ -1,0 +1,262 @@
+"""The reasoning-engine experiment (``experiment=engines``): the paper's engine table and a
+cheaper linear-probe view, for every engine available here.
+
+* **COMPASS per engine** (the paper's Table II): for each engine, COMPASS with the MLP
+  backbone in place of MAST is trained by ``recipes/dagger_bc.py`` with the same overrides
+  and budget (``engines.train``), then flown as individual agents (N = 1) on cardinal
+  test-split prompts. Reported: the median settled heading error and its ratio to the first
+  engine's, the latency of one reasoning step (one robot), the weights' memory and the
+  prefix cache's memory per program.
+* **Linear probe**: a ridge head on the last layer's state at each wrapped prompt's last
+  token, fitted on cardinal training prompts of the plain class and scored on test-split
+  prompts of in-training templates, held-out templates and concepts; plus an ℓ sweep.
+
+Hub engines take part only when already in the local cache; the rest are listed as skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from compass_rl.corpus import build_corpus
+from compass_rl.dagger import command_for
+from compass_rl.evaluation import (EvalContext, Section, fly_policy, markdown_table, median,
+                                   reference_block, seeded_pick, write_csv)
+from compass_rl.plots import plt, save_figure
+
+CARDINALS = (0.0, 90.0, 180.0, 270.0)
+#: The training recipe the per-engine runs use (a source checkout's ``recipes/``).
+RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "dagger_bc.py"
+
+
+def cardinal_pick(prompts, per_direction: int, seed: int) -> list:
+    """``per_direction`` prompts of each cardinal heading (seeded)."""
+    out = []
+    for h in CARDINALS:
+        out += seeded_pick([p for p in prompts if p.heading == h], per_direction, seed)
+    return out
+
+
+def _layer_states(engine, prompts, *, batch: int = 16) -> torch.Tensor:
+    """``[L + 1, P, d]`` hidden state of every layer at each wrapped prompt's last token."""
+    from compass_rl.modules.reasoner import _left_pad
+
+    out = []
+    for start in range(0, len(prompts), batch):
+        ids = [engine.prompt_ids(p.text) for p in prompts[start:start + batch]]
+        tokens, mask = _left_pad(ids, max(len(i) for i in ids),
+                                 pad=engine.tokenizer.pad_token_id, device=engine.device)
+        with torch.no_grad():
+            hidden = engine.model(input_ids=tokens, attention_mask=mask,
+                                  output_hidden_states=True).hidden_states
+        out.append(torch.stack([h[:, -1].float() for h in hidden]))
+    return torch.cat(out, dim=1)
+
+
+def _bearing_head_error(train_x, train_h, test_x, test_h, ridge: float = 1e-2) -> np.ndarray:
+    """Fit a linear head z -> (cos θ, sin θ) on train (ridge least squares on standardised
+    z) and return the test errors [deg]."""
+    mean, std = train_x.mean(0), train_x.std(0).clamp_min(1e-3)
+    a = torch.cat([(train_x - mean) / std, torch.ones(len(train_x), 1)], dim=1).double()
+    rad = torch.tensor(np.radians(train_h), dtype=torch.float64)
+    y = torch.stack([rad.cos(), rad.sin()], dim=1)
+    w = torch.linalg.solve(a.T @ a + ridge * torch.eye(a.shape[1], dtype=torch.float64), a.T @ y)
+    b = torch.cat([(test_x - mean) / std, torch.ones(len(test_x), 1)], dim=1).double()
+    pred = b @ w
+    heading = np.degrees(np.arctan2(pred[:, 1].numpy(), pred[:, 0].numpy()))
+    return np.abs(np.mod(heading - np.asarray(test_h) + 180.0, 360.0) - 180.0)
+
+
+def probe_sets(corpus, s: dict, seed: int) -> tuple[list, dict[str, list]]:
+    """The probe's training prompts and its three test sets (cardinal headings only)."""
+    cardinal = [p for p in corpus.select(split="train", klass="plain") if p.heading in CARDINALS]
+    test = [p for p in corpus.select(split="test", klass="plain") if p.heading in CARDINALS]
+    concept = [p for p in corpus.select(split="test", klass="vague") if p.heading in CARDINALS]
+    k = s["test_prompts"]
+    return seeded_pick(cardinal, s["train_prompts"], seed), {
+        "in-training templates": seeded_pick([p for p in test if not p.heldout_template], k, seed),
+        "held-out templates": seeded_pick([p for p in test if p.heldout_template], k, seed),
+        "concept": seeded_pick(concept, k, seed)}
+
+
+def probe(engine, train, tests: dict[str, list], sweep: bool) -> tuple[dict, list | None]:
+    """Median probe errors per test set, and the ℓ sweep on the concept set."""
+    headings = [p.heading for p in train]
+    states = _layer_states(engine, train)
+    row, curve = {}, None
+    for name, prompts in tests.items():
+        test_states = _layer_states(engine, prompts)
+        truth = [p.heading for p in prompts]
+        row[name] = float(np.median(_bearing_head_error(states[-1], headings, test_states[-1],
+                                                        truth)))
+        if sweep and name == "concept":
+            curve = [(layer, float(np.median(_bearing_head_error(
+                states[layer], headings, test_states[layer], truth))))
+                for layer in range(1, states.shape[0])]
+    return row, curve
+
+
+def train_compass(ctx: EvalContext, name: str, folder: Path, overrides: list[str]) -> Path:
+    """The COMPASS checkpoint of engine ``name``: given in ``engines.checkpoints``, or
+    trained by the recipe into ``folder / name`` (a finished run is reused, a killed one
+    resumed); ``{folder}`` in an override stands for ``folder``. Raises RuntimeError with
+    the run's last line when training fails."""
+    given = (ctx.settings.get("checkpoints") or {}).get(name)
+    if given:
+        return Path(given)
+    run = folder / name
+    ckpt = run / "checkpoints" / "last.pt"
+    if (run / "metrics.json").is_file() and ckpt.is_file():
+        return ckpt
+    if not RECIPE.is_file():
+        raise ValueError(f"{RECIPE} is missing (an installed package without recipes/): pass "
+                         f"engines.checkpoints.{name}=<checkpoint> instead")
+    args = [sys.executable, str(RECIPE), f"engine={name}", f"out_dir={run}",
+            f"seed={ctx.seed}", "progress=false",
+            *(o.replace("{folder}", str(folder)) for o in overrides)]
+    if run.exists():
+        args.append("resume=true")
+    proc = subprocess.run(args, capture_output=True, text=True)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / f"{name}.log").write_text(proc.stderr)
+    if proc.returncode or not ckpt.is_file():
+        last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
+        raise RuntimeError(f"training on engine {name} failed ({folder / f'{name}.log'}): {last}")
+    return ckpt
+
+
+def step_latency(policy, repeats: int = 20) -> float:
+    """Median seconds of one reasoning step of one robot (the two loop tokens)."""
+    reasoner = policy.reasoner
+    f = policy.feedback.rest[None]  # f at rest, as at the first reasoning step
+    index = torch.zeros(1, dtype=torch.long)
+    times = []
+    with torch.no_grad():
+        for i in range(repeats + 3):
+            t0 = time.perf_counter()
+            reasoner.step(f, index)
+            if i >= 3:
+                times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def fly_engine(ctx: EvalContext, checkpoint: Path, prompts: list) -> dict:
+    """Fly ``checkpoint`` as individual agents on ``prompts``: errors, latency, memory."""
+    s = ctx.settings
+    schedules = [command_for(p) for p in prompts]
+    _, metrics, policy = fly_policy(ctx, "compass", schedules, n_agents=1,
+                                    duration=s["duration"], settle=s["settle"],
+                                    commands=[sc.commands[0] for sc in schedules],
+                                    checkpoint=str(checkpoint))
+    engine = policy.reasoner.engine
+    plan = policy.reasoner.cache.plan
+    return {"flights": len(prompts),
+            "median_error_deg": median(m["heading_error_deg"] for m in metrics),
+            "latency_ms": step_latency(policy) * 1e3,
+            "weights_gb": sum(t.numel() * t.element_size() for t in engine.model.parameters()) / 1e9,
+            "cache_mb_per_program": plan.slot_bytes / 1e6,
+            "dtype": str(engine.dtype).removeprefix("torch.")}
+
+
+def engines(ctx: EvalContext) -> Section:
+    """COMPASS-MLP per engine at N = 1 (the paper's engine table) and the linear probe."""
+    from compass_rl.engines import engine_config, make_engine
+
+    s = ctx.settings
+    out = ctx.folder("engines")
+    corpus = build_corpus(0)
+    train, tests = probe_sets(corpus, s, ctx.seed)
+    flights = cardinal_pick(corpus.select(split="test", klass="plain"), s["per_direction"],
+                            ctx.seed)
+    rows, skipped, sweep = [], [], None
+    for name in s["engines"]:
+        config = engine_config(name)
+        overrides = list(s["train"])
+        if config.kind == "pretrained":  # never download here: use what is cached
+            config = dataclasses.replace(config, local_files_only=True)
+            overrides.append("engine.local_files_only=true")
+        try:
+            engine = make_engine(config)
+        except (OSError, FileNotFoundError, ValueError) as err:
+            skipped.append(f"{name} ({str(err).splitlines()[0][:120]})")
+            continue
+        t0 = time.perf_counter()
+        errors, curve = probe(engine, train, tests, sweep=name == s["sweep_engine"])
+        row = {"engine": name, "ell": engine.ell, "d_lm": engine.hidden_size,
+               **{f"probe_{k}": v for k, v in errors.items()},
+               "probe_s_per_prompt": (time.perf_counter() - t0)
+               / (len(train) + sum(map(len, tests.values())))}
+        sweep = curve or sweep
+        del engine
+        try:
+            checkpoint = train_compass(ctx, name, out / "runs", overrides)
+            row.update(fly_engine(ctx, checkpoint, flights))
+        except (RuntimeError, ValueError) as err:
+            skipped.append(f"{name}, COMPASS ({str(err)[:160]})")
+        rows.append(row)
+    _relative(rows, "median_error_deg", "error_vs_ref")
+    _relative(rows, "probe_concept", "probe_concept_vs_ref")
+    write_csv(out / "engines.csv", rows)
+    if sweep:
+        write_csv(out / "ell_sweep.csv", [{"ell": a, "median_error_deg": b} for a, b in sweep])
+    _figure(rows, sweep, s["sweep_engine"], out / "engines.png")
+    return Section("engines", "Reasoning engines", _body(ctx, rows, skipped, train, tests,
+                                                         flights))
+
+
+def _relative(rows: list[dict], key: str, to: str) -> None:
+    ref = next((r.get(key) for r in rows if r.get(key) is not None), None)
+    for r in rows:
+        r[to] = r[key] / ref if ref and r.get(key) is not None else None
+
+
+def _figure(rows, sweep, sweep_engine, path) -> None:
+    fig, (ax, ax_s) = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True)
+    flown = [r for r in rows if r.get("median_error_deg") is not None]
+    ax.bar([r["engine"] for r in flown], [r["median_error_deg"] for r in flown])
+    ax.set_ylabel("COMPASS-MLP, N = 1: median error [deg]")
+    if sweep:
+        ax_s.plot(*zip(*sweep), "o-")
+        ax_s.set_title(f"probe ℓ sweep (concepts): {sweep_engine}")
+    ax_s.set_xlabel("ℓ (layer read)")
+    ax_s.set_ylabel("median probe error [deg]")
+    save_figure(fig, path)
+
+
+def _body(ctx, rows, skipped, train, tests, flights) -> str:
+    s = ctx.settings
+    get = lambda r, k: r.get(k)  # noqa: E731 - a missing cell prints as "-"
+    compass = markdown_table(
+        ["engine", "ℓ", "d_LM", "flights", "median error [deg]", "err. (v. ref)",
+         "latency / reasoning step", "weights", "prefix cache / program", "dtype"],
+        [[r["engine"], r["ell"], r["d_lm"], get(r, "flights"), get(r, "median_error_deg"),
+          get(r, "error_vs_ref"),
+          None if get(r, "latency_ms") is None else f"{r['latency_ms']:.0f} ms",
+          None if get(r, "weights_gb") is None else f"{r['weights_gb']:.2f} GB",
+          None if get(r, "cache_mb_per_program") is None else f"{r['cache_mb_per_program']:.1f} MB",
+          get(r, "dtype")] for r in rows])
+    names = list(tests)
+    probe_table = markdown_table(
+        ["engine", *(f"{n} [deg]" for n in names), "concept (v. ref)", "forward / prompt"],
+        [[r["engine"], *(r[f"probe_{n}"] for n in names), r["probe_concept_vs_ref"],
+          f"{r['probe_s_per_prompt'] * 1e3:.0f} ms"] for r in rows])
+    skipped_line = ("Not run: " + "; ".join(skipped) + ".\n\n") if skipped else ""
+    return (f"COMPASS with the MLP backbone in place of MAST, trained per engine by "
+            f"`recipes/dagger_bc.py` with the same settings ({' '.join(s['train'])}), flown "
+            f"as individual agents (N = 1) on {len(flights)} cardinal test-split prompts of "
+            f"the plain class, {s['duration']:g} s, settled over the last {s['settle']:g} s; "
+            f"the reference is the first engine. Latency: one reasoning step of one robot; "
+            f"memory: the LM's weights and one program's stored keys and values; on "
+            f"{ctx.hardware}.\n\n{compass}\n\n"
+            f"Linear probe (ridge) on the last layer's state at each wrapped prompt's last "
+            f"token, fitted on {len(train)} cardinal training prompts of the plain class, "
+            f"scored on test-split prompts ({', '.join(f'{n}: {len(p)}' for n, p in tests.items())}).\n\n"
+            f"{probe_table}\n\n![engines](engines/engines.png)\n\n"
+            + skipped_line + reference_block("engines"))
