@@ -18,8 +18,8 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The main job on the embedded default (engine=smollm2, 2 CPU cores; README "The demo" gives
-# the measured wall time), on the paper's seven training classes:
+# The main job on the embedded default (engine=smollm2, 2 CPU cores; docs/results.md gives
+# its wall time), on the paper's seven training classes:
 #   oracle    MAST on the true command (the upper bound of the language channel);
 #   reader    the reader variant (context=command): g and a 16-anchor reader on z (2000
 #             pretraining steps), the oracle's backbone frozen; its own row in the table, and

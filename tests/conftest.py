@@ -83,3 +83,13 @@ def smollm2_server(tmp_path_factory):
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
+
+
+MANUAL = [Path(__file__).resolve().parents[1] / "README.md",
+          *sorted((Path(__file__).resolve().parents[1] / "docs").glob("*.md"))]
+
+
+def manual_text() -> str:
+    """README.md and every docs/ page, one after the other (the commands the tests run are
+    looked up across all of them)."""
+    return "\n".join(p.read_text() for p in MANUAL)

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import manual_text
 from tensordict import TensorDict
 from test_training import recipe_args, run
 
@@ -134,7 +135,7 @@ def test_readme_ablation_commands_train_and_fly(tmp_path):
     """README "Baselines": the two ablation trainings, verbatim but tiny and short, then
     fly.py flies each checkpoint."""
     root = Path(__file__).resolve().parents[1]
-    block = re.search(r"## Baselines.*?```bash\n(.*?)```", (root / "README.md").read_text(),
+    block = re.search(r"## Baselines.*?```bash\n(.*?)```", manual_text(),
                       re.S).group(1)
     lines = [line.split() for line in block.splitlines() if line.strip()]
     assert [line[2].split("=")[1] for line in lines] == ["nocomm", "language_only"]

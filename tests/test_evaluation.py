@@ -8,6 +8,7 @@ import socket
 import sys
 
 import pytest
+from conftest import manual_text
 from test_training import ROOT, recipe_args, run
 
 from compass_rl import evaluation, experiments
@@ -142,7 +143,7 @@ def test_memory_is_estimated_before_a_flight():
 @pytest.mark.slow
 def test_readme_evaluation_commands_run(tiny_runs, tmp_path):
     """README "Evaluation", verbatim but on the tiny checkpoints and scale=tiny."""
-    readme = (ROOT / "README.md").read_text()
+    readme = manual_text()
     block = re.search(r"## Evaluation.*?```bash\n(.*?)```", readme, re.S).group(1)
     for k, line in enumerate(l for l in block.splitlines() if l.strip()):
         args = line.split()

@@ -9,6 +9,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from conftest import manual_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -208,8 +209,8 @@ def test_lm_latent_benchmark_runs_on_tiny():
 
 
 def test_readme_python_blocks_run(tmp_path):
-    """Every ```python block of the README runs as written."""
-    readme = (ROOT / "README.md").read_text()
+    """Every ```python block of the README and of docs/ runs as written."""
+    readme = manual_text()
     blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
     assert len(blocks) >= 2
     for block in blocks:
@@ -220,7 +221,7 @@ def test_readme_python_blocks_run(tmp_path):
 
 
 def test_readme_trace_commands_run(tmp_path):
-    readme = (ROOT / "README.md").read_text()
+    readme = manual_text()
     lines = [l for l in readme.splitlines() if l.startswith(("python recipes/generate_traces.py",
                                                              "python -m compass_rl.traces"))]
     assert len(lines) == 3
@@ -249,3 +250,10 @@ def test_mast_scaling_benchmark_runs_small():
     # the paths agree: the max abs difference column (float32) is at float32 rounding
     row = next(line for line in lines if line.startswith("| 300 |"))
     assert float(row.strip("|").split("|")[9]) < 1e-4
+
+
+def test_readme_is_a_short_manual_and_links_every_docs_page():
+    readme = (ROOT / "README.md").read_text()
+    assert len(readme.splitlines()) <= 200
+    for page in sorted((ROOT / "docs").glob("*.md")):
+        assert f"(docs/{page.name})" in readme, page.name

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import manual_text
 from test_training import ROOT, recipe_args, run
 
 from compass_rl import keys
@@ -82,8 +83,8 @@ def test_two_worker_collector_fills_whole_relabelled_episodes(prompts, tmp_path)
 def test_readme_scale_out_commands_run(tmp_path):
     """README "Scaling out", verbatim but on the tiny engine, small and short; the
     multi-worker run then resumes from its checkpoint."""
-    readme = (ROOT / "README.md").read_text()
-    block = re.search(r"### Scaling out.*?```bash\n(.*?)```", readme, re.S).group(1)
+    readme = manual_text()
+    block = re.search(r"## Scaling out.*?```bash\n(.*?)```", readme, re.S).group(1)
     lines = [line.split() for line in block.splitlines() if line.strip()]
     assert [line[0] for line in lines] == ["python", "torchrun"]
     torchrun = str(Path(sys.executable).with_name("torchrun"))

@@ -18,7 +18,7 @@ stage: language
 # variant: z -> the reader's estimate of the commanded velocity -> a backbone of the oracle's
 # shape)
 context: latent
-# checkpoint of an earlier stage to start from (weights only; an empty policy.encoder_hidden
+# checkpoint of another stage to start from (weights only; an empty policy.encoder_hidden
 # takes its input MLP's widths); null: fresh weights
 init_from: null
 # continue this run (out_dir) from its newest readable checkpoint (none yet: start it)
@@ -64,7 +64,7 @@ traces:
     top_p: 0.95
     # top-k cut (paper: 20)
     top_k: 20
-    # thinking length in tokens (paper: 160; 0: no thinking, measured best for SmolLM2-135M)
+    # thinking length in tokens (paper: 160; 0: no thinking, the default for SmolLM2-135M, see docs/results.md)
     max_new_tokens: 0
 
 prefix_cache:
@@ -96,15 +96,15 @@ env:
 dagger:
   # beta of the first epoch (1: the expert flies)
   start: 1.0
-  # factor applied to beta after a validation the learner passes (0.7: the learner flew
-  # alone only in the last epochs and never learned to answer crowding, measured)
+  # factor applied to beta after a validation the learner passes (a slower decay leaves the
+  # learner too few epochs flying alone to learn to answer crowding: docs/training.md)
   decay: 0.5
   # lowest beta
   minimum: 0.0
   # median settled heading error [deg] the learner must reach alone to lower beta
   keep_up_heading_deg: 10.0
-  # fragments the learner may have (median) to lower beta (4 kept beta at 1 for 40 epochs;
-  # the learner must fly its own splits to be relabelled on them)
+  # fragments the learner may have (median) to lower beta (the learner must fly its own
+  # splits to be relabelled on them)
   keep_up_fragments: 16
 
 buffer:
@@ -120,7 +120,7 @@ train:
   epochs: 30
   # gradient updates per epoch
   updates_per_epoch: 25
-  # AdamW learning rate, cosine-annealed to 0 (paper: 1e-4; 1e-3 fits the CPU budget, measured)
+  # AdamW learning rate, cosine-annealed to 0 (paper: 1e-4; 1e-3 fits the CPU budget)
   lr: 1.0e-3
   # AdamW weight decay (paper: 1e-4)
   weight_decay: 1.0e-4
@@ -134,7 +134,7 @@ train:
   # AdamW learning rate of the feedback adapter psi (cosine-annealed like train.lr)
   feedback_lr: 1.0e-5
   # text whose last token's embedding f rests at: f = rest + psi(pi), and f = rest in the
-  # language stage ("": 0, the paper's psi; f = 0 is singular for the LM's RMSNorm, measured)
+  # language stage ("": 0, the paper's psi; f = 0 is a singular point of the LM's RMSNorm)
   feedback_rest: "."
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256

@@ -44,7 +44,7 @@ fleets: 1
 seed: 0
 # folder for metrics.json and headline.png
 out_dir: outputs/fly/${now:%Y-%m-%d_%H-%M-%S}
-# replace an earlier flight in out_dir; false: refuse to fly into it
+# replace a flight already in out_dir; false: refuse to fly into it
 overwrite: false
 # show a progress bar
 progress: true
