@@ -9,7 +9,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
-from conftest import manual_text
+from conftest import MANUAL, manual_text
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -257,3 +257,11 @@ def test_readme_is_a_short_manual_and_links_every_docs_page():
     assert len(readme.splitlines()) <= 200
     for page in sorted((ROOT / "docs").glob("*.md")):
         assert f"(docs/{page.name})" in readme, page.name
+
+
+def test_manual_speaks_of_the_product_not_its_history():
+    history = re.compile(r"\b(earlier|today'?s?|used to|the old|no longer|work items?|"
+                         r"previous (run|demo|session)s?)\b", re.I)
+    for path in MANUAL:
+        for k, line in enumerate(path.read_text().splitlines(), 1):
+            assert not history.search(line), f"{path.name}:{k}: {line.strip()}"
