@@ -58,16 +58,24 @@ def expert_acceleration(pos: torch.Tensor, vel: torch.Tensor, target_vel: torch.
     return clip_norm(align + track + cohesion + repulsion, a_max)
 
 
-#: Named expert gains, one yaml each under ``recipes/config/expert/`` (``expert=<name>``):
+#: Named expert gains, one yaml each under ``compass_rl/conf/expert/`` (``expert=<name>`` in
+#: every recipe):
 #: ``paper``, the paper's centralised oracle; ``neighbour``, the neighbour-only expert whose
 #: every term a robot observes at r_c (no centroid pull; alignment to the neighbours' mean
 #: within 4 m; repulsion range 3.5 m). A decentralised student cannot see the fleet's centroid
 #: or mean velocity, so it learns the neighbour-only expert exactly and the paper's only on
-#: average (README "The demo" has the measurements).
+#: average (docs/results.md has the measurements).
 EXPERTS: dict[str, ExpertConfig] = {
     "paper": ExpertConfig(),
     "neighbour": ExpertConfig(k_cohesion=0.0, d_repulsion=3.5, local_radius=4.0),
 }
+
+
+def expert_config_from(mapping: dict) -> ExpertConfig:
+    """The gains of an ``expert`` config group entry (its ``name`` is the yaml's label)."""
+    from compass_rl.flight import dataclass_from_mapping
+
+    return dataclass_from_mapping(ExpertConfig, {k: v for k, v in mapping.items() if k != "name"})
 
 
 class CentralizedExpert(TensorDictModuleBase):

@@ -23,7 +23,8 @@ from tqdm.auto import tqdm
 
 from compass_rl.checkpoint import (RunCheckpoints, load_buffer, load_checkpoint, rng_state,
                                    save_buffer, save_checkpoint, set_rng_state)
-from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.config import EnvConfig
+from compass_rl.expert import expert_config_from
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector,
                                MultiProcessDAggerCollector, make_buffer)
@@ -53,7 +54,8 @@ from compass_rl.training import (balance_classes, build_policy, calibrate_reason
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     keep_freed_memory()
-    # config
+    # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
+    OmegaConf.resolve(cfg)
     t_start = time.time()
     check_counts(cfg)
     if cfg.stage not in STAGES:
@@ -83,8 +85,7 @@ def main(cfg: DictConfig) -> None:
     policy_settings = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "name"}
     env_keys = {"dt": cfg.env.dt, "a_max": cfg.env.a_max, "r_c": cfg.env.r_c,
                 "density": cfg.env.density, "init_speed": cfg.env.init_speed}
-    expert_config = dataclass_from_mapping(
-        ExpertConfig, {k: v for k, v in OmegaConf.to_container(cfg.expert).items() if k != "name"})
+    expert_config = expert_config_from(OmegaConf.to_container(cfg.expert, resolve=True))
     beta = BetaSchedule(dataclass_from_mapping(BetaConfig, OmegaConf.to_container(cfg.dagger)))
     corpus = build_corpus(cfg.data.corpus_seed)
     classes = list(cfg.data.classes)

@@ -21,7 +21,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
-from compass_rl.config import ExpertConfig
+from compass_rl.expert import expert_config_from
 from compass_rl.errors import one_line_errors
 from compass_rl.evaluation import EvalContext, no_data_message
 from compass_rl.experiments import EXPERIMENTS
@@ -35,7 +35,8 @@ from compass_rl.precision import keep_freed_memory
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     keep_freed_memory()
-    # config
+    # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
+    OmegaConf.resolve(cfg)
     names = list(EXPERIMENTS) if cfg.experiment == "all" else [str(cfg.experiment)]
     unknown = [n for n in names if n not in EXPERIMENTS]
     if unknown:
@@ -65,8 +66,8 @@ def main(cfg: DictConfig) -> None:
                       baselines=dict(OmegaConf.to_container(cfg.baselines)), llm_config=llm,
                       llm_max_agents=int(cfg.llm.max_agents),
                       env=dict(OmegaConf.to_container(cfg.env)),
-                      expert_config=dataclass_from_mapping(ExpertConfig,
-                                                           OmegaConf.to_container(cfg.expert)),
+                      expert_config=expert_config_from(
+                          OmegaConf.to_container(cfg.expert, resolve=True)),
                       settings={}, seed=int(cfg.seed), hardware=str(cfg.hardware),
                       progress=bool(cfg.progress))
 

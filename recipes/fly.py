@@ -16,7 +16,8 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.config import EnvConfig
+from compass_rl.expert import expert_config_from
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
@@ -34,7 +35,8 @@ from compass_rl.training import load_trained_policy
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     keep_freed_memory()
-    # config
+    # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
+    OmegaConf.resolve(cfg)
     if cfg.llm.api_key_env and looks_like_a_key(str(cfg.llm.api_key_env)):  # before recording it
         raise SystemExit("llm.api_key_env looks like an API key, not the name of an environment "
                          "variable (the value is not shown): pass the variable's name")
@@ -47,7 +49,7 @@ def main(cfg: DictConfig) -> None:
     env_config = dataclass_from_mapping(EnvConfig, {
         **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": cfg.fleets,
         "seed": cfg.seed})
-    expert_config = dataclass_from_mapping(ExpertConfig, OmegaConf.to_container(cfg.expert))
+    expert_config = expert_config_from(OmegaConf.to_container(cfg.expert, resolve=True))
     schedule = make_schedule(command=read_command(cfg.command, cfg.command_file),
                              heading=cfg.heading, speed=cfg.speed, switch_to=cfg.switch_to,
                              switch_at=cfg.switch_at)

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import pytest
 import torch
-import yaml
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from compass_rl.keys import ACTION, PI
@@ -197,7 +198,9 @@ def test_feedback_adapter_reads_the_same_pi():
 
 @pytest.mark.parametrize("path", sorted(POLICY_YAMLS.glob("*.yaml")), ids=lambda p: p.stem)
 def test_policy_yaml_builds_the_registered_defaults(path):
-    mapping = yaml.safe_load(path.read_text())
+    with initialize_config_dir(config_dir=str(POLICY_YAMLS.parent), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc", overrides=[f"policy={path.stem}"])
+    mapping = OmegaConf.to_container(cfg.policy, resolve=True)
     name = mapping.pop("name")
     assert name == path.stem and name in BACKBONES
     assert backbone_config(name, mapping) == BACKBONES[name]()

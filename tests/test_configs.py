@@ -11,11 +11,14 @@ from compass_rl.expert import EXPERTS
 from compass_rl.flight import dataclass_from_mapping
 from compass_rl.modules import BACKBONES
 
-CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config"
-YAMLS = sorted(CONFIG.rglob("*.yaml"))
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "recipes" / "config"
+#: The config groups every recipe shares (hydra search path pkg://compass_rl.conf).
+SHARED = ROOT / "compass_rl" / "conf"
+YAMLS = sorted([*CONFIG.rglob("*.yaml"), *SHARED.rglob("*.yaml")])
 
 
-@pytest.mark.parametrize("path", YAMLS, ids=lambda p: str(p.relative_to(CONFIG)))
+@pytest.mark.parametrize("path", YAMLS, ids=lambda p: str(p.relative_to(ROOT)))
 def test_every_yaml_key_has_a_comment_above(path):
     lines = path.read_text().splitlines()
     for k, line in enumerate(lines):
@@ -42,7 +45,8 @@ def test_paper_scale_config_composes():
                                             ("policy", set(BACKBONES)),
                                             ("expert", set(EXPERTS))])
 def test_config_groups_offer_the_registered_choices(group, choices):
-    assert {p.stem for p in (CONFIG / group).glob("*.yaml")} == choices
+    folder = SHARED / group if (SHARED / group).is_dir() else CONFIG / group
+    assert {p.stem for p in folder.glob("*.yaml")} == choices
     for choice in choices:
         with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
             cfg = compose(config_name="dagger_bc", overrides=[f"{group}={choice}"])
@@ -55,3 +59,23 @@ def test_expert_yaml_holds_the_registered_gains(name):
         cfg = compose(config_name="dagger_bc", overrides=[f"expert={name}"])
     gains = {k: v for k, v in cfg.expert.items() if k != "name"}
     assert dataclass_from_mapping(ExpertConfig, gains) == EXPERTS[name]
+
+
+@pytest.mark.parametrize("config_dir, name", [(CONFIG, "dagger_bc"), (CONFIG / "flight", "fly"),
+                                              (CONFIG / "evaluate", "evaluate")])
+@pytest.mark.parametrize("expert", sorted(EXPERTS))
+def test_every_recipe_takes_the_expert_group(config_dir, name, expert):
+    with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
+        cfg = compose(config_name=name, overrides=[f"expert={expert}"])
+    gains = {k: v for k, v in cfg.expert.items() if k != "name"}
+    assert dataclass_from_mapping(ExpertConfig, gains) == EXPERTS[expert]
+
+
+def test_the_communication_radius_has_one_source():
+    """policy.r_c and the neighbour expert's radius follow env.r_c."""
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        for policy in ("mast", "gnn", "mlp"):
+            cfg = compose(config_name="dagger_bc", overrides=[f"policy={policy}", "env.r_c=6"])
+            assert cfg.policy.r_c == 6 and cfg.expert.local_radius == 6
+        cfg = compose(config_name="dagger_bc", overrides=["policy=nocomm", "env.r_c=6"])
+        assert cfg.policy.r_c == 0  # the ablation's radius is its own

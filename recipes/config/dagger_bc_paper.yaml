@@ -1,7 +1,8 @@
 # The paper's scale, for a GPU: python recipes/dagger_bc.py --config-name dagger_bc_paper
 defaults:
   # everything else as dagger_bc.yaml
-  - dagger_bc
+  - base/dagger_bc@_here_
+  - override hydra/job_logging: stdout
   # the paper's reasoning engine, read at ell = 27
   - override engine: qwen3-1.7b
   # the paper's centralised oracle
@@ -53,3 +54,8 @@ train:
 engine:
   # the GPU when there is one (the env, backbone, reader and psi follow the LM)
   device: auto
+
+hydra:
+  # shared config groups (expert/) shipped with the package
+  searchpath:
+    - pkg://compass_rl.conf

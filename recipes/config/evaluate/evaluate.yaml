@@ -1,6 +1,9 @@
 # The paper's experiments: python recipes/evaluate.py experiment=<name> checkpoint=<path>
 #   experiment=all runs every one and writes report.md; scale=paper gives the paper's sizes.
 defaults:
+  # the expert flown beside COMPASS: paper (the paper's centralised oracle) | neighbour (the
+  # neighbour-only expert, the one training imitates by default)
+  - expert: paper
   # sizes, trials and durations per experiment: cpu (this machine) | paper | tiny (smoke tests)
   - scale: cpu
   - override hydra/job_logging: stdout
@@ -62,25 +65,10 @@ env:
   # initial velocity components uniform in [-init_speed, init_speed] [m/s]
   init_speed: 5.0
 
-expert:
-  # alignment gain [1/s]
-  k_align: 1.0
-  # tracking gain [1/s]
-  k_track: 1.0
-  # cohesion pull at the nominal rim [m/s^2]
-  k_cohesion: 0.25
-  # peak repulsion [m/s^2]
-  k_repulsion: 6.0
-  # repulsion range [m]
-  d_repulsion: 3.0
-  # density of the nominal fleet radius [robots per m^2]
-  density: 0.25
-  # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
-  cohesion_radius: 0.0
-  # neighbourhood of the alignment and cohesion means [m] (0: the fleet, the paper)
-  local_radius: 0.0
-
 hydra:
+  # shared config groups (expert/) shipped with the package
+  searchpath:
+    - pkg://compass_rl.conf
   run:
     # the output folder is out_dir; hydra writes no file into it (output_subdir: null,
     # job logging to stdout only)

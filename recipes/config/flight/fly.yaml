@@ -3,6 +3,9 @@
 # Every key can be overridden on the command line: python recipes/fly.py n_agents=1024 command="go east"
 
 defaults:
+  # the expert policy=expert flies: paper (the paper's centralised oracle) | neighbour (the
+  # neighbour-only expert, the one training imitates by default)
+  - expert: paper
   - override hydra/job_logging: stdout
   - _self_
 
@@ -67,24 +70,6 @@ env:
   # torch device of the simulation
   device: cpu
 
-expert:
-  # alignment gain toward the fleet mean velocity [1/s]
-  k_align: 1.0
-  # tracking gain toward the commanded velocity [1/s]
-  k_track: 1.0
-  # cohesion pull toward the centroid at the nominal rim [m/s^2]
-  k_cohesion: 0.25
-  # peak repulsion between close robots [m/s^2]
-  k_repulsion: 6.0
-  # repulsion range [m]
-  d_repulsion: 3.0
-  # density that sets the nominal fleet radius [robots per m^2]
-  density: 0.25
-  # cohesion only for robots with a neighbour within this radius [m] (0: all, the paper)
-  cohesion_radius: 0.0
-  # neighbourhood of the alignment and cohesion means [m] (0: the fleet, the paper)
-  local_radius: 0.0
-
 llm:
   # OpenAI-compatible endpoint (a local `transformers serve`, or a hosted provider)
   base_url: http://127.0.0.1:8000/v1
@@ -114,6 +99,9 @@ llm:
   decimals: 1
 
 hydra:
+  # shared config groups (expert/) shipped with the package
+  searchpath:
+    - pkg://compass_rl.conf
   run:
     # the output folder is out_dir; hydra writes no file into it (output_subdir: null,
     # job logging to stdout only)

@@ -6,7 +6,7 @@ hidden: 256
 # communication rounds (layers); every robot sees L hops
 layers: 4
 # communication radius [m] (paper: 4); 0: each robot sees only itself (no-communication ablation)
-r_c: 4.0
+r_c: ${env.r_c}
 # neighbours a robot listens to, nearest first, itself included (sparse path: O(N k) memory)
 max_neighbors: 32
 # neighbour structure: auto | dense (N x N) | sparse (neighbour lists) | block (dense attention

@@ -17,5 +17,5 @@ d_repulsion: 3.5
 density: 0.25
 # cohesion only for robots with a neighbour within this radius [m] (0: all)
 cohesion_radius: 0.0
-# neighbourhood of the alignment mean [m] (the student's r_c)
-local_radius: 4.0
+# neighbourhood of the alignment mean [m]: the student's communication radius
+local_radius: ${env.r_c}
