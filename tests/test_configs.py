@@ -79,3 +79,15 @@ def test_the_communication_radius_has_one_source():
             assert cfg.policy.r_c == 6 and cfg.expert.local_radius == 6
         cfg = compose(config_name="dagger_bc", overrides=["policy=nocomm", "env.r_c=6"])
         assert cfg.policy.r_c == 0  # the ablation's radius is its own
+
+
+@pytest.mark.parametrize("preset", ["tiny", "paper"])
+def test_scale_presets_override_the_cpu_sizes(preset):
+    """A preset names only what differs from cpu.yaml, and composes to the same keys."""
+    text = (CONFIG / "evaluate" / "scale" / f"{preset}.yaml").read_text()
+    assert "  - cpu\n" in text
+    with initialize_config_dir(config_dir=str(CONFIG / "evaluate"), version_base="1.3"):
+        cpu = compose(config_name="evaluate", overrides=["scale=cpu"]).scale
+        other = compose(config_name="evaluate", overrides=[f"scale={preset}"]).scale
+    assert {k: set(v) for k, v in cpu.items()} == {k: set(v) for k, v in other.items()}
+    assert text.count("\n") < (CONFIG / "evaluate" / "scale" / "cpu.yaml").read_text().count("\n")

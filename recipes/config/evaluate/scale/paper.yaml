@@ -1,11 +1,12 @@
 # The paper's sizes, trials and durations (a GPU machine).
+defaults:
+  # every setting not given here: the cpu sizes
+  - cpu
+  - _self_
+
 scalability:
   # team sizes
   sizes: [8, 16, 32, 64, 128, 256, 512, 1024]
-  # flight length [s]
-  duration: 30.0
-  # metrics over the last settle seconds
-  settle: 15.0
   # fleets per N
   trials: 1
 centralized_llm:
@@ -16,8 +17,6 @@ centralized_llm:
   # flight length [s]
   duration: 30.0
 diversity:
-  # commanded heading of the vague phrasings [deg]
-  heading: 90
   # team sizes
   sizes: [8, 16, 32, 64, 128]
   # trials per N
@@ -27,30 +26,12 @@ diversity:
   # settled window [s]
   settle: 15.0
 generalization:
-  # classes whose test prompts are flown (null: those the checkpoint trained on)
-  classes: null
-  # flights per cardinal direction and category
-  per_direction: 4
-  # robots
-  n_agents: 64
-  # flight length [s]
-  duration: 30.0
   # settled window [s]
   settle: 15.0
 stop_switch:
-  # time of the switch to "stop" [s]
-  switch_at: 15.0
-  # robots
-  n_agents: 64
   # trials
   trials: 10
-  # flight length [s]
-  duration: 30.0
-  # residual drift over the last settle seconds
-  settle: 5.0
 rose16:
-  # robots
-  n_agents: 64
   # flight length [s]
   duration: 60.0
   # settled window [s]
@@ -66,26 +47,9 @@ engines:
   train_prompts: 256
   # test-split prompts per probe test set (in-training templates, held-out templates, concepts)
   test_prompts: 128
-  # COMPASS-MLP flights per cardinal direction (N = 1, test-split plain prompts)
-  per_direction: 4
-  # flight length [s]
-  duration: 20.0
-  # settling window the error is measured over [s]
-  settle: 10.0
-  # checkpoint per engine ({engine: path}) flown in place of training one
-  checkpoints: {}
-  # recipes/dagger_bc.py overrides of every engine's run ({folder}: this experiment's runs/);
-  # every engine gets the same recipe and budget
-  train: [stage=language, policy=mlp, context=latent, "data.classes=[plain]",
-    data.prompts_per_class=64, "env.team_sizes=[8]", env.fleets=4, train.epochs=6,
-    train.updates_per_epoch=25, train.reader_pretrain_steps=500, data.test_prompts_per_class=8]
 delays:
   # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
   n_agents: 256
-  # message delays k [control steps]
-  delays: [0, 1, 2, 5, 10]
-  # message loss probabilities p
-  losses: [0.0, 0.1, 0.3, 0.5, 0.8]
   # fleets per setting
   trials: 4
   # flight length [s]

@@ -1,4 +1,9 @@
 # Smoke-test sizes (engine=tiny checkpoints): every experiment end to end in seconds.
+defaults:
+  # every setting not given here: the cpu sizes
+  - cpu
+  - _self_
+
 scalability:
   # team sizes
   sizes: [4, 8]
@@ -16,8 +21,6 @@ centralized_llm:
   # flight length [s]
   duration: 1.0
 diversity:
-  # commanded heading of the vague phrasings [deg]
-  heading: 90
   # team sizes
   sizes: [4, 8]
   # trials per N
@@ -27,8 +30,6 @@ diversity:
   # settled window [s]
   settle: 1.0
 generalization:
-  # classes whose test prompts are flown (null: those the checkpoint trained on)
-  classes: null
   # flights per cardinal direction and category
   per_direction: 1
   # robots
@@ -72,8 +73,6 @@ engines:
   duration: 2.0
   # settling window the error is measured over [s]
   settle: 1.0
-  # checkpoint per engine ({engine: path}) flown in place of training one
-  checkpoints: {}
   # recipes/dagger_bc.py overrides of every engine's run ({folder}: this experiment's runs/)
   train: [stage=language, policy=mlp, context=latent, "data.classes=[plain]", train.epochs=1,
     train.updates_per_epoch=3, eval.every=1, eval.duration=2, eval.final_duration=2,
