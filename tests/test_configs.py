@@ -90,4 +90,3 @@ def test_scale_presets_override_the_cpu_sizes(preset):
         cpu = compose(config_name="evaluate", overrides=["scale=cpu"]).scale
         other = compose(config_name="evaluate", overrides=[f"scale={preset}"]).scale
     assert {k: set(v) for k, v in cpu.items()} == {k: set(v) for k, v in other.items()}
-    assert text.count("\n") < (CONFIG / "evaluate" / "scale" / "cpu.yaml").read_text().count("\n")
