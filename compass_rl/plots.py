@@ -88,6 +88,62 @@ def headline_figure(traj: Trajectory, *, r_c: float = 4.0, title: str = "",
     return fig
 
 
+def flight_animation(traj: Trajectory, path: str | Path, *, r_c: float = 4.0, title: str = "",
+                     fps: int = 10, every: int = 2) -> Path:
+    """A GIF of the flight (matplotlib's Pillow writer, no new dependency): the fleet and its
+    communication graph, robots coloured by speed, the centre-of-mass path so far, and the
+    commanded heading as an arrow. One frame per ``every`` states, ``fps`` frames per second;
+    written atomically.
+    """
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    path = Path(path)
+    frames = list(range(0, traj.pos.shape[0], max(1, every)))
+    speed = np.linalg.norm(traj.vel, axis=-1)
+    com = traj.pos.mean(axis=1)
+    lo, hi = traj.pos.reshape(-1, 2).min(0) - 2, traj.pos.reshape(-1, 2).max(0) + 2
+    fig, ax = plt.subplots(figsize=(6, 6), constrained_layout=True)
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x, east [m]")
+    ax.set_ylabel("y, north [m]")
+    edges = ax.add_collection(LineCollection([], colors="0.7", linewidths=0.3))
+    size = max(2.0, 40.0 / np.sqrt(traj.pos.shape[1]))
+    dots = ax.scatter(traj.pos[0, :, 0], traj.pos[0, :, 1], s=size, c=speed[0], cmap="viridis",
+                      vmin=0.0, vmax=max(float(speed.max()), 1e-6), zorder=3)
+    fig.colorbar(dots, ax=ax, shrink=0.7, label="speed [m/s]")
+    (trail,) = ax.plot([], [], color="red", linewidth=1.2, zorder=4)
+    label = ax.set_title(title)
+    arrow = [None]
+
+    def draw(k):
+        edges.set_segments(_graph_segments(traj.pos[k], r_c))
+        dots.set_offsets(traj.pos[k])
+        dots.set_array(speed[k])
+        trail.set_data(com[: k + 1, 0], com[: k + 1, 1])
+        if arrow[0] is not None:
+            arrow[0].remove()
+            arrow[0] = None
+        heading, target = traj.target_heading[k], traj.target_speed[k]
+        if np.isfinite(heading) and target > 0:
+            h = np.radians(heading)
+            arrow[0] = ax.annotate("", xy=(com[k, 0] + 6 * np.sin(h), com[k, 1] + 6 * np.cos(h)),
+                                   xytext=(com[k, 0], com[k, 1]), zorder=5,
+                                   arrowprops={"arrowstyle": "->", "color": "tab:green"})
+        label.set_text(f"{title}  t = {k * traj.dt:.1f} s  commanded "
+                       f"{_heading_text(heading)}, {target:.1f} m/s")
+        return dots, edges, trail
+
+    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    anim.save(tmp, writer=PillowWriter(fps=fps))
+    tmp.replace(path)
+    plt.close(fig)
+    return path
+
+
 def _heading_text(heading) -> str:
     return "stop" if heading is None or not np.isfinite(heading) else f"{float(heading):.0f}°"
 

@@ -26,7 +26,7 @@ from compass_rl.flight import (FlightSetup, dataclass_from_mapping, earlier_flig
 from compass_rl.io import write_json_atomic, write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
 from compass_rl.metrics import Trajectory
-from compass_rl.plots import headline_figure, save_figure
+from compass_rl.plots import flight_animation, headline_figure, save_figure
 from compass_rl.precision import keep_freed_memory
 from compass_rl.training import load_trained_policy
 
@@ -93,9 +93,13 @@ def main(cfg: DictConfig) -> None:
     save_figure(headline_figure(traj, r_c=env_config.r_c,
                                 title=f"{name}: \"{command.text}\", N = {env_config.n_agents}"),
                 out_dir / "headline.png")
+    if cfg.animate:
+        flight_animation(traj, out_dir / "flight.gif", r_c=env_config.r_c,
+                         title=f"{name}: \"{command.text}\"")
     # shutdown
     env.close()
-    print(f"wrote {out_dir / 'metrics.json'} and {out_dir / 'headline.png'}", file=sys.stderr)
+    print(f"wrote {out_dir / 'metrics.json'} and {out_dir / 'headline.png'}"
+          + (f" and {out_dir / 'flight.gif'}" if cfg.animate else ""), file=sys.stderr)
     print(json.dumps(summary))
 
 

@@ -265,3 +265,15 @@ def test_manual_speaks_of_the_product_not_its_history():
     for path in MANUAL:
         for k, line in enumerate(path.read_text().splitlines(), 1):
             assert not history.search(line), f"{path.name}:{k}: {line.strip()}"
+
+
+def test_fly_animate_writes_a_gif_of_the_flight(tmp_path):
+    proc = subprocess.run([sys.executable, "recipes/fly.py", "policy=expert", "n_agents=8",
+                           "duration=2", "animate=true", "progress=false", f"out_dir={tmp_path}"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    from PIL import Image
+
+    with Image.open(tmp_path / "flight.gif") as gif:
+        assert gif.n_frames == 11  # 21 states, one frame per 2
+        assert gif.size[0] > 300

@@ -49,6 +49,8 @@ seed: 0
 out_dir: outputs/fly/${now:%Y-%m-%d_%H-%M-%S}
 # replace a flight already in out_dir; false: refuse to fly into it
 overwrite: false
+# also write flight.gif: the fleet, its graph, speeds and the COM path over time (fleet 0)
+animate: false
 # show a progress bar
 progress: true
 
