@@ -71,6 +71,12 @@ class LanguageFlockingEnv(EnvBase):
         """Robots per fleet."""
         return self.config.n_agents
 
+    @property
+    def group_map(self) -> dict[str, list[str]]:
+        """TorchRL's multi-agent group map, as ``VmasEnv`` and BenchMARL read it: one group,
+        ``"agents"``, holding ``agent_0 ... agent_{N-1}`` (stacked along the group's dim)."""
+        return {keys.AGENTS: [f"agent_{i}" for i in range(self.config.n_agents)]}
+
     def _make_specs(self) -> None:
         B, N, dev = self.config.batch_size, self.config.n_agents, self.device
         agents = Composite(

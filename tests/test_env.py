@@ -233,3 +233,10 @@ def test_per_fleet_schedules_command_each_fleet_its_own_prompt():
     assert env.reset()["agents", "target_speed"].eq(0).all()
     with pytest.raises(TypeError, match="one per fleet"):
         env.set_schedule([east])
+
+
+def test_group_map_names_every_robot_of_the_agents_group(small_env):
+    group_map = small_env.group_map
+    assert list(group_map) == ["agents"] and len(group_map["agents"]) == small_env.n_agents
+    # the group's entries are stacked over exactly those robots
+    assert small_env.observation_spec["agents"].shape[-1] == len(group_map["agents"])
