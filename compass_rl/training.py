@@ -316,8 +316,11 @@ def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
     return sorted(set(own) - set(taken))
 
 
-def make_logger(backend: str, *, out_dir: Path, project: str):
-    """torchrl's CSV or wandb logger (wandb offline unless configured), or None."""
+def make_logger(backend: str, *, out_dir: Path, project: str, run_id: str | None = None):
+    """torchrl's CSV or wandb logger (wandb offline unless configured), or None.
+
+    ``run_id``: the wandb run to continue (a resumed run's, from its checkpoint); None starts
+    a new one. :func:`logger_run_id` gives the id to store."""
     if backend in ("none", "", None):
         return None
     if backend == "csv":
@@ -328,8 +331,15 @@ def make_logger(backend: str, *, out_dir: Path, project: str):
         from torchrl.record.loggers.wandb import WandbLogger
 
         return WandbLogger(exp_name=out_dir.name, save_dir=str(out_dir), project=project,
-                           offline=os.environ.get("WANDB_MODE", "offline") == "offline")
+                           offline=os.environ.get("WANDB_MODE", "offline") == "offline",
+                           id=run_id, resume="allow" if run_id else None)
     raise ValueError(f"logger.backend={backend!r} is unknown: choose csv, wandb or none")
+
+
+def logger_run_id(logger) -> str | None:
+    """The wandb run id of ``logger`` (kept in every checkpoint; None for other loggers)."""
+    experiment = getattr(logger, "experiment", None)
+    return getattr(experiment, "id", None) if type(logger).__name__ == "WandbLogger" else None
 
 
 def load_trained_policy(path: str | Path, *, commands, progress: bool = False,

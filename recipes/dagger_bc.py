@@ -47,7 +47,7 @@ from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
                                  evaluate, held_out_flights, init_weights_from, load_programs,
-                                 make_logger, pretrain_reader)
+                                 logger_run_id, make_logger, pretrain_reader)
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="dagger_bc")
@@ -254,7 +254,8 @@ def main(cfg: DictConfig) -> None:
                                   done=start_epoch * cfg.train.updates_per_epoch)
         if main_rank:
             print(f"resumed {out_dir} at epoch {start_epoch}", file=sys.stderr)
-    logger = (make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project)
+    logger = (make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project,
+                          run_id=(resumed or {}).get("wandb_run_id"))
               if main_rank else None)
     if logger is not None and resumed is None:
         logger.log_hparams(flat_config(OmegaConf.to_container(cfg, resolve=True)))
@@ -283,7 +284,8 @@ def main(cfg: DictConfig) -> None:
                 "fingerprint": fingerprint, "epoch": epoch, "policy": policy.state_dict(),
                 "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
                 "beta": beta.state_dict(), **local, "buffer_dir": name,
-                "config": OmegaConf.to_container(cfg, resolve=True)})
+                "config": OmegaConf.to_container(cfg, resolve=True),
+                "wandb_run_id": logger_run_id(logger)})
         barrier(dist)
 
     # training loop

@@ -271,3 +271,22 @@ def test_an_unreadable_trace_manifest_is_named_in_one_line(tmp_path, content):
     with pytest.raises(ConfigError) as err:
         TraceStore(tmp_path, engine={"name": "tiny"})
     assert str(tmp_path / "manifest.json") in str(err.value) and "\n" not in str(err.value)
+
+
+@pytest.mark.slow
+def test_a_resumed_run_continues_its_wandb_run(tmp_path):
+    """logger.backend=wandb (offline): the run id is kept in the checkpoint and a resume
+    logs into the same run."""
+    out = tmp_path / "run"
+    base = [a for a in recipe_args(out, tmp_path / "traces", "stage=oracle")
+            if a != "logger.backend=csv"] + ["logger.backend=wandb"]
+    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    for extra in (["train.epochs=1"], ["train.epochs=2", "resume=true"]):
+        proc = subprocess.run(base + extra, cwd=ROOT, capture_output=True, text=True,
+                              timeout=600, env=env)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    ids = [load_checkpoint(out / "checkpoints" / name)["wandb_run_id"]
+           for name in ("previous.pt", "last.pt")]
+    assert ids[0] and ids[0] == ids[1]
+    runs = list((out / "wandb").glob("offline-run-*"))
+    assert runs and all(r.name.endswith(ids[0]) for r in runs)
