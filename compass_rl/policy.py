@@ -259,25 +259,52 @@ class CompassPolicy(TensorDictModuleBase):
             return self.reader(z)
         return z
 
+    def recur(self, td: TensorDictBase, z: torch.Tensor | None, f: torch.Tensor | None,
+              pi: torch.Tensor | None, *, start_feedback: torch.Tensor | None = None):
+        """One step of the recurrence (the one body rollout and TBPTT share).
+
+        At a reasoning step (every ``reason_every`` control steps, and at the first step,
+        ``z is None``) the feedback token is rebuilt, f = rest in the ``language`` stage and
+        at an episode's first state, f = rest + ψ(π) of the step before in the ``loop``
+        stage, and z is read again; between reasoning steps z and f are held.
+
+        Args:
+            td: the fleet-steps ``[B]`` (observation, position, prompt index, time).
+            z, f: the held reasoning state and feedback token ``[B, N, d_LM]`` (None at
+                the first step).
+            pi: the backbone's tokens of the step before (the loop's input to ψ).
+            start_feedback: f at the first step in place of the rest token (TBPTT starts a
+                slice from the feedback token stored in the rollout: the truncation).
+
+        Returns:
+            ``(z, f, reasoned)``, ``reasoned`` ``[B]`` marking the fleets that reasoned.
+        """
+        pos = td.get(keys.POSITION)
+        start = z is None
+        reason = (torch.ones(pos.shape[0], dtype=torch.bool, device=pos.device) if start
+                  else self.is_reasoning_step(td.get(keys.TIME)))
+        if not start and not bool(reason.any()):
+            return z, f, reason
+        new_f = self.rest_feedback(pos, pos.shape[:-1])
+        if start and start_feedback is not None:
+            new_f = start_feedback
+        elif self.stage == "loop" and not start:
+            # An episode's first state starts from f = rest even when a collector carried
+            # the last episode's state across the reset.
+            fresh = self.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)
+            new_f = torch.where(fresh, new_f, self.feedback.adapt(pi))
+        new_z = self.reason(new_f, td.get(keys.PROMPT_INDEX), td)
+        if start:
+            return new_z, new_f, reason
+        mask = reason.reshape(-1, *([1] * (new_z.ndim - 1)))
+        return torch.where(mask, new_z, z), torch.where(mask, new_f, f), reason
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         obs, pos = td.get(keys.OBSERVATION), td.get(keys.POSITION)
-        z = td.get(REC_Z, None)
-        f = td.get(REC_FEEDBACK, None)
+        z = f = None
         if self.stage != "oracle":
-            start = z is None
-            reason = torch.ones(pos.shape[0], dtype=torch.bool, device=pos.device) if start \
-                else self.is_reasoning_step(td.get(keys.TIME))
-            if start or bool(reason.any()):
-                new_f = self.rest_feedback(pos, pos.shape[:-1])
-                if self.stage == "loop" and not start:
-                    # An episode's first state starts from f = rest even when a collector
-                    # carried the last episode's state across the reset.
-                    fresh = self.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)
-                    new_f = torch.where(fresh, new_f, self.feedback.adapt(td.get(REC_PI)))
-                new_z = self.reason(new_f, td.get(keys.PROMPT_INDEX), td)
-                mask = reason.reshape(-1, *([1] * (new_z.ndim - 1)))
-                z = new_z if start else torch.where(mask, new_z, z)
-                f = new_f if start else torch.where(mask, new_f, f)
+            z, f, _ = self.recur(td, td.get(REC_Z, None), td.get(REC_FEEDBACK, None),
+                                 td.get(REC_PI, None))
         pi = self.backbone.tokens(self.context(td, z), obs, pos)
         td.set(keys.ACTION, self.backbone.act(pi))
         if self.stage != "oracle":

@@ -51,33 +51,31 @@ class SliceLoss(nn.Module):
         p = self.policy
         if not p.z_changes:  # feed-forward: z (if any) is fixed per slice, one backbone call
             return self._feed_forward(slices)
-        first = slices[:, 0]  # the feedback of robots without any: the same at every step
-        rest = p.rest_feedback(first.get(keys.POSITION), first.get(keys.PROMPT_INDEX).shape)
-        z = pi = None
-        total, aux, n_aux = 0.0, 0.0, 0
-        for t in range(L):
-            step = slices[:, t]
-            prompt = step.get(keys.PROMPT_INDEX)
-            fresh = False
-            if t == 0:
-                f = step.get(keys.FEEDBACK) if p.stage == "loop" else rest
-                z, fresh = p.reason(f, prompt, step), True
-            else:
-                reason = p.is_reasoning_step(step.get(keys.TIME))
-                if bool(reason.any()):
-                    f = p.feedback.adapt(pi) if p.stage == "loop" else rest
-                    z = torch.where(reason[:, None, None], p.reason(f, prompt, step), z)
-                    fresh = True
-            if fresh and self.aux_weight > 0:
-                aux = aux + self._aux_error(step, z)
-                n_aux += 1
-            pi, error = self._bc_error(step, p.context(step, z))
-            total = total + error
-        loss = total / L
-        if n_aux:
-            self.last_aux = float(aux.detach()) / n_aux
-            loss = loss + self.aux_weight * aux / n_aux
+        actions, aux = self.unroll(slices)
+        target = clip_norm(slices.get(keys.EXPERT_ACTION), self.a_max)
+        loss = (actions - target).square().sum(-1).mean()
+        if aux:
+            self.last_aux = float(sum(aux).detach()) / len(aux)
+            loss = loss + self.aux_weight * sum(aux) / len(aux)
         return loss
+
+    def unroll(self, slices: TensorDictBase) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The recurrence (:meth:`CompassPolicy.recur`, the rollout's own step) re-run over
+        ``[S, L]`` slices from each slice's stored feedback token: the actions ``[S, L, N, 2]``
+        and the auxiliary errors of every reasoning step."""
+        p = self.policy
+        z = f = pi = None
+        actions, aux = [], []
+        for t in range(slices.shape[1]):
+            step = slices[:, t]
+            start = step.get(keys.FEEDBACK) if t == 0 and p.stage == "loop" else None
+            z, f, reasoned = p.recur(step, z, f, pi, start_feedback=start)
+            if self.aux_weight > 0 and bool(reasoned.any()):
+                aux.append(self._aux_error(step, z))
+            pi = p.backbone.tokens(p.context(step, z), step.get(keys.OBSERVATION),
+                                   step.get(keys.POSITION))
+            actions.append(p.backbone.act(pi))
+        return torch.stack(actions, dim=1), aux
 
     def _feed_forward(self, slices: TensorDictBase) -> torch.Tensor:
         """The loss of a stage without recurrence (oracle, language): every step of the

@@ -158,6 +158,26 @@ def test_feed_forward_stages_score_every_step_at_once_as_stepping_would(tiny, pr
         make_buffer(capacity=100, slice_steps=20, batch_slices=0, scratch_dir=tmp_path / "bad")
 
 
+def test_rollout_and_tbptt_run_one_recurrence_and_give_the_same_actions(tiny, prompts):
+    """The loop stage flown for 25 steps (reasoning at 0, 10 and 20), then the same states
+    as one slice through SliceLoss.unroll: the same actions at every step, so rollout and
+    training cannot disagree about the loop."""
+    policy = loop_policy(tiny, prompts).eval()
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=2),
+                   schedule=[make_schedule(command=prompts[0].text),
+                             make_schedule(command=prompts[1].text)])
+    with torch.no_grad():
+        rollout = env.rollout(25, policy)  # torchrl's rollout keeps the recurrent state
+        slices = rollout.select(keys.OBSERVATION, keys.POSITION, keys.PROMPT_INDEX,
+                                keys.TARGET_HEADING, keys.TARGET_SPEED, keys.TIME)
+        slices.set(keys.FEEDBACK, rollout.get(REC_FEEDBACK))
+        actions, _ = SliceLoss(policy=policy, slice_steps=25, a_max=5.0).unroll(slices)
+    assert actions.shape == rollout.get(keys.ACTION).shape == (2, 25, 8, 2)
+    assert torch.allclose(actions, rollout.get(keys.ACTION), atol=1e-5)
+    # the feedback loop acted: the tokens of the later reasoning steps are not the rest token
+    assert not torch.allclose(rollout.get(REC_FEEDBACK)[:, 10], rollout.get(REC_FEEDBACK)[:, 0])
+
+
 def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):
     policy = loop_policy(tiny, prompts)
     buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0)
