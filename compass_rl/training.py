@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 from compass_rl.config import EnvConfig
@@ -59,7 +60,7 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                  reason_every: int = 10, dt: float = 0.1, seed: int = 0,
                  prompt_texts: dict[int, str] | None = None, rose: int = 8, cue: str = "",
                  feedback_rest: str = "", compute_dtype: str = "float32",
-                 prefix_cache_gb: float | None = None) -> CompassPolicy:
+                 prefix_cache_gb: float | None = None, progress: bool = False) -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
     ``context`` says how z enters the backbone (see :class:`CompassPolicy`).
 
@@ -100,7 +101,7 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
         raise ValueError(f"prefix_cache.budget_gb={prefix_cache_gb} is invalid: give a positive "
                          "size in GB, or null to store every program")
     reasoner.set_programs(programs, budget_bytes=None if prefix_cache_gb is None
-                          else int(prefix_cache_gb * 1e9))
+                          else int(prefix_cache_gb * 1e9), progress=progress)
     psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
                           token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed,
                           rest=engine.token_embedding(feedback_rest) if feedback_rest else None)
@@ -121,7 +122,7 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
 
 @torch.no_grad()
 def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64, sample: int = 2048,
-                       seed: int = 0) -> None:
+                       seed: int = 0, progress: bool = False) -> None:
     """Standardise z per dimension with the statistics of the loaded programs at f = rest:
     every program when all are stored, else ``sample`` of them (seeded), so that a bounded
     prefix cache is not swept through the whole corpus."""
@@ -133,7 +134,9 @@ def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64, sample: int = 
         picked = torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:sample]
     chunk = min(chunk, reasoner.cache.plan.slots)
     f = policy.rest_feedback(torch.zeros(()), (min(chunk, n),))
-    raw = torch.cat([reasoner.step(f[: len(rows)], rows) for rows in picked.split(chunk)])
+    raw = torch.cat([reasoner.step(f[: len(rows)], rows)
+                     for rows in tqdm(picked.split(chunk), desc="calibrate z", unit="chunk",
+                                      disable=not progress)])
     if n < 2:
         raw = torch.cat([raw, raw + 1e-3])
     reasoner.calibrate(raw)
@@ -391,6 +394,7 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
                                           cue=traces.get("cue", ""), progress=progress)
         policy = build_policy(**common, engine=engine, programs=programs, rows=rows,
                               prompt_texts={p.index: p.text for p in prompts},
-                              rose=traces["rose"], cue=traces.get("cue", ""))
+                              rose=traces["rose"], cue=traces.get("cue", ""),
+                              progress=progress)
     policy.load_state_dict(state["policy"])
     return policy.eval()

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 import torch
+from tqdm.auto import tqdm
 
 
 @dataclass
@@ -94,10 +95,11 @@ class ProgramCache:
         budget_bytes: bound on the pool's keys and values; None: one slot per program,
             every program encoded now.
         chunk: programs encoded per call of ``encode``.
+        progress: a progress bar while the programs are encoded up front.
     """
 
     def __init__(self, programs: list[list[int]], encode: Callable[[list[list[int]]], PrefixCache],
-                 *, budget_bytes: int | None = None, chunk: int = 16):
+                 *, budget_bytes: int | None = None, chunk: int = 16, progress: bool = False):
         if not programs:
             raise ValueError("no programs given: pass one token-id list per distinct program")
         if budget_bytes is not None and budget_bytes <= 0:
@@ -134,7 +136,7 @@ class ProgramCache:
         self._slot_table = torch.full((len(programs),), -1, dtype=torch.long,
                                       device=probe.mask.device)
         if budget_bytes is None:  # program p in slot p (free slots are taken from 0 up)
-            self._load(torch.arange(len(programs), device=probe.mask.device))
+            self._load(torch.arange(len(programs), device=probe.mask.device), progress=progress)
 
     def __len__(self) -> int:
         return len(self.programs)
@@ -151,7 +153,7 @@ class ProgramCache:
             return index
         return self._load(index)
 
-    def _load(self, index: torch.Tensor) -> torch.Tensor:
+    def _load(self, index: torch.Tensor, progress: bool = False) -> torch.Tensor:
         wanted = torch.unique(index).tolist()
         if len(wanted) > len(self._free) + len(self._slot_of):
             raise ValueError(f"one reasoning step reads {len(wanted)} distinct programs but the "
@@ -166,7 +168,8 @@ class ProgramCache:
             victim = next(p for p in self._slot_of if p not in keep)
             self._free.append(self._slot_of.pop(victim))
             self._slot_table[victim] = -1
-        for start in range(0, len(missing), self.chunk):
+        starts = range(0, len(missing), self.chunk)
+        for start in tqdm(starts, desc="prefix encoding", unit="chunk", disable=not progress):
             self._store(missing[start:start + self.chunk])
         return self._slot_table[index.to(self._slot_table.device)]
 

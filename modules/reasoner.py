@@ -136,14 +136,14 @@ class LMReasoner(TensorDictModuleBase):
                            values=[torch.cat(v) for v in values], mask=mask,
                            lengths=mask.sum(-1))
 
-    def set_programs(self, programs: list[list[int]], *, budget_bytes: int | None = None
-                     ) -> None:
+    def set_programs(self, programs: list[list[int]], *, budget_bytes: int | None = None,
+                     progress: bool = False) -> None:
         """Load ``programs`` (distinct P ‖ T token lists; a step's ``index`` points into
         them). Without ``budget_bytes`` every program is encoded now; with it, programs are
         encoded when first read and the least recently read are evicted to stay within the
         budget (:class:`~compass_rl.modules.prefix_cache.ProgramCache`)."""
         self.cache = ProgramCache(programs, self.encode, budget_bytes=budget_bytes,
-                                  chunk=self.chunk_size)
+                                  chunk=self.chunk_size, progress=progress)
 
     @property
     def prefix(self) -> PrefixCache | None:

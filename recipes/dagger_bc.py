@@ -153,7 +153,7 @@ def main(cfg: DictConfig) -> None:
                                         for p in train_prompts + val_prompts + test_prompts},
                           rose=cfg.traces.rose, cue=cfg.traces.cue,
                           feedback_rest=cfg.train.feedback_rest, compute_dtype=cfg.compute_dtype,
-                          prefix_cache_gb=cfg.prefix_cache.budget_gb)
+                          prefix_cache_gb=cfg.prefix_cache.budget_gb, progress=progress)
     if policy.reasoner is not None and main_rank:
         print(policy.reasoner.cache.plan.describe(), file=sys.stderr)
     skipped, source = [], None
@@ -185,7 +185,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.stage == "loop" and source is not None and source["stage"] == "language":
         policy.feedback.start_silent()  # continue the language stage exactly: f = 0 at first
     if cfg.stage != "oracle" and resumed is None and fresh_reasoner:
-        calibrate_reasoner(policy)
+        calibrate_reasoner(policy, progress=progress)
         losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
                                  lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,
                                  seed=cfg.seed, progress=progress)
@@ -311,7 +311,7 @@ def main(cfg: DictConfig) -> None:
         bar.set_postfix(loss=f"{loss:.3f}", beta=f"{beta.beta:.2f}")
         if (epoch + 1) % cfg.eval.every == 0:
             val = evaluate(policy, val_prompts, env_config=eval_config, duration=cfg.eval.duration,
-                           settle_window=cfg.eval.settle_window)["summary"]
+                           settle_window=cfg.eval.settle_window, progress=progress)["summary"]
             lowered = beta.update(val)
             log({f"eval/{k}": v for k, v in val.items() if isinstance(v, (int, float))}
                 | {"eval/beta_lowered": float(lowered)}, step)
