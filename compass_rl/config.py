@@ -8,7 +8,7 @@ input never reaches a simulation.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Sequence
 
 from compass_rl.corpus import build_corpus
@@ -236,3 +236,12 @@ class ExpertConfig:
                self.d_repulsion, "a finite number > 0 (m)")
         _check(math.isfinite(self.density) and self.density > 0, "density", self.density,
                "a finite number > 0")
+
+
+def dataclass_from_mapping(cls, mapping) -> object:
+    """Build dataclass ``cls`` from a mapping (e.g. a hydra node), rejecting unknown keys."""
+    names = {f.name for f in fields(cls)}
+    unknown = sorted(set(mapping) - names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {unknown}: allowed are {sorted(names)}")
+    return cls(**dict(mapping))

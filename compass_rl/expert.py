@@ -23,7 +23,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from compass_rl import keys
-from compass_rl.config import ExpertConfig
+from compass_rl.config import ExpertConfig, dataclass_from_mapping
 from compass_rl.envs.dynamics import clip_norm
 from compass_rl.graph import RadiusGraph
 from compass_rl.headings import heading_to_velocity
@@ -73,8 +73,6 @@ EXPERTS: dict[str, ExpertConfig] = {
 
 def expert_config_from(mapping: dict) -> ExpertConfig:
     """The gains of an ``expert`` config group entry (its ``name`` is the yaml's label)."""
-    from compass_rl.flight import dataclass_from_mapping
-
     return dataclass_from_mapping(ExpertConfig, {k: v for k, v in mapping.items() if k != "name"})
 
 

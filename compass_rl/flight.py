@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -135,17 +135,8 @@ def summarise(per_fleet: list[dict]) -> dict:
     return out
 
 
-def dataclass_from_mapping(cls, mapping) -> object:
-    """Build dataclass ``cls`` from a mapping (e.g. a hydra node), rejecting unknown keys."""
-    names = {f.name for f in fields(cls)}
-    unknown = sorted(set(mapping) - names)
-    if unknown:
-        raise ValueError(f"unknown {cls.__name__} keys {unknown}: allowed are {sorted(names)}")
-    return cls(**dict(mapping))
-
-
-#: The files ``fly.py`` writes into its ``out_dir``; any of them marks an earlier flight.
-FLIGHT_FILES = ("metrics.json", "headline.png", "llm_queries.csv")
+#: The files ``fly.py`` writes into its ``out_dir``; any of them marks a flight already there.
+FLIGHT_FILES = ("metrics.json", "headline.png", "flight.gif", "llm_queries.csv")
 
 
 def read_command(command: str, command_file: str | None) -> str:

@@ -360,7 +360,7 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
     from compass_rl.corpus import build_corpus
     from compass_rl.engines import EngineConfig, make_engine
     from compass_rl.envs.dynamics import OBS_DIM
-    from compass_rl.flight import dataclass_from_mapping
+    from compass_rl.config import dataclass_from_mapping
     from compass_rl.traces import SamplingConfig
 
     state = load_checkpoint(path, expect=RUN_KEYS)

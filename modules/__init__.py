@@ -13,7 +13,8 @@ from compass_rl.modules.ablations import LanguageOnlyConfig, NeighbourText, NoCo
 from compass_rl.modules.backbone import Backbone, BackboneConfig, Neighbourhood, make_backbone
 from compass_rl.modules.decentralized import DecentralizedExecutor
 from compass_rl.modules.feedback import FeedbackAdapter
-from compass_rl.modules.gnn import GnnConfig, GNNPolicy, MlpConfig, MLPPolicy
+from compass_rl.modules.gnn import GnnConfig, GNNPolicy
+from compass_rl.modules.mlp import MlpConfig, MLPPolicy
 from compass_rl.modules.mast import MastConfig, MASTPolicy
 from compass_rl.modules.reasoner import LOOP_TOKENS, LMReasoner, PrefixCache, unique_programs
 from compass_rl.modules.registry import BACKBONES, backbone_config

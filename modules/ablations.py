@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import torch
 
-from compass_rl.modules.gnn import MlpConfig
+from compass_rl.modules.mlp import MlpConfig
 from compass_rl.modules.mast import MastConfig
 
 

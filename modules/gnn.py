@@ -1,9 +1,9 @@
-"""Backbones in MAST's place: a message-passing GNN and a per-robot MLP.
+"""A backbone in MAST's place: a message-passing GNN.
 
-GNN: the same ``r_c`` graph (self included), the same number of hops and the same edge
+The same ``r_c`` graph (self included), the same number of hops and the same edge
 features ``e_ij = [p_j − p_i ‖ d_ij] / r_c`` as MAST, mean aggregation instead of attention:
 ``h_i += W_o GELU(W_s x_i + W_m mean_j x_j + W_e mean_j e_ij)`` with ``x = LN(h)``, then a
-pre-norm residual MLP. MLP: no communication at all; ``layers`` residual blocks per robot.
+pre-norm residual MLP.
 """
 
 from __future__ import annotations
@@ -23,15 +23,6 @@ class GnnConfig(BackboneConfig):
     @staticmethod
     def associated_class():
         return GNNPolicy
-
-
-@dataclass(frozen=True, kw_only=True)
-class MlpConfig(BackboneConfig):
-    """Per-robot MLP: no communication (``r_c`` and the neighbour settings are unused)."""
-
-    @staticmethod
-    def associated_class():
-        return MLPPolicy
 
 
 class GNNLayer(nn.Module):
@@ -76,36 +67,4 @@ class GNNPolicy(Backbone):
     def _propagate(self, h, hood):
         for layer in self.blocks:
             h = layer(h, hood)
-        return h
-
-
-class MLPBlock(nn.Module):
-    """A pre-norm residual MLP block (no messages)."""
-
-    def __init__(self, *, hidden: int):
-        super().__init__()
-        self.norm = nn.LayerNorm(hidden)
-        self.mlp = mlp([hidden, 2 * hidden, hidden])
-
-    def forward(self, h: torch.Tensor, hood=None) -> torch.Tensor:
-        return h + self.mlp(self.norm(h))
-
-    def send(self, h_j):
-        return {}
-
-    def receive(self, h_i, inbox, disp, r_c):
-        return self(h_i)
-
-
-class MLPPolicy(Backbone):
-    """Per-robot MLP backbone (``policy=mlp``): no communication."""
-
-    communicates = False
-
-    def _build_layers(self):
-        return [MLPBlock(hidden=self.config.hidden) for _ in range(self.config.layers)]
-
-    def _propagate(self, h, hood):
-        for block in self.blocks:
-            h = block(h)
         return h

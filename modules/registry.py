@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from compass_rl.modules.ablations import LanguageOnlyConfig, NoCommConfig
 from compass_rl.modules.backbone import BackboneConfig
-from compass_rl.modules.gnn import GnnConfig, MlpConfig
+from compass_rl.modules.gnn import GnnConfig
+from compass_rl.modules.mlp import MlpConfig
 from compass_rl.modules.mast import MastConfig
 
 #: Backbone name -> config dataclass (a yaml per entry in recipes/config/policy/).

@@ -23,7 +23,7 @@ from tqdm.auto import tqdm
 
 from compass_rl.checkpoint import (RunCheckpoints, load_buffer, load_checkpoint, rng_state,
                                    save_buffer, save_checkpoint, set_rng_state)
-from compass_rl.config import EnvConfig
+from compass_rl.config import EnvConfig, dataclass_from_mapping
 from compass_rl.expert import expert_config_from
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector,
@@ -32,7 +32,7 @@ from compass_rl.distributed import barrier, init_distributed, shutdown, wrap_ddp
 from compass_rl.engines import EngineConfig, make_engine, resolve_device
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
-from compass_rl.flight import dataclass_from_mapping, make_expert
+from compass_rl.flight import make_expert
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.errors import one_line_errors
 from compass_rl.fold import fold_reader_from, fold_widths

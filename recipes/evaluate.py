@@ -25,7 +25,7 @@ from compass_rl.expert import expert_config_from
 from compass_rl.errors import one_line_errors
 from compass_rl.evaluation import EvalContext, no_data_message
 from compass_rl.experiments import EXPERIMENTS
-from compass_rl.flight import dataclass_from_mapping
+from compass_rl.config import dataclass_from_mapping
 from compass_rl.io import write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig
 from compass_rl.precision import keep_freed_memory

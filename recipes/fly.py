@@ -16,12 +16,12 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from compass_rl.config import EnvConfig
+from compass_rl.config import EnvConfig, dataclass_from_mapping
 from compass_rl.expert import expert_config_from
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
-from compass_rl.flight import (FlightSetup, dataclass_from_mapping, earlier_flight, fly,
+from compass_rl.flight import (FlightSetup, earlier_flight, fly,
                                make_flight_policy, read_command, score_rollout, summarise)
 from compass_rl.io import write_json_atomic, write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key

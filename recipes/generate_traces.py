@@ -14,7 +14,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.errors import one_line_errors
-from compass_rl.flight import dataclass_from_mapping
+from compass_rl.config import dataclass_from_mapping
 from compass_rl.precision import keep_freed_memory
 from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, select_prompts
 

@@ -8,7 +8,7 @@ from hydra import compose, initialize_config_dir
 
 from compass_rl.config import ExpertConfig
 from compass_rl.expert import EXPERTS
-from compass_rl.flight import dataclass_from_mapping
+from compass_rl.config import dataclass_from_mapping
 from compass_rl.modules import BACKBONES
 
 ROOT = Path(__file__).resolve().parents[1]

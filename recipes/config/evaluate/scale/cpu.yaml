@@ -77,8 +77,8 @@ engines:
   # recipes/dagger_bc.py overrides of every engine's run ({folder}: this experiment's runs/);
   # every engine gets the same recipe and budget
   train: [stage=language, policy=mlp, context=latent, "data.classes=[plain]",
-    data.prompts_per_class=64, "env.team_sizes=[8]", env.fleets=4, train.epochs=6,
-    train.updates_per_epoch=25, train.reader_pretrain_steps=500, data.test_prompts_per_class=8]
+    data.prompts_per_class=64, "env.team_sizes=[8]", env.fleets=4, train.epochs=5,
+    train.updates_per_epoch=25, train.reader_pretrain_steps=300, data.test_prompts_per_class=8]
 delays:
   # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
   n_agents: 128
