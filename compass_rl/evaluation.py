@@ -18,8 +18,7 @@ import numpy as np
 import torch
 
 from compass_rl.config import Command, CommandSchedule, EnvConfig, ExpertConfig
-from compass_rl.envs import make_env
-from compass_rl.flight import fly, make_expert, score_rollout
+from compass_rl.flight import fly_and_score, make_expert
 from compass_rl.io import write_text_atomic
 from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
 
@@ -231,11 +230,10 @@ def fly_policy(ctx: EvalContext, name: str, schedules: list[CommandSchedule], *,
         else:
             path = ctx.baselines[name]
         policy = ctx.trained(path, commands, rose=rose)
-    env = make_env(config=config, schedule=schedules)
-    env.set_seed(ctx.seed)
-    rollout = fly(env, policy, duration=duration, progress=ctx.progress)
-    env.close()
-    return rollout, score_rollout(rollout, env_config=config, settle_window=settle), policy
+    rollout, metrics = fly_and_score(policy, env_config=config, schedule=schedules,
+                                     duration=duration, settle_window=settle,
+                                     progress=ctx.progress)
+    return rollout, metrics, policy
 
 
 def available_baselines(ctx: EvalContext) -> tuple[list[str], list[str]]:

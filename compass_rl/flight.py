@@ -115,6 +115,28 @@ def fly(env, policy, *, duration: float, progress: bool = False):
     return torch.stack(records, dim=1)
 
 
+def fly_and_score(policy, *, env_config: EnvConfig, schedule, duration: float,
+                  settle_window: float, progress: bool = False):
+    """Fly ``policy`` in a fresh env from the seeded initial conditions of ``env_config``
+    (fleet ``b`` starts from seed ``(seed, b)`` whatever the policy) and score every fleet.
+
+    Args:
+        schedule: one :class:`CommandSchedule` for every fleet, or one per fleet.
+
+    Returns:
+        ``(rollout, per-fleet metrics)``.
+    """
+    from compass_rl.envs import make_env
+
+    env = make_env(config=env_config, schedule=schedule)
+    env.set_seed(env_config.seed)
+    try:
+        rollout = fly(env, policy, duration=duration, progress=progress)
+    finally:
+        env.close()
+    return rollout, score_rollout(rollout, env_config=env_config, settle_window=settle_window)
+
+
 def score_rollout(rollout, *, env_config: EnvConfig, settle_window: float) -> list[dict]:
     """:func:`flock_metrics` of every fleet of a rollout."""
     return [flock_metrics(Trajectory.from_rollout(rollout, dt=env_config.dt, fleet=b),

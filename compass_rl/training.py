@@ -14,8 +14,7 @@ from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 from compass_rl.config import EnvConfig
 from compass_rl.corpus import Prompt
 from compass_rl.dagger import command_for
-from compass_rl.envs import make_env
-from compass_rl.flight import fly, score_rollout, summarise
+from compass_rl.flight import fly_and_score, summarise
 from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner, NeighbourText,
                                 make_backbone, unique_programs)
 from compass_rl.modules.registry import backbone_config
@@ -218,11 +217,10 @@ def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvCon
     Returns:
         ``{"summary": medians, "per_flight": [...], "one_fragment_rate": ...}``.
     """
-    env = make_env(config=dataclasses.replace(env_config, batch_size=len(prompts)),
-                   schedule=[command_for(p) for p in prompts])
-    env.set_seed(env_config.seed)
-    rollout = fly(env, policy, duration=duration, progress=progress)
-    per_flight = score_rollout(rollout, env_config=env.config, settle_window=settle_window)
+    _, per_flight = fly_and_score(
+        policy, env_config=dataclasses.replace(env_config, batch_size=len(prompts)),
+        schedule=[command_for(p) for p in prompts], duration=duration,
+        settle_window=settle_window, progress=progress)
     for p, m in zip(prompts, per_flight):
         m.update(prompt=p.text, klass=p.klass, heldout_template=p.heldout_template)
     summary = summarise_flights(per_flight, prompts)
@@ -232,7 +230,6 @@ def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvCon
         name: summarise_flights(*_where(per_flight, prompts, lambda p: p.heldout_template == held))
         for name, held in (("in_training", False), ("held_out", True))
         if any(p.heldout_template == held for p in prompts)}
-    env.close()
     return {"summary": summary, "per_flight": per_flight}
 
 
