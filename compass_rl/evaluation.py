@@ -18,9 +18,9 @@ import numpy as np
 import torch
 
 from compass_rl.config import Command, CommandSchedule, EnvConfig, ExpertConfig
-from compass_rl.flight import fly_and_score, make_expert
+from compass_rl.flight import POLICY_BUILDERS, FlightSetup, fly_and_score, make_flight_policy
 from compass_rl.io import write_text_atomic
-from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
+from compass_rl.llm_controller import LLMControllerConfig
 
 #: The paper's published numbers, cited per experiment (``report.md`` prints them beside ours).
 PAPER_REFERENCE: dict[str, list[tuple[str, str]]] = {
@@ -217,13 +217,12 @@ def fly_policy(ctx: EvalContext, name: str, schedules: list[CommandSchedule], *,
     check_memory(n_agents=n_agents, fleets=len(schedules), steps=steps)
     if commands is None:
         commands = list({c.text: c for s in schedules for c in s.commands}.values())
-    if name == "expert":
-        policy = make_expert(config=ctx.expert_config, env_config=config)
-    elif name == "centralized_llm":
-        if len(schedules) != 1 or len(schedules[0].commands) != 1:
+    if name in POLICY_BUILDERS:  # the policies fly.py flies by name
+        if name == "centralized_llm" and (len(schedules) != 1 or len(schedules[0].commands) != 1):
             raise ValueError("the centralised LLM flies one fleet under one command per flight")
-        policy = CentralizedLLMController(config=ctx.llm_config, schedule=schedules[0],
-                                          n_agents=n_agents, a_max=config.a_max, dt=config.dt)
+        policy = make_flight_policy(name, FlightSetup(
+            env_config=config, expert_config=ctx.expert_config, schedule=schedules[0],
+            llm_config=ctx.llm_config))
     else:
         if name == "compass":
             path = checkpoint or ctx.require_checkpoint()
