@@ -1,10 +1,12 @@
 """The reasoning-engine experiment (``experiment=engines``): the paper's engine table and a
 cheaper linear-probe view, for every engine available here.
 
-* **COMPASS per engine** (the paper's Table II): for each engine, COMPASS with the MLP
-  backbone in place of MAST is trained by ``recipes/dagger_bc.py`` with the same overrides
-  and budget (``engines.train``), then flown as individual agents (N = 1) on cardinal
-  test-split prompts. Reported: the median settled heading error and its ratio to the first
+* **COMPASS per engine** (the paper's Table II): COMPASS with the MLP backbone in place of
+  MAST, trained by ``recipes/dagger_bc.py`` as the demo trains: one MLP oracle on the true
+  command (``engines.oracle``, engine-independent, trained once), then per engine the same
+  language-stage overrides and budget from it (``engines.train``; ``{oracle}`` stands for the
+  oracle's checkpoint), then flown as individual agents (N = 1) on cardinal test-split
+  prompts. Reported: the median settled heading error and its ratio to the first
   engine's, the latency of one reasoning step (one robot), the weights' memory and the
   prefix cache's memory per program.
 * **Linear probe**: a ridge head on the last layer's state at each wrapped prompt's last
@@ -103,32 +105,36 @@ def probe(engine, train, tests: dict[str, list], sweep: bool) -> tuple[dict, lis
     return row, curve
 
 
-def train_compass(ctx: EvalContext, name: str, folder: Path, overrides: list[str]) -> Path:
-    """The COMPASS checkpoint of engine ``name``: given in ``engines.checkpoints``, or
-    trained by the recipe into ``folder / name`` (a finished run is reused, a killed one
-    resumed); ``{folder}`` in an override stands for ``folder``. Raises RuntimeError with
-    the run's last line when training fails."""
-    given = (ctx.settings.get("checkpoints") or {}).get(name)
+def train_compass(ctx: EvalContext, name: str | None, folder: Path, overrides: list[str],
+                  oracle: Path | None = None) -> Path:
+    """The checkpoint of engine ``name`` (None: the shared oracle): given in
+    ``engines.checkpoints``, or trained by the recipe into ``folder / name`` (a finished run
+    is reused, a killed one resumed); ``{folder}`` and ``{oracle}`` in an override stand for
+    ``folder`` and the oracle's checkpoint. Raises RuntimeError with the run's last line when
+    training fails."""
+    given = (ctx.settings.get("checkpoints") or {}).get(name or "oracle")
     if given:
         return Path(given)
-    run = folder / name
+    run = folder / (name or "oracle")
     ckpt = run / "checkpoints" / "last.pt"
     if (run / "metrics.json").is_file() and ckpt.is_file():
         return ckpt
     if not RECIPE.is_file():
         raise ValueError(f"{RECIPE} is missing (an installed package without recipes/): pass "
                          f"engines.checkpoints.{name}=<checkpoint> instead")
-    args = [sys.executable, str(RECIPE), f"engine={name}", f"out_dir={run}",
-            f"seed={ctx.seed}", "progress=false",
-            *(o.replace("{folder}", str(folder)) for o in overrides)]
+    args = [sys.executable, str(RECIPE), *([f"engine={name}"] if name else []),
+            f"out_dir={run}", f"seed={ctx.seed}", "progress=false",
+            *(o.replace("{folder}", str(folder)).replace("{oracle}", str(oracle))
+              for o in overrides)]
     if run.exists():
         args.append("resume=true")
     proc = subprocess.run(args, capture_output=True, text=True)
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / f"{name}.log").write_text(proc.stderr)
+    log = folder / f"{run.name}.log"
+    log.write_text(proc.stderr)
     if proc.returncode or not ckpt.is_file():
         last = (proc.stderr.strip().splitlines() or ["no output"])[-1]
-        raise RuntimeError(f"training on engine {name} failed ({folder / f'{name}.log'}): {last}")
+        raise RuntimeError(f"training {run.name} failed ({log}): {last}")
     return ckpt
 
 
@@ -176,6 +182,7 @@ def engines(ctx: EvalContext) -> Section:
     flights = cardinal_pick(corpus.select(split="test", klass="plain"), s["per_direction"],
                             ctx.seed)
     rows, skipped, sweep = [], [], None
+    oracle = train_compass(ctx, None, out / "runs", list(s["oracle"]))
     for name in s["engines"]:
         config = engine_config(name)
         overrides = list(s["train"])
@@ -196,7 +203,7 @@ def engines(ctx: EvalContext) -> Section:
         sweep = curve or sweep
         del engine
         try:
-            checkpoint = train_compass(ctx, name, out / "runs", overrides)
+            checkpoint = train_compass(ctx, name, out / "runs", overrides, oracle=oracle)
             row.update(fly_engine(ctx, checkpoint, flights))
         except (RuntimeError, ValueError) as err:
             skipped.append(f"{name}, COMPASS ({str(err)[:160]})")
@@ -248,8 +255,9 @@ def _body(ctx, rows, skipped, train, tests, flights) -> str:
         [[r["engine"], *(r[f"probe_{n}"] for n in names), r["probe_concept_vs_ref"],
           f"{r['probe_s_per_prompt'] * 1e3:.0f} ms"] for r in rows])
     skipped_line = ("Not run: " + "; ".join(skipped) + ".\n\n") if skipped else ""
-    return (f"COMPASS with the MLP backbone in place of MAST, trained per engine by "
-            f"`recipes/dagger_bc.py` with the same settings ({' '.join(s['train'])}), flown "
+    return (f"COMPASS with the MLP backbone in place of MAST: an MLP oracle on the true "
+            f"command ({' '.join(s['oracle'])}), then per engine by `recipes/dagger_bc.py` with "
+            f"the same settings ({' '.join(s['train'])}), flown "
             f"as individual agents (N = 1) on {len(flights)} cardinal test-split prompts of "
             f"the plain class, {s['duration']:g} s, settled over the last {s['settle']:g} s; "
             f"the reference is the first engine. Latency: one reasoning step of one robot; "

@@ -74,11 +74,16 @@ engines:
   settle: 10.0
   # checkpoint per engine ({engine: path}) flown in place of training one
   checkpoints: {}
-  # recipes/dagger_bc.py overrides of every engine's run ({folder}: this experiment's runs/);
-  # every engine gets the same recipe and budget
-  train: [stage=language, policy=mlp, context=latent, "data.classes=[plain]",
-    data.prompts_per_class=64, "env.team_sizes=[8]", env.fleets=4, train.epochs=5,
-    train.updates_per_epoch=25, train.reader_pretrain_steps=300, data.test_prompts_per_class=8]
+  # recipes/dagger_bc.py overrides of the MLP oracle every engine's run starts from
+  oracle: [stage=oracle, policy=mlp, "data.classes=[plain]", "env.team_sizes=[8]", env.fleets=4,
+    train.epochs=12, train.updates_per_epoch=25, data.test_prompts_per_class=8]
+  # recipes/dagger_bc.py overrides of every engine's run from the oracle ({oracle}: its
+  # checkpoint), the demo's reader stage on the plain class: every engine gets the same
+  # recipe and budget
+  train: [stage=language, policy=mlp, context=command, train.freeze_backbone=true,
+    "init_from={oracle}", "data.classes=[plain]", data.prompts_per_class=64,
+    "env.team_sizes=[8]", env.fleets=4, train.epochs=3, train.updates_per_epoch=25,
+    train.reader_pretrain_steps=400, data.test_prompts_per_class=8]
 delays:
   # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
   n_agents: 128
