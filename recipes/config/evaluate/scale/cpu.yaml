@@ -81,9 +81,9 @@ engines:
   # checkpoint), the demo's reader stage on the plain class: every engine gets the same
   # recipe and budget
   train: [stage=language, policy=mlp, context=command, train.freeze_backbone=true,
-    "init_from={oracle}", "data.classes=[plain]", data.prompts_per_class=64,
+    "init_from={oracle}", "data.classes=[plain]", data.prompts_per_class=192,
     "env.team_sizes=[8]", env.fleets=4, train.epochs=3, train.updates_per_epoch=25,
-    train.reader_pretrain_steps=400, data.test_prompts_per_class=8]
+    train.reader_pretrain_steps=1000, data.test_prompts_per_class=8]
 delays:
   # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
   n_agents: 128
