@@ -32,6 +32,7 @@ from compass_rl.dagger import command_for
 from compass_rl.evaluation import (EvalContext, Section, fly_policy, markdown_table, median,
                                    reference_block, seeded_pick, write_csv)
 from compass_rl.plots import plt, save_figure
+from compass_rl.precision import dtype_name
 
 CARDINALS = (0.0, 90.0, 180.0, 270.0)
 #: The training recipe the per-engine runs use (a source checkout's ``recipes/``).
@@ -168,7 +169,7 @@ def fly_engine(ctx: EvalContext, checkpoint: Path, prompts: list) -> dict:
             "latency_ms": step_latency(policy) * 1e3,
             "weights_gb": sum(t.numel() * t.element_size() for t in engine.model.parameters()) / 1e9,
             "cache_mb_per_program": plan.slot_bytes / 1e6,
-            "dtype": str(engine.dtype).removeprefix("torch.")}
+            "dtype": dtype_name(engine.dtype)}
 
 
 def engines(ctx: EvalContext) -> Section:

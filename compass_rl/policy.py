@@ -285,10 +285,11 @@ class CompassPolicy(TensorDictModuleBase):
                   else self.is_reasoning_step(td.get(keys.TIME)))
         if not start and not bool(reason.any()):
             return z, f, reason
-        new_f = self.rest_feedback(pos, pos.shape[:-1])
         if start and start_feedback is not None:
             new_f = start_feedback
-        elif self.stage == "loop" and not start:
+        else:
+            new_f = self.rest_feedback(pos, pos.shape[:-1])
+        if self.stage == "loop" and not start:
             # An episode's first state starts from f = rest even when a collector carried
             # the last episode's state across the reset.
             fresh = self.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)

@@ -166,17 +166,21 @@ class Neighbourhood:
         # bf16 (the fleet-centred positions reach tens of metres).
         centre = self.query_pos.mean(dim=1, keepdim=True)
         self.query_rel, self.key_rel = self.query_pos - centre, self.block_pos - centre
-        self._block_consts: dict[torch.dtype, tuple] = {}
+        self._block_consts: dict[tuple, tuple] = {}
 
-    def _block_inputs(self, dtype: torch.dtype) -> tuple:
-        """The block path's additive mask ``[nb, 1, S, L]``, key offsets and distances in
-        the scores' dtype (built once per dtype)."""
-        if dtype not in self._block_consts:
-            bias = torch.zeros(self.block_mask.shape, device=self.block_mask.device,
-                               dtype=dtype).masked_fill(~self.block_mask, -math.inf)[:, None]
-            self._block_consts[dtype] = (bias, self.key_rel.to(dtype),
-                                         self.block_dist.to(dtype)[:, None])
-        return self._block_consts[dtype]
+    def _block_inputs(self, dtype: torch.dtype, heads: int) -> tuple:
+        """The block path's additive mask ``[nb * heads, S, L]`` (the layout ``baddbmm``
+        reads), key offsets and distances in the scores' dtype, built once per step and
+        dtype and shared by every layer."""
+        key = (dtype, heads)
+        if key not in self._block_consts:
+            nb, S, L = self.block_mask.shape
+            bias = torch.zeros((nb, S, L), device=self.block_mask.device,
+                               dtype=dtype).masked_fill(~self.block_mask, -math.inf)
+            bias = bias[:, None].expand(nb, heads, S, L).reshape(nb * heads, S, L)
+            self._block_consts[key] = (bias, self.key_rel.to(dtype),
+                                       self.block_dist.to(dtype)[:, None])
+        return self._block_consts[key]
 
     def _attend_blocks(self, q, k, v):
         """:meth:`attend` on the block layout: one masked batched matmul per block, the
@@ -185,12 +189,11 @@ class Neighbourhood:
         blocks = self.blocks
         nb, S = blocks.query.shape
         q, k, v = (t.reshape(B * N, H, dh).to(q.dtype) for t in (q, k, v))
-        bias, key_rel, dist = self._block_inputs(q.dtype)
+        bias, key_rel, dist = self._block_inputs(q.dtype, H)
         qb = (q * (1 / math.sqrt(dh)))[blocks.query].transpose(1, 2)  # [nb, H, S, dh]
         kb, vb = k[blocks.key].transpose(1, 2), v[blocks.key].transpose(1, 2)  # [nb, H, L, dh]
         L = kb.shape[2]
-        att = torch.baddbmm(bias.expand(nb, H, S, L).reshape(nb * H, S, L),
-                            qb.reshape(nb * H, S, dh),
+        att = torch.baddbmm(bias, qb.reshape(nb * H, S, dh),
                             kb.reshape(nb * H, L, dh).transpose(1, 2)).softmax(dim=-1)
         att = att.view(nb, H, S, L)
         out_v = (att @ vb).transpose(1, 2)  # [nb, S, H, dh]

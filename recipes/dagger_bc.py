@@ -85,7 +85,7 @@ def main(cfg: DictConfig) -> None:
     policy_settings = {k: v for k, v in OmegaConf.to_container(cfg.policy).items() if k != "name"}
     env_keys = {"dt": cfg.env.dt, "a_max": cfg.env.a_max, "r_c": cfg.env.r_c,
                 "density": cfg.env.density, "init_speed": cfg.env.init_speed}
-    expert_config = expert_config_from(OmegaConf.to_container(cfg.expert, resolve=True))
+    expert_config = expert_config_from(OmegaConf.to_container(cfg.expert))
     beta = BetaSchedule(dataclass_from_mapping(BetaConfig, OmegaConf.to_container(cfg.dagger)))
     corpus = build_corpus(cfg.data.corpus_seed)
     classes = list(cfg.data.classes)

@@ -67,7 +67,7 @@ def main(cfg: DictConfig) -> None:
                       llm_max_agents=int(cfg.llm.max_agents),
                       env=dict(OmegaConf.to_container(cfg.env)),
                       expert_config=expert_config_from(
-                          OmegaConf.to_container(cfg.expert, resolve=True)),
+                          OmegaConf.to_container(cfg.expert)),
                       settings={}, seed=int(cfg.seed), hardware=str(cfg.hardware),
                       progress=bool(cfg.progress))
 

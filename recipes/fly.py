@@ -49,7 +49,7 @@ def main(cfg: DictConfig) -> None:
     env_config = dataclass_from_mapping(EnvConfig, {
         **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": cfg.fleets,
         "seed": cfg.seed})
-    expert_config = expert_config_from(OmegaConf.to_container(cfg.expert, resolve=True))
+    expert_config = expert_config_from(OmegaConf.to_container(cfg.expert))
     schedule = make_schedule(command=read_command(cfg.command, cfg.command_file),
                              heading=cfg.heading, speed=cfg.speed, switch_to=cfg.switch_to,
                              switch_at=cfg.switch_at)
