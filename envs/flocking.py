@@ -148,6 +148,41 @@ class LanguageFlockingEnv(EnvBase):
         return {"start": starts.to(dev), "heading": torch.stack(heads).to(dev),
                 "speed": torch.stack(speeds).to(dev), "prompt": torch.stack(prompts).to(dev)}
 
+    def set_robot_commands(self, heading, speed, prompt_index) -> None:
+        """Give every robot its own command, at once and until the next :meth:`set_schedule`
+        (a reset keeps it; a command pool draws anew at its next reset).
+
+        Args:
+            heading: target heading [deg, North 0, East 90, clockwise] per robot, ``[N]``
+                (the same in every fleet) or ``[B, N]``; wrapped into ``[0, 360)``.
+            speed: target speed [m/s] per robot (>= 0; 0 is stop), shaped like ``heading``.
+            prompt_index: corpus prompt each robot was given (``-1``: none), shaped like
+                ``heading``: which program a trained policy reads.
+
+        Raises:
+            ValueError: a shape other than ``[N]`` / ``[B, N]``, a non-finite heading or
+                speed, or a negative speed.
+        """
+        B, N = self.config.batch_size, self.config.n_agents
+        tables = {}
+        for name, key, value, dtype in (("heading", "heading", heading, torch.float32),
+                                        ("speed", "speed", speed, torch.float32),
+                                        ("prompt_index", "prompt", prompt_index, torch.long)):
+            t = torch.as_tensor(value, dtype=dtype)
+            if t.shape not in ((N,), (B, N)):
+                raise ValueError(f"{name} has shape {tuple(t.shape)}: give one value per robot, "
+                                 f"[{N}] or [{B}, {N}]")
+            tables[key] = t.expand(B, N).clone()
+        for name in ("heading", "speed"):
+            if not torch.isfinite(tables[name]).all():
+                raise ValueError(f"{name} holds NaN or inf: give finite values")
+        if (tables["speed"] < 0).any():
+            raise ValueError("speed holds negative values: give speeds >= 0 (m/s)")
+        tables["heading"] = tables["heading"] % 360.0
+        dev = self.device
+        self._tables = {"start": torch.zeros(1, dtype=torch.long, device=dev),
+                        **{k: v[None].to(dev) for k, v in tables.items()}}
+
     @staticmethod
     def _prompt_row(index, N: int) -> torch.Tensor:
         if isinstance(index, int):

@@ -1,0 +1,70 @@
+# Steer one fleet from a browser, in real time: python recipes/live.py checkpoint=<ckpt> n_agents=256
+# (or policy=expert). It serves a page on host:port and prints its address to stderr.
+# Every key can be overridden on the command line: python recipes/live.py policy=expert port=0
+
+defaults:
+  # the expert policy=expert flies: paper (the paper's centralised oracle) | neighbour (the
+  # neighbour-only expert, the one training imitates by default)
+  - expert: paper
+  - override hydra/job_logging: stdout
+  - _self_
+
+# controller that flies: expert (the centralised oracle); ignored when checkpoint is set
+policy: expert
+# a trained COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt); null: policy
+checkpoint: null
+# precision of the checkpoint's LM (its engine.dtype): auto | float32 | bfloat16; null: as
+# the checkpoint trained
+engine_dtype: null
+# autocast dtype of the checkpoint's backbone, reader and psi: auto | float32 | bfloat16;
+# null: as the checkpoint trained
+compute_dtype: null
+# the command flown from the start (read as fly.py reads it); the page sends the next ones
+command: go east
+# ground-truth heading [deg, North 0, East 90, clockwise] of a free-text command; null: look it up
+heading: null
+# robots in the fleet
+n_agents: 256
+# seed of the initial conditions (each reset draws the next ones) and of message losses
+seed: 0
+# address the page is served on; a non-loopback host also needs allow_remote=true
+host: 127.0.0.1
+# port of the page; 0 picks a free one (the address printed says which)
+port: 8765
+# serve on a non-loopback host (anyone who can reach it can steer the fleet)
+allow_remote: false
+# wall seconds to serve, then stop and print the run's rates as one JSON line; null: until Ctrl-C
+duration: null
+# progress bars while a checkpoint's programs are encoded
+progress: true
+
+env:
+  # control period [s] (paper: 0.1); the page's target rate is 1 / dt at x1
+  dt: 0.1
+  # acceleration limit [m/s^2]; actions are norm-clipped to it
+  a_max: 5.0
+  # communication radius [m] (paper: 4): the page's graph and its fragments
+  r_c: 4.0
+  # initial density [robots per m^2] (paper: 0.25)
+  density: 0.25
+  # initial velocity components uniform in [-init_speed, init_speed] [m/s]
+  init_speed: 5.0
+  # neighbour search: auto | dense | sparse (cell lists, O(N k) memory)
+  neighbor_mode: auto
+  # N from which auto uses cell lists
+  sparse_from: 256
+  # torch device of the simulation
+  device: cpu
+
+hydra:
+  # shared config groups (expert/) shipped with the package
+  searchpath:
+    - pkg://compass_rl.conf
+  run:
+    # live flight writes no file: hydra's run folder is the current one
+    dir: .
+  # no .hydra/ from hydra itself
+  output_subdir: null
+  job:
+    # run in the folder it was started from (paths stay relative to it)
+    chdir: false

@@ -1,0 +1,95 @@
+"""Steer a fleet from a browser, in real time: a page on 127.0.0.1 with the fleet drawn at
+the control rate, a command box, readouts and controls (docs/live.md).
+
+    python recipes/live.py policy=expert n_agents=256
+    python recipes/live.py checkpoint=outputs/demo/loop/checkpoints/last.pt n_agents=256
+
+It prints the page's address to stderr (``live: http://127.0.0.1:8765/``) and serves until
+interrupted; with ``duration=<s>`` it stops after that many wall seconds and prints the
+flight's rates as one JSON object on its last line of output.
+"""
+
+import json
+import signal
+import sys
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from compass_rl.config import CommandSchedule, EnvConfig, dataclass_from_mapping
+from compass_rl.envs import make_env
+from compass_rl.envs.builders import make_schedule
+from compass_rl.errors import one_line_errors
+from compass_rl.expert import expert_config_from
+from compass_rl.flight import FlightSetup, make_flight_policy, read_command
+from compass_rl.live import LiveSession
+from compass_rl.live.programs import bank_for_checkpoint
+from compass_rl.live.server import bind, check_host, serve
+from compass_rl.precision import keep_freed_memory
+
+
+@hydra.main(version_base="1.3", config_path="config/flight", config_name="live")
+@one_line_errors
+def main(cfg: DictConfig) -> None:
+    keep_freed_memory()
+    # config (interpolations such as expert.local_radius = ${env.r_c} resolved once, here)
+    OmegaConf.resolve(cfg)
+    warning = check_host(str(cfg.host), bool(cfg.allow_remote))
+    if cfg.duration is not None and not float(cfg.duration) > 0:
+        raise SystemExit(f"duration={cfg.duration!r} is invalid: give wall seconds > 0, or "
+                         "null to serve until interrupted")
+    env_config = dataclass_from_mapping(EnvConfig, {
+        **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": 1,
+        "seed": cfg.seed})
+    expert_config = expert_config_from(OmegaConf.to_container(cfg.expert))
+    command = make_schedule(command=read_command(cfg.command, None),
+                            heading=cfg.heading).commands[0]
+    schedule = CommandSchedule.constant(command)
+    sock = bind(str(cfg.host), int(cfg.port))  # a taken port stops it before any loading
+    try:
+        # policy and env
+        programs = None
+        if cfg.checkpoint:
+            from compass_rl.training import load_trained_policy
+
+            policy = load_trained_policy(cfg.checkpoint, commands=[command],
+                                         progress=bool(cfg.progress),
+                                         engine_dtype=cfg.engine_dtype,
+                                         compute_dtype=cfg.compute_dtype)
+            programs = bank_for_checkpoint(policy, cfg.checkpoint, command)
+            label = policy.label
+        else:
+            if cfg.policy != "expert":
+                raise SystemExit(f"policy={cfg.policy!r} cannot fly live: give policy=expert "
+                                 "or checkpoint=<path> (fly.py flies the centralised LLM)")
+            policy = make_flight_policy("expert", FlightSetup(
+                env_config=env_config, expert_config=expert_config, schedule=schedule))
+            label = "expert"
+        env = make_env(config=env_config, schedule=schedule)
+        env.set_seed(env_config.seed)
+        session = LiveSession(env=env, policy=policy, command=command, programs=programs,
+                              label=label, seed=int(cfg.seed))
+        # the flight, served
+        if warning:
+            print(warning, file=sys.stderr)
+        session.start()
+        signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops it as Ctrl-C does
+        try:
+            serve(session, sock, duration=None if cfg.duration is None else float(cfg.duration))
+        except KeyboardInterrupt:
+            print("live: stopped", file=sys.stderr)
+        finally:
+            session.stop()
+            env.close()
+    finally:
+        sock.close()
+    if cfg.duration is not None:
+        print(json.dumps(session.summary()))
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,304 @@
+"""Live flight: the env's per-robot commands, the frame builder, the session's messages,
+programs added to a trained policy in flight, the server's routes and its host check."""
+
+import dataclasses
+import subprocess
+import sys
+import time
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from starlette.testclient import TestClient
+
+from compass_rl import keys
+from compass_rl.config import Command, EnvConfig, ExpertConfig
+from compass_rl.corpus import build_corpus
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.envs import make_env
+from compass_rl.envs.builders import make_schedule
+from compass_rl.errors import one_line
+from compass_rl.faults import FaultyChannel
+from compass_rl.flight import make_expert
+from compass_rl.live import LiveSession, ProgramBank, TraceSettings, build_frame
+from compass_rl.live.server import check_host, make_app
+from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.training import build_policy, load_programs
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def expert_session(n=16, command="go east"):
+    config = EnvConfig(n_agents=n, batch_size=1)
+    first = make_schedule(command=command)
+    env = make_env(config=config, schedule=first)
+    expert = make_expert(config=ExpertConfig(), env_config=config)
+    return LiveSession(env=env, policy=expert, command=first.commands[0], label="expert")
+
+
+def targets(session):
+    session.step()  # the observation after a step carries the new targets
+    agents = session._td[keys.AGENTS]
+    return (agents["target_heading"][0, :, 0].tolist(), agents["target_speed"][0, :, 0].tolist(),
+            agents["prompt_index"][0].tolist())
+
+
+# ---------------------------------------------------------------- the env's per-robot commands
+def test_set_robot_commands_gives_each_robot_its_own_target():
+    env = make_env(config=EnvConfig(n_agents=4, batch_size=2),
+                   schedule=make_schedule(command="go east"))
+    env.reset()
+    env.set_robot_commands([0.0, 90.0, 400.0, -90.0], [5.0, 5.0, 2.0, 0.0], [1, 2, 3, -1])
+    td = env.step(env.rand_action(env.reset()))["next", keys.AGENTS]
+    assert td["target_heading"][..., 0].tolist() == [[0.0, 90.0, 40.0, 270.0]] * 2
+    assert td["target_speed"][..., 0].tolist() == [[5.0, 5.0, 2.0, 0.0]] * 2
+    assert td["prompt_index"].tolist() == [[1, 2, 3, -1]] * 2
+    env.set_robot_commands(torch.tensor([[10.0] * 4, [20.0] * 4]), torch.ones(2, 4),
+                           torch.zeros(2, 4, dtype=torch.long))  # [B, N]: one row per fleet
+    td = env.step(env.rand_action(env.reset()))["next", keys.AGENTS]
+    assert td["target_heading"][:, 0, 0].tolist() == [10.0, 20.0]
+
+
+@pytest.mark.parametrize("heading, speed, message", [
+    ([0.0] * 3, [1.0] * 4, "heading has shape (3,): give one value per robot, [4] or [2, 4]"),
+    ([0.0] * 4, [1.0, -1.0, 1.0, 1.0], "speed holds negative values"),
+    ([float("nan")] * 4, [1.0] * 4, "heading holds NaN or inf"),
+])
+def test_set_robot_commands_refuses_bad_tables(heading, speed, message):
+    env = make_env(config=EnvConfig(n_agents=4, batch_size=2),
+                   schedule=make_schedule(command="go east"))
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")
+                       .replace("[", r"\[").replace("]", r"\]")):
+        env.set_robot_commands(heading, speed, [0] * 4)
+
+
+# ---------------------------------------------------------------- the frame builder
+def test_frame_readouts():
+    east, north = Command.from_text("go east"), Command.from_text("go north")
+    pos = np.array([[0.0, 0.0], [3.0, 0.0], [100.0, 0.0], [103.0, 0.0]])
+    vel = np.array([[5.0, 0.1], [5.0, -0.1], [4.0, 0.0], [6.0, 0.0]])
+    frame = build_frame(pos, vel, robot_command=np.zeros(4, dtype=int), commands=[east], r_c=4.0)
+    assert frame["fragments"] == 2 and frame["n"] == 4
+    assert frame["com"] == [51.5, 0.0] and frame["com_vel"] == [5.0, 0.0]
+    assert frame["com_heading"] == 90.0 and frame["heading_error"] == 0.0
+    assert frame["mean_speed"] == pytest.approx(5.0, abs=1e-3)
+    assert frame["pos"][1] == [3.0, 0.0] and frame["speed"][3] == 6.0
+    assert frame["groups"] == [{"command": "go east", "robots": 4, "heading": 90.0, "speed": 5.0,
+                                "error": 0.0}]
+    # two headings: no single heading to score the COM against; each group has its own error
+    mixed = build_frame(pos, vel, robot_command=np.array([0, 0, 1, 1]), commands=[east, north],
+                        r_c=4.0)
+    assert mixed["heading_error"] is None
+    assert [g["error"] for g in mixed["groups"]] == [0.0, 90.0]
+    stopped = build_frame(pos, np.zeros((4, 2)), robot_command=np.zeros(4, dtype=int),
+                          commands=[Command.from_text("stop")], r_c=4.0)
+    assert stopped["heading_error"] is None and stopped["com_heading"] is None
+
+
+# ---------------------------------------------------------------- the session's messages
+def test_commands_go_through_fly_reader_and_refusals_are_its_one_line():
+    session = expert_session()
+    reply = session.handle({"type": "command", "text": "  go   west "})
+    assert reply == {"type": "info", "message": "the fleet: flying 'go west'"}
+    heading, speed, prompt = targets(session)
+    assert heading == [270.0] * 16 and speed == [5.0] * 16
+    assert prompt == [build_corpus().find("go west").index] * 16
+    for text in ("do a barrel roll", "do not go north", "", " ".join(["go north"] * 30)):
+        with pytest.raises(ValueError) as refused:
+            make_schedule(command=text)
+        reply = session.handle({"type": "command", "text": text})
+        assert reply == {"type": "error", "message": one_line(refused.value)}
+        assert session.status["text"] == one_line(refused.value)
+    assert targets(session)[0] == [270.0] * 16  # a refusal leaves the fleet flying
+    reply = session.handle({"type": "command", "text": "head for the hills", "heading": 200})
+    assert reply["type"] == "info" and targets(session)[0] == [200.0] * 16
+    assert session.handle({"type": "command", "text": "x", "heading": "abc"})["message"] \
+        .startswith("heading='abc' is invalid")
+
+
+def test_a_command_to_selected_robots_leaves_the_others_flying_theirs():
+    session = expert_session()
+    reply = session.handle({"type": "command", "text": "go north", "robots": [0, 1, 2, 3]})
+    assert reply["message"] == "4 robots: flying 'go north'"
+    heading, _, _ = targets(session)
+    assert heading == [0.0] * 4 + [90.0] * 12
+    frame = __import__("json").loads(session.frame)
+    assert {g["command"]: g["robots"] for g in frame["groups"]} == {"go east": 12, "go north": 4}
+    assert frame["heading_error"] is None  # two headings
+    session.handle({"type": "command", "text": "head NE"})
+    assert [c.text for c in session.commands] == ["head NE"]  # commands nobody flies are dropped
+    for robots, message in (([], "no robots selected"), ([99], "robots must be indices in [0, 16)")):
+        assert session.handle({"type": "command", "text": "go east", "robots": robots})[
+            "message"].startswith(message)
+
+
+def test_controls_pause_reset_rate_and_faults_without_mast():
+    session = expert_session()
+    assert session.handle({"type": "pause", "paused": True})["message"] == "paused"
+    assert session.paused and '"paused":true' in session.frame
+    session.handle({"type": "pause", "paused": False})
+    episode = session.episode
+    session.step()
+    session.handle({"type": "reset"})
+    assert session.episode == episode + 1 and '"t":0.0' in session.frame
+    assert session.handle({"type": "rate", "value": 4})["message"].startswith("target rate ×4")
+    assert session.handle({"type": "rate", "value": 1000}) and session.rate == 16.0
+    assert session.handle({"type": "rate", "value": 0})["type"] == "error"
+    reply = session.handle({"type": "faults", "loss": 0.1, "delay": 1})
+    assert reply["type"] == "error" and "messages of a MAST backbone" in reply["message"]
+    assert '"available":false' in session.frame
+    assert session.handle({"type": "jump"})["message"].startswith("unknown message type 'jump'")
+    assert session.handle(None)["type"] == "error"
+
+
+def test_the_flight_thread_keeps_the_control_rate_and_measures_it():
+    session = expert_session(n=8).start()
+    try:
+        session.handle({"type": "rate", "value": 4.0})  # 40 steps per second
+        time.sleep(1.5)
+        rates = session.rates()
+    finally:
+        session.stop()
+    assert rates["target_hz"] == 40.0 and 30 < rates["control_hz"] < 44
+    assert 3.0 < rates["real_time_factor"] < 4.4 and rates["step_ms"] < 50
+    summary = session.summary()
+    assert summary["steps"] > 30 and summary["real_time_factor"] > 1
+
+
+# ---------------------------------------------------------------- a trained policy's programs
+@pytest.fixture(scope="module")
+def tiny():
+    return make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
+
+
+def tiny_policy(tiny, store, traces, prompts):
+    programs, rows, _ = load_programs(tiny, store, prompts, k=traces.k, sampling=traces.sampling,
+                                      seed=traces.seed, rose=traces.rose, cue=traces.cue)
+    return build_policy(stage="loop", policy_name="mast", obs_dim=5, engine=tiny,
+                        programs=programs, rows=rows, feedback_hidden=16,
+                        policy_settings={"hidden": 32, "layers": 2, "heads": 2}).eval()
+
+
+def test_program_bank_adds_free_text_and_corpus_prompts_in_flight(tiny, tmp_path):
+    corpus = build_corpus()
+    traces = TraceSettings(k=2, sampling=SamplingConfig(max_new_tokens=4), seed=0, rose=8,
+                           cue="The fleet should fly")
+    store = TraceStore(tmp_path, engine=tiny.identity)
+    east = corpus.find("go east")
+    policy = tiny_policy(tiny, store, traces, [east])
+    bank = ProgramBank(policy, store=store, corpus=corpus, traces=traces)
+    rest = policy.rest_feedback(torch.zeros(()), (1,))
+    before = policy.reasoner.step(rest, torch.tensor([0]))
+    free = Command.from_text("head for the hills", heading=200)
+    prepared = bank.prepare(free)
+    assert prepared.index == len(corpus) and bank.index_of(free) == len(corpus)
+    assert not bank.has(prepared.index)  # prepared, not installed: the flight reads the old
+    bank.install(prepared)
+    assert bank.has(prepared.index) and bank.has(east.index)
+    # the old program's stored keys and values were copied, the new ones encoded
+    assert torch.allclose(policy.reasoner.step(rest, torch.tensor([0])), before, atol=1e-5)
+    rows = policy.programs.lookup(torch.tensor([[prepared.index] * 2]))[0].tolist()
+    fresh = policy.reasoner.full_forward(rest.expand(2, -1),
+                                         [prepared.programs[r] for r in rows])
+    assert torch.allclose(policy.reasoner.step(rest.expand(2, -1), torch.tensor(rows)), fresh,
+                          atol=1e-4)
+    second = bank.prepare(Command.from_text("wander about", heading=10))
+    assert second.index == len(corpus) + 1
+
+
+def test_a_new_command_is_encoded_off_the_flight_then_flown(tiny, tmp_path):
+    corpus = build_corpus()
+    traces = TraceSettings(k=2, sampling=SamplingConfig(max_new_tokens=4), seed=0, rose=8)
+    store = TraceStore(tmp_path, engine=tiny.identity)
+    policy = tiny_policy(tiny, store, traces, [corpus.find("go east")])
+    config = EnvConfig(n_agents=8, batch_size=1)
+    first = make_schedule(command="go east")
+    session = LiveSession(env=make_env(config=config, schedule=first), policy=policy,
+                          command=first.commands[0], label="loop-mast",
+                          programs=ProgramBank(policy, store=store, corpus=corpus, traces=traces))
+    assert session.fault_reason is None  # MAST on the dense path
+    reply = session.handle({"type": "command", "text": "go north"})
+    assert reply == {"type": "busy", "message": "encoding 'go north'… (the fleet flies on)"}
+    deadline = time.time() + 60
+    while session.status["level"] == "busy" and time.time() < deadline:
+        session.step()  # the fleet flies the old command meanwhile
+        time.sleep(0.05)
+    assert session.status == {"id": session.status["id"], "level": "info",
+                              "text": "the fleet: flying 'go north'"}
+    assert targets(session)[2] == [corpus.find("go north").index] * 8
+    assert session.handle({"type": "command", "text": "go east"})["type"] == "info"  # loaded
+    session.handle({"type": "faults", "loss": 0.2, "delay": 2})
+    channel = policy.backbone.channel
+    assert isinstance(channel, FaultyChannel)
+    assert (channel.config.loss, channel.config.delay_steps) == (0.2, 2)
+    session.step()
+    assert session.handle({"type": "faults", "loss": 2.0, "delay": 0})["message"] == \
+        "delay_steps=0 must be >= 0 and loss=2.0 in [0, 1]"
+    session.handle({"type": "faults", "loss": 0, "delay": 0})
+    assert policy.backbone.channel is None
+    session.stop()
+
+
+# ---------------------------------------------------------------- the server
+def test_page_and_websocket(tmp_path):
+    session = expert_session()
+    client = TestClient(make_app(session))
+    page = client.get("/")
+    assert page.status_code == 200 and 'id="command"' in page.text and "<canvas" in page.text
+    assert client.get("/static/live.js").status_code == 200
+    with client.websocket_connect("/ws") as ws:
+        frame = ws.receive_json()
+        assert frame["type"] == "frame" and frame["n"] == 16 and len(frame["pos"]) == 16
+        assert frame["policy"] == "expert" and frame["r_c"] == 4.0
+        ws.send_text('{"type": "command", "text": "do a barrel roll"}')
+        while (reply := ws.receive_json()).get("type") == "frame":
+            pass
+        assert reply["type"] == "error" and reply["reply"]
+        assert reply["message"].startswith("unknown command 'do a barrel roll'")
+        ws.send_text("not json")
+        while (reply := ws.receive_json()).get("type") == "frame":
+            pass
+        assert reply["message"].startswith("unknown message type None")
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "localhost", "::1", "127.0.0.2"])
+def test_loopback_hosts_are_served(host):
+    assert check_host(host, allow_remote=False) is None
+
+
+def test_a_non_loopback_host_needs_allow_remote():
+    with pytest.raises(ValueError, match=r"host='0.0.0.0' is not a loopback address: .* pass "
+                                         "allow_remote=true"):
+        check_host("0.0.0.0", allow_remote=False)
+    assert check_host("0.0.0.0", allow_remote=True).startswith("warning: serving on 0.0.0.0")
+
+
+def test_recipe_refuses_a_non_loopback_host_in_one_line():
+    proc = subprocess.run([sys.executable, "recipes/live.py", "host=0.0.0.0", "port=0"],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: host='0.0.0.0' is not a loopback")
+
+
+@pytest.mark.parametrize("expert", ["paper", "neighbour"])
+def test_live_config_composes_with_the_expert_group(expert):
+    with initialize_config_dir(config_dir=str(ROOT / "recipes/config/flight"), version_base="1.3"):
+        cfg = compose(config_name="live", overrides=[f"expert={expert}"])
+    assert cfg.expert.name == expert and cfg.n_agents == 256 and cfg.host == "127.0.0.1"
+    if expert == "neighbour":
+        assert cfg.expert.local_radius == cfg.env.r_c
+
+
+def test_wheel_ships_the_page(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps",
+                           "--no-build-isolation", "-q", "-w", str(tmp_path)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    names = zipfile.ZipFile(next(tmp_path.glob("compass_rl-*.whl"))).namelist()
+    for name in ("index.html", "live.js", "live.css"):
+        assert f"compass_rl/live/static/{name}" in names
+    assert "compass_rl/live/session.py" in names
