@@ -5,7 +5,7 @@ PYTHON ?= python3
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.compass_rl-installed
 
-.PHONY: install demo demo-expert test test-fast bench
+.PHONY: install chromium demo demo-expert test test-fast bench
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -55,8 +55,13 @@ demo: $(STAMP)
 demo-expert: $(STAMP)
 	$(PY) recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30 out_dir=outputs/demo-expert
 
+# The browser tests (tests/test_live_browser.py) drive the system's headless Chromium (as
+# root, as CI runs, apt-get installs it; elsewhere install it once the same way).
+chromium:
+	command -v chromium >/dev/null || (apt-get update && DEBIAN_FRONTEND=noninteractive apt-get install -y chromium)
+
 # Every test, the slow integration tests included (what CI runs).
-test: $(STAMP)
+test: $(STAMP) chromium
 	$(PY) -m pytest -m "slow or not slow" -q
 
 # The fast default suite only.

@@ -24,6 +24,7 @@ from compass_rl.expert import expert_config_from
 from compass_rl.flight import FlightSetup, make_flight_policy, read_command
 from compass_rl.live import LiveSession
 from compass_rl.live.programs import bank_for_checkpoint
+from compass_rl.live.session import RATES
 from compass_rl.live.server import bind, check_host, serve
 from compass_rl.precision import keep_freed_memory
 
@@ -38,6 +39,9 @@ def main(cfg: DictConfig) -> None:
     if cfg.duration is not None and not float(cfg.duration) > 0:
         raise SystemExit(f"duration={cfg.duration!r} is invalid: give wall seconds > 0, or "
                          "null to serve until interrupted")
+    if not (isinstance(cfg.rate, (int, float)) and float(cfg.rate) > 0):
+        raise SystemExit(f"rate={cfg.rate!r} is invalid: give a multiplier > 0 "
+                         f"({RATES[0]:g} to {RATES[1]:g}; the page changes it)")
     env_config = dataclass_from_mapping(EnvConfig, {
         **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": 1,
         "seed": cfg.seed})
@@ -69,6 +73,7 @@ def main(cfg: DictConfig) -> None:
         env.set_seed(env_config.seed)
         session = LiveSession(env=env, policy=policy, command=command, programs=programs,
                               label=label, seed=int(cfg.seed))
+        session.set_rate(float(cfg.rate))
         # the flight, served
         if warning:
             print(warning, file=sys.stderr)

@@ -302,3 +302,17 @@ def test_wheel_ships_the_page(tmp_path):
     for name in ("index.html", "live.js", "live.css"):
         assert f"compass_rl/live/static/{name}" in names
     assert "compass_rl/live/session.py" in names
+
+
+def test_the_manual_live_commands_compose():
+    """Every ``python recipes/live.py`` line of the manual names keys live.yaml has (the
+    expert's line is run in a real browser by tests/test_live_browser.py)."""
+    from conftest import manual_text
+
+    lines = [l for l in manual_text().splitlines() if l.startswith("python recipes/live.py")]
+    assert len(lines) >= 2
+    for line in lines:
+        with initialize_config_dir(config_dir=str(ROOT / "recipes/config/flight"),
+                                   version_base="1.3"):
+            cfg = compose(config_name="live", overrides=line.split()[2:])
+        assert cfg.n_agents == 256 and (cfg.policy == "expert" or cfg.checkpoint)

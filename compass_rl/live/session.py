@@ -348,11 +348,20 @@ class LiveSession:
         self.reset()
         return self.set_status("info", "reset: a fresh start, the same commands")
 
-    def _rate(self, message: dict) -> dict:
-        value = message.get("value")
-        if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+    def set_rate(self, value) -> float:
+        """Set the target rate multiplier (clamped to :data:`RATES`); the rate set.
+
+        Raises:
+            ValueError: not a number > 0.
+        """
+        if (not isinstance(value, (int, float)) or isinstance(value, bool)
+                or not math.isfinite(value) or value <= 0):
             raise ValueError(f"rate={value!r} is invalid: give a multiplier > 0")
         self.rate = float(min(max(value, RATES[0]), RATES[1]))
+        return self.rate
+
+    def _rate(self, message: dict) -> dict:
+        self.set_rate(message.get("value"))
         return self.set_status("info", f"target rate ×{self.rate:g} "
                                        f"({self.rate / self.dt:g} steps per second)")
 

@@ -224,12 +224,12 @@ function draw() {
       ctx.strokeStyle = "#ffffff"; ctx.lineWidth = 1.5 * devicePixelRatio; ctx.stroke();
     }
   });
+  arrow(f.com[0], f.com[1], f.com_vel[0], f.com_vel[1], "#ff9f43", false);
   const one = f.groups.length === 1 ? f.groups[0] : null;
-  if (one && one.speed > 0) {
+  if (one && one.speed > 0) {  // dashed, over the velocity: both show where they agree
     const t = (one.heading * Math.PI) / 180;
     arrow(f.com[0], f.com[1], one.speed * Math.sin(t), one.speed * Math.cos(t), "#5fc8ff", true);
   }
-  arrow(f.com[0], f.com[1], f.com_vel[0], f.com_vel[1], "#ff9f43", false);
   if (drag) {
     ctx.strokeStyle = "#ffd34d";
     ctx.lineWidth = 1;
