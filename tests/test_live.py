@@ -230,6 +230,15 @@ def test_a_new_command_is_encoded_off_the_flight_then_flown(tiny, tmp_path):
                               "text": "the fleet: flying 'go north'"}
     assert targets(session)[2] == [corpus.find("go north").index] * 8
     assert session.handle({"type": "command", "text": "go east"})["type"] == "info"  # loaded
+    with session._lock:  # a command still encoding gives way to a later one for its robots
+        assert session.handle({"type": "command", "text": "go west"})["type"] == "busy"
+        session.handle({"type": "command", "text": "go east", "robots": [0, 1]})
+        session.handle({"type": "command", "text": "go north"})
+    done = "encoded 'go west'; later commands fly"
+    while session.status["text"] != done and time.time() < deadline + 60:
+        time.sleep(0.05)
+    assert session.status["text"] == done
+    assert targets(session)[0] == [0.0] * 8
     session.handle({"type": "faults", "loss": 0.2, "delay": 2})
     channel = policy.backbone.channel
     assert isinstance(channel, FaultyChannel)

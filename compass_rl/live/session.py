@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import json
 import math
+import queue
 import threading
 import time
 from collections import deque
-from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import torch
@@ -132,7 +132,11 @@ class LiveSession:
         self.robot_command = np.zeros(self.n, dtype=np.int64)
         self._lock = threading.RLock()
         self._stop = threading.Event()
-        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="live-encode")
+        # new commands' programs are encoded here, one after the other, off the flight
+        self._jobs: queue.Queue = queue.Queue()
+        self._encoder = threading.Thread(target=self._encode_loop, name="live-encode",
+                                         daemon=True)
+        self._encoder.start()
         self._thread: threading.Thread | None = None
         self.paused, self.rate, self.episode = False, 1.0, 0
         self.fault_reason = fault_support(policy, self.n)
@@ -140,6 +144,8 @@ class LiveSession:
         self.status = {"id": 0, "level": "info", "text": f"flying {command.text!r}"}
         self.frame, self.frame_seq = "", 0
         self.steps = 0
+        self._issued = 0  # commands accepted so far, and the last one of each robot
+        self._robot_issued = np.zeros(self.n, dtype=np.int64)
         self._latency: deque = deque(maxlen=20)
         self._latency_all: deque = deque(maxlen=100_000)
         self.wall_s = 0.0  # wall seconds flown (pauses excluded)
@@ -157,11 +163,12 @@ class LiveSession:
         return self
 
     def stop(self) -> None:
-        """Stop the simulation thread and the encoder (an encoding in flight is dropped)."""
+        """Stop the simulation thread and the encoder (an encoding in flight is left to the
+        daemon thread: it does not hold the process up)."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=30)
-        self._worker.shutdown(wait=False, cancel_futures=True)
+        self._jobs.put(None)
 
     def reset(self) -> None:
         """A fresh start of the fleet (the next seeded initial state); commands are kept."""
@@ -282,19 +289,32 @@ class LiveSession:
         command = make_schedule(command=text, heading=heading).commands[0]
         robots = self._robots(message.get("robots"))
         who = "the fleet" if len(robots) == self.n else f"{len(robots)} robots"
-        if self.programs is None or self.programs.has(self.programs.index_of(command)):
-            with self._lock:
+        with self._lock:
+            self._issued += 1  # robots commanded again drop out of a command still encoding
+            self._robot_issued[robots] = issued = self._issued
+            ready = self.programs is None or self.programs.has(self.programs.index_of(command))
+            if ready:
                 self._assign(command, robots)
+        if ready:
             return self.set_status("info", f"{who}: flying {command.text!r}")
-        self._worker.submit(self._encode_then_fly, command, robots, who)
+        self._jobs.put((command, robots, issued))
         return self.set_status("busy", f"encoding {command.text!r}… (the fleet flies on)")
 
-    def _encode_then_fly(self, command: Command, robots: np.ndarray, who: str) -> None:
+    def _encode_loop(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            self._encode_then_fly(*job)
+
+    def _encode_then_fly(self, command: Command, robots: np.ndarray, issued: int) -> None:
         try:
             prepared = self.programs.prepare(command)
             with self._lock:
                 self.programs.install(prepared)
+                robots = robots[self._robot_issued[robots] == issued]
+                if robots.size == 0:  # every robot was commanded again meanwhile
+                    self.set_status("info", f"encoded {command.text!r}; later commands fly")
+                    return
                 self._assign(command, robots)
+            who = "the fleet" if len(robots) == self.n else f"{len(robots)} robots"
             self.set_status("info", f"{who}: flying {command.text!r}")
         except Exception as err:  # noqa: BLE001 - shown in the page, the flight goes on
             self.set_status("error", one_line(err))
