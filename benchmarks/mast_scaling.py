@@ -34,7 +34,7 @@ def fleet(n: int, context_dim: int, seed: int = 0) -> TensorDict:
     radius = (n / 0.25 / torch.pi) ** 0.5 * torch.rand(n, generator=gen).sqrt()
     angle = torch.rand(n, generator=gen) * 2 * torch.pi
     pos = torch.stack([radius * angle.cos(), radius * angle.sin()], -1)
-    return TensorDict({"agents": {"z": torch.randn(1, n, context_dim, generator=gen),
+    return TensorDict({"agents": {"context": torch.randn(1, n, context_dim, generator=gen),
                                   "observation": torch.randn(1, n, 5, generator=gen),
                                   "position": pos[None]}}, batch_size=[1])
 

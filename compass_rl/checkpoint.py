@@ -16,7 +16,6 @@ kill at any point leaves at least one complete checkpoint. A ``last.pt`` that ca
 import json
 import os
 import shutil
-import sys
 import tempfile
 from pathlib import Path
 
@@ -27,6 +26,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.checkpoint import GlobalRNGState
 
 from compass_rl.errors import CheckpointError, one_line
+from compass_rl.log import get_logger
+
+log = get_logger(__name__)
 
 LAST, PREVIOUS = "last.pt", "previous.pt"
 BUFFER_FORMAT = "compass_rl.buffer/1"
@@ -210,8 +212,8 @@ class RunCheckpoints:
                 continue
             if failures:
                 lost = self._newest_epoch() - state["epoch"]
-                print(f"warning: {failures[0]}; resuming from {path} at epoch {state['epoch']} "
-                      f"({max(lost, 0)} epoch(s) trained again)", file=sys.stderr)
+                log.warning(f"warning: {failures[0]}; resuming from {path} at epoch "
+                            f"{state['epoch']} ({max(lost, 0)} epoch(s) trained again)")
             self.last_readable = name == LAST
             older = sorted(p.name for p in self.folder.glob("buffer-*")
                            if p.name < state["buffer_dir"])
@@ -239,3 +241,68 @@ class RunCheckpoints:
         for old in self.folder.glob("buffer-*"):
             if old.name not in self.kept:
                 shutil.rmtree(old, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ a training run's state
+
+
+class TrainingState:
+    """Everything a training run's checkpoint restores: the weights, optimiser and schedule
+    (in ``trainer``), β, the data generator, the global RNG, the collectors' trajectory
+    counters and the replay buffers.
+
+    Every rank writes its buffers and RNG state into ``buffer-<epoch>/rank<r>``; rank 0's
+    atomic rename of ``last.pt``, after all of them, is what commits a checkpoint.
+
+    Args:
+        checkpoints: the run's :class:`RunCheckpoints`.
+        distributed: the :class:`~compass_rl.distributed.DistInfo` of this process.
+    """
+
+    def __init__(self, *, checkpoints: RunCheckpoints, policy, trainer, beta,
+                 generator: torch.Generator, collectors: dict, buffers: dict, distributed):
+        self.checkpoints, self.policy, self.trainer, self.beta = (checkpoints, policy, trainer,
+                                                                  beta)
+        self.generator, self.collectors, self.buffers = generator, collectors, buffers
+        self.distributed = distributed
+
+    def save(self, epoch: int, **record) -> None:
+        """Checkpoint after ``epoch`` epochs; ``record`` (fingerprint, config, ...) goes into
+        ``last.pt`` beside the state."""
+        from compass_rl.distributed import barrier
+
+        name = f"buffer-{epoch:05d}"
+        folder = self.checkpoints.buffer_folder(name)
+        for n, b in self.buffers.items():
+            save_buffer(b, folder / f"N{n}.safetensors")
+        local = {"generator": self.generator.get_state(), "rng": rng_state(),
+                 "next_traj": {str(n): c.next_traj for n, c in self.collectors.items()}}
+        main = self.distributed.is_main
+        if not main:
+            save_checkpoint(folder / "state.pt", local)
+        barrier(self.distributed)
+        if main:
+            t = self.trainer
+            self.checkpoints.commit({
+                **record, "epoch": epoch, "policy": self.policy.state_dict(),
+                "optimizer": t.optimizer.state_dict(), "scheduler": t.scheduler.state_dict(),
+                "beta": self.beta.state_dict(), **local, "buffer_dir": name})
+        barrier(self.distributed)
+
+    def restore(self, resumed: dict) -> int:
+        """Load the checkpoint ``resumed`` (rank 0's ``last.pt``; the other ranks read their
+        own RNG state beside their buffers); returns the epochs it had trained."""
+        t = self.trainer
+        self.policy.load_state_dict(resumed["policy"])
+        t.optimizer.load_state_dict(resumed["optimizer"])
+        t.scheduler.load_state_dict(resumed["scheduler"])
+        self.beta.load_state_dict(resumed["beta"])
+        folder = self.checkpoints.buffer_folder(resumed["buffer_dir"])
+        local = resumed if self.distributed.is_main else load_checkpoint(
+            folder / "state.pt", expect=("generator", "rng"))
+        self.generator.set_state(local["generator"])
+        set_rng_state(local["rng"])
+        for n, c in self.collectors.items():
+            c.next_traj = local["next_traj"][str(n)]
+            load_buffer(self.buffers[n], folder / f"N{n}.safetensors")
+        return int(resumed["epoch"])

@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 from compass_rl import keys
 from compass_rl.config import Command, CommandSchedule, EnvConfig
 from compass_rl.corpus import Prompt
-from compass_rl.policy import REC_FEEDBACK, CompassPolicy
+from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy
 
 TRAJ_ID = "traj_id"
 

@@ -103,7 +103,7 @@ def feedback_sensitivity(policy, env, *, duration: float = 10.0, eps: float = 0.
     z) and z(rest + ψ(π + δ)) for a random δ of norm ``eps`` |π|.
 
     Args:
-        policy: a ``loop``-stage :class:`~compass_rl.policy.CompassPolicy`.
+        policy: a ``loop``-stage :class:`~compass_rl.modules.policy.CompassPolicy`.
         env: the env to fly (its schedule holds the command).
         duration: flight length [s].
         eps: relative size of the perturbation δ of π.
@@ -117,7 +117,7 @@ def feedback_sensitivity(policy, env, *, duration: float = 10.0, eps: float = 0.
     """
     from torchrl.envs.utils import step_mdp
 
-    from compass_rl.policy import REC_PI
+    from compass_rl.modules.policy import REC_PI
 
     if policy.stage != "loop":
         raise ValueError(f"feedback_sensitivity probes a loop-stage policy, not {policy.stage!r}")

@@ -89,3 +89,14 @@ def shutdown(info: DistInfo) -> None:
     """Leave the process group."""
     if info.distributed and dist.is_initialized():
         dist.destroy_process_group()
+
+
+def report_replicas(info: DistInfo, module: torch.nn.Module) -> None:
+    """Each rank says the sum of its trainable weights (DDP keeps the replicas equal; a
+    differing sum is a bug). No-op when not distributed."""
+    if info.distributed:
+        from compass_rl.log import get_logger
+
+        total = sum(float(p.double().sum()) for p in module.parameters() if p.requires_grad)
+        get_logger(__name__).warning(f"rank {info.rank}/{info.world_size}: parameter sum "
+                                     f"{total:.12e}")

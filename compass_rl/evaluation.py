@@ -295,3 +295,13 @@ def seeded_pick(items: list, k: int, seed: int) -> list:
         return list(items)
     order = torch.randperm(len(items), generator=torch.Generator().manual_seed(seed))
     return [items[i] for i in sorted(order[:k].tolist())]
+
+
+def fmt_cell(v) -> str:
+    """A table cell: 3 significant digits, ``-`` for a missing value."""
+    return "-" if v is None else f"{v:.3g}"
+
+
+def skipped_note(notes: list[str]) -> str:
+    """The report's line on what an experiment did not fly (empty when it flew everything)."""
+    return ("Not flown: " + "; ".join(notes) + ".\n\n") if notes else ""

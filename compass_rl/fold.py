@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from compass_rl.policy import ORACLE_DIM, CommandReader
+from compass_rl.modules.policy import ORACLE_DIM, CommandReader
 
 
 def fold_widths(*, reader_hidden: int, student_hidden: int, obs_dim: int, hidden: int

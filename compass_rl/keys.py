@@ -32,6 +32,8 @@ PROGRAM_INDEX = (AGENTS, "program_index")
 FEEDBACK = (AGENTS, "feedback")
 #: Reasoning state ``z_i``: the goal token's hidden state after ``ell`` layers ``[B, N, d_LM]``.
 Z = (AGENTS, "z")
+#: What the backbone reads ``[B, N, c]``: z, or the command (the oracle, the reader variant).
+CONTEXT = (AGENTS, "context")
 #: The backbone's output token ``π_i`` ``[B, N, d_backbone]`` (read by action head and ψ).
 PI = (AGENTS, "pi")
 #: Root group of a policy's recurrent state (z, f, π), carried between control steps.

@@ -2,13 +2,15 @@
 change, and the config record written once a run is accepted."""
 
 import math
-import sys
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.errors import ConfigError
 from compass_rl.io import write_text_atomic
+from compass_rl.log import get_logger
+
+log = get_logger(__name__)
 
 #: Settings a resumed run may change (``out_dir``: a moved run folder). They steer no
 #: training step, but ``train.epochs``, which re-plans the schedule
@@ -30,6 +32,61 @@ def check_counts(cfg: DictConfig) -> None:
     sizes = list(cfg.env.team_sizes)
     if not sizes or any(not isinstance(n, int) or n < 1 for n in sizes):
         raise ConfigError(f"env.team_sizes={sizes} must list fleet sizes of at least 1 robot")
+
+
+def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
+    """Refuse a run config no training could start from (counts, stage, workers, a frozen
+    backbone with nothing to take it from)."""
+    check_counts(cfg)
+    if cfg.stage not in stages:
+        raise ConfigError(f"stage={cfg.stage!r} is unknown: choose one of {stages}")
+    if cfg.collector.workers < 0:
+        raise ConfigError(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
+                          "in this process) or the number of collector processes")
+    if cfg.train.freeze_backbone and (cfg.stage == "oracle" or not (cfg.init_from or cfg.resume)):
+        raise ConfigError("train.freeze_backbone=true keeps a trained backbone: use it with "
+                          "stage=language or loop and init_from=<an earlier stage's checkpoint>")
+
+
+def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
+    """What a run's checkpoints must agree on to be resumed or continued: the settings that
+    shape the data, the policy and its weights."""
+    lm = cfg.stage != "oracle"
+    part = OmegaConf.to_container
+    return {"stage": cfg.stage, "policy": part(cfg.policy), "expert": part(cfg.expert),
+            "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
+            "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
+            "engine": part(cfg.engine) if lm else None, "traces": part(cfg.traces) if lm else None,
+            "context": cfg.context if lm else None,
+            "feedback_rest": cfg.train.feedback_rest if lm else None,
+            "freeze_backbone": cfg.train.freeze_backbone,
+            "compute_dtype": cfg.compute_dtype, "world_size": world_size}
+
+
+def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:
+    """The checkpoint a ``resume=true`` run continues from (None: a new run).
+
+    Raises:
+        ConfigError: a new run in a folder that holds one, or a resume whose settings differ
+            from the run's (nothing is overwritten either way).
+    """
+    out_dir = checkpoints.folder.parent
+    if cfg.resume and not checkpoints.exists():  # killed before its first checkpoint
+        log.info(f"no checkpoint in {out_dir} yet: starting the run")
+        return None
+    if not cfg.resume:
+        if checkpoints.exists():
+            raise ConfigError(f"{out_dir} already holds a run: pass resume=true to continue it "
+                              "or choose another out_dir (nothing was overwritten)")
+        return None
+    resumed = checkpoints.resume(fingerprint=fingerprint, team_sizes=cfg.env.team_sizes)
+    check_resumed_epochs(done=resumed["epoch"], epochs=cfg.train.epochs)
+    changed = resume_changes(resumed["config"], OmegaConf.to_container(cfg, resolve=True))
+    if changed:
+        raise ConfigError(f"resume=true with settings that differ from the run's: {changed}; "
+                          "resume with the run's settings (train.epochs may change) or start "
+                          "a new out_dir with init_from= (nothing was overwritten)")
+    return resumed
 
 
 def flat_config(tree, prefix: str = "") -> dict:
@@ -76,8 +133,8 @@ def plan_resumed_schedule(optimizer, scheduler, *, done: int, total: int) -> Non
             1 + math.cos(math.pi * done / total)) / 2
     before = scheduler.T_max
     scheduler.T_max = total
-    print(f"the cosine schedule now spans {total} updates (was {before}): the learning rate "
-          f"continues at {optimizer.param_groups[0]['lr']:.3g} and falls to 0", file=sys.stderr)
+    log.info(f"the cosine schedule now spans {total} updates (was {before}): the learning rate "
+             f"continues at {optimizer.param_groups[0]['lr']:.3g} and falls to 0")
 
 
 def claim_run_folder(out_dir: Path, cfg: DictConfig, *, resumed: bool) -> None:

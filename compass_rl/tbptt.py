@@ -17,7 +17,7 @@ from torch import nn
 
 from compass_rl import keys
 from compass_rl.envs.dynamics import clip_norm
-from compass_rl.policy import CompassPolicy, oracle_context
+from compass_rl.modules.policy import REASONING, REC_START, CompassPolicy, oracle_context
 
 
 class SliceLoss(nn.Module):
@@ -28,7 +28,7 @@ class SliceLoss(nn.Module):
         slice_steps: ``L``, fleet-steps per slice.
         a_max: labels are norm-clipped to the env's limit, as executed.
         aux_weight: weight of the auxiliary loss, the squared error of the policy's
-            :class:`~compass_rl.policy.CommandReader` against the commanded velocity at
+            :class:`~compass_rl.modules.policy.CommandReader` against the commanded velocity at
             every reasoning state of the slice (0: off; needs a reader when > 0).
     """
 
@@ -60,21 +60,24 @@ class SliceLoss(nn.Module):
         return loss
 
     def unroll(self, slices: TensorDictBase) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """The recurrence (:meth:`CompassPolicy.recur`, the rollout's own step) re-run over
-        ``[S, L]`` slices from each slice's stored feedback token: the actions ``[S, L, N, 2]``
-        and the auxiliary errors of every reasoning step."""
+        """The policy's pipeline (the rollout's own control step) re-run over ``[S, L]``
+        slices, carrying its recurrent state from step to step, from each slice's stored
+        feedback token: the actions ``[S, L, N, 2]`` and the auxiliary errors of every
+        reasoning step."""
         p = self.policy
-        z = f = pi = None
+        carry = None
         actions, aux = [], []
         for t in range(slices.shape[1]):
-            step = slices[:, t]
-            start = step.get(keys.FEEDBACK) if t == 0 and p.stage == "loop" else None
-            z, f, reasoned = p.recur(step, z, f, pi, start_feedback=start)
-            if self.aux_weight > 0 and bool(reasoned.any()):
-                aux.append(self._aux_error(step, z))
-            pi = p.backbone.tokens(p.context(step, z), step.get(keys.OBSERVATION),
-                                   step.get(keys.POSITION))
-            actions.append(p.backbone.act(pi))
+            step = slices[:, t].exclude(keys.RECURRENT)
+            if carry is not None:
+                step.set(keys.RECURRENT, carry)
+            elif p.stage == "loop":  # the truncation: start from the f the rollout stored
+                step.set(REC_START, step.get(keys.FEEDBACK))
+            out = p.pipeline(step)
+            carry = out.get(keys.RECURRENT).exclude(REC_START[1])
+            if self.aux_weight > 0 and bool(out.get(REASONING).any()):
+                aux.append(self._aux_error(step, out.get(keys.Z)))
+            actions.append(out.get(keys.ACTION))
         return torch.stack(actions, dim=1), aux
 
     def _feed_forward(self, slices: TensorDictBase) -> torch.Tensor:

@@ -1,9 +1,10 @@
-"""Builders the training and flight recipes share: programs, policies, checkpoints, evaluation."""
+"""The policy and its data: programs, building a policy, calibrating and pretraining its
+reader, drawing prompts, flying the validation and test flights, and rebuilding a trained
+policy from its checkpoint."""
 
 from __future__ import annotations
 
 import dataclasses
-import os
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner,
                                 make_backbone, unique_programs)
 from compass_rl.modules.registry import backbone_config
 from compass_rl.precision import resolve_dtype
-from compass_rl.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader, CompassPolicy,
+from compass_rl.modules.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader, CompassPolicy,
                                ProgramTable, oracle_context)
 from compass_rl.traces import TraceStore, generate_traces, programs_for
 
@@ -280,6 +281,19 @@ def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | Non
     return out
 
 
+def run_prompts(cfg) -> tuple[list[Prompt], list[Prompt]]:
+    """A run's training and validation prompts: ``data.prompts_per_class`` and
+    ``data.val_prompts_per_class`` of each class in ``data.classes``, seeded by ``seed``."""
+    from compass_rl.corpus import build_corpus
+
+    corpus = build_corpus(cfg.data.corpus_seed)
+    classes = list(cfg.data.classes)
+    return (draw_prompts(corpus, classes=classes, split="train",
+                         per_class=cfg.data.prompts_per_class, seed=cfg.seed),
+            draw_prompts(corpus, classes=classes, split="val",
+                         per_class=cfg.data.val_prompts_per_class, seed=cfg.seed))
+
+
 def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
     """Copy every tensor of checkpoint ``path`` whose name and shape match; returns the
     names that did not.
@@ -316,32 +330,6 @@ def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
     return sorted(set(own) - set(taken))
 
 
-def make_logger(backend: str, *, out_dir: Path, project: str, run_id: str | None = None):
-    """torchrl's CSV or wandb logger (wandb offline unless configured), or None.
-
-    ``run_id``: the wandb run to continue (a resumed run's, from its checkpoint); None starts
-    a new one. :func:`logger_run_id` gives the id to store."""
-    if backend in ("none", "", None):
-        return None
-    if backend == "csv":
-        from torchrl.record.loggers.csv import CSVLogger
-
-        return CSVLogger(exp_name="logs", log_dir=str(out_dir))
-    if backend == "wandb":
-        from torchrl.record.loggers.wandb import WandbLogger
-
-        return WandbLogger(exp_name=out_dir.name, save_dir=str(out_dir), project=project,
-                           offline=os.environ.get("WANDB_MODE", "offline") == "offline",
-                           id=run_id, resume="allow" if run_id else None)
-    raise ValueError(f"logger.backend={backend!r} is unknown: choose csv, wandb or none")
-
-
-def logger_run_id(logger) -> str | None:
-    """The wandb run id of ``logger`` (kept in every checkpoint; None for other loggers)."""
-    experiment = getattr(logger, "experiment", None)
-    return getattr(experiment, "id", None) if type(logger).__name__ == "WandbLogger" else None
-
-
 def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
                         rose: int | None = None, engine_dtype: str | None = None,
                         compute_dtype: str | None = None) -> CompassPolicy:
@@ -359,18 +347,13 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
     from compass_rl.envs.dynamics import OBS_DIM
     from compass_rl.config import dataclass_from_mapping
     from compass_rl.traces import SamplingConfig
+    from compass_rl.builders import policy_kwargs
 
     state = load_checkpoint(path, expect=RUN_KEYS)
     cfg = state["config"]
-    settings = {k: v for k, v in cfg["policy"].items() if k != "name"}
-    common = dict(stage=cfg["stage"], policy_name=cfg["policy"]["name"], policy_settings=settings,
-                  obs_dim=OBS_DIM, feedback_hidden=cfg["train"]["feedback_hidden"],
-                  context=cfg.get("context", "latent"),
-                  reader_hidden=cfg["train"].get("reader_hidden", 256),
-                  reader_anchors=cfg["train"].get("reader_anchors", 0),
-                  feedback_rest=cfg["train"].get("feedback_rest", ""),
-                  reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"], seed=cfg["seed"],
-                  compute_dtype=compute_dtype or cfg.get("compute_dtype", "float32"))
+    common = {**policy_kwargs(cfg), "obs_dim": OBS_DIM}
+    if compute_dtype:
+        common["compute_dtype"] = compute_dtype
     if cfg["stage"] == "oracle":
         policy = build_policy(**common)
     else:
@@ -388,10 +371,9 @@ def load_trained_policy(path: str | Path, *, commands, progress: bool = False,
         programs, rows, _ = load_programs(engine, store, prompts, k=traces["k"],
                                           sampling=SamplingConfig(**traces["sampling"]),
                                           seed=traces["seed"], rose=traces["rose"],
-                                          cue=traces.get("cue", ""), progress=progress)
-        policy = build_policy(**common, engine=engine, programs=programs, rows=rows,
-                              prompt_texts={p.index: p.text for p in prompts},
-                              rose=traces["rose"], cue=traces.get("cue", ""),
-                              progress=progress)
+                                          cue=traces["cue"], progress=progress)
+        policy = build_policy(**{**common, "rose": traces["rose"]}, engine=engine,
+                              programs=programs, rows=rows,
+                              prompt_texts={p.index: p.text for p in prompts}, progress=progress)
     policy.load_state_dict(state["policy"])
     return policy.eval()

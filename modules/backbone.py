@@ -24,7 +24,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from compass_rl.graph import CellBlocks, neighbor_candidates
-from compass_rl.keys import ACTION, OBSERVATION, PI, POSITION, Z
+from compass_rl.keys import ACTION, CONTEXT, OBSERVATION, PI, POSITION
 from compass_rl.precision import autocast
 
 NEIGHBOR_MODES = ("auto", "dense", "sparse", "block")
@@ -297,11 +297,12 @@ class Backbone(TensorDictModuleBase, ABC):
             oracle command's width.
         obs_dim: width of the local observation (from the env's spec).
         action_dim: width of the action (from the env's spec).
-        context_key: where the context is read (default ``("agents", "z")``).
+        context_key: where the context is read (default ``("agents", "context")``, where
+            :class:`~compass_rl.modules.policy.CompassPolicy` puts z or the command).
     """
 
     def __init__(self, *, config: BackboneConfig, context_dim: int, obs_dim: int,
-                 action_dim: int = 2, context_key=Z):
+                 action_dim: int = 2, context_key=CONTEXT):
         super().__init__()
         for name, value in (("context_dim", context_dim), ("obs_dim", obs_dim),
                             ("action_dim", action_dim)):
@@ -397,6 +398,9 @@ class Backbone(TensorDictModuleBase, ABC):
             return self.head(pi).float()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
+        if missing:
+            raise KeyError(f"the backbone reads {self.in_keys}; the tensordict lacks {missing}")
         context, obs, pos = (tensordict.get(k) for k in self.in_keys)
         pi = self.tokens(context, obs, pos)
         tensordict.set(PI, pi)
@@ -405,7 +409,7 @@ class Backbone(TensorDictModuleBase, ABC):
 
 
 def make_backbone(config: BackboneConfig, *, context_dim: int, obs_dim: int,
-                  action_dim: int = 2, context_key=Z) -> Backbone:
+                  action_dim: int = 2, context_key=CONTEXT) -> Backbone:
     """Build the backbone ``config`` describes (sizes from the engine and env specs)."""
     return config.associated_class()(config=config, context_dim=context_dim, obs_dim=obs_dim,
                                      action_dim=action_dim, context_key=context_key)

@@ -160,7 +160,7 @@ class MASTPolicy(Backbone):
 
     Examples:
         >>> policy = MASTPolicy(config=MastConfig(), context_dim=576, obs_dim=5)
-        >>> td = TensorDict({"agents": {"z": torch.randn(1, 64, 576),
+        >>> td = TensorDict({"agents": {"context": torch.randn(1, 64, 576),
         ...     "observation": torch.randn(1, 64, 5),
         ...     "position": torch.randn(1, 64, 2) * 8}}, batch_size=[1])
         >>> policy(td)["agents", "action"].shape

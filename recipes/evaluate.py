@@ -12,7 +12,6 @@ an error naming it.
 """
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -23,12 +22,16 @@ from omegaconf import DictConfig, OmegaConf
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 from compass_rl.expert import expert_config_from
 from compass_rl.errors import one_line_errors
+from compass_rl.log import get_logger
 from compass_rl.evaluation import EvalContext, no_data_message
 from compass_rl.experiments import EXPERIMENTS
 from compass_rl.config import dataclass_from_mapping
 from compass_rl.io import write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig
 from compass_rl.precision import keep_freed_memory
+
+
+log = get_logger("compass_rl.evaluate")
 
 
 @hydra.main(version_base="1.3", config_path="config/evaluate", config_name="evaluate")
@@ -75,7 +78,7 @@ def main(cfg: DictConfig) -> None:
     sections, timings = [], {}
     for name in names:
         t0 = time.time()
-        print(f"experiment {name} ...", file=sys.stderr)
+        log.info(f"experiment {name} ...")
         ctx.settings = OmegaConf.to_container(cfg.scale[name])
         sections.append(EXPERIMENTS[name](ctx))
         timings[name] = time.time() - t0
@@ -92,7 +95,7 @@ def main(cfg: DictConfig) -> None:
     write_text_atomic(report, header + "\n" + body)
     for s in sections:
         write_text_atomic(out_dir / s.name / f"{s.name}.md", f"## {s.title}\n\n{s.body}")
-    print(f"wrote {report}", file=sys.stderr)
+    log.info(f"wrote {report}")
     missing = no_data_message(sections)
     if missing:
         raise SystemExit(f"{missing}: see {report}")

@@ -10,7 +10,6 @@ fleets when ``fleets > 1``).
 """
 
 import json
-import sys
 from pathlib import Path
 
 import hydra
@@ -21,6 +20,7 @@ from compass_rl.expert import expert_config_from
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
+from compass_rl.log import get_logger
 from compass_rl.flight import (FlightSetup, earlier_flight, fly,
                                make_flight_policy, read_command, score_rollout, summarise)
 from compass_rl.io import write_json_atomic, write_text_atomic
@@ -29,6 +29,9 @@ from compass_rl.metrics import Trajectory
 from compass_rl.plots import flight_animation, headline_figure, save_figure
 from compass_rl.precision import keep_freed_memory
 from compass_rl.training import load_trained_policy
+
+
+log = get_logger("compass_rl.fly")
 
 
 @hydra.main(version_base="1.3", config_path="config/flight", config_name="fly")
@@ -98,8 +101,8 @@ def main(cfg: DictConfig) -> None:
                          title=f"{name}: \"{command.text}\"")
     # shutdown
     env.close()
-    print(f"wrote {out_dir / 'metrics.json'} and {out_dir / 'headline.png'}"
-          + (f" and {out_dir / 'flight.gif'}" if cfg.animate else ""), file=sys.stderr)
+    log.info(f"wrote {out_dir / 'metrics.json'} and {out_dir / 'headline.png'}"
+             + (f" and {out_dir / 'flight.gif'}" if cfg.animate else ""))
     print(json.dumps(summary))
 
 

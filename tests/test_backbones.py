@@ -31,7 +31,7 @@ def fleet(n, *, spread=None, batch=1, seed=0):
     angle = torch.rand(batch, n, generator=gen) * 2 * torch.pi
     radius = spread * torch.rand(batch, n, generator=gen).sqrt()
     pos = torch.stack([radius * angle.cos(), radius * angle.sin()], dim=-1)
-    return TensorDict({"agents": {"z": torch.randn(batch, n, CTX, generator=gen),
+    return TensorDict({"agents": {"context": torch.randn(batch, n, CTX, generator=gen),
                                   "observation": torch.randn(batch, n, OBS, generator=gen),
                                   "position": pos}}, batch_size=[batch])
 
@@ -53,7 +53,7 @@ def test_permutation_equivariance(name):
     bb, td = small(name), fleet(40)
     perm = torch.randperm(40, generator=torch.Generator().manual_seed(1))
     permuted = td.clone()
-    for key in ("z", "observation", "position"):
+    for key in ("context", "observation", "position"):
         permuted["agents", key] = td["agents", key][:, perm]
     assert torch.allclose(actions(bb, td)[:, perm], actions(bb, permuted), atol=1e-5)
 
@@ -78,10 +78,10 @@ def test_locality(name):
     bb, td = small(name), _chain()  # 2 layers: robot 0 sees robots 0, 1, 2
     base = actions(bb, td)
     far = td.clone()
-    far["agents", "z"][:, 3:] += 5.0  # more than 2 hops from robot 0
+    far["agents", "context"][:, 3:] += 5.0  # more than 2 hops from robot 0
     assert torch.equal(actions(bb, far)[:, 0], base[:, 0])
     near = td.clone()
-    near["agents", "z"][:, 2] += 5.0  # 2 hops away
+    near["agents", "context"][:, 2] += 5.0  # 2 hops away
     changed = not torch.allclose(actions(bb, near)[:, 0], base[:, 0], atol=1e-6)
     assert changed == (bb.communicates and bb.config.r_c > 0)
 
@@ -90,7 +90,7 @@ def test_no_communication_ablation_is_mast_with_zero_radius():
     bb, td = small("mast", r_c=0.0), _chain()
     base = actions(bb, td)
     other = td.clone()
-    other["agents", "z"][:, 1:] += 5.0
+    other["agents", "context"][:, 1:] += 5.0
     assert torch.equal(actions(bb, other)[:, 0], base[:, 0])
 
 
@@ -234,7 +234,7 @@ def test_bad_backbone_choice_and_keys():
 def test_bad_inputs_at_first_call(name):
     bb, td = small(name), fleet(10)
     wrong = td.clone()
-    wrong["agents", "z"] = torch.randn(1, 10, 576)
+    wrong["agents", "context"] = torch.randn(1, 10, 576)
     with pytest.raises(ValueError, match="context_dim=engine.hidden_size"):
         bb(wrong)
     nan = td.clone()

@@ -90,3 +90,66 @@ def test_scale_presets_override_the_cpu_sizes(preset):
         cpu = compose(config_name="evaluate", overrides=["scale=cpu"]).scale
         other = compose(config_name="evaluate", overrides=[f"scale={preset}"]).scale
     assert {k: set(v) for k, v in cpu.items()} == {k: set(v) for k, v in other.items()}
+
+
+@pytest.mark.parametrize("override, key", [
+    ("policy.heads=eight", "heads"),            # a string where the schema holds an int
+    ("engine.num_layers=2.5", "num_layers"),
+    ("expert.k_align=strong", "k_align"),
+])
+def test_structured_configs_refuse_a_wrong_type_when_composed(override, key):
+    """The engine, policy and expert groups are typed by their dataclasses' schemas
+    (compass_rl.config_store), so a bad value stops at composition."""
+    from hydra.errors import ConfigCompositionException
+
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        with pytest.raises(ConfigCompositionException, match=key):
+            compose(config_name="dagger_bc", overrides=[override])
+        cfg = compose(config_name="dagger_bc", overrides=["policy.heads=4"])
+    assert cfg.policy.heads == 4
+
+
+def test_a_group_yaml_with_a_misspelt_key_is_refused(tmp_path):
+    import shutil
+
+    config = tmp_path / "config"
+    shutil.copytree(CONFIG, config)
+    mast = config / "policy" / "mast.yaml"
+    mast.write_text(mast.read_text().replace("heads: 8", "haeds: 8"))
+    with initialize_config_dir(config_dir=str(config), version_base="1.3"):
+        with pytest.raises(Exception, match="Key 'haeds' not in 'MastConfigSchema'"):
+            compose(config_name="dagger_bc")
+
+
+def _manual_commands() -> list[tuple[str, str, list[str]]]:
+    """Every recipe command in a bash block of README.md and docs/: (page, recipe, args)."""
+    import shlex
+
+    from conftest import MANUAL
+
+    found = []
+    for page in MANUAL:
+        for block in re.findall(r"```(?:bash|sh)\n(.*?)```", page.read_text(), re.S):
+            for line in block.replace("\\\n", " ").splitlines():
+                line = line.split("  #")[0].strip()
+                match = re.search(r"(?:^|\s)(recipes/\w+\.py)(.*)$", line)
+                if match and line.startswith(("python ", "torchrun ")):
+                    found.append((page.name, match.group(1), shlex.split(match.group(2))))
+    return found
+
+
+@pytest.mark.parametrize("page, recipe, args", _manual_commands(),
+                         ids=lambda v: v if isinstance(v, str) else None)
+def test_every_command_in_the_manual_composes(page, recipe, args):
+    """Each recipe line the manual shows names keys, groups and types its config has (the
+    runs themselves are exercised by the recipe tests)."""
+    source = (ROOT / recipe).read_text()
+    path = re.search(r'config_path="([^"]+)"', source).group(1)
+    name = re.search(r'config_name="([^"]+)"', source).group(1)
+    # placeholders such as llm.model=<id> stand for the user's value
+    overrides = [re.sub(r"<[^>]+>", "x", a) for a in args if "=" in a and not a.startswith("-")]
+    if "--config-name" in args:
+        name = args[args.index("--config-name") + 1]
+    with initialize_config_dir(config_dir=str((ROOT / recipe).parent / path), version_base="1.3"):
+        cfg = compose(config_name=name, overrides=overrides)
+    assert cfg is not None, f"{page}: {recipe} {' '.join(args)}"

@@ -52,7 +52,8 @@ def test_registry_covers_the_issue_engines():
 
 @pytest.mark.parametrize("path", sorted(ENGINE_YAMLS.glob("*.yaml")), ids=lambda p: p.stem)
 def test_engine_yaml_builds_its_registered_config(path):
-    mapping = yaml.safe_load(path.read_text())
+    # the keys the engine reads (the defaults list names the group's typed schema)
+    mapping = {k: v for k, v in yaml.safe_load(path.read_text()).items() if k != "defaults"}
     assert mapping["name"] == path.stem
     if path.stem == "hf":  # any hub id or folder: source must be given
         with pytest.raises(ValueError, match="engine.source="):

@@ -22,8 +22,8 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import clip_norm
 from compass_rl.flight import make_expert
-from compass_rl.modules import BACKBONES
-from compass_rl.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
+from compass_rl.modules import BACKBONES, backbone_config, make_backbone
+from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import load_checkpoint, save_checkpoint
 from compass_rl.training import (balance_classes, build_policy, draw_prompts, init_weights_from,
@@ -176,6 +176,32 @@ def test_rollout_and_tbptt_run_one_recurrence_and_give_the_same_actions(tiny, pr
     assert torch.allclose(actions, rollout.get(keys.ACTION), atol=1e-5)
     # the feedback loop acted: the tokens of the later reasoning steps are not the rest token
     assert not torch.allclose(rollout.get(REC_FEEDBACK)[:, 10], rollout.get(REC_FEEDBACK)[:, 0])
+
+
+def test_the_policy_is_its_pipeline_and_a_swapped_part_flies(tiny, prompts):
+    """policy(td) runs policy.pipeline (FeedbackStep, ReasonStep, ContextStep, the backbone,
+    CarryState) and keeps only its out_keys; assigning a backbone swaps it in the pipeline."""
+    policy = loop_policy(tiny, prompts).eval()
+    names = [type(step).__name__ for step in policy.pipeline]
+    assert names == ["FeedbackStep", "ReasonStep", "ContextStep", "MASTPolicy", "CarryState"]
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=2),
+                   schedule=make_schedule(command=prompts[0].text))
+    td = env.reset()
+    with torch.no_grad():
+        full = policy.pipeline(td.clone())
+        out = policy(td.clone())
+    assert torch.equal(out.get(keys.ACTION), full.get(keys.ACTION))
+    assert keys.Z in full.keys(include_nested=True) and keys.Z not in out.keys(include_nested=True)
+    assert torch.equal(out.get(REC_FEEDBACK), full.get(keys.FEEDBACK))
+    gnn = make_backbone(backbone_config("gnn", small_settings("gnn")),
+                        context_dim=tiny.hidden_size, obs_dim=5)
+    policy.backbone = gnn
+    assert [type(step).__name__ for step in policy.pipeline][3] == "GNNPolicy"
+    with torch.no_grad():
+        swapped = policy(td.clone()).get(keys.ACTION)
+        expected = gnn.act(gnn.tokens(full.get(keys.CONTEXT), td.get(keys.OBSERVATION),
+                                      td.get(keys.POSITION)))
+    assert torch.allclose(swapped, expected, atol=1e-6)
 
 
 def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):

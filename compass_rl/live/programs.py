@@ -1,7 +1,7 @@
 """Programs of new commands for a trained policy in flight.
 
-A trained :class:`~compass_rl.policy.CompassPolicy` reads each robot's program (wrapped
-prompt ‖ thinking trace ‖ cue) from its :class:`~compass_rl.policy.ProgramTable`, whose rows
+A trained :class:`~compass_rl.modules.policy.CompassPolicy` reads each robot's program (wrapped
+prompt ‖ thinking trace ‖ cue) from its :class:`~compass_rl.modules.policy.ProgramTable`, whose rows
 point into the reasoner's :class:`~compass_rl.modules.prefix_cache.ProgramCache`.
 :class:`ProgramBank` adds the programs of a command the policy was not loaded with: it
 reads or samples the command's traces from the run's trace store
@@ -21,7 +21,7 @@ import torch
 from compass_rl.config import Command
 from compass_rl.corpus import Corpus, Prompt
 from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
-from compass_rl.policy import ProgramTable
+from compass_rl.modules.policy import ProgramTable
 from compass_rl.traces import SamplingConfig, TraceStore
 
 

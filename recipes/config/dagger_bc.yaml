@@ -5,7 +5,7 @@
 defaults:
   # every setting, at the CPU defaults
   - base/dagger_bc@_here_
-  - override hydra/job_logging: stdout
+  - override hydra/job_logging: tqdm
   - _self_
 
 hydra:

@@ -2,7 +2,7 @@
 defaults:
   # everything else as dagger_bc.yaml
   - base/dagger_bc@_here_
-  - override hydra/job_logging: stdout
+  - override hydra/job_logging: tqdm
   # the paper's reasoning engine, read at ell = 27
   - override engine: qwen3-1.7b
   # the paper's centralised oracle

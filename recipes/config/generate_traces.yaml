@@ -3,6 +3,7 @@
 defaults:
   # reasoning engine: tiny | smollm2 | gemma3-270m | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf (engine.source=...)
   - engine: smollm2
+  - override hydra/job_logging: tqdm
   - _self_
 
 # traces per prompt (paper: 64, one per robot; a CPU-sized default)
@@ -42,6 +43,9 @@ sampling:
   max_new_tokens: 160
 
 hydra:
+  # shared config groups (hydra/job_logging/tqdm) shipped with the package
+  searchpath:
+    - pkg://compass_rl.conf
   run:
     # hydra's own files go next to the traces, not ./outputs/<date>
     dir: ${traces_dir}/.hydra_runs/${now:%Y-%m-%d_%H-%M-%S}

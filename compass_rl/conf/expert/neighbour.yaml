@@ -1,6 +1,11 @@
 # The neighbour-only expert: alignment to the neighbours' mean velocity within r_c, no
 # centroid pull, a longer repulsion range. Every term of its label is observable to a
 # robot at r_c, so a decentralised student can imitate it exactly.
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/expert@_here_: expert
+  - _self_
+
 # expert name (compass_rl.expert.EXPERTS)
 name: neighbour
 # alignment gain [1/s]

@@ -1,4 +1,9 @@
 # Any Hugging Face causal LM: python recipes/generate_traces.py engine=hf engine.source=<hub id or folder>
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/engine@_here_: engine
+  - _self_
+
 # engine name (part of every trace key)
 name: hf
 # tiny | gguf | pretrained

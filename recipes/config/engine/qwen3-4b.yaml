@@ -1,4 +1,9 @@
 # Qwen/Qwen3-4B from the Hugging Face hub or its local cache (36 layers).
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/engine@_here_: engine
+  - _self_
+
 # engine name (part of every trace key)
 name: qwen3-4b
 # tiny | gguf | pretrained

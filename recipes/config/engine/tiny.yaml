@@ -1,4 +1,9 @@
 # A randomly initialised small Qwen3-architecture LM with a byte-level tokenizer (tests, smoke runs).
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/engine@_here_: engine
+  - _self_
+
 # engine name (part of every trace key)
 name: tiny
 # tiny | gguf | pretrained

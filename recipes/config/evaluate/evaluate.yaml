@@ -6,7 +6,7 @@ defaults:
   - expert: paper
   # sizes, trials and durations per experiment: cpu (this machine) | paper | tiny (smoke tests)
   - scale: cpu
-  - override hydra/job_logging: stdout
+  - override hydra/job_logging: tqdm
   - _self_
 
 # scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | engines |

@@ -6,7 +6,7 @@ defaults:
   # the expert policy=expert flies: paper (the paper's centralised oracle) | neighbour (the
   # neighbour-only expert, the one training imitates by default)
   - expert: paper
-  - override hydra/job_logging: stdout
+  - override hydra/job_logging: tqdm
   - _self_
 
 # controller that flies: expert (the centralised oracle) | centralized_llm (one LLM for the

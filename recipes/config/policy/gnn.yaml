@@ -1,4 +1,9 @@
 # Message-passing GNN over the same r_c graph, hops and edge features as MAST.
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/policy@_here_: gnn
+  - _self_
+
 # backbone name
 name: gnn
 # token width d

@@ -2,6 +2,11 @@
 # prompt at every reasoning step, z read at the learned register g, a per-robot MLP readout.
 # Trains in stage=language with context=latent:
 #   python recipes/dagger_bc.py policy=language_only context=latent
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/policy@_here_: language_only
+  - _self_
+
 # backbone name
 name: language_only
 # readout width (MAST's size: 256)

@@ -1,4 +1,9 @@
 # MAST, the paper's backbone: masked attention over r_c neighbours, 2-D rotary at layer 1.
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/policy@_here_: mast
+  - _self_
+
 # backbone name
 name: mast
 # token width d

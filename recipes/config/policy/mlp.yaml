@@ -1,4 +1,9 @@
 # Per-robot MLP: no communication (r_c and neighbour keys unused).
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/policy@_here_: mlp
+  - _self_
+
 # backbone name
 name: mlp
 # token width d

@@ -1,4 +1,9 @@
 # No-communication ablation (paper): MAST with r_c = 0, every robot sees only itself.
+defaults:
+  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  - /compass_schema/policy@_here_: nocomm
+  - _self_
+
 # backbone name
 name: nocomm
 # token width d

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
 from compass_rl import keys
@@ -37,6 +37,12 @@ CONTEXTS = ("latent", "command")
 REC_Z = (keys.RECURRENT, "z")
 REC_FEEDBACK = (keys.RECURRENT, "feedback")
 REC_PI = (keys.RECURRENT, "pi")
+#: f of a slice's first step, stored in the rollout (TBPTT's truncation; absent in rollouts).
+REC_START = (keys.RECURRENT, "start_feedback")
+#: ``[B]`` whether each fleet reasons at this control step (written by :class:`FeedbackStep`).
+REASONING = "reasoning_step"
+#: The parts of a CompassPolicy its pipeline is built from.
+PARTS = ("backbone", "reasoner", "feedback", "programs", "reader", "describer")
 #: Width of the oracle context (east, north, speed), normalised by the cruise speed.
 ORACLE_DIM = 3
 
@@ -139,6 +145,22 @@ class CommandReader(nn.Module):
 class CompassPolicy(TensorDictModuleBase):
     """Context (oracle command or reasoning state) -> backbone -> acceleration.
 
+    A control step is :attr:`pipeline`, a ``TensorDictSequential`` over documented keys:
+
+    ============== ===================================== ====================================
+    step           reads                                 writes
+    ============== ===================================== ====================================
+    FeedbackStep   position, time, recurrent z / f / π   ``("agents", "feedback")``, reasoning
+    ReasonStep     feedback, prompt index, held z        ``("agents", "z")``
+    ContextStep    z (or the target heading and speed)   ``("agents", "context")``
+    backbone       context, observation, position        ``("agents", "pi")``, action
+    CarryState     z, feedback, π                        ``("recurrent", "z" / "feedback" / "pi")``
+    ============== ===================================== ====================================
+
+    Rollouts call the policy; the TBPTT loss (:class:`~compass_rl.tbptt.SliceLoss`) runs the
+    same pipeline over stored slices. Swapping a part (``policy.backbone = ...``,
+    ``policy.feedback = ...``) swaps it in the pipeline.
+
     Args:
         backbone: any registered backbone, built with ``context_dim`` = 3 (oracle) or the
             engine's ``hidden_size``.
@@ -189,6 +211,9 @@ class CompassPolicy(TensorDictModuleBase):
         if backbone.context_dim != want:
             raise ValueError(f"the backbone was built for context_dim={backbone.context_dim}; "
                              f"stage {stage!r} feeds it {want} (build it with context_dim={want})")
+        if context == "command" and backbone.in_keys[0] == keys.Z:
+            raise ValueError("context='command' feeds the backbone the reader's estimate, not z: "
+                             "build the backbone with context_key=keys.CONTEXT (the default)")
         self.stage, self.reason_every, self.dt = stage, reason_every, float(dt)
         self.backbone, self.reasoner, self.feedback, self.programs = (backbone, reasoner,
                                                                       feedback, programs)
@@ -259,57 +284,125 @@ class CompassPolicy(TensorDictModuleBase):
             return self.reader(z)
         return z
 
-    def recur(self, td: TensorDictBase, z: torch.Tensor | None, f: torch.Tensor | None,
-              pi: torch.Tensor | None, *, start_feedback: torch.Tensor | None = None):
-        """One step of the recurrence (the one body rollout and TBPTT share).
+    @property
+    def pipeline(self) -> TensorDictSequential:
+        """The control step as a ``TensorDictSequential`` (built from the current parts):
+        :class:`FeedbackStep` -> :class:`ReasonStep` -> :class:`ContextStep` -> the backbone
+        -> :class:`CarryState` (the oracle: context, backbone, carry). It writes every
+        intermediate key (f, z, the context, π); :meth:`forward` keeps only ``out_keys``."""
+        if self.__dict__.get("_pipeline") is None:
+            steps = ([] if self.stage == "oracle" else [FeedbackStep(self), ReasonStep(self)])
+            steps += [ContextStep(self, out_key=self.backbone.in_keys[0]), self.backbone,
+                      CarryState(self)]
+            self.__dict__["_pipeline"] = TensorDictSequential(*steps)
+        return self.__dict__["_pipeline"]
 
-        At a reasoning step (every ``reason_every`` control steps, and at the first step,
-        ``z is None``) the feedback token is rebuilt, f = rest in the ``language`` stage and
-        at an episode's first state, f = rest + ψ(π) of the step before in the ``loop``
-        stage, and z is read again; between reasoning steps z and f are held.
-
-        Args:
-            td: the fleet-steps ``[B]`` (observation, position, prompt index, time).
-            z, f: the held reasoning state and feedback token ``[B, N, d_LM]`` (None at
-                the first step).
-            pi: the backbone's tokens of the step before (the loop's input to ψ).
-            start_feedback: f at the first step in place of the rest token (TBPTT starts a
-                slice from the feedback token stored in the rollout: the truncation).
-
-        Returns:
-            ``(z, f, reasoned)``, ``reasoned`` ``[B]`` marking the fleets that reasoned.
-        """
-        pos = td.get(keys.POSITION)
-        start = z is None
-        reason = (torch.ones(pos.shape[0], dtype=torch.bool, device=pos.device) if start
-                  else self.is_reasoning_step(td.get(keys.TIME)))
-        if not start and not bool(reason.any()):
-            return z, f, reason
-        if start and start_feedback is not None:
-            new_f = start_feedback
-        else:
-            new_f = self.rest_feedback(pos, pos.shape[:-1])
-        if self.stage == "loop" and not start:
-            # An episode's first state starts from f = rest even when a collector carried
-            # the last episode's state across the reset.
-            fresh = self.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)
-            new_f = torch.where(fresh, new_f, self.feedback.adapt(pi))
-        new_z = self.reason(new_f, td.get(keys.PROMPT_INDEX), td)
-        if start:
-            return new_z, new_f, reason
-        mask = reason.reshape(-1, *([1] * (new_z.ndim - 1)))
-        return torch.where(mask, new_z, z), torch.where(mask, new_f, f), reason
+    def __setattr__(self, name, value):
+        super().__setattr__(name, value)
+        if name in PARTS:  # a swapped part: the next step rebuilds the pipeline
+            self.__dict__["_pipeline"] = None
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        obs, pos = td.get(keys.OBSERVATION), td.get(keys.POSITION)
-        z = f = None
-        if self.stage != "oracle":
-            z, f, _ = self.recur(td, td.get(REC_Z, None), td.get(REC_FEEDBACK, None),
-                                 td.get(REC_PI, None))
-        pi = self.backbone.tokens(self.context(td, z), obs, pos)
-        td.set(keys.ACTION, self.backbone.act(pi))
-        if self.stage != "oracle":
-            td.set(REC_Z, z)
-            td.set(REC_FEEDBACK, f)
-        td.set(REC_PI, pi)
+        """One control step: the pipeline on ``td``, which gains the action and the
+        recurrent state (z, f, π) the next step reads."""
+        out = self.pipeline(td.copy())
+        for key in self.out_keys:
+            if key in out.keys(include_nested=True):
+                td.set(key, out.get(key))
+        return td
+
+
+class _Step(TensorDictModuleBase):
+    """A step of :attr:`CompassPolicy.pipeline`. It reads the policy's parts (ψ, the
+    reasoner, the reader) where they live, so they stay in one state dict and swapping one
+    on the policy swaps it here."""
+
+    def __init__(self, policy: CompassPolicy):
+        super().__init__()
+        self.__dict__["policy"] = policy  # not a submodule: no second copy in a state dict
+
+
+class FeedbackStep(_Step):
+    """f of this control step and whether each fleet reasons (``[B]``, every
+    ``reason_every`` control steps, and at the first step: no held z). At a reasoning step
+    f = rest in the ``language`` stage and at an episode's first state, f = rest + ψ(π) of
+    the step before in the ``loop`` stage; a slice's first step (TBPTT) starts from the f
+    stored in the rollout (``REC_START``). Between reasoning steps f is held."""
+
+    def __init__(self, policy: CompassPolicy):
+        super().__init__(policy)
+        self.in_keys = [keys.POSITION, keys.TIME, REC_Z, REC_FEEDBACK, REC_PI, REC_START]
+        self.out_keys = [keys.FEEDBACK, REASONING]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        p, pos = self.policy, td.get(keys.POSITION)
+        start = td.get(REC_Z, None) is None
+        reason = (torch.ones(pos.shape[0], dtype=torch.bool, device=pos.device) if start
+                  else p.is_reasoning_step(td.get(keys.TIME)))
+        td.set(REASONING, reason)
+        if not start and not bool(reason.any()):
+            td.set(keys.FEEDBACK, td.get(REC_FEEDBACK))
+            return td
+        f = td.get(REC_START, None) if start else None
+        if f is None:
+            f = p.rest_feedback(pos, pos.shape[:-1])
+        if not start:
+            if p.stage == "loop":
+                # An episode's first state starts from f = rest even when a collector
+                # carried the last episode's state across the reset.
+                fresh = p.is_episode_start(td.get(keys.TIME)).reshape(-1, 1, 1)
+                f = torch.where(fresh, f, p.feedback.adapt(td.get(REC_PI)))
+            f = torch.where(reason.reshape(-1, 1, 1), f, td.get(REC_FEEDBACK))
+        td.set(keys.FEEDBACK, f)
+        return td
+
+
+class ReasonStep(_Step):
+    """z = φ(P ‖ T ‖ f ‖ g) of the fleets that reason (:meth:`CompassPolicy.reason`); the
+    others hold theirs."""
+
+    def __init__(self, policy: CompassPolicy):
+        super().__init__(policy)
+        self.in_keys = [keys.FEEDBACK, keys.PROMPT_INDEX, REASONING, REC_Z]
+        self.out_keys = [keys.Z]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        held, reason = td.get(REC_Z, None), td.get(REASONING)
+        if held is not None and not bool(reason.any()):
+            td.set(keys.Z, held)
+            return td
+        z = self.policy.reason(td.get(keys.FEEDBACK), td.get(keys.PROMPT_INDEX), td)
+        if held is not None:
+            z = torch.where(reason.reshape(-1, *([1] * (z.ndim - 1))), z, held)
+        td.set(keys.Z, z)
+        return td
+
+
+class ContextStep(_Step):
+    """What the backbone reads (:meth:`CompassPolicy.context`): the true command (oracle),
+    z (``latent``), or the reader's estimate of the command from z (``command``)."""
+
+    def __init__(self, policy: CompassPolicy, *, out_key=keys.CONTEXT):
+        super().__init__(policy)
+        self.in_keys = ([keys.TARGET_HEADING, keys.TARGET_SPEED] if policy.stage == "oracle"
+                        else [keys.Z])
+        self.out_keys = [out_key]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(self.out_keys[0], self.policy.context(td, td.get(keys.Z, None)))
+        return td
+
+
+class CarryState(_Step):
+    """The recurrent state the next control step reads: z, f (past the oracle) and π."""
+
+    def __init__(self, policy: CompassPolicy):
+        super().__init__(policy)
+        oracle = policy.stage == "oracle"
+        self.in_keys = [keys.PI] if oracle else [keys.Z, keys.FEEDBACK, keys.PI]
+        self.out_keys = [REC_PI] if oracle else [REC_Z, REC_FEEDBACK, REC_PI]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        for source, target in zip(self.in_keys, self.out_keys):
+            td.set(target, td.get(source))
         return td

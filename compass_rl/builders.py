@@ -1,0 +1,275 @@
+"""The training recipe's parts, built from its resolved config (``recipes/dagger_bc.py``).
+
+Each ``make_*`` takes the run config and returns one part: the envs, the policy (engine,
+programs, backbone, reader, ψ), its warm start, the replay buffers, the collectors, the
+trainer and the scalar log. A script composes the same parts in the same order.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+from pathlib import Path
+from typing import Mapping
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from compass_rl.checkpoint import TrainingState, load_checkpoint
+from compass_rl.config import EnvConfig, dataclass_from_mapping
+from compass_rl.dagger import DAggerCollector, MultiProcessDAggerCollector, make_buffer
+from compass_rl.distributed import wrap_ddp
+from compass_rl.engines import EngineConfig, make_engine
+from compass_rl.envs import make_env
+from compass_rl.envs.builders import make_schedule
+from compass_rl.envs.dynamics import OBS_DIM
+from compass_rl.errors import CheckpointError
+from compass_rl.fold import fold_reader_from, fold_widths
+from compass_rl.log import get_logger
+from compass_rl.plots import read_scalars, save_figure, training_curves
+from compass_rl.modules.policy import CompassPolicy
+from compass_rl.runs import flat_config, plan_resumed_schedule
+from compass_rl.tbptt import TBPTTTrainer
+from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.training import (build_policy, calibrate_reasoner, init_weights_from,
+                                 load_programs, pretrain_reader)
+
+log = get_logger(__name__)
+
+
+def policy_kwargs(cfg: Mapping) -> dict:
+    """The :func:`~compass_rl.training.build_policy` arguments a run config names: stage,
+    backbone, context, reader, ψ, control period, wrapper and compute dtype. Training and
+    flying a checkpoint both build their policy from this one mapping.
+
+    Raises:
+        CheckpointError: the config lacks a key (a checkpoint of another version).
+    """
+    try:
+        policy, train, env = dict(cfg["policy"]), cfg["train"], cfg["env"]
+        name = policy.pop("name")
+        return dict(stage=cfg["stage"], policy_name=name, policy_settings=policy,
+                    context=cfg["context"], feedback_hidden=train["feedback_hidden"],
+                    reader_hidden=train["reader_hidden"], reader_anchors=train["reader_anchors"],
+                    feedback_rest=train["feedback_rest"], reason_every=env["reason_every"],
+                    dt=env["dt"], seed=cfg["seed"], compute_dtype=cfg["compute_dtype"],
+                    rose=cfg["traces"]["rose"], cue=cfg["traces"]["cue"])
+    except KeyError as err:
+        raise CheckpointError(f"the run config lacks {err}: it was written by another version "
+                              "of compass_rl; retrain it with this one") from None
+
+
+def input_mlp_widths(cfg: DictConfig) -> list[int]:
+    """``policy.encoder_hidden`` of a run that starts from ``init_from``: the checkpoint's own,
+    or the widths that hold the folded reader (``train.fold_reader``)."""
+    if cfg.train.fold_reader:
+        return list(fold_widths(reader_hidden=cfg.train.reader_hidden, obs_dim=OBS_DIM,
+                                student_hidden=cfg.train.fold_hidden, hidden=cfg.policy.hidden))
+    source = load_checkpoint(cfg.init_from, expect=("config",))["config"]["policy"]
+    return list(source.get("encoder_hidden", []))
+
+
+def make_team_envs(cfg: DictConfig, device) -> dict:
+    """One batched env per team size (``env.team_sizes``), ``env.fleets`` fleets each."""
+    e = cfg.env
+    return {n: make_env(config=EnvConfig(n_agents=n, batch_size=e.fleets, seed=cfg.seed,
+                                         device=device, dt=e.dt, a_max=e.a_max, r_c=e.r_c,
+                                         density=e.density, init_speed=e.init_speed),
+                        schedule=make_schedule(command="go east"))
+            for n in e.team_sizes}
+
+
+def make_training_policy(cfg: DictConfig, *, obs_dim: int, prompts: list,
+                         progress: bool = False) -> CompassPolicy:
+    """The run's policy; past the oracle stage with its engine and the programs (thinking
+    traces, sampled where the store lacks them) of every prompt it trains, validates or
+    tests on."""
+    engine = programs = rows = None
+    if cfg.stage != "oracle":
+        engine = make_engine(dataclass_from_mapping(EngineConfig,
+                                                    OmegaConf.to_container(cfg.engine)))
+        store = TraceStore(cfg.traces.dir, engine=engine.identity)
+        sampling = dataclass_from_mapping(SamplingConfig,
+                                          OmegaConf.to_container(cfg.traces.sampling))
+        programs, rows, stats = load_programs(
+            engine, store, prompts, k=cfg.traces.k, sampling=sampling, seed=cfg.traces.seed,
+            rose=cfg.traces.rose, cue=cfg.traces.cue, progress=progress)
+        log.info(f"traces: {stats}; {len(programs)} programs")
+    policy = build_policy(**policy_kwargs(OmegaConf.to_container(cfg)), obs_dim=obs_dim,
+                          engine=engine, programs=programs, rows=rows,
+                          prompt_texts={p.index: p.text for p in prompts},
+                          prefix_cache_gb=cfg.prefix_cache.budget_gb, progress=progress)
+    if policy.reasoner is not None:
+        log.info(policy.reasoner.cache.plan.describe())
+    return policy
+
+
+def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
+               resumed: bool = False, progress: bool = False) -> None:
+    """Start a new run from ``init_from``: take its weights and fold its reader
+    (``train.fold_reader``); a fresh reasoner is calibrated and its reader pretrained (a
+    taken one keeps the statistics its reader was fitted on). A resumed run only freezes
+    its backbone (``train.freeze_backbone``) again: its weights come from its checkpoint."""
+    if resumed:
+        if cfg.train.freeze_backbone:
+            policy.backbone.requires_grad_(False)
+        return
+    skipped, source = [], None
+    if cfg.init_from:
+        skipped = init_weights_from(policy, cfg.init_from)
+        source = load_checkpoint(cfg.init_from, expect=("fingerprint",))["fingerprint"]
+        log.info(f"initialised from {cfg.init_from}; not taken: {skipped}")
+    if cfg.train.fold_reader:  # the paper's wiring from the reader variant
+        if not cfg.init_from:
+            raise SystemExit("train.fold_reader=true needs init_from=<a context=command run's "
+                             "checkpoint>")
+        losses = fold_reader_from(policy, cfg.init_from, train_prompts,
+                                  student_hidden=cfg.train.fold_hidden, steps=cfg.train.fold_steps,
+                                  noise=cfg.train.fold_noise, seed=cfg.seed)
+        log.info(f"reader folded into the input MLP: distillation loss {losses[0]:.4f} -> "
+                 f"{losses[-1]:.4f}")
+    if cfg.train.freeze_backbone:  # only g, the reader (and psi) learn; BC still flows through
+        # an oracle backbone takes the command: z can enter it only through the reader
+        if source is not None and (source["context"] or "command") != cfg.context:
+            raise SystemExit(f"train.freeze_backbone=true needs a backbone trained for "
+                             f"context={cfg.context}, and {cfg.init_from} does not hold one: "
+                             "use context=command or freeze_backbone=false")
+        policy.backbone.requires_grad_(False)
+    if cfg.stage == "loop" and source is not None and source["stage"] == "language":
+        policy.feedback.start_silent()  # continue the language stage exactly: f = 0 at first
+    if cfg.stage != "oracle" and (not cfg.init_from or "reasoner.z_mean" in skipped):
+        calibrate_reasoner(policy, progress=progress)
+        losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
+                                 lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,
+                                 seed=cfg.seed, progress=progress)
+        if losses:
+            log.info(f"reader pretrained: loss {losses[0]:.4f} -> {losses[-1]:.4f}")
+
+
+def slice_shape(cfg: DictConfig) -> tuple[int, int]:
+    """``(fleet-steps per slice, slices per batch)``: the oracle has no recurrence, so it
+    draws as many fleet-steps, each alone."""
+    steps = cfg.buffer.slice_reasoning_steps * cfg.env.reason_every
+    if cfg.stage == "oracle":
+        return 1, cfg.buffer.batch_slices * steps
+    return steps, cfg.buffer.batch_slices
+
+
+def make_buffers(cfg: DictConfig, envs: dict, scratch: Path) -> dict:
+    """One memory-mapped replay buffer per team size under ``scratch`` (rebuilt by every
+    run; checkpoints hold the durable copy)."""
+    slice_steps, batch_slices = slice_shape(cfg)
+    return {n: make_buffer(capacity=cfg.buffer.capacity, slice_steps=slice_steps,
+                           batch_slices=batch_slices, scratch_dir=scratch / f"N{n}")
+            for n in envs}
+
+
+def make_collectors(cfg: DictConfig, *, envs: dict, policy, expert, buffers: dict, prompts,
+                    rank: int = 0, epoch0: int = 0) -> dict:
+    """One DAgger collector per team size: in this process (``collector.workers=0``) or in
+    torchrl MultiSyncCollector workers, whose seeds move on with the rank and the epoch."""
+    steps = int(round(cfg.env.episode_seconds / cfg.env.dt))
+    common = dict(learner=policy, expert=expert, prompts=prompts, episode_steps=steps,
+                  store_feedback=cfg.stage == "loop")
+    if cfg.collector.workers == 0:
+        return {n: DAggerCollector(env=envs[n], buffer=buffers[n], **common) for n in envs}
+    return {n: MultiProcessDAggerCollector(
+        config=envs[n].config, workers=cfg.collector.workers, buffer=buffers[n],
+        seed=cfg.seed + 1_000_003 * rank + 10_007 * epoch0 + 101 * n, **common) for n in envs}
+
+
+def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) -> TBPTTTrainer:
+    """AdamW over the learnable weights (ψ at its own ``train.feedback_lr``: the LM is very
+    sensitive to f), a cosine schedule over the run's updates, and the TBPTT loss."""
+    psi = {id(q) for q in policy.feedback.parameters()} if policy.feedback is not None else set()
+    groups = [{"params": [q for q in policy.parameters() if q.requires_grad and id(q) not in psi]}]
+    if psi:
+        groups.append({"params": list(policy.feedback.parameters()), "lr": cfg.train.feedback_lr})
+    optimizer = torch.optim.AdamW(groups, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+    total = cfg.train.epochs * cfg.train.updates_per_epoch
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, total))
+    wrap = (functools.partial(wrap_ddp, info=distributed)
+            if distributed is not None and distributed.distributed else None)
+    return TBPTTTrainer(policy=policy, optimizer=optimizer, scheduler=scheduler,
+                        slice_steps=slice_shape(cfg)[0], a_max=cfg.env.a_max,
+                        grad_clip=cfg.train.grad_clip,
+                        aux_weight=0.0 if cfg.stage == "oracle" else cfg.train.aux_weight,
+                        wrap=wrap)
+
+
+def make_logger(backend: str, *, out_dir: Path, project: str, run_id: str | None = None):
+    """torchrl's CSV or wandb logger (wandb offline unless configured), or None.
+
+    ``run_id``: the wandb run to continue (a resumed run's, from its checkpoint); None starts
+    a new one. :func:`logger_run_id` gives the id to store."""
+    if backend in ("none", "", None):
+        return None
+    if backend == "csv":
+        from torchrl.record.loggers.csv import CSVLogger
+
+        return CSVLogger(exp_name="logs", log_dir=str(out_dir))
+    if backend == "wandb":
+        from torchrl.record.loggers.wandb import WandbLogger
+
+        return WandbLogger(exp_name=out_dir.name, save_dir=str(out_dir), project=project,
+                           offline=os.environ.get("WANDB_MODE", "offline") == "offline",
+                           id=run_id, resume="allow" if run_id else None)
+    raise ValueError(f"logger.backend={backend!r} is unknown: choose csv, wandb or none")
+
+
+def logger_run_id(logger) -> str | None:
+    """The wandb run id of ``logger`` (kept in every checkpoint; None for other loggers)."""
+    experiment = getattr(logger, "experiment", None)
+    return getattr(experiment, "id", None) if type(logger).__name__ == "WandbLogger" else None
+
+
+def make_scalar_log(cfg: DictConfig, out_dir: Path, *, resumed: dict | None,
+                    main: bool = True) -> "ScalarLog":
+    """The run's :class:`ScalarLog` over ``logger.backend`` (rank 0 only): a new run logs its
+    resolved config as hyperparameters; a resumed one continues its wandb run."""
+    logger = (make_logger(cfg.logger.backend, out_dir=out_dir, project=cfg.logger.project,
+                          run_id=(resumed or {}).get("wandb_run_id")) if main else None)
+    if logger is not None and resumed is None:
+        logger.log_hparams(flat_config(OmegaConf.to_container(cfg, resolve=True)))
+    return ScalarLog(logger)
+
+
+def resume_training(state: TrainingState, resumed: dict, cfg: DictConfig) -> int:
+    """Restore ``state`` from the checkpoint ``resumed``, re-plan the cosine schedule when
+    ``train.epochs`` changed; the epochs already trained."""
+    done = state.restore(resumed)
+    if cfg.train.epochs != resumed["config"]["train"]["epochs"]:
+        plan_resumed_schedule(state.trainer.optimizer, state.trainer.scheduler,
+                              total=max(1, cfg.train.epochs * cfg.train.updates_per_epoch),
+                              done=done * cfg.train.updates_per_epoch)
+    log.info(f"resumed {state.checkpoints.folder.parent} at epoch {done}")
+    return done
+
+
+def shutdown_collectors(collectors: dict) -> None:
+    """Stop the worker processes of multi-process collectors (in-process ones hold none)."""
+    for c in collectors.values():
+        if isinstance(c, MultiProcessDAggerCollector):
+            c.shutdown()
+
+
+class ScalarLog:
+    """A run's scalars: to its torchrl logger (None: none), and kept for the curves figure."""
+
+    def __init__(self, logger):
+        self.logger, self.history = logger, {}
+
+    def __call__(self, metrics: dict, step: int) -> None:
+        for k, v in metrics.items():
+            self.history.setdefault(k, []).append((step, float(v)))
+            if self.logger is not None:
+                self.logger.log_scalar(k, float(v), step=step)
+
+    def save_curves(self, out_dir: Path, *, title: str) -> Path:
+        """``training_curves.png``: from the CSV log, which spans every resume of the run,
+        or from this process's scalars."""
+        scalars = out_dir / "logs" / "scalars"
+        path = out_dir / "training_curves.png"
+        save_figure(training_curves(read_scalars(scalars) if scalars.is_dir() else self.history,
+                                    title=title), path)
+        return path
