@@ -168,6 +168,28 @@ def test_the_flight_thread_keeps_the_control_rate_and_measures_it():
     assert summary["steps"] > 30 and summary["real_time_factor"] > 1
 
 
+def test_a_failing_step_pauses_the_flight_and_says_why():
+    session = expert_session(n=8)
+    expert = session.policy
+
+    def broken(td):
+        if session.steps >= 3:
+            raise ValueError("non-finite action for (fleet, robot) [[0, 1]]")
+        return expert(td)
+
+    session.policy = broken
+    session.start()
+    try:
+        deadline = time.time() + 10
+        while not session.paused and time.time() < deadline:
+            time.sleep(0.05)
+    finally:
+        session.stop()
+    assert session.paused and session.steps == 3
+    assert session.status["text"].startswith("the flight stopped: non-finite action")
+    assert '"level":"error"' in session.frame
+
+
 # ---------------------------------------------------------------- a trained policy's programs
 @pytest.fixture(scope="module")
 def tiny():

@@ -205,7 +205,15 @@ class LiveSession:
                 self._stop.wait(0.05)
                 due = last = time.perf_counter()
                 continue
-            self.step()
+            try:
+                self.step()
+            except Exception as err:  # noqa: BLE001 - the page says why; reset flies again
+                self.paused = True
+                self.set_status("error", f"the flight stopped: {one_line(err)} (reset, or "
+                                         "send a command and resume)")
+                with self._lock:
+                    self._publish()
+                continue
             due += self.dt / self.rate
             now = time.perf_counter()
             if due < now:  # behind: the next step at once, no catching up
