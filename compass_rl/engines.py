@@ -443,9 +443,11 @@ def _load_pretrained(source: str, config: EngineConfig, *, local_files_only: boo
         source = str(folder)
     try:
         tokenizer = AutoTokenizer.from_pretrained(source, local_files_only=local_files_only)
-        model = AutoModelForCausalLM.from_pretrained(source, dtype=resolve_dtype(config.dtype,
-                                                                                 config.device),
-                                                     local_files_only=local_files_only)
+        # weights load straight onto the engine's device, in its dtype (no float32 copy on
+        # the CPU first: a 4B model on a GPU never needs 16 GB of host memory)
+        model = AutoModelForCausalLM.from_pretrained(
+            source, dtype=resolve_dtype(config.dtype, config.device), device_map=config.device,
+            local_files_only=local_files_only)
     except OSError as err:
         if Path(source).is_dir():
             raise
