@@ -1,5 +1,7 @@
-"""Shared machinery of the evaluation recipes: which policies fly, flying them from the same
-initial conditions, memory estimates, tables and the paper's reference numbers.
+"""Evaluation in one place: a trained policy on its run's validation and test flights
+(:func:`evaluate`, per class and per template split), and the machinery of the report:
+which policies fly, flying them from the same initial conditions, memory estimates, tables
+and the paper's reference numbers.
 
 An experiment (:mod:`compass_rl.experiments`) is a function of an :class:`EvalContext`
 that writes CSV and PNG files into its own folder and returns a markdown
@@ -9,6 +11,7 @@ that writes CSV and PNG files into its own folder and returns a markdown
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import os
 from dataclasses import dataclass, field
@@ -18,7 +21,10 @@ import numpy as np
 import torch
 
 from compass_rl.config import Command, CommandSchedule, EnvConfig, ExpertConfig
-from compass_rl.flight import POLICY_BUILDERS, FlightSetup, fly_and_score, make_flight_policy
+from compass_rl.corpus import Prompt
+from compass_rl.dagger import command_for
+from compass_rl.flight import (POLICY_BUILDERS, FlightSetup, fly_and_score, make_flight_policy,
+                               summarise)
 from compass_rl.io import write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig
 
@@ -305,3 +311,79 @@ def fmt_cell(v) -> str:
 def skipped_note(notes: list[str]) -> str:
     """The report's line on what an experiment did not fly (empty when it flew everything)."""
     return ("Not flown: " + "; ".join(notes) + ".\n\n") if notes else ""
+
+
+# ------------------------------------------------- a trained policy on its run's test flights
+
+
+#: Evaluation flights are seeded apart from every training fleet.
+EVAL_SEED_OFFSET = 10_000
+
+
+def held_out_flights(cfg, device: str = "cpu") -> tuple[list[Prompt], EnvConfig]:
+    """A run's test prompts and the env its validation and test flights fly in (on
+    ``device``), from its config (the hydra config, or the resolved one a checkpoint
+    stores): the flights its final evaluation scored."""
+    from compass_rl.corpus import build_corpus
+    from compass_rl.training import draw_prompts
+
+    prompts = draw_prompts(build_corpus(cfg["data"]["corpus_seed"]),
+                           classes=list(cfg["data"]["classes"]), split="test",
+                           per_class=cfg["data"]["test_prompts_per_class"], seed=cfg["seed"])
+    env = {k: cfg["env"][k] for k in ("dt", "a_max", "r_c", "density", "init_speed")}
+    return prompts, EnvConfig(n_agents=cfg["eval"]["n_agents"], batch_size=1,
+                              seed=EVAL_SEED_OFFSET + cfg["seed"], device=device, **env)
+
+
+@torch.no_grad()
+def evaluate(policy, prompts: list[Prompt], *, env_config: EnvConfig,
+             duration: float, settle_window: float, progress: bool = False) -> dict:
+    """Fly the learner alone on each prompt (one fleet per prompt, same seeds every call).
+
+    Returns:
+        ``{"summary": medians, "per_flight": [...], "one_fragment_rate": ...}``.
+    """
+    _, per_flight = fly_and_score(
+        policy, env_config=dataclasses.replace(env_config, batch_size=len(prompts)),
+        schedule=[command_for(p) for p in prompts], duration=duration,
+        settle_window=settle_window, progress=progress)
+    for p, m in zip(prompts, per_flight):
+        m.update(prompt=p.text, klass=p.klass, heldout_template=p.heldout_template)
+    summary = summarise_flights(per_flight, prompts)
+    summary["by_class"] = {k: summarise_flights(*_where(per_flight, prompts, lambda p: p.klass == k))
+                           for k in dict.fromkeys(p.klass for p in prompts)}
+    summary["by_template"] = {
+        name: summarise_flights(*_where(per_flight, prompts, lambda p: p.heldout_template == held))
+        for name, held in (("in_training", False), ("held_out", True))
+        if any(p.heldout_template == held for p in prompts)}
+    return {"summary": summary, "per_flight": per_flight}
+
+
+#: A moving flight is misread when its settled heading is further off than this [deg].
+MISREAD_DEG = 10.0
+
+
+def _where(per_flight, prompts, keep):
+    pairs = [(m, p) for m, p in zip(per_flight, prompts) if keep(p)]
+    return [m for m, _ in pairs], [p for _, p in pairs]
+
+
+def summarise_flights(per_flight: list[dict], prompts: list[Prompt]) -> dict:
+    """Medians over the moving flights, and the measures the demo's targets are stated in:
+    the share of moving flights misread (more than :data:`MISREAD_DEG` off), the share in
+    one fragment, and the median and the highest speed of the stop flights."""
+    numeric = [{k: v for k, v in m.items()
+                if not isinstance(v, (str, bool)) and k not in ("target_heading", "com_heading_deg")}
+               for m in per_flight]
+    moving = [m for m, p in zip(numeric, prompts) if p.speed > 0]
+    summary = summarise(moving or numeric)
+    summary["flights"] = len(numeric)
+    summary["one_fragment_rate"] = float(np.mean([m["fragments"] == 1 for m in numeric]))
+    if moving:
+        summary["misread_rate"] = float(np.mean([m["heading_error_deg"] > MISREAD_DEG
+                                                 for m in moving]))
+    stops = [m for m, p in zip(numeric, prompts) if p.speed == 0]
+    if stops:
+        summary["stop_mean_speed"] = float(np.median([m["mean_speed"] for m in stops]))
+        summary["stop_max_speed"] = float(max(m["mean_speed"] for m in stops))
+    return summary

@@ -1,27 +1,21 @@
 """The policy and its data: programs, building a policy, calibrating and pretraining its
-reader, drawing prompts, flying the validation and test flights, and rebuilding a trained
-policy from its checkpoint."""
+reader, drawing prompts, and rebuilding a trained policy from its checkpoint."""
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 
-import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
-from compass_rl.config import EnvConfig
 from compass_rl.corpus import Prompt
-from compass_rl.dagger import command_for
-from compass_rl.flight import fly_and_score, summarise
 from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner, NeighbourText,
                                 make_backbone, unique_programs)
 from compass_rl.modules.registry import backbone_config
 from compass_rl.precision import resolve_dtype
-from compass_rl.modules.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader, CompassPolicy,
-                               ProgramTable, oracle_context)
+from compass_rl.modules.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader,
+                                       CompassPolicy, ProgramTable, oracle_context)
 from compass_rl.traces import TraceStore, generate_traces, programs_for
 
 
@@ -190,78 +184,6 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
         opt.step()
         losses.append(loss.item())
     return losses
-
-
-#: Evaluation flights are seeded apart from every training fleet.
-EVAL_SEED_OFFSET = 10_000
-
-
-def held_out_flights(cfg, device: str = "cpu") -> tuple[list[Prompt], EnvConfig]:
-    """A run's test prompts and the env its validation and test flights fly in (on
-    ``device``), from its config (the hydra config, or the resolved one a checkpoint
-    stores): the flights its final evaluation scored."""
-    from compass_rl.corpus import build_corpus
-
-    prompts = draw_prompts(build_corpus(cfg["data"]["corpus_seed"]),
-                           classes=list(cfg["data"]["classes"]), split="test",
-                           per_class=cfg["data"]["test_prompts_per_class"], seed=cfg["seed"])
-    env = {k: cfg["env"][k] for k in ("dt", "a_max", "r_c", "density", "init_speed")}
-    return prompts, EnvConfig(n_agents=cfg["eval"]["n_agents"], batch_size=1,
-                              seed=EVAL_SEED_OFFSET + cfg["seed"], device=device, **env)
-
-
-@torch.no_grad()
-def evaluate(policy: CompassPolicy, prompts: list[Prompt], *, env_config: EnvConfig,
-             duration: float, settle_window: float, progress: bool = False) -> dict:
-    """Fly the learner alone on each prompt (one fleet per prompt, same seeds every call).
-
-    Returns:
-        ``{"summary": medians, "per_flight": [...], "one_fragment_rate": ...}``.
-    """
-    _, per_flight = fly_and_score(
-        policy, env_config=dataclasses.replace(env_config, batch_size=len(prompts)),
-        schedule=[command_for(p) for p in prompts], duration=duration,
-        settle_window=settle_window, progress=progress)
-    for p, m in zip(prompts, per_flight):
-        m.update(prompt=p.text, klass=p.klass, heldout_template=p.heldout_template)
-    summary = summarise_flights(per_flight, prompts)
-    summary["by_class"] = {k: summarise_flights(*_where(per_flight, prompts, lambda p: p.klass == k))
-                           for k in dict.fromkeys(p.klass for p in prompts)}
-    summary["by_template"] = {
-        name: summarise_flights(*_where(per_flight, prompts, lambda p: p.heldout_template == held))
-        for name, held in (("in_training", False), ("held_out", True))
-        if any(p.heldout_template == held for p in prompts)}
-    return {"summary": summary, "per_flight": per_flight}
-
-
-#: A moving flight is misread when its settled heading is further off than this [deg].
-MISREAD_DEG = 10.0
-
-
-def _where(per_flight, prompts, keep):
-    pairs = [(m, p) for m, p in zip(per_flight, prompts) if keep(p)]
-    return [m for m, _ in pairs], [p for _, p in pairs]
-
-
-def summarise_flights(per_flight: list[dict], prompts: list[Prompt]) -> dict:
-    """Medians over the moving flights, and the measures the demo's targets are stated in:
-    the share of moving flights misread (more than :data:`MISREAD_DEG` off), the share in
-    one fragment, and the median and the highest speed of the stop flights."""
-    numeric = [{k: v for k, v in m.items()
-                if not isinstance(v, (str, bool)) and k not in ("target_heading", "com_heading_deg")}
-               for m in per_flight]
-    moving = [m for m, p in zip(numeric, prompts) if p.speed > 0]
-    summary = summarise(moving or numeric)
-    summary["flights"] = len(numeric)
-    summary["one_fragment_rate"] = float(np.mean([m["fragments"] == 1 for m in numeric]))
-    if moving:
-        summary["misread_rate"] = float(np.mean([m["heading_error_deg"] > MISREAD_DEG
-                                                 for m in moving]))
-    stops = [m for m, p in zip(numeric, prompts) if p.speed == 0]
-    if stops:
-        summary["stop_mean_speed"] = float(np.median([m["mean_speed"] for m in stops]))
-        summary["stop_max_speed"] = float(max(m["mean_speed"] for m in stops))
-    return summary
 
 
 def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | None,

@@ -37,7 +37,8 @@ from compass_rl.log import get_logger
 from compass_rl.modules.policy import STAGES
 from compass_rl.precision import dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.runs import check_run_config, claim_run_folder, open_run, run_fingerprint
-from compass_rl.training import balance_classes, evaluate, held_out_flights, run_prompts
+from compass_rl.evaluation import evaluate, held_out_flights
+from compass_rl.training import balance_classes, run_prompts
 
 log = get_logger("compass_rl.dagger_bc")
 

@@ -20,7 +20,8 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import make_expert
 from compass_rl.tbptt import TBPTTTrainer
-from compass_rl.training import build_policy, calibrate_reasoner, evaluate
+from compass_rl.evaluation import evaluate
+from compass_rl.training import build_policy, calibrate_reasoner
 
 #: The BC loss of the last 10 of UPDATES updates is at most this fraction of the first 5's
 #: (the floor is the expert's answer to the random initial velocities: ~0.55 after 150).
