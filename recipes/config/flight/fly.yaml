@@ -6,6 +6,9 @@ defaults:
   # the expert policy=expert flies: paper (the paper's centralised oracle) | neighbour (the
   # neighbour-only expert, the one training imitates by default)
   - expert: paper
+  # the env's physics and neighbour search (compass_rl/conf/env/flight.yaml), shared with
+  # the other flight recipe; override keys as env.r_c=6
+  - env: flight
   - override hydra/job_logging: tqdm
   - _self_
 
@@ -54,23 +57,6 @@ animate: false
 # show a progress bar
 progress: true
 
-env:
-  # control period [s] (paper: 0.1)
-  dt: 0.1
-  # acceleration limit [m/s^2]; actions are norm-clipped to it
-  a_max: 5.0
-  # communication radius [m] (paper: 4)
-  r_c: 4.0
-  # initial density [robots per m^2] (paper: 0.25)
-  density: 0.25
-  # initial velocity components uniform in [-init_speed, init_speed] [m/s]
-  init_speed: 5.0
-  # neighbour search: auto | dense | sparse (cell lists, O(N k) memory)
-  neighbor_mode: auto
-  # N from which auto uses cell lists
-  sparse_from: 256
-  # torch device of the simulation
-  device: cpu
 
 llm:
   # OpenAI-compatible endpoint (a local `transformers serve`, or a hosted provider)
