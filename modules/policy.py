@@ -79,6 +79,12 @@ class ProgramTable(nn.Module):
         self.register_buffer("table", table, persistent=False)
         self.register_buffer("count", count, persistent=False)
 
+    def rows(self) -> dict[int, list[int]]:
+        """The ``{prompt index: program rows}`` the table was built from."""
+        last = self.table.shape[0] - 1
+        return {(-1 if p == last else p): self.table[p, :int(n)].tolist()
+                for p, n in enumerate(self.count.tolist()) if n}
+
     def lookup(self, prompt_index: torch.Tensor) -> torch.Tensor:
         """``[*, N]`` corpus indices -> ``[*, N]`` prefix rows."""
         p = prompt_index.long()

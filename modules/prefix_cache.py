@@ -44,6 +44,30 @@ class PrefixCache:
         """Memory held by the stored keys and values."""
         return sum(t.numel() * t.element_size() for t in (*self.keys, *self.values))
 
+    def row(self, i: int) -> "PrefixCache":
+        """Program ``i`` alone (a view)."""
+        return PrefixCache(keys=[k[i:i + 1] for k in self.keys],
+                           values=[v[i:i + 1] for v in self.values],
+                           mask=self.mask[i:i + 1], lengths=self.lengths[i:i + 1])
+
+    @staticmethod
+    def stack(parts: list["PrefixCache"]) -> "PrefixCache":
+        """Programs of several caches in one, left-padded to common widths per layer."""
+        def cat(tensors: list[torch.Tensor], dim: int) -> torch.Tensor:
+            width = max(t.shape[dim] for t in tensors)
+            padded = []
+            for t in tensors:
+                shape = list(t.shape)
+                shape[dim] = width - t.shape[dim]
+                padded.append(torch.cat([t.new_zeros(shape), t], dim=dim))
+            return torch.cat(padded)
+
+        layers = range(len(parts[0].keys))
+        return PrefixCache(keys=[cat([p.keys[l] for p in parts], -2) for l in layers],
+                           values=[cat([p.values[l] for p in parts], -2) for l in layers],
+                           mask=cat([p.mask for p in parts], -1),
+                           lengths=torch.cat([p.lengths for p in parts]))
+
 
 @dataclass(frozen=True)
 class MemoryPlan:
@@ -152,6 +176,27 @@ class ProgramCache:
         if self.plan.budget_bytes is None:  # every program holds its own slot: slot p is p
             return index
         return self._load(index)
+
+    def extended(self, programs: list[list[int]]) -> "ProgramCache":
+        """A cache of ``programs`` (every one resident, no budget) that copies the keys and
+        values of the programs this cache holds and encodes only the others: how a policy
+        in flight takes the programs of a new command."""
+        stored = {tuple(q): i for i, q in enumerate(self.programs)}
+        old = self
+
+        def encode(batch: list[list[int]]) -> PrefixCache:
+            fresh = [q for q in batch if tuple(q) not in stored]
+            encoded, j, rows = (self._encode(fresh) if fresh else None), 0, []
+            for q in batch:
+                if tuple(q) in stored:
+                    slot = int(old.slots(torch.tensor([stored[tuple(q)]]))[0])
+                    rows.append(old.pool.row(slot))
+                else:
+                    rows.append(encoded.row(j))
+                    j += 1
+            return PrefixCache.stack(rows)
+
+        return ProgramCache(programs, encode, chunk=self.chunk)
 
     def _load(self, index: torch.Tensor, progress: bool = False) -> torch.Tensor:
         wanted = torch.unique(index).tolist()

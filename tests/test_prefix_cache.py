@@ -80,3 +80,19 @@ def test_memory_plan_counts_programs_tokens_layers_and_bytes(tiny):
     assert plan.slot_bytes == 2 * tiny.ell * longest * kv * 4  # keys + values, float32
     assert plan.all_bytes == 5 * plan.slot_bytes
     assert "5 programs" in plan.describe() and "2 slots" in plan.describe()
+
+
+def test_an_extended_cache_encodes_only_the_new_programs_and_gives_the_same_z(tiny):
+    """ProgramCache.extended (a policy in flight taking a new command's programs) copies the
+    stored programs and runs only the new ones through the LM."""
+    programs = _programs(tiny, 8)
+    old = _reasoner(tiny, programs[:5])
+    seen = []
+    encode = old.cache._encode
+    old.cache._encode = lambda batch: seen.append(len(batch)) or encode(batch)
+    old.cache = old.cache.extended(programs)
+    full = _reasoner(tiny, programs)
+    assert sum(seen) == 3 + 1  # the 3 new programs, and the slot probe (the longest, new)
+    index = torch.arange(8)
+    f = torch.randn(8, tiny.hidden_size, generator=torch.Generator().manual_seed(1)) * 0.2
+    torch.testing.assert_close(old.step(f, index), full.step(f, index), atol=1e-5, rtol=1e-5)

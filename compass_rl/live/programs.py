@@ -16,11 +16,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import torch
-
 from compass_rl.config import Command
 from compass_rl.corpus import Corpus, Prompt
-from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
+from compass_rl.modules.prefix_cache import ProgramCache
 from compass_rl.modules.policy import ProgramTable
 from compass_rl.traces import SamplingConfig, TraceStore
 
@@ -70,17 +68,6 @@ class Prepared:
     rows: dict[int, list[int]]
 
 
-def table_rows(table: ProgramTable) -> dict[int, list[int]]:
-    """The rows a :class:`ProgramTable` was built from (its last row is key ``-1``)."""
-    rows = {}
-    last = table.table.shape[0] - 1
-    for p in range(table.table.shape[0]):
-        count = int(table.count[p])
-        if count:
-            rows[-1 if p == last else p] = table.table[p, :count].tolist()
-    return rows
-
-
 class ProgramBank:
     """The commands a trained policy can fly, and the programs of new ones.
 
@@ -118,7 +105,7 @@ class ProgramBank:
 
     def has(self, index: int) -> bool:
         """Whether the policy's table holds programs for prompt ``index``."""
-        return index in table_rows(self.policy.programs)
+        return index in self.policy.programs.rows()
 
     def prepare(self, command: Command, *, progress: bool = False) -> Prepared:
         """Read or sample the traces of ``command`` and encode its new programs (seconds on a
@@ -126,7 +113,7 @@ class ProgramBank:
         from compass_rl.training import load_programs
 
         index = self.index_of(command)
-        rows = table_rows(self.policy.programs)
+        rows = self.policy.programs.rows()
         cache = self.policy.reasoner.cache
         if index in rows:
             return Prepared(index=index, cache=None, table=None, programs=cache.programs,
@@ -146,8 +133,7 @@ class ProgramBank:
             if seen[tuple(p)] == len(programs):
                 programs.append(list(p))
         rows[index] = [seen[tuple(new[i])] for i in new_rows[prompt.index]]
-        new_cache = ProgramCache(programs, _reusing_encoder(cache, self.policy.reasoner.encode),
-                                 chunk=cache.chunk)
+        new_cache = cache.extended(programs)
         table = ProgramTable(rows).to(self.policy.programs.table.device)
         return Prepared(index=index, cache=new_cache, table=table, programs=programs, rows=rows)
 
@@ -157,56 +143,6 @@ class ProgramBank:
             return
         self.policy.reasoner.cache = prepared.cache
         self.policy.programs = prepared.table
-
-
-def _reusing_encoder(old: ProgramCache, encode):
-    """An encoder for a :class:`ProgramCache` that copies the stored keys and values of the
-    programs ``old`` holds and runs only the others through the LM."""
-    stored = {tuple(p): i for i, p in enumerate(old.programs)}
-
-    def reuse(programs: list[list[int]]) -> PrefixCache:
-        fresh = [p for p in programs if tuple(p) not in stored]
-        encoded = encode(fresh) if fresh else None
-        parts, j = [], 0
-        for p in programs:
-            if tuple(p) in stored:
-                slot = int(old.slots(torch.tensor([stored[tuple(p)]]))[0])
-                parts.append(_row(old.pool, slot))
-            else:
-                parts.append(_row(encoded, j))
-                j += 1
-        return _stack(parts)
-
-    return reuse
-
-
-def _row(cache: PrefixCache, i: int):
-    return ([k[i] for k in cache.keys], [v[i] for v in cache.values], cache.mask[i],
-            cache.lengths[i])
-
-
-def _left_pad(t: torch.Tensor, width: int, dim: int) -> torch.Tensor:
-    pad = width - t.shape[dim]
-    if pad == 0:
-        return t
-    shape = list(t.shape)
-    shape[dim] = pad
-    return torch.cat([t.new_zeros(shape), t], dim=dim)
-
-
-def _stack(parts) -> PrefixCache:
-    """Rows of (per-layer keys ``[kv, T_l, hd]``, values, mask ``[T]``, length) left-padded
-    to common widths and stacked into one :class:`PrefixCache`."""
-    layers = len(parts[0][0])
-    keys, values = [], []
-    for layer in range(layers):
-        width = max(p[0][layer].shape[-2] for p in parts)
-        keys.append(torch.stack([_left_pad(p[0][layer], width, -2) for p in parts]))
-        values.append(torch.stack([_left_pad(p[1][layer], width, -2) for p in parts]))
-    width = max(p[2].shape[-1] for p in parts)
-    mask = torch.stack([_left_pad(p[2], width, -1) for p in parts])
-    return PrefixCache(keys=keys, values=values, mask=mask,
-                       lengths=torch.stack([p[3] for p in parts]))
 
 
 def bank_for_checkpoint(policy, path, command: Command) -> ProgramBank | None:
