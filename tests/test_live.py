@@ -168,6 +168,29 @@ def test_the_flight_thread_keeps_the_control_rate_and_measures_it():
     assert summary["steps"] > 30 and summary["real_time_factor"] > 1
 
 
+@pytest.mark.parametrize("slow_s, real_time", [(0.5, True), (1.6, False)])
+def test_a_slow_reasoning_step_is_made_up_by_the_steps_after_it(slow_s, real_time):
+    """One step in ten takes slow_s (a reasoning step), the others are cheap: 0.5 s is made
+    up on schedule (real time, on average), 1.6 s is more than CATCH_UP_S behind, so the
+    flight falls behind real time and the rates say so."""
+    session = expert_session(n=8)
+    expert = session.policy
+
+    def reasoning_every_ten(td):
+        if session.steps % 10 == 0:
+            time.sleep(slow_s)
+        return expert(td)
+
+    session.policy = reasoning_every_ten
+    session.start()
+    try:
+        time.sleep(3.5)
+    finally:
+        session.stop()
+    factor = session.summary()["real_time_factor"]
+    assert (0.85 < factor < 1.1) if real_time else factor < 0.75, factor
+
+
 def test_a_failing_step_pauses_the_flight_and_says_why():
     session = expert_session(n=8)
     expert = session.policy

@@ -1,10 +1,12 @@
 """A live flight: one fleet flown at the control rate in its own thread, steered by messages.
 
 :class:`LiveSession` flies a policy in a one-fleet env, step after step, at ``dt`` divided
-by the rate multiplier (0.1 s at ×1). A step that takes longer than its period is followed
-at once by the next one: the fleet then flies as fast as the machine allows and the frames
-say so (an achieved control rate below the target, a real-time factor below the
-multiplier). Messages (:meth:`LiveSession.handle`, plain dicts as the page sends them)
+by the rate multiplier (0.1 s at ×1), on a fixed schedule: a step that ends after the next
+one is due is followed at once by the next ones until the flight is back on schedule (a
+slow reasoning step is made up by the cheap steps after it), as long as the flight is at
+most :data:`CATCH_UP_S` behind. Further behind, the schedule starts again from now: the
+fleet then flies as fast as the machine allows and the frames say so (an achieved control
+rate below the target, a real-time factor below the multiplier). Messages (:meth:`LiveSession.handle`, plain dicts as the page sends them)
 command the fleet or a group of its robots, pause, reset, change the rate and the MAST
 message faults; every step publishes a frame (:func:`build_frame`) as JSON.
 """
@@ -33,6 +35,9 @@ from compass_rl.metrics import fragments, heading_error_deg
 
 #: The range of the rate multiplier (simulated seconds per wall second asked for).
 RATES = (1 / 16, 16.0)
+#: How far behind its schedule the flight may fall and still catch up [wall s]: one
+#: reasoning period at 1 Hz, so a slow reasoning step is made up by the steps after it.
+CATCH_UP_S = 1.0
 #: Wall seconds over which the achieved control rate and real-time factor are measured.
 RATE_WINDOW_S = 2.0
 
@@ -216,9 +221,9 @@ class LiveSession:
                 continue
             due += self.dt / self.rate
             now = time.perf_counter()
-            if due < now:  # behind: the next step at once, no catching up
+            if due < now - CATCH_UP_S:  # too far behind to catch up: on schedule from now
                 due = now
-            else:
+            elif due > now:
                 self._stop.wait(due - now)
             now = time.perf_counter()
             self.wall_s, last = self.wall_s + now - last, now
