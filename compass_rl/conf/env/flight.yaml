@@ -1,4 +1,5 @@
-# The env a flight recipe flies in (fly.py, live.py): the physics and the neighbour search.
+# The env the flight recipes fly in (fly.py, live.py, evaluate.py): the physics and the
+# neighbour search.
 # The fleet's size and seed are the recipe's own keys (n_agents, fleets, seed).
 # control period [s] (paper: 0.1); live.py's target rate is 1 / dt at x1
 dt: 0.1

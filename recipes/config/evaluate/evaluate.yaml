@@ -4,6 +4,9 @@ defaults:
   # the expert flown beside COMPASS: paper (the paper's centralised oracle) | neighbour (the
   # neighbour-only expert, the one training imitates by default)
   - expert: paper
+  # the env's physics and neighbour search (compass_rl/conf/env/flight.yaml), shared with
+  # fly.py and live.py; override keys as env.r_c=6
+  - env: flight
   # sizes, trials and durations per experiment: cpu (this machine) | paper | tiny (smoke tests)
   - scale: cpu
   - override hydra/job_logging: tqdm
@@ -53,17 +56,6 @@ progress: true
 # the machine, as the report states it
 hardware: "2 CPU cores (no GPU)"
 
-env:
-  # control period [s]
-  dt: 0.1
-  # acceleration limit [m/s^2]
-  a_max: 5.0
-  # communication radius [m]; also the fragment radius
-  r_c: 4.0
-  # initial density [robots per m^2]
-  density: 0.25
-  # initial velocity components uniform in [-init_speed, init_speed] [m/s]
-  init_speed: 5.0
 
 hydra:
   # shared config groups (expert/) shipped with the package

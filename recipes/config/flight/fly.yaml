@@ -7,7 +7,7 @@ defaults:
   # neighbour-only expert, the one training imitates by default)
   - expert: paper
   # the env's physics and neighbour search (compass_rl/conf/env/flight.yaml), shared with
-  # the other flight recipe; override keys as env.r_c=6
+  # the other flight recipes; override keys as env.r_c=6
   - env: flight
   - override hydra/job_logging: tqdm
   - _self_
