@@ -398,10 +398,11 @@ class Backbone(TensorDictModuleBase, ABC):
             return self.head(pi).float()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        missing = [k for k in self.in_keys if tensordict.get(k, None) is None]
-        if missing:
+        inputs = [tensordict.get(k, None) for k in self.in_keys]
+        if any(t is None for t in inputs):
+            missing = [k for k, t in zip(self.in_keys, inputs) if t is None]
             raise KeyError(f"the backbone reads {self.in_keys}; the tensordict lacks {missing}")
-        context, obs, pos = (tensordict.get(k) for k in self.in_keys)
+        context, obs, pos = inputs
         pi = self.tokens(context, obs, pos)
         tensordict.set(PI, pi)
         tensordict.set(ACTION, self.act(pi))

@@ -182,15 +182,14 @@ class ProgramCache:
         values of the programs this cache holds and encodes only the others: how a policy
         in flight takes the programs of a new command."""
         stored = {tuple(q): i for i, q in enumerate(self.programs)}
-        old = self
 
         def encode(batch: list[list[int]]) -> PrefixCache:
             fresh = [q for q in batch if tuple(q) not in stored]
             encoded, j, rows = (self._encode(fresh) if fresh else None), 0, []
             for q in batch:
                 if tuple(q) in stored:
-                    slot = int(old.slots(torch.tensor([stored[tuple(q)]]))[0])
-                    rows.append(old.pool.row(slot))
+                    slot = int(self.slots(torch.tensor([stored[tuple(q)]]))[0])
+                    rows.append(self.pool.row(slot))
                 else:
                     rows.append(encoded.row(j))
                     j += 1

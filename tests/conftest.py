@@ -89,6 +89,20 @@ MANUAL = [Path(__file__).resolve().parents[1] / "README.md",
           *sorted((Path(__file__).resolve().parents[1] / "docs").glob("*.md"))]
 
 
+@pytest.fixture(scope="session")
+def wheel_names(tmp_path_factory) -> list[str]:
+    """The files of the project's wheel, built once per test session."""
+    import zipfile
+
+    folder = tmp_path_factory.mktemp("wheel")
+    proc = subprocess.run([sys.executable, "-m", "pip", "wheel",
+                           str(Path(__file__).resolve().parents[1]), "--no-deps",
+                           "--no-build-isolation", "-q", "-w", str(folder)],
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    return zipfile.ZipFile(next(folder.glob("compass_rl-*.whl"))).namelist()
+
+
 def manual_text() -> str:
     """README.md and every docs/ page, one after the other (the commands the tests run are
     looked up across all of them)."""

@@ -5,7 +5,6 @@ import dataclasses
 import subprocess
 import sys
 import time
-import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -347,12 +346,8 @@ def test_live_config_composes_with_the_expert_group(expert):
         assert cfg.expert.local_radius == cfg.env.r_c
 
 
-def test_wheel_ships_the_page(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps",
-                           "--no-build-isolation", "-q", "-w", str(tmp_path)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    names = zipfile.ZipFile(next(tmp_path.glob("compass_rl-*.whl"))).namelist()
+def test_wheel_ships_the_page(wheel_names):
+    names = wheel_names
     for name in ("index.html", "live.js", "live.css"):
         assert f"compass_rl/live/static/{name}" in names
     assert "compass_rl/live/session.py" in names

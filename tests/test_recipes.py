@@ -5,7 +5,6 @@ import re
 import shlex
 import subprocess
 import sys
-import zipfile
 from pathlib import Path
 
 import pytest
@@ -145,12 +144,8 @@ def test_closed_loop_benchmark_runs():
     assert re.fullmatch(r"closed_loop_N16_2s_bf16_speedup_vs_fp32=\d+(\.\d+)?", lines[-1])
 
 
-def test_wheel_maps_envs_and_modules_into_the_package(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "pip", "wheel", str(ROOT), "--no-deps",
-                           "--no-build-isolation", "-q", "-w", str(tmp_path)],
-                          capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stderr
-    names = zipfile.ZipFile(next(tmp_path.glob("compass_rl-*.whl"))).namelist()
+def test_wheel_maps_envs_and_modules_into_the_package(wheel_names):
+    names = wheel_names
     for path in ("compass_rl/envs/flocking.py", "compass_rl/envs/vmas_scenario.py",
                  "compass_rl/modules/__init__.py", "compass_rl/expert.py"):
         assert path in names
