@@ -18,8 +18,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
-# The main job on the embedded default (engine=smollm2, 2 CPU cores; docs/results.md gives
-# its wall time), on the paper's seven training classes:
+# The main job on 2 CPU cores (docs/results.md gives its wall time), on the paper's seven
+# training classes, with the embedded Gemma 3 270M as the reasoning engine (DEMO_ENGINE;
+# `make demo DEMO_ENGINE=smollm2 DEMO=outputs/demo-smollm2` runs it on SmolLM2-135M):
 #   oracle    MAST on the true command (the upper bound of the language channel);
 #   reader    the reader variant (context=command): g and a 16-anchor reader on z (2000
 #             pretraining steps), the oracle's backbone frozen; its own row in the table, and
@@ -28,21 +29,22 @@ install: $(STAMP)
 #             backbone's input MLP, then BC alone with every weight learning, f at rest;
 #   loop      the full loop f = rest + psi(pi) at 1 Hz, TBPTT, BC alone: the flown policy.
 # Every stage imitates the neighbour-only expert and is scored on the same test flights (16
-# test-split prompts per class, never trained on; Hold has 6). Everything lands in outputs/demo/.
-DEMO := outputs/demo
+# test-split prompts per class, never trained on; Hold has 6). Everything lands in $(DEMO).
+DEMO ?= outputs/demo
+DEMO_ENGINE ?= gemma3-270m
 TEST_FLIGHTS := data.test_prompts_per_class=16
 PAPER_WIRING := context=latent train.aux_weight=0
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40 \
 		train.updates_per_epoch=50 $(TEST_FLIGHTS)
-	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 context=command train.epochs=10 \
+	$(PY) recipes/dagger_bc.py stage=language engine=$(DEMO_ENGINE) context=command train.epochs=10 \
 		train.lr=3e-4 dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) \
 		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/reader
-	$(PY) recipes/dagger_bc.py stage=language engine=smollm2 $(PAPER_WIRING) train.fold_reader=true \
+	$(PY) recipes/dagger_bc.py stage=language engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.fold_reader=true \
 		train.epochs=4 train.lr=1e-4 dagger.start=0.25 $(TEST_FLIGHTS) \
 		init_from=$(DEMO)/reader/checkpoints/last.pt out_dir=$(DEMO)/language
-	$(PY) recipes/dagger_bc.py stage=loop engine=smollm2 $(PAPER_WIRING) train.epochs=2 \
+	$(PY) recipes/dagger_bc.py stage=loop engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.epochs=2 \
 		train.lr=1e-4 train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 \
 		dagger.start=0.5 $(TEST_FLIGHTS) \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
