@@ -47,13 +47,16 @@ def cardinal_pick(prompts, per_direction: int, seed: int) -> list:
     return out
 
 
-def _layer_states(engine, prompts, *, batch: int = 16) -> torch.Tensor:
-    """``[L + 1, P, d]`` hidden state of every layer at each wrapped prompt's last token."""
+def layer_states(engine, prompts, *, suffix: list[int] | None = None,
+                 batch: int = 16) -> torch.Tensor:
+    """``[L + 1, P, d]`` hidden state of every layer at each wrapped prompt's last token
+    (after the token ids ``suffix``, e.g. the recipe's cue, when given)."""
     from compass_rl.modules.reasoner import _left_pad
 
     out = []
     for start in range(0, len(prompts), batch):
-        ids = [engine.prompt_ids(p.text) for p in prompts[start:start + batch]]
+        ids = [engine.prompt_ids(p.text) + list(suffix or [])
+               for p in prompts[start:start + batch]]
         tokens, mask = _left_pad(ids, max(len(i) for i in ids),
                                  pad=engine.tokenizer.pad_token_id, device=engine.device)
         with torch.no_grad():
@@ -63,7 +66,7 @@ def _layer_states(engine, prompts, *, batch: int = 16) -> torch.Tensor:
     return torch.cat(out, dim=1)
 
 
-def _bearing_head_error(train_x, train_h, test_x, test_h, ridge: float = 1e-2) -> np.ndarray:
+def bearing_head_error(train_x, train_h, test_x, test_h, ridge: float = 1e-2) -> np.ndarray:
     """Fit a linear head z -> (cos θ, sin θ) on train (ridge least squares on standardised
     z) and return the test errors [deg]."""
     mean, std = train_x.mean(0), train_x.std(0).clamp_min(1e-3)
@@ -92,15 +95,15 @@ def probe_sets(corpus, s: dict, seed: int) -> tuple[list, dict[str, list]]:
 def probe(engine, train, tests: dict[str, list], sweep: bool) -> tuple[dict, list | None]:
     """Median probe errors per test set, and the ℓ sweep on the concept set."""
     headings = [p.heading for p in train]
-    states = _layer_states(engine, train)
+    states = layer_states(engine, train)
     row, curve = {}, None
     for name, prompts in tests.items():
-        test_states = _layer_states(engine, prompts)
+        test_states = layer_states(engine, prompts)
         truth = [p.heading for p in prompts]
-        row[name] = float(np.median(_bearing_head_error(states[-1], headings, test_states[-1],
+        row[name] = float(np.median(bearing_head_error(states[-1], headings, test_states[-1],
                                                         truth)))
         if sweep and name == "concept":
-            curve = [(layer, float(np.median(_bearing_head_error(
+            curve = [(layer, float(np.median(bearing_head_error(
                 states[layer], headings, test_states[layer], truth))))
                 for layer in range(1, states.shape[0])]
     return row, curve

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 from conftest import MANUAL, manual_text
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -201,6 +202,37 @@ def test_lm_latent_benchmark_runs_on_tiny():
     assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-2])
     assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-1])
     assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated
+
+
+def test_language_probe_benchmark_runs_on_tiny():
+    proc = _run(["benchmarks/language_probe.py", "--engine", "tiny", "--per-class", "8",
+                 "--test-per-class", "2", "--ridge", "10"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    last = proc.stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"probe_best_misread=[01]\.\d{3}", last)
+    assert "12 moving test prompts of 7 classes" in proc.stdout
+
+
+def test_probe_head_reads_a_linear_heading_and_not_noise():
+    """The probe's ridge head recovers headings that the state carries linearly, and does
+    not from states that carry none."""
+    import numpy as np
+
+    from compass_rl.engine_table import bearing_head_error
+
+    gen = torch.Generator().manual_seed(0)
+    train_h, test_h = [float(h) for h in range(0, 360, 3)], [float(h) for h in range(1, 360, 7)]
+
+    def states(headings, signal: float):
+        rad = torch.tensor(np.radians(headings), dtype=torch.float32)
+        noise = torch.randn(len(headings), 16, generator=gen)
+        noise[:, :2] += signal * torch.stack([rad.cos(), rad.sin()], 1)
+        return noise
+
+    readable = bearing_head_error(states(train_h, 20.0), train_h, states(test_h, 20.0), test_h)
+    noise = bearing_head_error(states(train_h, 0.0), train_h, states(test_h, 0.0), test_h)
+    assert np.median(readable) < 5.0
+    assert np.median(noise) > 45.0
 
 
 def test_readme_python_blocks_run(tmp_path):

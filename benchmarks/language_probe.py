@@ -1,0 +1,79 @@
+"""How well an engine's hidden state reads the heading of unseen commands: a linear probe.
+
+    python benchmarks/language_probe.py --engine smollm2
+    python benchmarks/language_probe.py --engine gemma3-270m --ridge 10 100
+
+The prompts are the demo's: ``--per-class`` training prompts and ``--test-per-class`` test
+prompts of each of the seven training classes (the seeded draws of ``recipes/dagger_bc.py``
+at seed 0), each wrapped as the recipe wraps it and followed by its cue. For every layer ℓ
+a ridge head on the standardised state at the program's last token is fitted to (cos θ,
+sin θ) of the moving training prompts and scored on the moving test prompts: the median
+heading error and the share read more than 10° off (the demo's "misread"). Baseline: the
+same probe on the last layer. The last line is ``probe_best_misread=<share>`` (best layer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from compass_rl.corpus import build_corpus
+from compass_rl.engine_table import bearing_head_error, layer_states
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.evaluation import MISREAD_DEG
+from compass_rl.precision import cpu_flags
+from compass_rl.traces import TRAINING_CLASSES
+from compass_rl.training import draw_prompts
+
+#: The recipe's settings, where the cue is defined.
+BASE_CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config" / "base" / "dagger_bc.yaml"
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--engine", default="smollm2")
+    parser.add_argument("--dtype", default="float32", help="engine dtype of the states")
+    parser.add_argument("--per-class", type=int, default=192)
+    parser.add_argument("--test-per-class", type=int, default=16)
+    parser.add_argument("--ridge", type=float, nargs="+", default=[10.0, 100.0, 1000.0])
+    parser.add_argument("--cue", default=None, help="text after the prompt (default: the recipe's)")
+    args = parser.parse_args(argv)
+    cue = OmegaConf.load(BASE_CONFIG).traces.cue if args.cue is None else args.cue
+    engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=args.dtype))
+    corpus = build_corpus(0)
+    classes = list(TRAINING_CLASSES)
+    train = [p for p in draw_prompts(corpus, classes=classes, split="train",
+                                     per_class=args.per_class, seed=0) if p.heading is not None]
+    test = [p for p in draw_prompts(corpus, classes=classes, split="test",
+                                    per_class=args.test_per_class, seed=0) if p.heading is not None]
+    suffix = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
+    t0 = time.perf_counter()
+    train_x, test_x = (layer_states(engine, ps, suffix=suffix) for ps in (train, test))
+    print(f"engine {args.engine} ({args.dtype}), {len(train)} moving training and {len(test)} "
+          f"moving test prompts of {len(classes)} classes, cue {cue!r}; states in "
+          f"{time.perf_counter() - t0:.0f} s, {torch.get_num_threads()} threads, CPU "
+          f"{cpu_flags()}; baseline: the last layer")
+    print("| ridge | layer | median heading error | read > 10° off |")
+    print("|---|---|---|---|")
+    best = (np.inf, None, None)
+    train_h, test_h = [p.heading for p in train], [p.heading for p in test]
+    for ridge in args.ridge:
+        for layer in range(1, train_x.shape[0]):
+            err = bearing_head_error(train_x[layer], train_h, test_x[layer], test_h, ridge=ridge)
+            misread = float((err > MISREAD_DEG).mean())
+            if layer == train_x.shape[0] - 1 or misread < best[0]:
+                print(f"| {ridge:g} | {layer} | {np.median(err):.1f}° | {misread:.0%} |")
+            if misread < best[0]:
+                best = (misread, layer, ridge)
+    print(f"best: layer {best[1]} at ridge {best[2]:g}")
+    print(f"probe_best_misread={best[0]:.3f}")
+
+
+if __name__ == "__main__":
+    main()
