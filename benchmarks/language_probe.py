@@ -3,9 +3,9 @@
     python benchmarks/language_probe.py --engine smollm2
     python benchmarks/language_probe.py --engine gemma3-270m --ridge 10 100
 
-The prompts are the demo's: ``--per-class`` training prompts and ``--test-per-class`` test
-prompts of each of the seven training classes (the seeded draws of ``recipes/dagger_bc.py``
-at seed 0), each wrapped as the recipe wraps it and followed by its cue. For every layer ℓ
+The prompts are the demo's: the training prompts of ``recipes/dagger_bc.py`` (its classes,
+prompts per class, corpus seed and seed, read from its config) and ``--test-per-class``
+test prompts of each class, each wrapped as the recipe wraps it and followed by its cue. For every layer ℓ
 a ridge head on the standardised state at the program's last token is fitted to (cos θ,
 sin θ) of the moving training prompts and scored on the moving test prompts: the median
 heading error and the share read more than 10° off (the demo's "misread"). Baseline: the
@@ -28,7 +28,6 @@ from compass_rl.engine_table import bearing_head_error, layer_states
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.evaluation import MISREAD_DEG
 from compass_rl.precision import cpu_flags
-from compass_rl.traces import TRAINING_CLASSES
 from compass_rl.training import draw_prompts
 
 #: The recipe's settings, where the cue is defined.
@@ -39,19 +38,24 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--engine", default="smollm2")
     parser.add_argument("--dtype", default="float32", help="engine dtype of the states")
-    parser.add_argument("--per-class", type=int, default=192)
+    parser.add_argument("--per-class", type=int, default=None,
+                        help="training prompts per class (default: the recipe's)")
     parser.add_argument("--test-per-class", type=int, default=16)
     parser.add_argument("--ridge", type=float, nargs="+", default=[10.0, 100.0, 1000.0])
     parser.add_argument("--cue", default=None, help="text after the prompt (default: the recipe's)")
     args = parser.parse_args(argv)
-    cue = OmegaConf.load(BASE_CONFIG).traces.cue if args.cue is None else args.cue
+    recipe = OmegaConf.load(BASE_CONFIG)
+    cue = recipe.traces.cue if args.cue is None else args.cue
+    per_class = recipe.data.prompts_per_class if args.per_class is None else args.per_class
     engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=args.dtype))
-    corpus = build_corpus(0)
-    classes = list(TRAINING_CLASSES)
-    train = [p for p in draw_prompts(corpus, classes=classes, split="train",
-                                     per_class=args.per_class, seed=0) if p.heading is not None]
-    test = [p for p in draw_prompts(corpus, classes=classes, split="test",
-                                    per_class=args.test_per_class, seed=0) if p.heading is not None]
+    corpus = build_corpus(recipe.data.corpus_seed)
+    classes = list(recipe.data.classes)
+
+    def moving(split: str, n: int) -> list:
+        return [p for p in draw_prompts(corpus, classes=classes, split=split, per_class=n,
+                                        seed=recipe.seed) if p.heading is not None]
+
+    train, test = moving("train", per_class), moving("test", args.test_per_class)
     suffix = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
     t0 = time.perf_counter()
     train_x, test_x = (layer_states(engine, ps, suffix=suffix) for ps in (train, test))
