@@ -30,6 +30,7 @@ from compass_rl import keys
 from compass_rl.config import Command, CommandSchedule, EnvConfig
 from compass_rl.corpus import Prompt
 from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy
+from compass_rl.precision import reuse_weight_casts
 
 TRAJ_ID = "traj_id"
 
@@ -199,13 +200,14 @@ class DAggerCollector:
         traj = torch.arange(self.next_traj, self.next_traj + B)
         self.next_traj += B
         records, learner_share = [], 0.0
-        for _ in tqdm(range(self.episode_steps), desc="collect", unit="step", disable=not progress,
-                      leave=False):
-            td = self.mixture(td)
-            learner_share += float((td.get(keys.ACTION) != td.get(keys.EXPERT_ACTION))
-                                   .any(-1).float().mean())
-            records.append(_records(td, traj, self.store_feedback, self.feedback_dtype))
-            td = step_mdp(env.step(td), keep_other=True)
+        with reuse_weight_casts():
+            for _ in tqdm(range(self.episode_steps), desc="collect", unit="step",
+                          disable=not progress, leave=False):
+                td = self.mixture(td)
+                learner_share += float((td.get(keys.ACTION) != td.get(keys.EXPERT_ACTION))
+                                       .any(-1).float().mean())
+                records.append(_records(td, traj, self.store_feedback, self.feedback_dtype))
+                td = step_mdp(env.step(td), keep_other=True)
         batch = torch.stack(records, dim=1).reshape(-1)  # [B * T], fleet-major
         self.buffer.extend(batch)
         return {"fleet_steps": batch.shape[0], "learner_share": learner_share / self.episode_steps,

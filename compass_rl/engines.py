@@ -36,7 +36,8 @@ import torch
 from torch import nn
 
 from compass_rl.corpus import wrap_prompt
-from compass_rl.precision import DTYPE_CHOICES, resolve_dtype
+from compass_rl.precision import (DTYPE_CHOICES, KERNEL_CHOICES, resolve_dtype,
+                                  resolve_kernels)
 
 ENGINE_KINDS = ("tiny", "gguf", "pretrained")
 #: A Hugging Face hub id, ``owner/name``.
@@ -63,6 +64,9 @@ class EngineConfig:
             (:func:`compass_rl.precision.resolve_dtype`). It covers the weights, the
             prefix cache and the latent step.
         device: torch device string, or ``auto`` (``cuda`` when available, else ``cpu``).
+        kernels: ``auto``, ``compiled`` or ``eager``: whether large latent steps run the LM's
+            RMSNorms and gated MLPs through ``torch.compile``
+            (:mod:`compass_rl.modules.lm_kernels`); ``auto`` compiles on the CPU.
         max_context: the longest program (tokens) the engine accepts; ``None`` uses the
             model's ``max_position_embeddings``.
         local_files_only: never contact the hub (``pretrained`` only).
@@ -81,6 +85,7 @@ class EngineConfig:
     ell: int | None = None
     dtype: str = "auto"
     device: str = "cpu"
+    kernels: str = "auto"
     max_context: int | None = None
     local_files_only: bool = False
     cache_dir: str | None = None
@@ -94,6 +99,9 @@ class EngineConfig:
         if self.dtype not in DTYPE_CHOICES:
             raise ValueError(f"engine.dtype={self.dtype!r} is unknown: choose one of "
                              f"{DTYPE_CHOICES}")
+        if self.kernels not in KERNEL_CHOICES:
+            raise ValueError(f"engine.kernels={self.kernels!r} is unknown: choose one of "
+                             f"{KERNEL_CHOICES}")
         if self.kind != "tiny" and not self.source:
             raise ValueError(f"engine {self.name!r} of kind {self.kind!r} needs a source: set "
                              "engine.source=<hub id or local folder>")
@@ -149,12 +157,16 @@ class Engine:
     """
 
     def __init__(self, *, config: EngineConfig, model: nn.Module, tokenizer):
+        from compass_rl.modules import lm_kernels
         from compass_rl.modules.prefix_attention import ATTENTION_NAME  # registers it
 
         self.config = config
         model.eval().requires_grad_(False)
         # SDPA everywhere, plus the grouped loop-token attention of the cached reasoning step
         model.set_attn_implementation(ATTENTION_NAME)
+        #: whether large latent steps run compiled RMSNorms and MLPs (``config.kernels``)
+        self.compiled_kernels = resolve_kernels(config.kernels, model.device) and any(
+            lm_kernels.install(model).values())
         self.model = model
         self.tokenizer = tokenizer
         text_config = model.config.get_text_config(decoder=True)

@@ -18,6 +18,7 @@ from compass_rl.config import CommandSchedule, EnvConfig, ExpertConfig
 from compass_rl.expert import CentralizedExpert
 from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
 from compass_rl.metrics import Trajectory, flock_metrics
+from compass_rl.precision import reuse_weight_casts
 
 
 def make_expert(*, config: ExpertConfig, env_config: EnvConfig, relabel: bool = False
@@ -105,7 +106,7 @@ def fly(env, policy, *, duration: float, progress: bool = False):
         raise ValueError(f"duration={duration!r} is invalid: fly for at least one step "
                          f"({env.config.dt} s)")
     records = []
-    with torch.no_grad():
+    with torch.no_grad(), reuse_weight_casts():
         td = env.reset()
         for _ in tqdm(range(steps), desc="flying", unit="step", disable=not progress):
             td = env.step(policy(td))

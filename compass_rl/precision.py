@@ -67,6 +67,22 @@ def resolve_dtype(name: str, device: str | torch.device = "cpu") -> torch.dtype:
     return DTYPES[name]
 
 
+#: ``engine.kernels`` settings: ``auto`` compiles the LM's elementwise blocks on the CPU
+#: (:mod:`compass_rl.modules.lm_kernels`), ``eager`` never, ``compiled`` everywhere.
+KERNEL_CHOICES = ("auto", "compiled", "eager")
+
+
+def resolve_kernels(name: str, device: str | torch.device = "cpu") -> bool:
+    """Whether ``engine.kernels=name`` compiles on ``device``.
+
+    Raises:
+        ValueError: an unknown name.
+    """
+    if name not in KERNEL_CHOICES:
+        raise ValueError(f"engine.kernels={name!r} is unknown: choose one of {KERNEL_CHOICES}")
+    return name == "compiled" or (name == "auto" and torch.device(device).type == "cpu")
+
+
 def dtype_name(dtype: torch.dtype) -> str:
     """``torch.bfloat16`` -> ``"bfloat16"``."""
     return str(dtype).removeprefix("torch.")
@@ -83,6 +99,18 @@ def autocast(dtype: torch.dtype, device: torch.device | str = "cpu"):
     if dtype == torch.float32:
         return contextlib.nullcontext()
     return torch.autocast(torch.device(device).type, dtype=dtype)
+
+
+def reuse_weight_casts():
+    """Keep autocast's low-precision copy of each weight for the whole block.
+
+    Every :func:`autocast` region otherwise casts the float32 weights it multiplies anew
+    (autocast drops its cast cache on leaving its outermost region); inside this block,
+    which enables no autocast itself, later regions reuse the first cast (autocast's nesting
+    count, and so its cache, is shared by every device type). Only for blocks in which no
+    weight changes: flights, DAgger collection, evaluation.
+    """
+    return torch.autocast("cpu", enabled=False)
 
 
 def peak_rss_gb() -> float:

@@ -169,41 +169,51 @@ class Neighbourhood:
         self._block_consts: dict[tuple, tuple] = {}
 
     def _block_inputs(self, dtype: torch.dtype, heads: int) -> tuple:
-        """The block path's additive mask ``[nb * heads, S, L]`` (the layout ``baddbmm``
-        reads), key offsets and distances in the scores' dtype, built once per step and
-        dtype and shared by every layer."""
+        """The block path's constants in the scores' dtype and head-major layout (batch
+        ``heads * nb``, what ``baddbmm`` reads without a copy): the additive mask
+        ``[heads * nb, S, L]``, key offsets ``[heads * nb, L, 2]``, distances ``[nb, S, L]``
+        and the flat query and key indices. Built once per step and dtype, shared by every
+        layer."""
         key = (dtype, heads)
         if key not in self._block_consts:
             nb, S, L = self.block_mask.shape
             bias = torch.zeros((nb, S, L), device=self.block_mask.device,
                                dtype=dtype).masked_fill(~self.block_mask, -math.inf)
-            bias = bias[:, None].expand(nb, heads, S, L).reshape(nb * heads, S, L)
-            self._block_consts[key] = (bias, self.key_rel.to(dtype),
-                                       self.block_dist.to(dtype)[:, None])
+            key_rel = self.key_rel.to(dtype)[None].expand(heads, nb, L, 2)
+            self._block_consts[key] = (
+                bias[None].expand(heads, nb, S, L).reshape(heads * nb, S, L),
+                key_rel.reshape(heads * nb, L, 2), self.block_dist.to(dtype),
+                self.blocks.query.flatten(), self.blocks.key.flatten())
         return self._block_consts[key]
 
     def _attend_blocks(self, q, k, v):
-        """:meth:`attend` on the block layout: one masked batched matmul per block, the
-        mask added inside it (``baddbmm``), everything in the dtype of ``q``."""
+        """:meth:`attend` on the block layout: one masked batched matmul per block and head,
+        the mask added inside it (``baddbmm``), everything in the dtype of ``q``. Blocks
+        are gathered head-major (``[heads, robots, dh]`` rows), so every batched matmul
+        reads its operands in place."""
         B, N, H, dh = q.shape
-        blocks = self.blocks
-        nb, S = blocks.query.shape
-        q, k, v = (t.reshape(B * N, H, dh).to(q.dtype) for t in (q, k, v))
-        bias, key_rel, dist = self._block_inputs(q.dtype, H)
-        qb = (q * (1 / math.sqrt(dh)))[blocks.query].transpose(1, 2)  # [nb, H, S, dh]
-        kb, vb = k[blocks.key].transpose(1, 2), v[blocks.key].transpose(1, 2)  # [nb, H, L, dh]
-        L = kb.shape[2]
-        att = torch.baddbmm(bias, qb.reshape(nb * H, S, dh),
-                            kb.reshape(nb * H, L, dh).transpose(1, 2)).softmax(dim=-1)
-        att = att.view(nb, H, S, L)
-        out_v = (att @ vb).transpose(1, 2)  # [nb, S, H, dh]
+        nb, S = self.blocks.query.shape
+        dtype = q.dtype
+        bias, key_rel, dist, query_index, key_index = self._block_inputs(dtype, H)
+        L = key_index.numel() // nb
+
+        def gather(t, index, rows):  # [B, N, H, dh] -> [H * nb, rows, dh]
+            heads = t.reshape(B * N, H, dh).to(dtype).transpose(0, 1)
+            return heads.index_select(1, index).view(H * nb, rows, dh)
+
+        qb = gather(q * (1 / math.sqrt(dh)), query_index, S)
+        kb, vb = gather(k, key_index, L), gather(v, key_index, L)
+        att = torch.baddbmm(bias, qb, kb.transpose(1, 2)).softmax(dim=-1).to(dtype)
+        out_v = torch.bmm(att, vb).view(H, nb * S, dh)
         # Σ_j A_ij (p_j - p_i) = A p - p_i because each row of A sums to one.
-        mean_pos = (att.view(nb, H * S, L) @ key_rel).view(nb, H, S, 2).float()
-        mean_disp = mean_pos.transpose(1, 2) - self.query_rel[:, :, None]
-        mean_dist = (att * dist).sum(-1, dtype=torch.float32).transpose(1, 2)  # [nb, S, H]
+        mean_pos = torch.bmm(att, key_rel).view(H, nb, S, 2).float()
+        mean_disp = mean_pos - self.query_rel[None]
+        mean_dist = (att.view(H, nb, S, L) * dist).sum(-1).float()  # [H, nb, S]
         out_e = torch.cat([mean_disp, mean_dist[..., None]], dim=-1) / self._scale
-        return (blocks.unblock(out_v).float().reshape(B, N, H, dh),
-                blocks.unblock(out_e).reshape(B, N, H, 3))
+        slot = self.blocks.slot_of
+        return (out_v.index_select(1, slot).transpose(0, 1).float().reshape(B, N, H, dh),
+                out_e.view(H, nb * S, 3).index_select(1, slot).transpose(0, 1).reshape(
+                    B, N, H, 3))
 
     def attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor
                ) -> tuple[torch.Tensor, torch.Tensor]:

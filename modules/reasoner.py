@@ -20,6 +20,7 @@ from transformers import DynamicCache
 
 from compass_rl.engines import Engine
 from compass_rl.keys import FEEDBACK, PROGRAM_INDEX, Z
+from compass_rl.modules import lm_kernels
 from compass_rl.modules.prefix_attention import PrefixGroups
 from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
 
@@ -196,9 +197,11 @@ class LMReasoner(TensorDictModuleBase):
         f = feedback.reshape(rows, 1, -1).to(dtype)
         g = self.goal.to(dtype).expand(rows, 1, -1)
         positions = prefix.lengths[flat][:, None] + torch.arange(LOOP_TOKENS, device=flat.device)
-        out = self.engine.decoder()(inputs_embeds=torch.cat([f, g], dim=1),
-                                    position_ids=positions, use_cache=False,
-                                    compass_prefix=groups)
+        compiled = self.engine.compiled_kernels and rows * LOOP_TOKENS >= lm_kernels.MIN_ROWS
+        with lm_kernels.active(compiled):
+            out = self.engine.decoder()(inputs_embeds=torch.cat([f, g], dim=1),
+                                        position_ids=positions, use_cache=False,
+                                        compass_prefix=groups)
         z = out.last_hidden_state[:, -1].float()
         return self._standardise(z).reshape(*lead, -1)
 

@@ -113,3 +113,30 @@ def test_bf16_cached_step_matches_the_full_program(name):
         ref = reasoner.full_forward(f, [programs[i] for i in index])
     assert torch.nn.functional.cosine_similarity(z, ref, dim=-1).min() >= BF16_STEP_COSINE
     assert (z - ref).abs().max() <= BF16_STEP_REL * ref.abs().max()
+
+
+@pytest.mark.parametrize("name", sorted(REAL_ENGINES))
+def test_compiled_bf16_step_is_as_close_to_float32_as_the_eager_one(name):
+    """The compiled RMSNorms and MLPs (a 512-row step) against transformers' eager forwards,
+    both in bf16, each against the eager float32 step. Measured at 1024 robots: cosine to
+    float32 median 0.99979 (compiled) / 0.99976 (eager) on SmolLM2, 0.99981 / 0.99981 on
+    Gemma 3 270M."""
+    from compass_rl.modules import lm_kernels
+
+    states = {}
+    for dtype, kernels in (("float32", "eager"), ("bfloat16", "eager"),
+                           ("bfloat16", "compiled")):
+        engine = make_engine(dataclasses.replace(engine_config(name), dtype=dtype,
+                                                 kernels=kernels))
+        reasoner = LMReasoner(engine=engine)
+        reasoner.set_programs([engine.prompt_ids(t) for t in ("go east", "stop", "head north")])
+        robots = lm_kernels.MIN_ROWS // 2
+        f = torch.randn(robots, engine.hidden_size,
+                        generator=torch.Generator().manual_seed(0)) * 0.5
+        with torch.no_grad():
+            states[dtype, kernels] = reasoner.step(f, torch.arange(robots) % 3)
+    ref = states["float32", "eager"]
+    cos = {k: torch.nn.functional.cosine_similarity(z, ref, dim=-1) for k, z in states.items()}
+    eager, compiled = cos["bfloat16", "eager"], cos["bfloat16", "compiled"]
+    assert compiled.median() >= eager.median() - 1e-4
+    assert compiled.min() >= eager.min() - 0.01

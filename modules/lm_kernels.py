@@ -1,0 +1,120 @@
+"""Compiled RMSNorms and gated MLPs for the frozen LM's latent step on the CPU.
+
+A reasoning step of 1024 robots runs 2048 token rows through the LM; on two CPU cores its
+elementwise passes (the RMSNorm's upcast, square, mean, rsqrt and products; the MLP's
+activation and product) cost about as much as its bf16 matmuls. ``torch.compile`` fuses
+each block's passes into one loop, with float32 inside the fused loop where the eager
+forward rounds to bf16 between ops. Compiled and eager agree to bf16 rounding, and the
+compiled step lies closer to the float32 step (``benchmarks/closed_loop.py``).
+
+:func:`install` wraps the LM's known RMSNorms and gated MLPs (matched by class name, so
+an LM whose blocks differ keeps transformers' forwards). A wrapped module runs its
+compiled form only inside :func:`active` (what :meth:`LMReasoner.step
+<compass_rl.modules.LMReasoner.step>` opens for steps of at least :data:`MIN_ROWS`
+token rows), without gradients; everywhere else (prefix encoding, full forwards,
+generation, training through the LM) it runs transformers' own forward. Each block compiles
+once per step shape, a few seconds; should compilation fail (no C++ compiler), the
+blocks fall back to eager with one warning.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import contextvars
+import functools
+import logging
+import types
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+#: Latent steps with fewer token rows run eager: there compilation does not pay.
+MIN_ROWS = 512
+#: RMSNorms computing ``weight * norm(x.float()).to(dtype)``.
+WEIGHT_AFTER_CAST = {"LlamaRMSNorm", "Qwen2RMSNorm", "Qwen3RMSNorm", "MistralRMSNorm"}
+#: RMSNorms computing ``(norm(x.float()) * (1 + weight)).to(dtype)``.
+ONE_PLUS_WEIGHT = {"GemmaRMSNorm", "Gemma2RMSNorm", "Gemma3RMSNorm"}
+#: MLPs computing ``down(act(gate(x)) * up(x))``.
+GATED_MLPS = {"LlamaMLP", "Qwen2MLP", "Qwen3MLP", "MistralMLP", "GemmaMLP", "Gemma2MLP",
+              "Gemma3MLP"}
+#: The activations of those MLPs (``hidden_act`` / ``hidden_activation``).
+ACTIVATIONS = {"silu": F.silu,
+               "gelu_pytorch_tanh": functools.partial(F.gelu, approximate="tanh")}
+
+_ACTIVE = contextvars.ContextVar("compass_compiled_kernels", default=False)
+_log = logging.getLogger(__name__)
+_failed: list[str] = []
+
+
+@contextlib.contextmanager
+def active(enabled: bool = True):
+    """Run wrapped modules compiled inside the block (without gradients)."""
+    token = _ACTIVE.set(enabled)
+    try:
+        yield
+    finally:
+        _ACTIVE.reset(token)
+
+
+def _norm_weight_after_cast(x, weight, eps: float):
+    h = x.float()
+    h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
+    return weight * h.to(x.dtype)
+
+
+def _norm_one_plus_weight(x, weight, eps: float):
+    h = x.float()
+    h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
+    return (h * (1.0 + weight.float())).type_as(x)
+
+
+def _gated_mlp(x, gate, up, down, act: str):
+    return F.linear(ACTIVATIONS[act](F.linear(x, gate)) * F.linear(x, up), down)
+
+
+@functools.cache
+def _compiled(fn):
+    return torch.compile(fn, dynamic=False)
+
+
+def _wrap(module: nn.Module, fn, args) -> None:
+    """Route ``module.forward`` to ``_compiled(fn)(x, *args(module))`` inside :func:`active`."""
+    eager = module.forward
+
+    def forward(self, x):
+        if not _ACTIVE.get() or _failed or torch.is_grad_enabled():
+            return eager(x)
+        try:
+            return _compiled(fn)(x, *args(self))
+        except Exception as error:  # noqa: BLE001 - any compiler failure means eager
+            _failed.append(repr(error))
+            _log.warning("compiled LM kernels are off (%s): the latent step runs eager; set "
+                         "engine.kernels=eager to skip the attempt", str(error).splitlines()[0])
+            return eager(x)
+
+    module.forward = types.MethodType(forward, module)
+
+
+def install(model: nn.Module) -> dict[str, int]:
+    """Wrap ``model``'s known RMSNorms and gated MLPs; returns how many of each."""
+    counts = {"rms_norm": 0, "gated_mlp": 0}
+    for module in model.modules():
+        name = type(module).__name__
+        if name in WEIGHT_AFTER_CAST and hasattr(module, "variance_epsilon"):
+            _wrap(module, _norm_weight_after_cast, lambda m: (m.weight, m.variance_epsilon))
+            counts["rms_norm"] += 1
+        elif name in ONE_PLUS_WEIGHT and hasattr(module, "eps"):
+            _wrap(module, _norm_one_plus_weight, lambda m: (m.weight, m.eps))
+            counts["rms_norm"] += 1
+        elif name in GATED_MLPS and _activation(module) in ACTIVATIONS and all(
+                getattr(module, p).bias is None for p in ("gate_proj", "up_proj", "down_proj")):
+            _wrap(module, _gated_mlp, lambda m: (m.gate_proj.weight, m.up_proj.weight,
+                                                  m.down_proj.weight, _activation(m)))
+            counts["gated_mlp"] += 1
+    return counts
+
+
+def _activation(mlp: nn.Module) -> str | None:
+    config = getattr(mlp, "config", None)
+    return getattr(config, "hidden_act", None) or getattr(config, "hidden_activation", None)
