@@ -78,20 +78,23 @@ def _compiled(fn):
     return torch.compile(fn, dynamic=False)
 
 
-def _wrap(module: nn.Module, fn, args) -> None:
-    """Route ``module.forward`` to ``_compiled(fn)(x, *args(module))`` inside :func:`active`."""
+def _wrap(module: nn.Module, fn, inputs) -> None:
+    """Route ``module.forward`` to ``_compiled(fn)(x, *inputs(module))`` inside
+    :func:`active`."""
     eager = module.forward
 
-    def forward(self, x):
-        if not _ACTIVE.get() or _failed or torch.is_grad_enabled():
-            return eager(x)
+    def forward(self, x, *args, **kwargs):
+        if args or kwargs or not _ACTIVE.get() or _failed or torch.is_grad_enabled():
+            return eager(x, *args, **kwargs)
         try:
-            return _compiled(fn)(x, *args(self))
-        except Exception as error:  # noqa: BLE001 - any compiler failure means eager
+            return _compiled(fn)(x, *inputs(self))
+        except Exception as error:  # noqa: BLE001 - a compiler failure: run eager instead
+            out = eager(x)  # an error of the inputs themselves is raised here, as eager would
             _failed.append(repr(error))
+            reason = (str(error).splitlines() or [type(error).__name__])[0]
             _log.warning("compiled LM kernels are off (%s): the latent step runs eager; set "
-                         "engine.kernels=eager to skip the attempt", str(error).splitlines()[0])
-            return eager(x)
+                         "engine.kernels=eager to skip the attempt", reason)
+            return out
 
     module.forward = types.MethodType(forward, module)
 

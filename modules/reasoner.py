@@ -205,6 +205,17 @@ class LMReasoner(TensorDictModuleBase):
         z = out.last_hidden_state[:, -1].float()
         return self._standardise(z).reshape(*lead, -1)
 
+    @torch.no_grad()
+    def warm_up(self, robots: int) -> None:
+        """Build the compiled blocks (``engine.kernels``) of a step of ``robots`` robots now,
+        by one discarded step on program 0, so that a flight timed against the wall clock
+        does not compile in its first reasoning step. A no-op where that step runs eager."""
+        if (self.cache is None or not self.engine.compiled_kernels
+                or robots * LOOP_TOKENS < lm_kernels.MIN_ROWS):
+            return
+        self.step(torch.zeros(robots, self.embedding_dim, device=self.engine.device),
+                  torch.zeros(robots, dtype=torch.long, device=self.engine.device))
+
     def full_forward(self, feedback: torch.Tensor, programs: list[list[int]]) -> torch.Tensor:
         """Reference: the whole program [P ‖ T ‖ f ‖ g] per robot, without any cache.
 

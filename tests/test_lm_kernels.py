@@ -124,3 +124,25 @@ def test_reused_weight_casts_change_no_result_and_no_float32_op():
             got = [policy.tokens(ctx, obs, pos) for _ in range(2)]
             assert (a @ b).dtype == torch.float32  # outside an autocast region: untouched
     assert all(torch.equal(g, w) for g, w in zip(got, want))
+
+
+def test_an_error_of_the_inputs_is_raised_and_keeps_compilation_on(monkeypatch):
+    from transformers.models.llama.modeling_llama import LlamaRMSNorm
+
+    monkeypatch.setattr(lm_kernels, "_failed", [])
+    norm = LlamaRMSNorm(8)
+    lm_kernels.install(torch.nn.ModuleList([norm]))
+    with torch.no_grad(), lm_kernels.active(), pytest.raises(RuntimeError):
+        norm(torch.randn(4, 5))  # the weight has 8 entries: the eager forward's error
+    assert lm_kernels._failed == []
+
+
+def test_warm_up_compiles_the_flight_step_ahead_and_only_where_it_compiles(monkeypatch):
+    calls = []
+    monkeypatch.setattr(lm_kernels, "_compiled", lambda fn: calls.append(fn) or fn)
+    reasoner("eager").warm_up(ROBOTS)
+    fast = reasoner("compiled")
+    fast.warm_up(ROBOTS - 1)  # a step this small runs eager
+    assert calls == []
+    fast.warm_up(ROBOTS)
+    assert lm_kernels._gated_mlp in calls

@@ -32,6 +32,7 @@ from compass_rl.faults import FaultConfig, FaultyChannel
 from compass_rl.flight import read_command
 from compass_rl.headings import velocity_to_heading
 from compass_rl.metrics import fragments, heading_error_deg
+from compass_rl.precision import reuse_weight_casts
 
 #: The range of the rate multiplier (simulated seconds per wall second asked for).
 RATES = (1 / 16, 16.0)
@@ -162,7 +163,11 @@ class LiveSession:
 
     # ------------------------------------------------------------------ the flight
     def start(self) -> "LiveSession":
-        """Start the simulation thread."""
+        """Start the simulation thread (after compiling the policy's latent step, which
+        would otherwise stall the first reasoning step by seconds)."""
+        reasoner = getattr(self.policy, "reasoner", None)
+        if reasoner is not None:
+            reasoner.warm_up(self.n)
         self._thread = threading.Thread(target=self._run, name="live-sim", daemon=True)
         self._thread.start()
         return self
@@ -203,6 +208,10 @@ class LiveSession:
             self._publish()
 
     def _run(self) -> None:
+        with reuse_weight_casts():  # the policy's weights stay fixed for the whole session
+            self._fly()
+
+    def _fly(self) -> None:
         due = last = time.perf_counter()
         while not self._stop.is_set():
             if self.paused:
