@@ -108,7 +108,7 @@ def reuse_weight_casts():
     (autocast drops its cast cache on leaving its outermost region); inside this block,
     which enables no autocast itself, later regions reuse the first cast (autocast's nesting
     count, and so its cache, is shared by every device type). Only for blocks in which no
-    weight changes: flights, DAgger collection, evaluation.
+    weight changes: flights (evaluation included), DAgger collection, live sessions.
     """
     return torch.autocast("cpu", enabled=False)
 

@@ -197,21 +197,23 @@ class LMReasoner(TensorDictModuleBase):
         f = feedback.reshape(rows, 1, -1).to(dtype)
         g = self.goal.to(dtype).expand(rows, 1, -1)
         positions = prefix.lengths[flat][:, None] + torch.arange(LOOP_TOKENS, device=flat.device)
-        compiled = self.engine.compiled_kernels and rows * LOOP_TOKENS >= lm_kernels.MIN_ROWS
-        with lm_kernels.active(compiled):
+        with lm_kernels.active(self._compiles(rows)):
             out = self.engine.decoder()(inputs_embeds=torch.cat([f, g], dim=1),
                                         position_ids=positions, use_cache=False,
                                         compass_prefix=groups)
         z = out.last_hidden_state[:, -1].float()
         return self._standardise(z).reshape(*lead, -1)
 
+    def _compiles(self, robots: int) -> bool:
+        """Whether a step of ``robots`` robots runs the compiled LM blocks."""
+        return self.engine.compiled_kernels and robots * LOOP_TOKENS >= lm_kernels.MIN_ROWS
+
     @torch.no_grad()
     def warm_up(self, robots: int) -> None:
         """Build the compiled blocks (``engine.kernels``) of a step of ``robots`` robots now,
         by one discarded step on program 0, so that a flight timed against the wall clock
         does not compile in its first reasoning step. A no-op where that step runs eager."""
-        if (self.cache is None or not self.engine.compiled_kernels
-                or robots * LOOP_TOKENS < lm_kernels.MIN_ROWS):
+        if self.cache is None or not self._compiles(robots):
             return
         self.step(torch.zeros(robots, self.embedding_dim, device=self.engine.device),
                   torch.zeros(robots, dtype=torch.long, device=self.engine.device))
