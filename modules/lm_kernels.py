@@ -57,16 +57,18 @@ def active(enabled: bool = True):
         _ACTIVE.reset(token)
 
 
-def _norm_weight_after_cast(x, weight, eps: float):
+def _rms(x, eps: float):
+    """``x`` in float32 over its root mean square (the normalisation both styles share)."""
     h = x.float()
-    h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
-    return weight * h.to(x.dtype)
+    return h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
+
+
+def _norm_weight_after_cast(x, weight, eps: float):
+    return weight * _rms(x, eps).to(x.dtype)
 
 
 def _norm_one_plus_weight(x, weight, eps: float):
-    h = x.float()
-    h = h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + eps)
-    return (h * (1.0 + weight.float())).type_as(x)
+    return (_rms(x, eps) * (1.0 + weight.float())).type_as(x)
 
 
 def _gated_mlp(x, gate, up, down, act: str):
@@ -103,17 +105,17 @@ def install(model: nn.Module) -> dict[str, int]:
     """Wrap ``model``'s known RMSNorms and gated MLPs; returns how many of each."""
     counts = {"rms_norm": 0, "gated_mlp": 0}
     for module in model.modules():
-        name = type(module).__name__
+        name, act = type(module).__name__, _activation(module)
         if name in WEIGHT_AFTER_CAST and hasattr(module, "variance_epsilon"):
             _wrap(module, _norm_weight_after_cast, lambda m: (m.weight, m.variance_epsilon))
             counts["rms_norm"] += 1
         elif name in ONE_PLUS_WEIGHT and hasattr(module, "eps"):
             _wrap(module, _norm_one_plus_weight, lambda m: (m.weight, m.eps))
             counts["rms_norm"] += 1
-        elif name in GATED_MLPS and _activation(module) in ACTIVATIONS and all(
+        elif name in GATED_MLPS and act in ACTIVATIONS and all(
                 getattr(module, p).bias is None for p in ("gate_proj", "up_proj", "down_proj")):
-            _wrap(module, _gated_mlp, lambda m: (m.gate_proj.weight, m.up_proj.weight,
-                                                  m.down_proj.weight, _activation(m)))
+            _wrap(module, _gated_mlp, lambda m, act=act: (m.gate_proj.weight, m.up_proj.weight,
+                                                          m.down_proj.weight, act))
             counts["gated_mlp"] += 1
     return counts
 
