@@ -33,7 +33,8 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.flight import fly
 from compass_rl.modules import unique_programs
-from compass_rl.precision import cpu_flags, keep_freed_memory, profiled
+from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
+                                   keep_freed_memory, profiled, skipped_dtypes_note)
 from compass_rl.training import build_policy
 
 
@@ -100,8 +101,8 @@ def main(argv=None) -> None:
     parser.add_argument("--traces", type=int, default=1, help="distinct programs in the fleet")
     parser.add_argument("--trace-tokens", type=int, default=0,
                         help="trace tokens per program (the default config has none)")
-    parser.add_argument("--dtypes", default="float32,bfloat16",
-                        help="comma-separated; the first is the baseline")
+    parser.add_argument("--dtypes", default=benchmark_dtypes(),
+                        help=BENCHMARK_DTYPES_HELP)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--profile", action="store_true",
                         help="print torch.profiler's top 10 ops of the last dtype's flight")
@@ -122,7 +123,7 @@ def main(argv=None) -> None:
     print(f"engine {args.engine} (ell={first['ell']}), N = {args.robots}, {args.duration:g} s: "
           f"{steps} control and {reasoning} reasoning steps, {n_prog} program(s) of {n_tok} "
           f"tokens, {torch.get_num_threads()} threads, CPU {cpu_flags()}; engine load not "
-          f"counted; baseline: {dtypes[0]} in the same process")
+          f"counted; baseline: {dtypes[0]} in the same process{skipped_dtypes_note(dtypes)}")
     print("| component | " + " | ".join(f"{d} s (per step)" for d in dtypes) + " |")
     print("|---|" + "---|" * len(dtypes))
     per = {"prefix computation": 1, "latent updates": reasoning}

@@ -29,7 +29,8 @@ import torch
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules import prefix_attention
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
-from compass_rl.precision import cpu_flags, keep_freed_memory
+from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
+                                   keep_freed_memory, skipped_dtypes_note)
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -99,8 +100,8 @@ def main(argv=None) -> None:
     parser.add_argument("--prefix", type=int, default=200, help="tokens of P ‖ T")
     parser.add_argument("--shared", type=int, default=8, help="distinct programs when shared")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--dtypes", default="float32,bfloat16",
-                        help="comma-separated engine dtypes; the first is the dtype baseline")
+    parser.add_argument("--dtypes", default=benchmark_dtypes(),
+                        help=BENCHMARK_DTYPES_HELP)
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args(argv)
     keep_freed_memory()
@@ -112,7 +113,8 @@ def main(argv=None) -> None:
     mib = 2 ** 20
     print(f"engine {base['name']}, {args.robots} robots, {args.prefix}-token prefixes, "
           f"{torch.get_num_threads()} threads, CPU {cpu_flags()}; baselines: the full forward "
-          f"of the program (within a dtype), {dtypes[0]} (across dtypes)")
+          f"of the program (within a dtype), {dtypes[0]} (across dtypes)"
+          f"{skipped_dtypes_note(dtypes)}")
     print("| measure | " + " | ".join(dtypes) + " | ratio |\n|---|" + "---|" * (len(dtypes) + 1))
 
     def row(label, key, fmt, unit, faster=True):

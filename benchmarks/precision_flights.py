@@ -20,7 +20,7 @@ import torch
 
 from compass_rl.dagger import command_for
 from compass_rl.metrics import heading_error_deg
-from compass_rl.precision import cpu_flags, keep_freed_memory
+from compass_rl.precision import EMULATED_BF16_SLOWDOWN, cpu_flags, keep_freed_memory, native_bf16
 from compass_rl.evaluation import evaluate, held_out_flights
 from compass_rl.training import load_checkpoint, load_trained_policy
 
@@ -45,7 +45,13 @@ def main(argv=None) -> None:
     parser.add_argument("checkpoint")
     parser.add_argument("--limit", type=int, default=None, help="fly only the first flights")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--emulated", action="store_true",
+                        help="fly bfloat16 even where this CPU emulates it")
     args = parser.parse_args(argv)
+    if not (native_bf16("cpu") or args.emulated):
+        raise SystemExit(f"this CPU ({cpu_flags()}) emulates bfloat16, about "
+                         f"{EMULATED_BF16_SLOWDOWN}x slower than float32: run the benchmark on a "
+                         "CPU with AMX or AVX512-BF16, or pass --emulated to fly anyway")
     keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -30,7 +30,8 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.expert import EXPERTS
 from compass_rl.flight import make_expert
-from compass_rl.precision import cpu_flags, keep_freed_memory, profiled
+from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
+                                   keep_freed_memory, profiled, skipped_dtypes_note)
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.training import balance_classes, build_policy, draw_prompts, load_programs
 from compass_rl.traces import SamplingConfig, TraceStore
@@ -81,7 +82,8 @@ def main(argv=None) -> None:
     parser.add_argument("--engine", default="smollm2")
     parser.add_argument("--robots", type=int, default=64)
     parser.add_argument("--updates", type=int, default=5)
-    parser.add_argument("--dtypes", default="float32,bfloat16")
+    parser.add_argument("--dtypes", default=benchmark_dtypes(),
+                        help=BENCHMARK_DTYPES_HELP)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--profile", choices=sorted(BATCHES), default=None,
                         help="print torch.profiler's top 10 ops of this stage's updates "
@@ -101,7 +103,7 @@ def main(argv=None) -> None:
                  for s in BATCHES for d in dtypes}
     print(f"engine {args.engine}, N = {args.robots}, 4 fleets, MAST 4 x 256, {args.updates} "
           f"updates each, {torch.get_num_threads()} threads, CPU {cpu_flags()}; baseline: "
-          f"{dtypes[0]} in the same process")
+          f"{dtypes[0]} in the same process{skipped_dtypes_note(dtypes)}")
     print("| stage (batch) | " + " | ".join(f"{d} updates/s" for d in dtypes) + " | ratio |")
     print("|---|" + "---|" * (len(dtypes) + 1))
     for stage, (length, slices) in BATCHES.items():

@@ -17,7 +17,9 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
+import functools
 import resource
+import warnings
 
 import torch
 
@@ -27,6 +29,10 @@ import torch
 #: whose states are twice as large, cosine 0.9995 and 2.8 %, i.e. 4 bf16 steps of its
 #: largest entries). float32 agrees to 1e-4.
 BF16_STEP_COSINE, BF16_STEP_REL = 0.998, 0.04
+
+#: How much slower a bf16 matmul runs than float32 on a CPU without bf16 units (AVX2 AMD
+#: EPYC, 2 threads, 2048x576 @ 576x1536: 58-78 ms in float32, 3.5 s in bfloat16).
+EMULATED_BF16_SLOWDOWN = 50
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 #: Accepted settings; ``auto`` resolves through :func:`resolve_dtype`.
@@ -64,7 +70,38 @@ def resolve_dtype(name: str, device: str | torch.device = "cpu") -> torch.dtype:
         return torch.bfloat16 if native_bf16(device) else torch.float32
     if name not in DTYPES:
         raise ValueError(f"dtype {name!r} is unknown: choose one of {DTYPE_CHOICES}")
+    if name == "bfloat16" and torch.device(device).type == "cpu" and not native_bf16(device):
+        _warn_emulated_bf16()
     return DTYPES[name]
+
+
+@functools.cache
+def _warn_emulated_bf16() -> None:
+    """One warning per process: bfloat16 asked for on a CPU that emulates it."""
+    warnings.warn(
+        f"dtype=bfloat16 on this CPU ({torch.backends.cpu.get_cpu_capability()}, no AMX or "
+        f"AVX512-BF16) emulates its matmuls, about {EMULATED_BF16_SLOWDOWN}x slower than "
+        "float32: set the dtype to auto (float32 on this CPU)", RuntimeWarning, stacklevel=3)
+
+
+#: ``--dtypes`` help of the benchmarks that compare dtypes.
+BENCHMARK_DTYPES_HELP = ("comma-separated, the first is the baseline (default: float32,bfloat16 "
+                         "where the CPU has bf16 units, else float32)")
+
+
+def benchmark_dtypes() -> str:
+    """The benchmarks' default ``--dtypes``: float32 and bfloat16 where the CPU multiplies
+    bf16 natively, float32 alone elsewhere (where bf16 is emulated, see
+    :data:`EMULATED_BF16_SLOWDOWN`)."""
+    return "float32,bfloat16" if native_bf16("cpu") else "float32"
+
+
+def skipped_dtypes_note(dtypes: list[str]) -> str:
+    """A benchmark header's note when bfloat16 was left out because this CPU emulates it."""
+    if "bfloat16" in dtypes or native_bf16("cpu"):
+        return ""
+    return (f"; bfloat16 not run: this CPU emulates it (about {EMULATED_BF16_SLOWDOWN}x slower "
+            "than float32), --dtypes float32,bfloat16 runs it anyway")
 
 
 #: ``engine.kernels`` settings: ``auto`` compiles the LM's elementwise blocks on the CPU

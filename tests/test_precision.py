@@ -1,6 +1,7 @@
 """The dtype switch: what ``auto`` resolves to, bf16 LMs, autocast backbones that still learn."""
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 import torch
@@ -21,6 +22,41 @@ def test_auto_is_bf16_exactly_where_the_hardware_has_it(monkeypatch):
     assert not native_bf16("cpu")
     assert resolve_dtype("auto", "cpu") == torch.float32
     assert not native_bf16("meta")
+
+
+def _bf16_units(monkeypatch, present: bool):
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: present)
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: False)
+    precision._warn_emulated_bf16.cache_clear()
+
+
+def test_bf16_asked_for_on_a_cpu_that_emulates_it_warns_once(monkeypatch, recwarn):
+    _bf16_units(monkeypatch, present=False)
+    with pytest.warns(RuntimeWarning, match="emulates its matmuls.*set the dtype to auto"):
+        assert resolve_dtype("bfloat16") == torch.bfloat16
+    resolve_dtype("bfloat16")
+    assert not [w for w in recwarn if "emulates" in str(w.message)]  # once per process
+    assert precision.benchmark_dtypes() == "float32"
+    assert "bfloat16 not run" in precision.skipped_dtypes_note(["float32"])
+    assert precision.skipped_dtypes_note(["float32", "bfloat16"]) == ""
+    _bf16_units(monkeypatch, present=True)
+    recwarn.clear()
+    assert resolve_dtype("bfloat16") == torch.bfloat16 and resolve_dtype("float32")
+    assert not [w for w in recwarn if "emulates" in str(w.message)]
+    assert precision.benchmark_dtypes() == "float32,bfloat16"
+    assert precision.skipped_dtypes_note(["float32"]) == ""
+
+
+def test_precision_flights_refuse_emulated_bf16_before_loading_anything(monkeypatch, tmp_path):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(
+        "precision_flights", Path(__file__).parents[1] / "benchmarks" / "precision_flights.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    _bf16_units(monkeypatch, present=False)
+    with pytest.raises(SystemExit, match="emulates bfloat16.*pass --emulated"):
+        bench.main([str(tmp_path / "missing.pt")])
 
 
 def test_unknown_dtypes_are_refused_with_the_choices():

@@ -8,9 +8,16 @@ import torch
 
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
+from compass_rl.precision import native_bf16
 from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, programs_for
 
 pytestmark = pytest.mark.slow
+
+#: The bf16 measurements on hundreds of token rows need a CPU that multiplies bf16 natively:
+#: one that emulates it runs them about 50x slower than float32 (and flies float32 there).
+native_bf16_only = pytest.mark.skipif(
+    not native_bf16("cpu"), reason="this CPU emulates bfloat16 (no AMX or AVX512-BF16), so "
+    "`auto` is float32 here; the bf16 cached-step tolerance is still tested")
 
 #: Real engines and what each must be: (layers L, width d_LM, parameter range).
 REAL_ENGINES = {
@@ -69,6 +76,7 @@ def test_real_traces_feed_the_reasoner_and_the_cache_matches_the_full_program(re
     assert all(p.grad is None for p in real.model.parameters())
 
 
+@native_bf16_only
 def test_bf16_reasoning_state_against_fp32(smollm2):
     """z of SmolLM2 in bfloat16 (weights, prefix cache and step) against float32, on test
     prompts of the seven training classes under the demo's cue and rest token. Measured:
@@ -115,6 +123,7 @@ def test_bf16_cached_step_matches_the_full_program(name):
     assert (z - ref).abs().max() <= BF16_STEP_REL * ref.abs().max()
 
 
+@native_bf16_only
 @pytest.mark.parametrize("name", sorted(REAL_ENGINES))
 def test_compiled_bf16_step_is_as_close_to_float32_as_the_eager_one(name):
     """The compiled RMSNorms and MLPs (a 512-row step) against transformers' eager forwards,

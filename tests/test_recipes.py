@@ -134,7 +134,8 @@ def test_env_step_benchmark_runs():
 
 def test_closed_loop_benchmark_runs():
     proc = _run(["benchmarks/closed_loop.py", "--engine", "tiny", "--robots", "16",
-                 "--duration", "2", "--traces", "2", "--trace-tokens", "4"])
+                 "--duration", "2", "--traces", "2", "--trace-tokens", "4",
+                 "--dtypes", "float32,bfloat16"])
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
     for row in ("prefix computation", "latent updates", "backbone", "env", "real-time factor"):
@@ -196,7 +197,7 @@ def test_normal_install_imports_from_site_packages(tmp_path):
 
 def test_lm_latent_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/lm_latent.py", "--engine", "tiny", "--robots", "8", "--prefix",
-                 "240", "--shared", "2", "--repeats", "1"])
+                 "240", "--shared", "2", "--repeats", "1", "--dtypes", "float32,bfloat16"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-2])

@@ -478,7 +478,7 @@ def test_precision_flights_compare_a_trained_checkpoint_in_both_dtypes(tmp_path)
     assert (summary["engine_dtype"], summary["compute_dtype"]) == ("float32", "float32")
     assert summary["peak_rss_gb"] > 0
     proc = run([sys.executable, "benchmarks/precision_flights.py",
-                str(tmp_path / "language/checkpoints/last.pt")])
+                str(tmp_path / "language/checkpoints/last.pt"), "--emulated"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"precision_max_heading_diff_deg=\d+\.\d+", lines[-3])
@@ -492,8 +492,10 @@ def test_paper_config_runs_end_to_end_with_a_bounded_prefix_cache(tmp_path):
     """``--config-name dagger_bc_paper`` itself (the full loop, z into MAST, seven classes,
     k traces per prompt, BC alone), with only sizes overridden: the prefix cache holds fewer
     programs than the run reads, so programs are encoded on demand and evicted."""
+    # float32 on every CPU, so the budget means the same slots everywhere: 56 programs of
+    # 285 tokens, 18 of them read per reasoning step, 29 slots
     args = recipe_args(tmp_path / "run", tmp_path / "traces", "train.epochs=1",
-                       "prefix_cache.budget_gb=0.0035")
+                       "engine.dtype=float32", "prefix_cache.budget_gb=0.0085")
     proc = run([*args[:2], "--config-name", "dagger_bc_paper", *args[2:]])
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
