@@ -12,7 +12,8 @@ same N; the sparse path for the block path; each path in float32 for its bfloat1
 autocast (``compute_dtype``) column. Peak memory is the peak of live tensor storage during
 the forward (compass_rl.memory.PeakTensorMemory; weights and inputs excluded). One
 process; the last lines are ``mast_block_N4096_peak_mib=<MiB>``,
-``mast_block_N4096_speedup_vs_sparse=<x>`` and the bf16 speed-up of each path at N = 4096.
+``mast_block_N4096_speedup_vs_sparse=<x>`` and the bf16 speed-up of each path at N = 4096
+(bf16 runs by default where the CPU multiplies it natively, see ``--dtypes``).
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ from tensordict import TensorDict
 
 from compass_rl.memory import PeakTensorMemory
 from compass_rl.modules import MastConfig, make_backbone
-from compass_rl.precision import cpu_flags, keep_freed_memory
+from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
+                                   keep_freed_memory, skipped_dtypes_note)
 
 
 def fleet(n: int, context_dim: int, seed: int = 0) -> TensorDict:
@@ -58,7 +60,9 @@ def main(argv=None) -> None:
                         help="largest N run on the dense path")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--context-dim", type=int, default=576)
+    parser.add_argument("--dtypes", default=benchmark_dtypes(), help=BENCHMARK_DTYPES_HELP)
     args = parser.parse_args(argv)
+    low = "bfloat16" in args.dtypes.split(",")
     keep_freed_memory()
     base = MastConfig()
     paths = {mode: make_backbone(dataclasses.replace(base, neighbor_mode=mode),
@@ -69,7 +73,7 @@ def main(argv=None) -> None:
     print(f"MAST {base.layers} layers, hidden {base.hidden}, {base.heads} heads, r_c {base.r_c} m, "
           f"k <= {base.max_neighbors}; {torch.get_num_threads()} threads, CPU {cpu_flags()}; "
           "baselines: the dense path (float32), the sparse path (block column), float32 "
-          "(bf16 columns)")
+          f"(bf16 columns){skipped_dtypes_note(args.dtypes.split(','))}")
     print("| N | dense ms | sparse ms | block ms | block vs sparse | dense peak MiB | "
           "sparse peak MiB | block peak MiB | memory ratio dense/block | max abs diff | "
           "sparse bf16 ms | block bf16 ms | block bf16 speed-up | bf16 max abs diff |")
@@ -80,11 +84,11 @@ def main(argv=None) -> None:
         row = {}
         for mode in ("sparse", "block"):
             row[mode] = measure(paths[mode], td, args.repeats)
-            paths[mode].compute_dtype = torch.bfloat16
-            row[mode, "bf16"] = measure(paths[mode], td, args.repeats)
-            paths[mode].compute_dtype = torch.float32
+            if low:
+                paths[mode].compute_dtype = torch.bfloat16
+                row[mode, "bf16"] = measure(paths[mode], td, args.repeats)
+                paths[mode].compute_dtype = torch.float32
         (t_s, m_s, out_s), (t_k, m_k, out_k) = row["sparse"], row["block"]
-        t_sb, t_kb, out_kb = row["sparse", "bf16"][0], *row["block", "bf16"][::2]
         diff = float((out_k - out_s).abs().max())
         if n <= args.dense_up_to:
             t_d, m_d, out_d = measure(paths["dense"], td, max(1, args.repeats - 1))
@@ -92,16 +96,22 @@ def main(argv=None) -> None:
             dense = f"{t_d * 1e3:.1f}", f"{m_d:.1f}", f"{m_d / m_k:.1f}×"
         else:
             dense = "-", "-", "-"
+        if low:
+            t_sb, t_kb, out_kb = row["sparse", "bf16"][0], *row["block", "bf16"][::2]
+            bf16 = (f"{t_sb * 1e3:.1f} | {t_kb * 1e3:.1f} | {t_k / t_kb:.2f}× | "
+                    f"{float((out_kb - out_k).abs().max()):.1e}")
+            last_bf16 = (t_s / t_sb, t_k / t_kb)
+        else:
+            bf16 = "- | - | - | -"
         print(f"| {n} | {dense[0]} | {t_s * 1e3:.1f} | {t_k * 1e3:.1f} | {t_s / t_k:.2f}× | "
-              f"{dense[1]} | {m_s:.1f} | {m_k:.1f} | {dense[2]} | {diff:.1e} | "
-              f"{t_sb * 1e3:.1f} | {t_kb * 1e3:.1f} | {t_k / t_kb:.2f}× | "
-              f"{float((out_kb - out_k).abs().max()):.1e} |")
-        last = (n, m_k, t_s / t_k, t_s / t_sb, t_k / t_kb)
-    n, peak, vs_sparse, sparse_bf16, block_bf16 = last
+              f"{dense[1]} | {m_s:.1f} | {m_k:.1f} | {dense[2]} | {diff:.1e} | {bf16} |")
+        last = (n, m_k, t_s / t_k)
+    n, peak, vs_sparse = last
     print(f"mast_block_N{n}_peak_mib={peak:.1f}")
     print(f"mast_block_N{n}_speedup_vs_sparse={vs_sparse:.2f}")
-    print(f"mast_sparse_N{n}_bf16_speedup_vs_fp32={sparse_bf16:.2f}")
-    print(f"mast_block_N{n}_bf16_speedup_vs_fp32={block_bf16:.2f}")
+    if low:
+        print(f"mast_sparse_N{n}_bf16_speedup_vs_fp32={last_bf16[0]:.2f}")
+        print(f"mast_block_N{n}_bf16_speedup_vs_fp32={last_bf16[1]:.2f}")
 
 
 if __name__ == "__main__":

@@ -267,17 +267,23 @@ def test_readme_trace_commands_run(tmp_path):
     assert "28 entries" in outputs[1]
 
 
-def test_mast_scaling_benchmark_runs_small():
-    proc = _run(["benchmarks/mast_scaling.py", "--sizes", "64", "300", "--repeats", "1"])
+@pytest.mark.parametrize("dtypes", ["float32,bfloat16", "float32"])
+def test_mast_scaling_benchmark_runs_small(dtypes):
+    proc = _run(["benchmarks/mast_scaling.py", "--sizes", "64", "300", "--repeats", "1",
+                 "--dtypes", dtypes])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
-    assert re.fullmatch(r"mast_block_N300_peak_mib=\d+\.\d", lines[-4])
-    assert re.fullmatch(r"mast_block_N300_speedup_vs_sparse=\d+\.\d+", lines[-3])
-    assert re.fullmatch(r"mast_sparse_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-2])
-    assert re.fullmatch(r"mast_block_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
+    low = "bfloat16" in dtypes
+    assert re.fullmatch(r"mast_block_N300_peak_mib=\d+\.\d", lines[-4 if low else -2])
+    assert re.fullmatch(r"mast_block_N300_speedup_vs_sparse=\d+\.\d+", lines[-3 if low else -1])
+    if low:
+        assert re.fullmatch(r"mast_sparse_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-2])
+        assert re.fullmatch(r"mast_block_N300_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
     # the paths agree: the max abs difference column (float32) is at float32 rounding
     row = next(line for line in lines if line.startswith("| 300 |"))
-    assert float(row.strip("|").split("|")[9]) < 1e-4
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert float(cells[9]) < 1e-4
+    assert (cells[10] == "-") is not low  # the bf16 columns
 
 
 def test_readme_is_a_short_manual_and_links_every_docs_page():
