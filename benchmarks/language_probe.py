@@ -5,11 +5,13 @@
 
 The prompts are the demo's: the training prompts of ``recipes/dagger_bc.py`` (its classes,
 prompts per class, corpus seed and seed, read from its config) and ``--test-per-class``
-test prompts of each class, each wrapped as the recipe wraps it and followed by its cue. For every layer ℓ
-a ridge head on the standardised state at the program's last token is fitted to (cos θ,
-sin θ) of the moving training prompts and scored on the moving test prompts: the median
-heading error and the share read more than 10° off (the demo's "misread"). Baseline: the
-same probe on the last layer. The last line is ``probe_best_misread=<share>`` (best layer).
+test prompts of each class, each wrapped as the recipe wraps it and followed by its cue.
+For every layer ℓ a ridge head on the standardised state at the program's last token is
+fitted to (cos θ, sin θ) of the moving training prompts and scored on the moving test
+prompts: the median heading error and the share read more than 10° off (the demo's
+"misread"), then that share per class at the best layer and at the last (same ridge).
+Baseline: the same probe on the last layer. The last line is ``probe_best_misread=<share>``
+(best layer).
 """
 
 from __future__ import annotations
@@ -76,6 +78,15 @@ def main(argv=None) -> None:
             if misread < best[0]:
                 best = (misread, layer, ridge)
     print(f"best: layer {best[1]} at ridge {best[2]:g}")
+    last = train_x.shape[0] - 1
+    at = {name: bearing_head_error(train_x[layer], train_h, test_x[layer], test_h, ridge=ridge)
+          for name, layer, ridge in (("best", best[1], best[2]), ("last", last, best[2]))}
+    print(f"| class | read > 10° off at layer {best[1]} | at layer {last} |")
+    print("|---|---|---|")
+    for klass in dict.fromkeys(p.klass for p in test):
+        pick = np.array([p.klass == klass for p in test])
+        print(f"| {klass} | " + " | ".join(f"{(at[k][pick] > MISREAD_DEG).mean():.0%}"
+                                          for k in ("best", "last")) + " |")
     print(f"probe_best_misread={best[0]:.3f}")
 
 

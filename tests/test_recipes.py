@@ -214,6 +214,16 @@ def test_language_probe_benchmark_runs_on_tiny():
     assert "12 moving test prompts of 7 classes" in proc.stdout
 
 
+def test_reader_probe_benchmark_runs_on_tiny():
+    proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--per-class", "4", "8",
+                 "--steps", "3", "--test-per-class", "2"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"reader_probe_misread_numeric_8_vs_4=(\d+\.\d\d|nan)", lines[-1])
+    assert [line.split(" |")[0] for line in lines[-3:-1]] == ["| 4", "| 8"]
+    assert "3 pretraining steps" in lines[0] and "14 test prompts" in lines[0]
+
+
 def test_probe_head_reads_a_linear_heading_and_not_noise():
     """The probe's ridge head recovers headings that the state carries linearly, and does
     not from states that carry none."""

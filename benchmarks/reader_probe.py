@@ -1,0 +1,171 @@
+"""How well the reader variant's language layer reads unseen commands, before any flight.
+
+    python benchmarks/reader_probe.py --engine gemma3-270m --steps 600
+    python benchmarks/reader_probe.py --vary numeric --per-class 192 960 --steps 600
+
+The demo's reader stage starts by fitting the goal token g and the 16-anchor command reader
+to the commanded velocity of every training program, z at f = rest (``pretrain_reader``),
+and its misread flights are mostly commands this read-out gets wrong. This probe runs that
+pretraining alone, on the recipe's training draw (its classes, prompts per class, corpus
+seed, seed, cue and reader settings, read from its config), once per ``--per-class`` size of
+the ``--vary`` class (the other classes keep the recipe's draw), and then reads the demo's
+test prompts (``--test-per-class`` per class, never trained on) with the fitted g and
+reader. Each run starts from the same weights and sees the same steps. Cells are the median
+heading error of the reader's estimate / the share of moving prompts read more than 10° off
+(the demo's "misread"); Hold: the fastest estimated stop speed. Baseline: the first size.
+The last line is ``reader_probe_misread_<class>_<size>_vs_<first>=<ratio>``: the varied
+class's misread share on its test prompts at the last size against the first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from compass_rl.corpus import CLASS_SPECS, build_corpus
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.envs.dynamics import OBS_DIM
+from compass_rl.evaluation import MISREAD_DEG, seeded_pick
+from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
+from compass_rl.precision import cpu_flags, keep_freed_memory, peak_rss_gb
+from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts, load_programs,
+                                 pretrain_reader)
+
+#: The recipe's settings: classes, draws, cue, reader and its pretraining.
+BASE_CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config" / "base" / "dagger_bc.yaml"
+
+
+@torch.no_grad()
+def read_commands(policy, prompts) -> tuple[np.ndarray, np.ndarray]:
+    """The reader's heading [deg] and speed [m/s] of each prompt's first program, f = rest."""
+    rows = torch.tensor([int(policy.programs.table[p.index, 0]) for p in prompts])
+    est = torch.cat([policy.reader(policy.reasoner.step(
+        policy.rest_feedback(torch.zeros(()), (len(chunk),)), chunk)) for chunk in rows.split(64)])
+    return (velocity_to_heading(est[:, :2]).numpy(),
+            (est[:, 2] * CRUISE_SPEED).numpy())
+
+
+def score(policy, prompts) -> dict[str, tuple[str, float | None]]:
+    """``{class: (cell, misread share)}`` and ``"all"`` (the moving classes together): the
+    median error / misread share; Hold: the fastest estimated stop speed (no share)."""
+    heading, speed = read_commands(policy, prompts)
+    cells, errors = {}, []
+    for klass in dict.fromkeys(p.klass for p in prompts):
+        pick = [i for i, p in enumerate(prompts) if p.klass == klass]
+        if prompts[pick[0]].heading is None:
+            cells[klass] = (f"{speed[pick].max():.2f} m/s", None)
+            continue
+        err = np.array([float(heading_error(heading[i], prompts[i].heading)) for i in pick])
+        errors.append(err)
+        cells[klass] = _cell(err)
+    cells["all"] = _cell(np.concatenate(errors)) if errors else (cells[klass][0], None)
+    return cells
+
+
+def _cell(err: np.ndarray) -> tuple[str, float]:
+    misread = float((err > MISREAD_DEG).mean())
+    return f"{np.median(err):.1f}° / {misread:.0%}", misread
+
+
+def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
+    """One pretraining from fresh weights on ``train``; then the test prompts, ``extra``
+    test prompts of the varied class (split by template) and a draw of its training
+    prompts, read with what it learnt."""
+    store = TraceStore(f"{scratch}/traces", engine=engine.identity)
+    sampling = SamplingConfig(**OmegaConf.to_container(recipe.traces.sampling))
+    programs, rows, _ = load_programs(engine, store, train + test + extra, k=1, sampling=sampling,
+                                      seed=recipe.traces.seed, rose=recipe.traces.rose,
+                                      cue=recipe.traces.cue)
+    t = recipe.train
+    torch.manual_seed(recipe.seed)
+    policy = build_policy(stage="language", policy_name="mast", policy_settings={},
+                          obs_dim=OBS_DIM, engine=engine, programs=programs, rows=rows,
+                          context="command", reader_hidden=t.reader_hidden,
+                          reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
+                          seed=recipe.seed, prefix_cache_gb=args.cache_gb)
+    calibrate_reasoner(policy)
+    t0 = time.perf_counter()
+    losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
+                             weight_decay=t.weight_decay, seed=recipe.seed, progress=True)
+    seconds = time.perf_counter() - t0
+    fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)
+    split = {name: [p for p in extra if p.heldout_template == held]
+             for name, held in (("in", False), ("held", True))}
+    return {"test": score(policy, test), "train": score(policy, fitted)["all"][0],
+            **{name: score(policy, ps)["all"][0] if ps else "-" for name, ps in split.items()},
+            "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds,
+            "programs": len(programs)}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--engine", default="gemma3-270m", help="the demo's engine by default")
+    parser.add_argument("--vary", default="numeric", choices=sorted(CLASS_SPECS))
+    parser.add_argument("--per-class", type=int, nargs="+", default=None,
+                        help="training prompts of the --vary class, one run each (default: "
+                             "the recipe's, then 5x)")
+    parser.add_argument("--steps", type=int, default=None,
+                        help="pretraining steps (default: the recipe's reader_pretrain_steps)")
+    parser.add_argument("--test-per-class", type=int, default=16, help="the demo's test flights")
+    parser.add_argument("--diagnostic", type=int, default=128,
+                        help="test prompts of the --vary class drawn for its template split")
+    parser.add_argument("--cache-gb", type=float, default=None,
+                        help="prefix-cache budget [GB] (default: every program stored)")
+    parser.add_argument("--dtype", default="float32", help="engine dtype")
+    parser.add_argument("--ell", type=int, default=None,
+                        help="extraction depth: z after the first ell layers (default: the "
+                             "engine config's)")
+    args = parser.parse_args(argv)
+    keep_freed_memory()
+    recipe = OmegaConf.load(BASE_CONFIG)
+    base = recipe.data.prompts_per_class
+    sizes = args.per_class or [base, 5 * base]
+    args.steps = recipe.train.reader_pretrain_steps if args.steps is None else args.steps
+    if args.steps < 1 or min(sizes) < 1 or args.test_per_class < 1:
+        raise SystemExit("--steps, --per-class and --test-per-class must be >= 1")
+    classes = list(recipe.data.classes)
+    if args.vary not in classes:
+        raise SystemExit(f"--vary {args.vary} is not a training class: choose one of {classes}")
+    corpus = build_corpus(recipe.data.corpus_seed)
+    config = engine_config(args.engine)
+    engine = make_engine(dataclasses.replace(config, dtype=args.dtype,
+                                             ell=config.ell if args.ell is None else args.ell))
+
+    def draw(split, klasses, n):
+        return draw_prompts(corpus, classes=klasses, split=split, per_class=n, seed=recipe.seed)
+
+    test = draw("test", classes, args.test_per_class)
+    others = draw("train", [c for c in classes if c != args.vary], base)
+    extra = [p for p in draw("test", [args.vary], args.diagnostic) if p not in test]
+    results = {}
+    with tempfile.TemporaryDirectory() as scratch:
+        for n in sizes:
+            train = others + draw("train", [args.vary], n)
+            results[n] = probe(engine, recipe, train, test, extra, args, scratch)
+    print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining steps of 64 programs, "
+          f"{len(test)} test prompts, {torch.get_num_threads()} threads, CPU {cpu_flags()}, "
+          f"peak RSS {peak_rss_gb():.1f} GB; baseline: {sizes[0]} {args.vary} prompts")
+    shown = classes
+    print(f"| {args.vary} prompts | " + " | ".join(shown) + f" | all moving | {args.vary} "
+          f"test, in-training templates | {args.vary} test, held-out templates | {args.vary} "
+          "training prompts | loss first → last 50 | pretraining |")
+    print("|---|" + "---|" * (len(shown) + 6))
+    for n, r in results.items():
+        print(f"| {n} | " + " | ".join(r["test"][c][0] for c in shown)
+              + f" | {r['test']['all'][0]} | {r['in']} | {r['held']} | {r['train']} | {r['loss'][0]:.3f} → {r['loss'][1]:.3f}"
+              f" | {r['seconds']:.0f} s |")
+    first, last = (results[n]["test"][args.vary][1] for n in (sizes[0], sizes[-1]))
+    print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="
+          f"{last / first if first else float('nan'):.2f}")
+
+
+if __name__ == "__main__":
+    main()
