@@ -9,7 +9,8 @@ test prompts of each class, each wrapped as the recipe wraps it and followed by 
 For every layer ℓ a ridge head on the standardised state at the program's last token is
 fitted to (cos θ, sin θ) of the moving training prompts and scored on the moving test
 prompts: the median heading error and the share read more than 10° off (the demo's
-"misread"), then that share per class at the best layer and at the last (same ridge).
+"misread"), then that share per class at the best layer and at the last (same ridge), and
+for the Numeric prompts a ridge head to the bearing as a number (degrees, no wrap).
 Baseline: the same probe on the last layer. The last line is ``probe_best_misread=<share>``
 (best layer).
 """
@@ -26,7 +27,7 @@ import torch
 from omegaconf import OmegaConf
 
 from compass_rl.corpus import build_corpus
-from compass_rl.engine_table import bearing_head_error, layer_states
+from compass_rl.engine_table import bearing_head_error, layer_states, number_line_error
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.evaluation import MISREAD_DEG
 from compass_rl.precision import cpu_flags
@@ -34,6 +35,41 @@ from compass_rl.training import draw_prompts
 
 #: The recipe's settings, where the cue is defined.
 BASE_CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config" / "base" / "dagger_bc.yaml"
+
+
+def per_class_table(train_x, train, test_x, test, *, layer: int, ridge: float) -> None:
+    """The misread share per class at ``layer`` and at the last layer (same ridge)."""
+    last = train_x.shape[0] - 1
+    train_h, test_h = [p.heading for p in train], [p.heading for p in test]
+    at = {k: bearing_head_error(train_x[k], train_h, test_x[k], test_h, ridge=ridge)
+          for k in (layer, last)}
+    print(f"| class | read > 10° off at layer {layer} | at layer {last} |")
+    print("|---|---|---|")
+    for klass in dict.fromkeys(p.klass for p in test):
+        pick = np.array([p.klass == klass for p in test])
+        print(f"| {klass} | " + " | ".join(f"{(at[k][pick] > MISREAD_DEG).mean():.0%}"
+                                          for k in (layer, last)) + " |")
+
+
+def number_line(train_x, train, test_x, test, *, ridges: list[float]) -> None:
+    """Numeric prompts alone: a ridge head to the bearing as a number (degrees, no wrap),
+    its best layer and the last."""
+    pick = [np.array([p.klass == "numeric" for p in ps]) for ps in (train, test)]
+    if not (pick[0].any() and pick[1].any()):
+        return
+    train_h = [p.heading for p in train if p.klass == "numeric"]
+    test_h = [p.heading for p in test if p.klass == "numeric"]
+    last = train_x.shape[0] - 1
+    errors = {(layer, r): number_line_error(train_x[layer][pick[0]], train_h,
+                                            test_x[layer][pick[1]], test_h, ridge=r)
+              for layer in range(1, last + 1) for r in ridges}
+    best = min(errors, key=lambda k: np.median(errors[k]))
+    lastbest = min((k for k in errors if k[0] == last), key=lambda k: np.median(errors[k]))
+    for name, key in (("best layer", best), ("last layer", lastbest)):
+        err = errors[key]
+        print(f"numeric bearing as a number ({len(train_h)} training, {len(test_h)} test "
+              f"prompts), {name} {key[0]} at ridge {key[1]:g}: median {np.median(err):.1f}°, "
+              f"{(err > MISREAD_DEG).mean():.0%} more than 10° off")
 
 
 def main(argv=None) -> None:
@@ -78,15 +114,8 @@ def main(argv=None) -> None:
             if misread < best[0]:
                 best = (misread, layer, ridge)
     print(f"best: layer {best[1]} at ridge {best[2]:g}")
-    last = train_x.shape[0] - 1
-    at = {name: bearing_head_error(train_x[layer], train_h, test_x[layer], test_h, ridge=ridge)
-          for name, layer, ridge in (("best", best[1], best[2]), ("last", last, best[2]))}
-    print(f"| class | read > 10° off at layer {best[1]} | at layer {last} |")
-    print("|---|---|---|")
-    for klass in dict.fromkeys(p.klass for p in test):
-        pick = np.array([p.klass == klass for p in test])
-        print(f"| {klass} | " + " | ".join(f"{(at[k][pick] > MISREAD_DEG).mean():.0%}"
-                                          for k in ("best", "last")) + " |")
+    per_class_table(train_x, train, test_x, test, layer=best[1], ridge=best[2])
+    number_line(train_x, train, test_x, test, ridges=args.ridge)
     print(f"probe_best_misread={best[0]:.3f}")
 
 

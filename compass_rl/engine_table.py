@@ -60,24 +60,38 @@ def layer_states(engine, prompts, *, suffix: list[int] | None = None,
         tokens, mask = _left_pad(ids, max(len(i) for i in ids),
                                  pad=engine.tokenizer.pad_token_id, device=engine.device)
         with torch.no_grad():
-            hidden = engine.model(input_ids=tokens, attention_mask=mask,
+            # logits of the last position only: the full vocabulary at every position would
+            # cost more than the layers (Gemma: 262k x 640 per token)
+            hidden = engine.model(input_ids=tokens, attention_mask=mask, logits_to_keep=1,
                                   output_hidden_states=True).hidden_states
         out.append(torch.stack([h[:, -1].float() for h in hidden]))
     return torch.cat(out, dim=1)
 
 
+def ridge_predict(train_x, y, test_x, ridge: float) -> torch.Tensor:
+    """Ridge least squares on standardised states: fitted on ``train_x`` -> ``y`` ``[P, k]``,
+    predictions ``[P', k]`` (float64) for ``test_x``."""
+    mean, std = train_x.mean(0), train_x.std(0).clamp_min(1e-3)
+    a = torch.cat([(train_x - mean) / std, torch.ones(len(train_x), 1)], dim=1).double()
+    w = torch.linalg.solve(a.T @ a + ridge * torch.eye(a.shape[1], dtype=torch.float64),
+                           a.T @ y.double())
+    return torch.cat([(test_x - mean) / std, torch.ones(len(test_x), 1)], dim=1).double() @ w
+
+
 def bearing_head_error(train_x, train_h, test_x, test_h, ridge: float = 1e-2) -> np.ndarray:
     """Fit a linear head z -> (cos θ, sin θ) on train (ridge least squares on standardised
     z) and return the test errors [deg]."""
-    mean, std = train_x.mean(0), train_x.std(0).clamp_min(1e-3)
-    a = torch.cat([(train_x - mean) / std, torch.ones(len(train_x), 1)], dim=1).double()
     rad = torch.tensor(np.radians(train_h), dtype=torch.float64)
-    y = torch.stack([rad.cos(), rad.sin()], dim=1)
-    w = torch.linalg.solve(a.T @ a + ridge * torch.eye(a.shape[1], dtype=torch.float64), a.T @ y)
-    b = torch.cat([(test_x - mean) / std, torch.ones(len(test_x), 1)], dim=1).double()
-    pred = b @ w
+    pred = ridge_predict(train_x, torch.stack([rad.cos(), rad.sin()], dim=1), test_x, ridge)
     heading = np.degrees(np.arctan2(pred[:, 1].numpy(), pred[:, 0].numpy()))
     return np.abs(np.mod(heading - np.asarray(test_h) + 180.0, 360.0) - 180.0)
+
+
+def number_line_error(train_x, train_h, test_x, test_h, ridge: float = 1e-2) -> np.ndarray:
+    """Fit a linear head z -> θ itself (the bearing as a number, no wrap) and return the
+    test errors [deg]: whether the state carries a bearing written in digits linearly."""
+    y = torch.tensor(np.asarray(train_h, dtype=np.float64))[:, None]
+    return np.abs(ridge_predict(train_x, y, test_x, ridge)[:, 0].numpy() - np.asarray(test_h))
 
 
 def probe_sets(corpus, s: dict, seed: int) -> tuple[list, dict[str, list]]:

@@ -212,6 +212,7 @@ def test_language_probe_benchmark_runs_on_tiny():
     last = proc.stdout.strip().splitlines()[-1]
     assert re.fullmatch(r"probe_best_misread=[01]\.\d{3}", last)
     assert "12 moving test prompts of 7 classes" in proc.stdout
+    assert "| numeric |" in proc.stdout and "numeric bearing as a number (8 training" in proc.stdout
 
 
 def test_reader_probe_benchmark_runs_on_tiny():
@@ -244,6 +245,28 @@ def test_probe_head_reads_a_linear_heading_and_not_noise():
     noise = bearing_head_error(states(train_h, 0.0), train_h, states(test_h, 0.0), test_h)
     assert np.median(readable) < 5.0
     assert np.median(noise) > 45.0
+
+
+def test_number_line_head_reads_a_bearing_carried_as_a_number_and_not_noise():
+    """The number-line head recovers a bearing the state carries as a linear magnitude
+    (where a (cos, sin) head cannot, the map being periodic), and not from noise."""
+    import numpy as np
+
+    from compass_rl.engine_table import bearing_head_error, number_line_error
+
+    gen = torch.Generator().manual_seed(0)
+    train_h, test_h = [h / 2 for h in range(0, 720, 5)], [h / 2 for h in range(3, 720, 11)]
+
+    def states(headings, signal: float):
+        noise = torch.randn(len(headings), 16, generator=gen)
+        noise[:, 0] += signal * torch.tensor(headings) / 360.0
+        return noise
+
+    line = number_line_error(states(train_h, 200.0), train_h, states(test_h, 200.0), test_h)
+    noise = number_line_error(states(train_h, 0.0), train_h, states(test_h, 0.0), test_h)
+    periodic = bearing_head_error(states(train_h, 200.0), train_h, states(test_h, 200.0), test_h)
+    assert np.median(line) < 5.0
+    assert np.median(noise) > 45.0 and np.median(periodic) > 10.0
 
 
 def test_readme_python_blocks_run(tmp_path):
