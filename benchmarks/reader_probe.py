@@ -150,18 +150,17 @@ def main(argv=None) -> None:
         for n in sizes:
             train = others + draw("train", [args.vary], n)
             results[n] = probe(engine, recipe, train, test, extra, args, scratch)
-    print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining steps of 64 programs, "
-          f"{len(test)} test prompts, {torch.get_num_threads()} threads, CPU {cpu_flags()}, "
-          f"peak RSS {peak_rss_gb():.1f} GB; baseline: {sizes[0]} {args.vary} prompts")
-    shown = classes
-    print(f"| {args.vary} prompts | " + " | ".join(shown) + f" | all moving | {args.vary} "
+    print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
+          f"steps of 64 programs, {len(test)} test prompts, {torch.get_num_threads()} threads, "
+          f"CPU {cpu_flags()}, peak RSS {peak_rss_gb():.1f} GB; baseline: {sizes[0]} {args.vary} prompts")
+    print(f"| {args.vary} prompts | " + " | ".join(classes) + f" | all moving | {args.vary} "
           f"test, in-training templates | {args.vary} test, held-out templates | {args.vary} "
           "training prompts | loss first → last 50 | pretraining |")
-    print("|---|" + "---|" * (len(shown) + 6))
+    print("|---|" + "---|" * (len(classes) + 6))
     for n, r in results.items():
-        print(f"| {n} | " + " | ".join(r["test"][c][0] for c in shown)
-              + f" | {r['test']['all'][0]} | {r['in']} | {r['held']} | {r['train']} | {r['loss'][0]:.3f} → {r['loss'][1]:.3f}"
-              f" | {r['seconds']:.0f} s |")
+        print(f"| {n} | " + " | ".join(r["test"][c][0] for c in classes)
+              + f" | {r['test']['all'][0]} | {r['in']} | {r['held']} | {r['train']} | "
+              f"{r['loss'][0]:.3f} → {r['loss'][1]:.3f} | {r['seconds']:.0f} s |")
     first, last = (results[n]["test"][args.vary][1] for n in (sizes[0], sizes[-1]))
     print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="
           f"{last / first if first else float('nan'):.2f}")
