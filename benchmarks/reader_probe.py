@@ -152,7 +152,8 @@ def main(argv=None) -> None:
             results[n] = probe(engine, recipe, train, test, extra, args, scratch)
     print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
           f"steps of 64 programs, {len(test)} test prompts, {torch.get_num_threads()} threads, "
-          f"CPU {cpu_flags()}, peak RSS {peak_rss_gb():.1f} GB; baseline: {sizes[0]} {args.vary} prompts")
+          f"CPU {cpu_flags()}, peak RSS {peak_rss_gb():.1f} GB; baseline: {sizes[0]} "
+          f"{args.vary} prompts")
     print(f"| {args.vary} prompts | " + " | ".join(classes) + f" | all moving | {args.vary} "
           f"test, in-training templates | {args.vary} test, held-out templates | {args.vary} "
           "training prompts | loss first → last 50 | pretraining |")
