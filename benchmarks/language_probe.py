@@ -57,8 +57,8 @@ def number_line(train_x, train, test_x, test, *, ridges: list[float]) -> None:
     pick = [np.array([p.klass == "numeric" for p in ps]) for ps in (train, test)]
     if not (pick[0].any() and pick[1].any()):
         return
-    train_h = [p.heading for p in train if p.klass == "numeric"]
-    test_h = [p.heading for p in test if p.klass == "numeric"]
+    train_h, test_h = ([p.heading for p, keep in zip(ps, m) if keep]
+                       for ps, m in zip((train, test), pick))
     last = train_x.shape[0] - 1
     errors = {(layer, r): number_line_error(train_x[layer][pick[0]], train_h,
                                             test_x[layer][pick[1]], test_h, ridge=r)

@@ -23,7 +23,6 @@ import argparse
 import dataclasses
 import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -38,9 +37,7 @@ from compass_rl.precision import cpu_flags, keep_freed_memory, peak_rss_gb
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts, load_programs,
                                  pretrain_reader)
-
-#: The recipe's settings: classes, draws, cue, reader and its pretraining.
-BASE_CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config" / "base" / "dagger_bc.yaml"
+from language_probe import BASE_CONFIG  # the recipe's settings (a sibling script)
 
 
 @torch.no_grad()
@@ -63,7 +60,7 @@ def score(policy, prompts) -> dict[str, tuple[str, float | None]]:
         if prompts[pick[0]].heading is None:
             cells[klass] = (f"{speed[pick].max():.2f} m/s", None)
             continue
-        err = np.array([float(heading_error(heading[i], prompts[i].heading)) for i in pick])
+        err = heading_error(heading[pick], np.array([prompts[i].heading for i in pick]))
         errors.append(err)
         cells[klass] = _cell(err)
     cells["all"] = _cell(np.concatenate(errors)) if errors else (cells[klass][0], None)
@@ -101,8 +98,7 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
              for name, held in (("in", False), ("held", True))}
     return {"test": score(policy, test), "train": score(policy, fitted)["all"][0],
             **{name: score(policy, ps)["all"][0] if ps else "-" for name, ps in split.items()},
-            "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds,
-            "programs": len(programs)}
+            "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
 
 
 def main(argv=None) -> None:
