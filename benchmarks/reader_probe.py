@@ -2,12 +2,13 @@
 
     python benchmarks/reader_probe.py --engine gemma3-270m --steps 600
     python benchmarks/reader_probe.py --vary numeric --per-class 192 960 --steps 600
+    python benchmarks/reader_probe.py --per-class 192 960 --set train.reader_hidden=1024
 
 The demo's reader stage starts by fitting the goal token g and the 16-anchor command reader
 to the commanded velocity of every training program, z at f = rest (``pretrain_reader``),
 and its misread flights are mostly commands this read-out gets wrong. This probe runs that
 pretraining alone, on the recipe's training draw (its classes, prompts per class, corpus
-seed, seed, cue and reader settings, read from its config), once per ``--per-class`` size of
+seed, seed, cue and reader settings, read from its config, with ``--set`` overrides), once per ``--per-class`` size of
 the ``--vary`` class (the other classes keep the recipe's draw), and then reads the demo's
 test prompts (``--test-per-class`` per class, never trained on) with the fitted g and
 reader. Each run starts from the same weights and sees the same steps. Cells are the median
@@ -101,6 +102,24 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
             "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
 
 
+def with_overrides(recipe, items: list[str]):
+    """``recipe`` with ``KEY=VALUE`` overrides of keys it has, each keeping its key's type."""
+    for item in items:
+        key, sep, value = item.partition("=")
+        old = OmegaConf.select(recipe, key, default=KeyError)
+        if not sep or old is KeyError or isinstance(old, (dict, list, type(recipe))):
+            raise SystemExit(f"--set {item}: give KEY=VALUE with KEY a setting of "
+                             "recipes/config/base/dagger_bc.yaml (e.g. train.reader_hidden=1024)")
+        try:
+            new = value if old is None or isinstance(old, str) else (
+                value.lower() in ("1", "true") if isinstance(old, bool) else type(old)(value))
+        except ValueError:
+            raise SystemExit(f"--set {item}: {key} must be of type {type(old).__name__}, "
+                             f"not {value!r}") from None
+        OmegaConf.update(recipe, key, new)
+    return recipe
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--engine", default="gemma3-270m", help="the demo's engine by default")
@@ -119,9 +138,11 @@ def main(argv=None) -> None:
     parser.add_argument("--ell", type=int, default=None,
                         help="extraction depth: z after the first ell layers (default: the "
                              "engine config's)")
+    parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="recipe overrides, e.g. train.reader_hidden=1024 train.reader_lr=3e-4")
     args = parser.parse_args(argv)
     keep_freed_memory()
-    recipe = OmegaConf.load(BASE_CONFIG)
+    recipe = with_overrides(OmegaConf.load(BASE_CONFIG), args.set)
     base = recipe.data.prompts_per_class
     sizes = args.per_class or [base, 5 * base]
     args.steps = recipe.train.reader_pretrain_steps if args.steps is None else args.steps
@@ -148,8 +169,10 @@ def main(argv=None) -> None:
             results[n] = probe(engine, recipe, train, test, extra, args, scratch)
     print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
           f"steps of 64 programs, {len(test)} test prompts, {torch.get_num_threads()} threads, "
-          f"CPU {cpu_flags()}, peak RSS {peak_rss_gb():.1f} GB; baseline: {sizes[0]} "
-          f"{args.vary} prompts")
+          f"CPU {cpu_flags()}, peak RSS {peak_rss_gb():.1f} GB; reader hidden "
+          f"{recipe.train.reader_hidden}, anchors {recipe.train.reader_anchors}, lr "
+          f"{recipe.train.reader_lr}{' (' + ' '.join(args.set) + ')' if args.set else ''}; "
+          f"baseline: {sizes[0]} {args.vary} prompts")
     print(f"| {args.vary} prompts | " + " | ".join(classes) + f" | all moving | {args.vary} "
           f"test, in-training templates | {args.vary} test, held-out templates | {args.vary} "
           "training prompts | loss first → last 50 | pretraining |")

@@ -53,6 +53,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     shape the data, the policy and its weights."""
     lm = cfg.stage != "oracle"
     part = OmegaConf.to_container
+    by_class = cfg.data.get("prompts_by_class")
     return {"stage": cfg.stage, "policy": part(cfg.policy), "expert": part(cfg.expert),
             "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
@@ -60,7 +61,9 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             "context": cfg.context if lm else None,
             "feedback_rest": cfg.train.feedback_rest if lm else None,
             "freeze_backbone": cfg.train.freeze_backbone,
-            "compute_dtype": cfg.compute_dtype, "world_size": world_size}
+            "compute_dtype": cfg.compute_dtype, "world_size": world_size,
+            # only when set, so that a run made without the key still resumes
+            **({"prompts_by_class": part(by_class)} if by_class else {})}
 
 
 def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:

@@ -3,6 +3,7 @@ reader, drawing prompts, and rebuilding a trained policy from its checkpoint."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import torch
@@ -10,6 +11,7 @@ from tqdm.auto import tqdm
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 from compass_rl.corpus import Prompt
+from compass_rl.errors import ConfigError
 from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner, NeighbourText,
                                 make_backbone, unique_programs)
 from compass_rl.modules.registry import backbone_config
@@ -187,31 +189,46 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
 
 
 def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | None,
-                 seed: int) -> list[Prompt]:
-    """A seeded draw of ``per_class`` prompts of each class from ``split``."""
+                 seed: int, sizes: dict[str, int | None] | None = None) -> list[Prompt]:
+    """A seeded draw of ``per_class`` prompts of each class from ``split`` (None: all);
+    ``sizes`` overrides the count for the classes it names."""
+    sizes = dict(sizes or {})
+    unknown = sorted(set(sizes) - set(classes))
+    if unknown:
+        raise ConfigError(f"data.prompts_by_class names {unknown}, which are not in "
+                          f"data.classes={classes}: name classes the run trains on")
     out = []
     for klass in classes:
         pool = corpus.select(split=split, klass=klass)
         if not pool:
             raise ValueError(f"class {klass!r} has no {split} prompts: vague and secondary are "
                              "test-only; train on the seven training classes")
-        if per_class is not None and per_class < len(pool):
+        n = sizes.get(klass, per_class)
+        if n is not None and (not isinstance(n, int) or n < 1):
+            raise ConfigError(f"{klass} would draw {n!r} prompts: a per-class count is a whole "
+                              "number of at least 1, or null for all of them")
+        if n is not None and n < len(pool):
             gen = torch.Generator().manual_seed(seed)
-            pool = [pool[i] for i in sorted(torch.randperm(len(pool), generator=gen)[:per_class]
+            pool = [pool[i] for i in sorted(torch.randperm(len(pool), generator=gen)[:n]
                                             .tolist())]
         out += pool
     return out
 
 
 def run_prompts(cfg) -> tuple[list[Prompt], list[Prompt]]:
-    """A run's training and validation prompts: ``data.prompts_per_class`` and
-    ``data.val_prompts_per_class`` of each class in ``data.classes``, seeded by ``seed``."""
+    """A run's training and validation prompts: ``data.prompts_per_class`` (or the class's
+    entry in ``data.prompts_by_class``) and ``data.val_prompts_per_class`` of each class in
+    ``data.classes``, seeded by ``seed``."""
     from compass_rl.corpus import build_corpus
 
     corpus = build_corpus(cfg.data.corpus_seed)
     classes = list(cfg.data.classes)
+    by_class = cfg.data.get("prompts_by_class") or {}
+    if not isinstance(by_class, Mapping):
+        raise ConfigError(f"data.prompts_by_class={by_class} must map classes to counts, "
+                          "e.g. data.prompts_by_class={numeric:960}")
     return (draw_prompts(corpus, classes=classes, split="train",
-                         per_class=cfg.data.prompts_per_class, seed=cfg.seed),
+                         per_class=cfg.data.prompts_per_class, seed=cfg.seed, sizes=by_class),
             draw_prompts(corpus, classes=classes, split="val",
                          per_class=cfg.data.val_prompts_per_class, seed=cfg.seed))
 

@@ -153,3 +153,38 @@ def test_every_command_in_the_manual_composes(page, recipe, args):
     with initialize_config_dir(config_dir=str((ROOT / recipe).parent / path), version_base="1.3"):
         cfg = compose(config_name=name, overrides=overrides)
     assert cfg is not None, f"{page}: {recipe} {' '.join(args)}"
+
+
+def compose_recipe(*overrides):
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        return compose(config_name="dagger_bc", overrides=list(overrides))
+
+
+def test_prompts_by_class_sets_one_class_draw_and_leaves_the_rest():
+    from compass_rl.runs import run_fingerprint
+    from compass_rl.training import run_prompts
+
+    small = ["data.prompts_per_class=3", "data.classes=[plain,numeric,hold]"]
+    plain_cfg = compose_recipe(*small)
+    more_cfg = compose_recipe(*small, "data.prompts_by_class={numeric:9}")
+    (plain, plain_val), (more, more_val) = run_prompts(plain_cfg), run_prompts(more_cfg)
+    count = lambda ps, k: sum(p.klass == k for p in ps)  # noqa: E731
+    assert [count(more, k) for k in ("plain", "numeric", "hold")] == [3, 9, 3]
+    assert [p for p in more if p.klass != "numeric"] == [p for p in plain if p.klass != "numeric"]
+    assert more_val == plain_val
+    # a run that does not set it keeps the fingerprint it had without the key
+    assert "prompts_by_class" not in run_fingerprint(plain_cfg, world_size=1)
+    assert run_fingerprint(more_cfg, world_size=1)["prompts_by_class"] == {"numeric": 9}
+
+
+@pytest.mark.parametrize("value,message", [("{vague:5}", "not in data.classes"),
+                                           ("{numeric:0}", "at least 1"),
+                                           ("{numeric:many}", "whole number"),
+                                           ("7", "must map classes to counts")])
+def test_prompts_by_class_refuses_a_bad_entry_in_one_line(value, message):
+    from compass_rl.errors import ConfigError
+    from compass_rl.training import run_prompts
+
+    with pytest.raises(ConfigError, match=message) as err:
+        run_prompts(compose_recipe(f"data.prompts_by_class={value}"))
+    assert "\n" not in str(err.value)

@@ -37,6 +37,8 @@ data:
   classes: [plain, abbreviation, opposite, map, clock, numeric, hold]
   # training prompts drawn per class from the train split (seeded; Hold has 13); null: all
   prompts_per_class: 192
+  # counts for the classes named, in place of prompts_per_class, e.g. {numeric: 960}; null: none
+  prompts_by_class: null
   # validation prompts per class (fixed; they steer beta)
   val_prompts_per_class: 2
   # test prompts per class for the final evaluation (never trained on)
