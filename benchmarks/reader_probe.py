@@ -8,14 +8,15 @@ The demo's reader stage starts by fitting the goal token g and the 16-anchor com
 to the commanded velocity of every training program, z at f = rest (``pretrain_reader``),
 and its misread flights are mostly commands this read-out gets wrong. This probe runs that
 pretraining alone, on the recipe's training draw (its classes, prompts per class, corpus
-seed, seed, cue and reader settings, read from its config, with ``--set`` overrides), once per ``--per-class`` size of
-the ``--vary`` class (the other classes keep the recipe's draw), and then reads the demo's
-test prompts (``--test-per-class`` per class, never trained on) with the fitted g and
-reader. Each run starts from the same weights and sees the same steps. Cells are the median
-heading error of the reader's estimate / the share of moving prompts read more than 10° off
-(the demo's "misread"); Hold: the fastest estimated stop speed. Baseline: the first size.
-The last line is ``reader_probe_misread_<class>_<size>_vs_<first>=<ratio>``: the varied
-class's misread share on its test prompts at the last size against the first.
+seed, seed, cue and reader settings, read from its config, with ``--set`` overrides), once
+per ``--per-class`` size of the ``--vary`` class (the other classes keep the recipe's draw),
+and then reads the demo's test prompts (``--test-per-class`` per class, never trained on)
+with the fitted g and reader. Each run starts from the same weights and sees the same steps,
+and prints its row when it ends. Cells are the median heading error of the reader's
+estimate / the share of moving prompts read more than 10° off (the demo's "misread");
+Hold: the fastest estimated stop speed. Baseline: the first size. The last line is
+``reader_probe_misread_<class>_<size>_vs_<first>=<ratio>``: the varied class's misread
+share on its test prompts at the last size against the first.
 """
 
 from __future__ import annotations
@@ -139,7 +140,7 @@ def main(argv=None) -> None:
                         help="extraction depth: z after the first ell layers (default: the "
                              "engine config's)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                        help="recipe overrides, e.g. train.reader_hidden=1024 train.reader_lr=3e-4")
+                        help="recipe overrides, e.g. train.reader_hidden=1024")
     args = parser.parse_args(argv)
     keep_freed_memory()
     recipe = with_overrides(OmegaConf.load(BASE_CONFIG), args.set)
@@ -162,25 +163,26 @@ def main(argv=None) -> None:
     test = draw("test", classes, args.test_per_class)
     others = draw("train", [c for c in classes if c != args.vary], base)
     extra = [p for p in draw("test", [args.vary], args.diagnostic) if p not in test]
-    results = {}
-    with tempfile.TemporaryDirectory() as scratch:
-        for n in sizes:
-            train = others + draw("train", [args.vary], n)
-            results[n] = probe(engine, recipe, train, test, extra, args, scratch)
     print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
           f"steps of 64 programs, {len(test)} test prompts, {torch.get_num_threads()} threads, "
-          f"CPU {cpu_flags()}, peak RSS {peak_rss_gb():.1f} GB; reader hidden "
-          f"{recipe.train.reader_hidden}, anchors {recipe.train.reader_anchors}, lr "
-          f"{recipe.train.reader_lr}{' (' + ' '.join(args.set) + ')' if args.set else ''}; "
-          f"baseline: {sizes[0]} {args.vary} prompts")
+          f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
+          f"{recipe.train.reader_anchors}, lr {recipe.train.reader_lr}"
+          f"{' (' + ' '.join(args.set) + ')' if args.set else ''}; baseline: {sizes[0]} "
+          f"{args.vary} prompts")
     print(f"| {args.vary} prompts | " + " | ".join(classes) + f" | all moving | {args.vary} "
           f"test, in-training templates | {args.vary} test, held-out templates | {args.vary} "
           "training prompts | loss first → last 50 | pretraining |")
-    print("|---|" + "---|" * (len(classes) + 6))
-    for n, r in results.items():
-        print(f"| {n} | " + " | ".join(r["test"][c][0] for c in classes)
-              + f" | {r['test']['all'][0]} | {r['in']} | {r['held']} | {r['train']} | "
-              f"{r['loss'][0]:.3f} → {r['loss'][1]:.3f} | {r['seconds']:.0f} s |")
+    print("|---|" + "---|" * (len(classes) + 6), flush=True)
+    results = {}
+    with tempfile.TemporaryDirectory() as scratch:
+        for n in sizes:  # each row as soon as its run ends: a stopped probe keeps the others
+            train = others + draw("train", [args.vary], n)
+            r = results[n] = probe(engine, recipe, train, test, extra, args, scratch)
+            print(f"| {n} | " + " | ".join(r["test"][c][0] for c in classes)
+                  + f" | {r['test']['all'][0]} | {r['in']} | {r['held']} | {r['train']} | "
+                  f"{r['loss'][0]:.3f} → {r['loss'][1]:.3f} | {r['seconds']:.0f} s |",
+                  flush=True)
+    print(f"peak RSS {peak_rss_gb():.1f} GB")
     first, last = (results[n]["test"][args.vary][1] for n in (sizes[0], sizes[-1]))
     print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="
           f"{last / first if first else float('nan'):.2f}")

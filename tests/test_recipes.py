@@ -221,15 +221,16 @@ def test_reader_probe_benchmark_runs_on_tiny():
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"reader_probe_misread_numeric_8_vs_4=(\d+\.\d\d|nan)", lines[-1])
-    assert [line.split(" |")[0] for line in lines[-3:-1]] == ["| 4", "| 8"]
+    assert [line.split(" |")[0] for line in lines[-4:-2]] == ["| 4", "| 8"]
     assert "3 pretraining steps" in lines[0] and "14 test prompts" in lines[0]
-    assert "reader hidden 24," in lines[0]
+    assert "reader hidden 24," in lines[0] and lines[-2].startswith("peak RSS")
 
 
 @pytest.mark.parametrize("item", ["train.reader_hiden=24", "train.reader_hidden=wide", "train"])
 def test_reader_probe_refuses_a_bad_override_in_one_line(item):
     proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--set", item])
-    assert proc.returncode != 0 and proc.stderr.strip().splitlines()[-1].startswith(f"--set {item}:")
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and last.startswith(f"--set {item}:"), proc.stderr[-2000:]
 
 
 def test_probe_head_reads_a_linear_heading_and_not_noise():
