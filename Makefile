@@ -33,20 +33,23 @@ install: $(STAMP)
 DEMO ?= outputs/demo
 DEMO_ENGINE ?= gemma3-270m
 TEST_FLIGHTS := data.test_prompts_per_class=16
+# Recipe overrides given to every stage, e.g.
+#   make demo DEMO_ARGS="data.prompts_by_class={numeric:960} train.reader_hidden=1024"
+DEMO_ARGS ?=
 PAPER_WIRING := context=latent train.aux_weight=0
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40 \
-		train.updates_per_epoch=50 $(TEST_FLIGHTS)
+		train.updates_per_epoch=50 $(TEST_FLIGHTS) $(DEMO_ARGS)
 	$(PY) recipes/dagger_bc.py stage=language engine=$(DEMO_ENGINE) context=command train.epochs=10 \
-		train.lr=3e-4 dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) \
+		train.lr=3e-4 dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/reader
 	$(PY) recipes/dagger_bc.py stage=language engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.fold_reader=true \
-		train.epochs=4 train.lr=1e-4 dagger.start=0.25 $(TEST_FLIGHTS) \
+		train.epochs=4 train.lr=1e-4 dagger.start=0.25 $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/reader/checkpoints/last.pt out_dir=$(DEMO)/language
 	$(PY) recipes/dagger_bc.py stage=loop engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.epochs=2 \
 		train.lr=1e-4 train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 \
-		dagger.start=0.5 $(TEST_FLIGHTS) \
+		dagger.start=0.5 $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
 	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/reader $(DEMO)/language $(DEMO)/loop \
 		--out $(DEMO)/metrics.json
