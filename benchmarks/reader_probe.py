@@ -3,6 +3,7 @@
     python benchmarks/reader_probe.py --engine gemma3-270m --steps 600
     python benchmarks/reader_probe.py --vary numeric --per-class 192 960 --steps 600
     python benchmarks/reader_probe.py --per-class 192 960 --set train.reader_hidden=1024
+    python benchmarks/reader_probe.py --per-class 192 --steps 3000 --curve 250
 
 The demo's reader stage starts by fitting the goal token g and the 16-anchor command reader
 to the commanded velocity of every training program, z at f = rest (``pretrain_reader``),
@@ -16,7 +17,9 @@ and prints its row when it ends. Cells are the median heading error of the reade
 estimate / the share of moving prompts read more than 10° off (the demo's "misread");
 Hold: the fastest estimated stop speed. Baseline: the first size. The last line is
 ``reader_probe_misread_<class>_<size>_vs_<first>=<ratio>``: the varied class's misread
-share on its test prompts at the last size against the first.
+share on its test prompts at the last size against the first. ``--curve K`` also reads
+every prompt set every K steps (rows ``step K``): how the read-out of unseen commands moves
+as the fit goes on.
 """
 
 from __future__ import annotations
@@ -91,16 +94,37 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
                           reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
                           seed=recipe.seed, prefix_cache_gb=args.cache_gb)
     calibrate_reasoner(policy)
-    t0 = time.perf_counter()
-    losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
-                             weight_decay=t.weight_decay, seed=recipe.seed, progress=True)
-    seconds = time.perf_counter() - t0
     fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)
     split = {name: [p for p in extra if p.heldout_template == held]
              for name, held in (("in", False), ("held", True))}
-    return {"test": score(policy, test), "train": score(policy, fitted)["all"][0],
-            **{name: score(policy, ps)["all"][0] if ps else "-" for name, ps in split.items()},
-            "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
+
+    def read_all() -> dict:
+        return {"test": score(policy, test), "train": score(policy, fitted)["all"][0],
+                **{name: score(policy, ps)["all"][0] if ps else "-"
+                   for name, ps in split.items()}}
+
+    def curve_point(step: int) -> None:
+        if args.curve and step % args.curve == 0 and step < args.steps:
+            print(row(f"step {step}", read_all()), flush=True)
+
+    t0 = time.perf_counter()
+    losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
+                             weight_decay=t.weight_decay, seed=recipe.seed, progress=True,
+                             on_step=curve_point)
+    seconds = time.perf_counter() - t0
+    return {**read_all(), "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
+
+
+def row(label, r: dict) -> str:
+    """One table row: the test cells per class, all moving, the varied class's template
+    split and training prompts, then the loss and wall time where ``r`` has them."""
+    cells = [label, *(cell for klass, (cell, _) in r["test"].items() if klass != "all"),
+             r["test"]["all"][0], r["in"], r["held"], r["train"]]
+    if "loss" in r:
+        cells += [f"{r['loss'][0]:.3f} → {r['loss'][1]:.3f}", f"{r['seconds']:.0f} s"]
+    else:
+        cells += ["", ""]
+    return "| " + " | ".join(cells) + " |"
 
 
 def with_overrides(recipe, items: list[str]):
@@ -139,6 +163,9 @@ def main(argv=None) -> None:
     parser.add_argument("--ell", type=int, default=None,
                         help="extraction depth: z after the first ell layers (default: the "
                              "engine config's)")
+    parser.add_argument("--curve", type=int, default=0, metavar="K",
+                        help="also read the test prompts every K pretraining steps (a row "
+                             "per point, labelled 'step K'; 0: only at the end)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="recipe overrides, e.g. train.reader_hidden=1024")
     args = parser.parse_args(argv)
@@ -147,8 +174,8 @@ def main(argv=None) -> None:
     base = recipe.data.prompts_per_class
     sizes = args.per_class or [base, 5 * base]
     args.steps = recipe.train.reader_pretrain_steps if args.steps is None else args.steps
-    if args.steps < 1 or min(sizes) < 1 or args.test_per_class < 1:
-        raise SystemExit("--steps, --per-class and --test-per-class must be >= 1")
+    if args.steps < 1 or min(sizes) < 1 or args.test_per_class < 1 or args.curve < 0:
+        raise SystemExit("--steps, --per-class and --test-per-class must be >= 1, --curve >= 0")
     classes = list(recipe.data.classes)
     if args.vary not in classes:
         raise SystemExit(f"--vary {args.vary} is not a training class: choose one of {classes}")
@@ -178,10 +205,7 @@ def main(argv=None) -> None:
         for n in sizes:  # each row as soon as its run ends: a stopped probe keeps the others
             train = others + draw("train", [args.vary], n)
             r = results[n] = probe(engine, recipe, train, test, extra, args, scratch)
-            print(f"| {n} | " + " | ".join(r["test"][c][0] for c in classes)
-                  + f" | {r['test']['all'][0]} | {r['in']} | {r['held']} | {r['train']} | "
-                  f"{r['loss'][0]:.3f} → {r['loss'][1]:.3f} | {r['seconds']:.0f} s |",
-                  flush=True)
+            print(row(str(n), r), flush=True)
     print(f"peak RSS {peak_rss_gb():.1f} GB")
     first, last = (results[n]["test"][args.vary][1] for n in (sizes[0], sizes[-1]))
     print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="

@@ -3,7 +3,7 @@ reader, drawing prompts, and rebuilding a trained policy from its checkpoint."""
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import torch
@@ -151,11 +151,12 @@ def balance_classes(prompts: list[Prompt]) -> list[Prompt]:
 
 def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int, lr: float,
                     weight_decay: float = 1e-4, batch: int = 64, seed: int = 0,
-                    progress: bool = False) -> list[float]:
+                    progress: bool = False,
+                    on_step: Callable[[int], None] | None = None) -> list[float]:
     """Fit the goal token g and the :class:`CommandReader` to regress each training prompt's
     commanded velocity from z at f = rest, before any flight (the auxiliary task alone: no
     rollout, one LM step per sampled program). Each step draws ``batch`` programs, classes
-    balanced (:func:`balance_classes`).
+    balanced (:func:`balance_classes`); ``on_step(k)`` runs after the k-th (1-based).
 
     Returns:
         The loss of every step.
@@ -185,6 +186,8 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
         loss.backward()
         opt.step()
         losses.append(loss.item())
+        if on_step is not None:
+            on_step(len(losses))
     return losses
 
 

@@ -217,11 +217,15 @@ def test_language_probe_benchmark_runs_on_tiny():
 
 def test_reader_probe_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--per-class", "4", "8",
-                 "--steps", "3", "--test-per-class", "2", "--set", "train.reader_hidden=24"])
+                 "--steps", "3", "--curve", "2", "--test-per-class", "2",
+                 "--set", "train.reader_hidden=24"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"reader_probe_misread_numeric_8_vs_4=(\d+\.\d\d|nan)", lines[-1])
-    assert [line.split(" |")[0] for line in lines[-4:-2]] == ["| 4", "| 8"]
+    rows = [line.split(" |")[0] for line in lines if line.startswith("| step") or
+            re.match(r"\| \d+ \|", line)]
+    assert rows == ["| step 2", "| 4", "| step 2", "| 8"]
+    assert all(line.count("|") == lines[1].count("|") for line in lines[3:-2])
     assert "3 pretraining steps" in lines[0] and "14 test prompts" in lines[0]
     assert "reader hidden 24," in lines[0] and lines[-2].startswith("peak RSS")
 
