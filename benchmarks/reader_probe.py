@@ -109,8 +109,8 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
 
     t0 = time.perf_counter()
     losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
-                             weight_decay=t.weight_decay, seed=recipe.seed, progress=True,
-                             on_step=curve_point)
+                             weight_decay=t.weight_decay, schedule=t.reader_schedule,
+                             seed=recipe.seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
     return {**read_all(), "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
 
@@ -193,7 +193,8 @@ def main(argv=None) -> None:
     print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
           f"steps of 64 programs, {len(test)} test prompts, {torch.get_num_threads()} threads, "
           f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
-          f"{recipe.train.reader_anchors}, lr {recipe.train.reader_lr}"
+          f"{recipe.train.reader_anchors}, lr {recipe.train.reader_lr} "
+          f"({recipe.train.reader_schedule})"
           f"{' (' + ' '.join(args.set) + ')' if args.set else ''}; baseline: {sizes[0]} "
           f"{args.vary} prompts")
     print(f"| {args.vary} prompts | " + " | ".join(classes) + f" | all moving | {args.vary} "

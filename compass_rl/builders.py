@@ -141,7 +141,8 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
         calibrate_reasoner(policy, progress=progress)
         losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
                                  lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,
-                                 seed=cfg.seed, progress=progress)
+                                 schedule=cfg.train.reader_schedule, seed=cfg.seed,
+                                 progress=progress)
         if losses:
             log.info(f"reader pretrained: loss {losses[0]:.4f} -> {losses[-1]:.4f}")
 

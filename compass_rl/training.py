@@ -149,20 +149,29 @@ def balance_classes(prompts: list[Prompt]) -> list[Prompt]:
     return [group[i % len(group)] for group in by_class.values() for i in range(most)]
 
 
+#: how the reader pretraining's learning rate moves over its steps
+READER_SCHEDULES = ("constant", "cosine")
+
+
 def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int, lr: float,
                     weight_decay: float = 1e-4, batch: int = 64, seed: int = 0,
-                    progress: bool = False,
+                    schedule: str = "constant", progress: bool = False,
                     on_step: Callable[[int], None] | None = None) -> list[float]:
     """Fit the goal token g and the :class:`CommandReader` to regress each training prompt's
     commanded velocity from z at f = rest, before any flight (the auxiliary task alone: no
     rollout, one LM step per sampled program). Each step draws ``batch`` programs, classes
-    balanced (:func:`balance_classes`); ``on_step(k)`` runs after the k-th (1-based).
+    balanced (:func:`balance_classes`), at ``lr`` throughout (``schedule="constant"``) or
+    cosine-annealed to 0 over the steps (``"cosine"``); ``on_step(k)`` runs after the k-th
+    (1-based).
 
     Returns:
         The loss of every step.
     """
     from tqdm.auto import tqdm
 
+    if schedule not in READER_SCHEDULES:
+        raise ConfigError(f"train.reader_schedule={schedule!r}: choose one of "
+                          f"{list(READER_SCHEDULES)}")
     if steps <= 0:
         return []
     rows, targets = [], []
@@ -174,6 +183,8 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     rows_t, target = torch.tensor(rows), torch.stack(targets)
     params = [policy.reasoner.goal, *policy.reader.parameters()]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    anneal = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
+              if schedule == "cosine" else None)
     gen = torch.Generator().manual_seed(seed)
     batch = min(batch, len(rows))
     rest = policy.rest_feedback(torch.zeros(()), (batch,))
@@ -185,6 +196,8 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if anneal is not None:
+            anneal.step()
         losses.append(loss.item())
         if on_step is not None:
             on_step(len(losses))

@@ -26,8 +26,9 @@ from compass_rl.modules import BACKBONES, backbone_config, make_backbone
 from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import load_checkpoint, save_checkpoint
+from compass_rl.errors import ConfigError
 from compass_rl.training import (balance_classes, build_policy, draw_prompts, init_weights_from,
-                                 pretrain_reader)
+                                 READER_SCHEDULES, pretrain_reader)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"hidden": 32, "layers": 2}
@@ -280,7 +281,8 @@ def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
                   a_max=5.0, aux_weight=1.0)
 
 
-def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts):
+@pytest.mark.parametrize("schedule", READER_SCHEDULES)
+def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts, schedule):
     balanced = balance_classes(prompts[:3])  # 2 plain + 1 hold -> 2 of each
     assert sorted(p.klass for p in balanced) == ["hold", "hold", "plain", "plain"]
     programs = [tiny.prompt_ids(p.text) for p in prompts]
@@ -288,9 +290,13 @@ def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, pro
     policy = build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
                           engine=tiny, programs=programs, rows=rows, context="command")
     goal = policy.reasoner.goal.detach().clone()
-    losses = pretrain_reader(policy, prompts, steps=100, lr=3e-3, batch=4)
+    seen = []
+    losses = pretrain_reader(policy, prompts, steps=100, lr=3e-3, batch=4, schedule=schedule,
+                             on_step=seen.append)
     assert len(losses) == 100 and sum(losses[-10:]) / 10 < 0.3 * sum(losses[:5]) / 5
-    assert not torch.equal(goal, policy.reasoner.goal)
+    assert not torch.equal(goal, policy.reasoner.goal) and seen == list(range(1, 101))
+    with pytest.raises(ConfigError, match="train.reader_schedule='linear'"):
+        pretrain_reader(policy, prompts, steps=1, lr=3e-3, schedule="linear")
 
 
 def loop_backbone_of_width(width):

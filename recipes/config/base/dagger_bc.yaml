@@ -147,6 +147,8 @@ train:
   reader_pretrain_steps: 2000
   # AdamW learning rate of that pretraining
   reader_lr: 1.0e-3
+  # its schedule over the steps: constant (reader_lr throughout) | cosine (annealed to 0)
+  reader_schedule: constant
   # start a context=latent run from the reader variant (init_from a context=command run): its
   # anchor reader is distilled into an MLP and folded, with the oracle's input MLP, into this
   # backbone's input MLP (compass_rl.fold), whose widths are then set to hold it
