@@ -9,7 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 from compass_rl.errors import ConfigError
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
-from compass_rl.training import READER_SCHEDULES
+from compass_rl.training import check_reader_schedule
 
 log = get_logger(__name__)
 
@@ -44,9 +44,7 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
     if cfg.collector.workers < 0:
         raise ConfigError(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
                           "in this process) or the number of collector processes")
-    if cfg.train.reader_schedule not in READER_SCHEDULES:
-        raise ConfigError(f"train.reader_schedule={cfg.train.reader_schedule!r} is unknown: "
-                          f"choose one of {list(READER_SCHEDULES)}")
+    check_reader_schedule(cfg.train.reader_schedule)
     if cfg.train.freeze_backbone and (cfg.stage == "oracle" or not (cfg.init_from or cfg.resume)):
         raise ConfigError("train.freeze_backbone=true keeps a trained backbone: use it with "
                           "stage=language or loop and init_from=<an earlier stage's checkpoint>")

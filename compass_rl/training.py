@@ -153,6 +153,13 @@ def balance_classes(prompts: list[Prompt]) -> list[Prompt]:
 READER_SCHEDULES = ("constant", "cosine")
 
 
+def check_reader_schedule(schedule: str) -> None:
+    """Refuse a ``train.reader_schedule`` that is not one of :data:`READER_SCHEDULES`."""
+    if schedule not in READER_SCHEDULES:
+        raise ConfigError(f"train.reader_schedule={schedule!r} is unknown: choose one of "
+                          f"{list(READER_SCHEDULES)}")
+
+
 def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int, lr: float,
                     weight_decay: float = 1e-4, batch: int = 64, seed: int = 0,
                     schedule: str = "constant", progress: bool = False,
@@ -169,9 +176,7 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     """
     from tqdm.auto import tqdm
 
-    if schedule not in READER_SCHEDULES:
-        raise ConfigError(f"train.reader_schedule={schedule!r}: choose one of "
-                          f"{list(READER_SCHEDULES)}")
+    check_reader_schedule(schedule)
     if steps <= 0:
         return []
     rows, targets = [], []
