@@ -92,7 +92,8 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
                           obs_dim=OBS_DIM, engine=engine, programs=programs, rows=rows,
                           context="command", reader_hidden=t.reader_hidden,
                           reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
-                          seed=recipe.seed, prefix_cache_gb=args.cache_gb)
+                          goal_tokens=t.goal_tokens, seed=recipe.seed,
+                          prefix_cache_gb=args.cache_gb)
     calibrate_reasoner(policy)
     fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)
     split = {name: [p for p in extra if p.heldout_template == held]
@@ -193,7 +194,8 @@ def main(argv=None) -> None:
     print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
           f"steps of 64 programs, {len(test)} test prompts, {torch.get_num_threads()} threads, "
           f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
-          f"{recipe.train.reader_anchors}, lr {recipe.train.reader_lr} "
+          f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}, lr "
+          f"{recipe.train.reader_lr} "
           f"({recipe.train.reader_schedule})"
           f"{' (' + ' '.join(args.set) + ')' if args.set else ''}; baseline: {sizes[0]} "
           f"{args.vary} prompts")

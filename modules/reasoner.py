@@ -2,10 +2,12 @@
 
 The prefix P ‖ T (wrapped prompt and thinking trace) runs once through the first ℓ layers
 and its keys and values are kept (:class:`PrefixCache`, one entry per distinct program,
-shared by every robot that reads it). At every reasoning step only the two loop tokens run,
-as input embeddings; their attention reads the stored tensors, which are never modified
+shared by every robot that reads it). At every reasoning step only the loop tokens run, as
+input embeddings: f and g (the paper), or f, ``goal_tokens - 1`` further learned tokens and g
+(a variant with more learned positions between the program and the state that is read);
+their attention reads the stored tensors, which are never modified
 (:mod:`compass_rl.modules.prefix_attention`). Because of causal masking no language token
-attends to f or g, so the cached step equals a full forward of the whole program.
+attends to a loop token, so the cached step equals a full forward of the whole program.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from compass_rl.modules import lm_kernels
 from compass_rl.modules.prefix_attention import PrefixGroups
 from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
 
-#: f and g.
+#: f and g: the paper's loop tokens (``goal_tokens=1``).
 LOOP_TOKENS = 2
 
 
@@ -55,6 +57,8 @@ class LMReasoner(TensorDictModuleBase):
         engine: the reasoning engine (its ``ell`` is the extraction depth).
         seed: initialisation seed of the goal token.
         chunk_size: programs encoded per batch when the prefix cache is built.
+        goal_tokens: learned tokens after f; z is read at the last, g (1: the paper's single
+            goal token). Each one adds a token to every reasoning step's LM pass.
 
     Examples:
         >>> from compass_rl.engines import engine_config, make_engine
@@ -68,24 +72,34 @@ class LMReasoner(TensorDictModuleBase):
         torch.Size([1, 3, 64])
     """
 
-    def __init__(self, *, engine: Engine, seed: int = 0, chunk_size: int = 16):
+    def __init__(self, *, engine: Engine, seed: int = 0, chunk_size: int = 16,
+                 goal_tokens: int = 1):
         super().__init__()
         if not isinstance(engine, Engine):
             raise TypeError(f"engine must be a compass_rl Engine, got {type(engine).__name__}: "
                             "build one with compass_rl.engines.make_engine")
         if chunk_size < 1:
             raise ValueError(f"chunk_size={chunk_size} is invalid: it must be >= 1")
+        if isinstance(goal_tokens, bool) or not isinstance(goal_tokens, int) or goal_tokens < 1:
+            raise ValueError(f"goal_tokens={goal_tokens!r} is invalid: give a whole number >= 1 "
+                             "(1: the paper's single goal token)")
         self.in_keys = [FEEDBACK, PROGRAM_INDEX]
         self.out_keys = [Z]
         self.engine = engine  # a plain attribute: the frozen LM is not a parameter of ours
         self.chunk_size = chunk_size
         d = engine.hidden_size
         gen = torch.Generator().manual_seed(seed)
-        direction = torch.randn(d, generator=gen)
-        # On the scale of the LM's own tokens; it need not lie on the language manifold.
-        goal = direction / direction.norm() * engine.embedding_norm()
-        # float32 master copy (AdamW on bf16 weights loses small updates); cast per step
-        self.goal = nn.Parameter(goal.to(device=engine.device, dtype=torch.float32))
+        direction = torch.randn(goal_tokens, d, generator=gen)
+        # On the scale of the LM's own tokens; they need not lie on the language manifold.
+        tokens = direction / direction.norm(dim=-1, keepdim=True) * engine.embedding_norm()
+        tokens = tokens.to(device=engine.device, dtype=torch.float32)
+        # float32 master copies (AdamW on bf16 weights loses small updates); cast per step.
+        # g is the last (drawn first, so goal_tokens=1 keeps the paper's g of this seed).
+        self.goal = nn.Parameter(tokens[0])
+        #: ``[goal_tokens - 1, d_LM]`` learned tokens between f and g (None: the paper's pair)
+        self.goal_prefix = nn.Parameter(tokens[1:]) if goal_tokens > 1 else None
+        #: tokens of every reasoning step's LM pass: f, the goal prefix and g
+        self.loop_tokens = 1 + goal_tokens
         self.register_buffer("z_mean", torch.zeros(d, device=engine.device))
         self.register_buffer("z_std", torch.ones(d, device=engine.device))
         #: the stored programs (:meth:`set_programs`)
@@ -161,8 +175,8 @@ class LMReasoner(TensorDictModuleBase):
              prefix: PrefixCache | None = None) -> torch.Tensor:
         """Reasoning states of robots reading programs ``index`` with feedback tokens.
 
-        Only f and g run through the first ℓ layers; their queries meet the stored keys and
-        values of each robot's program in grouped attention
+        Only the loop tokens run through the first ℓ layers; their queries meet the stored
+        keys and values of each robot's program in grouped attention
         (:class:`~compass_rl.modules.prefix_attention.PrefixGroups`): robots that read one
         program share its stored row, which is never copied per robot.
 
@@ -195,10 +209,11 @@ class LMReasoner(TensorDictModuleBase):
                                     lengths=prefix.lengths, index=flat)
         dtype = self.engine.dtype
         f = feedback.reshape(rows, 1, -1).to(dtype)
-        g = self.goal.to(dtype).expand(rows, 1, -1)
-        positions = prefix.lengths[flat][:, None] + torch.arange(LOOP_TOKENS, device=flat.device)
+        positions = (prefix.lengths[flat][:, None]
+                     + torch.arange(self.loop_tokens, device=flat.device))
         with lm_kernels.active(self._compiles(rows)):
-            out = self.engine.decoder()(inputs_embeds=torch.cat([f, g], dim=1),
+            out = self.engine.decoder()(inputs_embeds=torch.cat([f, self._goals(rows, dtype)],
+                                                                dim=1),
                                         position_ids=positions, use_cache=False,
                                         compass_prefix=groups)
         z = out.last_hidden_state[:, -1].float()
@@ -206,7 +221,13 @@ class LMReasoner(TensorDictModuleBase):
 
     def _compiles(self, robots: int) -> bool:
         """Whether a step of ``robots`` robots runs the compiled LM blocks."""
-        return self.engine.compiled_kernels and robots * LOOP_TOKENS >= lm_kernels.MIN_ROWS
+        return self.engine.compiled_kernels and robots * self.loop_tokens >= lm_kernels.MIN_ROWS
+
+    def _goals(self, rows: int, dtype: torch.dtype) -> torch.Tensor:
+        """``[rows, goal_tokens, d_LM]``: the goal prefix, then g."""
+        g = self.goal[None]
+        tokens = g if self.goal_prefix is None else torch.cat([self.goal_prefix, g])
+        return tokens.to(dtype).expand(rows, -1, -1)
 
     @torch.no_grad()
     def warm_up(self, robots: int) -> None:
@@ -219,7 +240,7 @@ class LMReasoner(TensorDictModuleBase):
                   torch.zeros(robots, dtype=torch.long, device=self.engine.device))
 
     def full_forward(self, feedback: torch.Tensor, programs: list[list[int]]) -> torch.Tensor:
-        """Reference: the whole program [P ‖ T ‖ f ‖ g] per robot, without any cache.
+        """Reference: the whole program [P ‖ T ‖ f ‖ goal prefix ‖ g] per robot, uncached.
 
         Args:
             feedback: ``[R, d_LM]``.
@@ -234,8 +255,8 @@ class LMReasoner(TensorDictModuleBase):
         rows = len(programs)
         dtype = self.engine.dtype
         embeds = torch.cat([self.engine.embed(ids), feedback[:, None].to(dtype),
-                            self.goal.to(dtype).expand(rows, 1, -1)], dim=1)
-        mask = torch.cat([mask, mask.new_ones(rows, LOOP_TOKENS)], dim=-1)
+                            self._goals(rows, dtype)], dim=1)
+        mask = torch.cat([mask, mask.new_ones(rows, self.loop_tokens)], dim=-1)
         with self._attention():
             out = self.engine.decoder()(inputs_embeds=embeds, attention_mask=mask,
                                         position_ids=_positions(mask), use_cache=False)

@@ -39,6 +39,20 @@ def test_paper_scale_config_composes():
     assert len(cfg.data.classes) == 7 and cfg.data.prompts_per_class is None
 
 
+@pytest.mark.parametrize("override, message", [
+    ("train.goal_tokens=0", "train.goal_tokens=0 must be a whole number of at least 1"),
+    ("train.reader_schedule=linear", "train.reader_schedule='linear'")])
+def test_run_config_refuses_a_bad_reasoner_setting_in_one_line(override, message):
+    from compass_rl.errors import ConfigError
+    from compass_rl.modules.policy import STAGES
+    from compass_rl.runs import check_run_config
+
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc", overrides=[override])
+    with pytest.raises(ConfigError, match=re.escape(message)):
+        check_run_config(cfg, stages=STAGES)
+
+
 @pytest.mark.parametrize("group, choices", [("engine", {"tiny", "smollm2", "gemma3-270m",
                                                          "qwen3-0.6b", "qwen3-1.7b", "qwen3-4b",
                                                          "hf"}),

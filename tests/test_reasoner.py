@@ -214,6 +214,31 @@ def test_gradients_reach_goal_and_feedback_not_the_lm(tiny):
     assert set(reasoner.state_dict()) == {"goal", "z_mean", "z_std"}
 
 
+@pytest.mark.parametrize("grad", [True, False], ids=["explicit", "fused"])
+def test_more_goal_tokens_match_the_full_program_and_learn(tiny, grad, monkeypatch):
+    from compass_rl.modules import prefix_attention
+
+    monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
+    reasoner = LMReasoner(engine=tiny, goal_tokens=3)
+    # g is the paper's g of this seed; two more learned tokens sit between f and g
+    assert torch.equal(reasoner.goal, LMReasoner(engine=tiny).goal)
+    assert reasoner.goal_prefix.shape == (2, tiny.hidden_size) and reasoner.loop_tokens == 4
+    assert set(reasoner.state_dict()) == {"goal", "goal_prefix", "z_mean", "z_std"}
+    programs = _programs(tiny, 5)
+    reasoner.set_programs(programs)
+    index = torch.tensor([4, 0, 0, 2, 1, 4, 3, 3])
+    f = _feedback(tiny, index.numel())
+    with torch.set_grad_enabled(grad):
+        z = reasoner.step(f, index)
+        assert_step_matches(z, reasoner.full_forward(f, [programs[i] for i in index]),
+                            "float32")
+    # the extra tokens change what z reads
+    assert not torch.allclose(z, LMReasoner(engine=tiny).step(f, index, reasoner.prefix))
+    if grad:
+        z.square().sum().backward()
+        assert reasoner.goal_prefix.grad.abs().sum() > 0 and reasoner.goal.grad.abs().sum() > 0
+
+
 def test_goal_token_starts_on_the_token_scale(tiny):
     reasoner = LMReasoner(engine=tiny)
     assert reasoner.goal.norm().item() == pytest.approx(tiny.embedding_norm(), rel=1e-4)
@@ -286,6 +311,9 @@ def test_reasoner_bad_input(tiny):
         reasoner.set_programs([[]])
     with pytest.raises(TypeError, match="make_engine"):
         LMReasoner(engine="tiny")
+    for bad in (0, True, 1.5):
+        with pytest.raises(ValueError, match=f"goal_tokens={bad!r} is invalid"):
+            LMReasoner(engine=tiny, goal_tokens=bad)
 
 
 def test_fused_kernel_runs_only_where_robots_share_programs(tiny):

@@ -281,20 +281,26 @@ def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
                   a_max=5.0, aux_weight=1.0)
 
 
-@pytest.mark.parametrize("schedule", READER_SCHEDULES)
-def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts, schedule):
+@pytest.mark.parametrize("schedule, goal_tokens", [(s, 1) for s in READER_SCHEDULES]
+                         + [("constant", 3)])
+def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts, schedule,
+                                                                       goal_tokens):
     balanced = balance_classes(prompts[:3])  # 2 plain + 1 hold -> 2 of each
     assert sorted(p.klass for p in balanced) == ["hold", "hold", "plain", "plain"]
     programs = [tiny.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
     policy = build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
-                          engine=tiny, programs=programs, rows=rows, context="command")
-    goal = policy.reasoner.goal.detach().clone()
+                          engine=tiny, programs=programs, rows=rows, context="command",
+                          goal_tokens=goal_tokens)
+    before = [q.detach().clone() for q in policy.reasoner.parameters()]
     seen = []
     losses = pretrain_reader(policy, prompts, steps=100, lr=3e-3, batch=4, schedule=schedule,
                              on_step=seen.append)
     assert len(losses) == 100 and sum(losses[-10:]) / 10 < 0.3 * sum(losses[:5]) / 5
-    assert not torch.equal(goal, policy.reasoner.goal) and seen == list(range(1, 101))
+    # every goal token learns (g, and the goal prefix where there is one)
+    assert len(before) == min(goal_tokens, 2)
+    assert all(not torch.equal(b, q) for b, q in zip(before, policy.reasoner.parameters()))
+    assert seen == list(range(1, 101))
     with pytest.raises(ConfigError, match="train.reader_schedule='linear'"):
         pretrain_reader(policy, prompts, steps=1, lr=3e-3, schedule="linear")
 

@@ -136,6 +136,9 @@ train:
   # text whose last token's embedding f rests at: f = rest + psi(pi), and f = rest in the
   # language stage ("": 0, the paper's psi; f = 0 is a singular point of the LM's RMSNorm)
   feedback_rest: "."
+  # learned tokens after f in every reasoning step; z is read at the last, g (1: the paper's
+  # single goal token; m > 1 adds m - 1 learned positions and m - 1 tokens to each LM pass)
+  goal_tokens: 1
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256
   # reader output: 0 (regress the command) | K (softmax mix of K headings 360/K apart and
