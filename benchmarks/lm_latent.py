@@ -2,6 +2,7 @@
 
     python benchmarks/lm_latent.py                      # smollm2, N = 64, ~200-token prefixes
     python benchmarks/lm_latent.py --engine tiny --robots 8 --prefix 40
+    python benchmarks/lm_latent.py --engine gemma3-270m --goal-tokens 3
 
 Baseline: a full forward of every robot's program [P ‖ T ‖ f ‖ g] through the first ℓ
 layers (what a reasoner without a prefix cache runs at every reasoning step). Measured: the
@@ -16,6 +17,10 @@ without grouping. Every measure runs once per ``--dtypes`` entry (``engine.dtype
 one process, one table. The last lines are
 ``latent_update_speedup_vs_full_forward=<ratio>`` (in the last dtype) and
 ``latent_update_bfloat16_speedup_vs_float32=<ratio>`` (the cached update, no grad).
+``--goal-tokens m`` (m > 1) also times the update with m learned goal tokens
+(``train.goal_tokens``: m + 1 loop tokens) and ends with
+``latent_update_goal_tokens_<m>_cost_vs_1=<ratio>`` (its time over the paper's two-token
+update's, no grad, one program per robot, in the last dtype).
 """
 
 from __future__ import annotations
@@ -89,6 +94,13 @@ def measure(args, dtype: str) -> dict:
                                            for _ in range(args.robots // args.shared)])
     out["dedup_bytes"] = reasoner.encode(shared).nbytes
     out["per_robot_bytes"] = out["dedup_bytes"] * len(shared_rows) // len(shared)
+    if args.goal_tokens > 1:
+        wide = LMReasoner(engine=engine, goal_tokens=args.goal_tokens)
+        wide.set_programs(own)
+        with torch.no_grad():
+            out["goal_step"] = _best_of(lambda: wide.step(f, index), args.repeats)
+        out["goal_train"] = _best_of(
+            lambda: wide.step(f_grad, index).square().mean().backward(), args.repeats)
     return out
 
 
@@ -103,7 +115,11 @@ def main(argv=None) -> None:
     parser.add_argument("--dtypes", default=benchmark_dtypes(),
                         help=BENCHMARK_DTYPES_HELP)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--goal-tokens", type=int, default=1,
+                        help="also time the update with this many goal tokens (1: only the paper's)")
     args = parser.parse_args(argv)
+    if args.goal_tokens < 1:
+        raise SystemExit(f"--goal-tokens {args.goal_tokens}: give 1 or more")
     keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -131,6 +147,11 @@ def main(argv=None) -> None:
     row("the same, each robot gathering its program's keys (no grouping)", "gathered_step", ms,
         " ms")
     row("cached 2-token update, fwd + bwd", "train", ms, " ms")
+    m = args.goal_tokens
+    if m > 1:
+        row(f"cached {m + 1}-token update ({m} goal tokens), no grad, one program per robot",
+            "goal_step", ms, " ms")
+        row(f"cached {m + 1}-token update ({m} goal tokens), fwd + bwd", "goal_train", ms, " ms")
     row("prefix encoding (once per trace)", "prefix", ms, " ms")
     row("prefix cache, one program per robot", "own_bytes", lambda b: f"{b / mib:.1f}", " MiB",
         faster=False)
@@ -148,6 +169,8 @@ def main(argv=None) -> None:
     if len(dtypes) > 1:
         ratio = base["step"] / last["step"]
         print(f"latent_update_{dtypes[-1]}_speedup_vs_{dtypes[0]}={ratio:.2f}")
+    if m > 1:
+        print(f"latent_update_goal_tokens_{m}_cost_vs_1={last['goal_step'] / last['step']:.2f}")
 
 
 if __name__ == "__main__":
