@@ -202,3 +202,18 @@ def test_prompts_by_class_refuses_a_bad_entry_in_one_line(value, message):
     with pytest.raises(ConfigError, match=message) as err:
         run_prompts(compose_recipe(f"data.prompts_by_class={value}"))
     assert "\n" not in str(err.value)
+
+
+def test_a_checkpoints_config_rebuilds_its_goal_tokens():
+    """Flying a checkpoint builds its policy from the run's config: its goal tokens, and the
+    paper's single g for a config written before the key existed."""
+    from omegaconf import OmegaConf
+
+    from compass_rl.builders import policy_kwargs
+
+    with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc", overrides=["train.goal_tokens=3"])
+    saved = OmegaConf.to_container(cfg, resolve=True)
+    assert policy_kwargs(saved)["goal_tokens"] == 3
+    del saved["train"]["goal_tokens"]
+    assert policy_kwargs(saved)["goal_tokens"] == 1
