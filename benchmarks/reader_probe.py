@@ -19,7 +19,8 @@ Hold: the fastest estimated stop speed. Baseline: the first size. The last line 
 ``reader_probe_misread_<class>_<size>_vs_<first>=<ratio>``: the varied class's misread
 share on its test prompts at the last size against the first. ``--curve K`` also reads
 every prompt set every K steps (rows ``step K``): how the read-out of unseen commands moves
-as the fit goes on.
+as the fit goes on. A second table splits the varied class's moving test prompts by
+template (trained, then held-out), one column per run.
 """
 
 from __future__ import annotations
@@ -104,6 +105,14 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
                 **{name: score(policy, ps)["all"][0] if ps else "-"
                    for name, ps in split.items()}}
 
+    def by_template() -> dict[tuple[str, bool], str]:
+        varied = [p for p in test + extra if p.klass == args.vary and p.heading is not None]
+        groups: dict[tuple[str, bool], list] = {}
+        for p in varied:
+            groups.setdefault((template_of(p), p.heldout_template), []).append(p)
+        return {key: f"{score(policy, ps)['all'][0]} ({len(ps)})"
+                for key, ps in sorted(groups.items(), key=lambda kv: (kv[0][1], kv[0][0]))}
+
     def curve_point(step: int) -> None:
         if args.curve and step % args.curve == 0 and step < args.steps:
             print(row(f"step {step}", read_all()), flush=True)
@@ -113,7 +122,27 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
                              weight_decay=t.weight_decay, schedule=t.reader_schedule,
                              seed=recipe.seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
-    return {**read_all(), "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
+    return {**read_all(), "templates": by_template(),
+            "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
+
+
+def template_of(prompt) -> str:
+    """The template a prompt was written from (its surface as ``{s}``)."""
+    return prompt.text.replace(prompt.surface, "{s}", 1)
+
+
+def template_table(vary: str, results: dict) -> list[str]:
+    """The varied class's moving test prompts by template, one column per run: median error
+    / misread share (prompts), held-out templates last."""
+    sizes = list(results)
+    keys = list(results[sizes[0]]["templates"])
+    lines = [f"| {vary} template | held out | " + " | ".join(f"{n} prompts" for n in sizes)
+             + " |", "|---|---|" + "---|" * len(sizes)]
+    for template, held in keys:
+        lines.append(f"| {template} | {'yes' if held else 'no'} | "
+                     + " | ".join(results[n]["templates"].get((template, held), "-")
+                                  for n in sizes) + " |")
+    return lines
 
 
 def row(label, r: dict) -> str:
@@ -209,6 +238,7 @@ def main(argv=None) -> None:
             train = others + draw("train", [args.vary], n)
             r = results[n] = probe(engine, recipe, train, test, extra, args, scratch)
             print(row(str(n), r), flush=True)
+    print("\n" + "\n".join(template_table(args.vary, results)))
     print(f"peak RSS {peak_rss_gb():.1f} GB")
     first, last = (results[n]["test"][args.vary][1] for n in (sizes[0], sizes[-1]))
     print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="

@@ -228,9 +228,16 @@ def test_reader_probe_benchmark_runs_on_tiny():
     rows = [line.split(" |")[0] for line in lines if line.startswith("| step") or
             re.match(r"\| \d+ \|", line)]
     assert rows == ["| step 2", "| 4", "| step 2", "| 8"]
-    assert all(line.count("|") == lines[1].count("|") for line in lines[3:-2])
+    blank = lines.index("")
+    assert all(line.count("|") == lines[1].count("|") for line in lines[3:blank])
     assert "3 pretraining steps" in lines[0] and "14 test prompts" in lines[0]
     assert "reader hidden 24," in lines[0] and lines[-2].startswith("peak RSS")
+    # the varied class by template: trained templates, then the two held-out ones
+    by_template = lines[blank + 1:-2]
+    assert by_template[0] == "| numeric template | held out | 4 prompts | 8 prompts |"
+    held = [line.split(" | ")[1] for line in by_template[2:]]
+    assert held.count("yes") == 2 and held == sorted(held)
+    assert "| go on bearing {s} | yes |" in proc.stdout
 
 
 @pytest.mark.parametrize("item", ["train.reader_hiden=24", "train.reader_hidden=wide", "train"])
