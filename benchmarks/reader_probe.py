@@ -95,7 +95,7 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
                           reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
                           goal_tokens=t.goal_tokens, seed=recipe.seed,
                           prefix_cache_gb=args.cache_gb)
-    calibrate_reasoner(policy)
+    calibrate_reasoner(policy, train)  # z statistics from the training programs, as the recipe
     fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)
     split = {name: [p for p in extra if p.heldout_template == held]
              for name, held in (("in", False), ("held", True))}

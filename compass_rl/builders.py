@@ -139,7 +139,7 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
     if cfg.stage == "loop" and source is not None and source["stage"] == "language":
         policy.feedback.start_silent()  # continue the language stage exactly: f = 0 at first
     if cfg.stage != "oracle" and (not cfg.init_from or "reasoner.z_mean" in skipped):
-        calibrate_reasoner(policy, progress=progress)
+        calibrate_reasoner(policy, train_prompts, progress=progress)
         losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
                                  lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,
                                  schedule=cfg.train.reader_schedule, seed=cfg.seed,

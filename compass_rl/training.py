@@ -118,23 +118,34 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
 
 
 @torch.no_grad()
-def calibrate_reasoner(policy: CompassPolicy, *, chunk: int = 64, sample: int = 2048,
-                       seed: int = 0, progress: bool = False) -> None:
-    """Standardise z per dimension with the statistics of the loaded programs at f = rest:
-    every program when all are stored, else ``sample`` of them (seeded), so that a bounded
-    prefix cache is not swept through the whole corpus."""
+def calibrate_reasoner(policy: CompassPolicy, prompts: list[Prompt] | None = None, *,
+                       chunk: int = 64, sample: int = 2048, seed: int = 0,
+                       progress: bool = False) -> None:
+    """Standardise z per dimension with the statistics at f = rest of the programs of
+    ``prompts`` (the training prompts: programs loaded only to validate or test never shape
+    them; ``None``: every loaded program): all of them when every program is stored, else
+    ``sample`` of them (seeded), so that a bounded prefix cache is not swept through the
+    whole corpus."""
     reasoner = policy.reasoner
     reasoner.reset_standardisation()
-    n = reasoner.num_programs
-    picked = torch.arange(n)
+    if prompts is None:
+        picked = torch.arange(reasoner.num_programs)
+    else:
+        table, count = policy.programs.table, policy.programs.count
+        picked = torch.tensor(sorted({int(r) for p in prompts
+                                      for r in table[p.index, :int(count[p.index])]}),
+                              dtype=torch.long)
+        if not len(picked):
+            raise ValueError("calibrate_reasoner: no prompts given to take z's statistics from")
+    n = len(picked)
     if reasoner.cache.plan.budget_bytes is not None and n > sample:
-        picked = torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:sample]
+        picked = picked[torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:sample]]
     chunk = min(chunk, reasoner.cache.plan.slots)
     f = policy.rest_feedback(torch.zeros(()), (min(chunk, n),))
     raw = torch.cat([reasoner.step(f[: len(rows)], rows)
                      for rows in tqdm(picked.split(chunk), desc="calibrate z", unit="chunk",
                                       disable=not progress)])
-    if n < 2:
+    if len(picked) < 2:
         raw = torch.cat([raw, raw + 1e-3])
     reasoner.calibrate(raw)
 

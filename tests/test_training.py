@@ -27,8 +27,8 @@ from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import load_checkpoint, save_checkpoint
 from compass_rl.errors import ConfigError
-from compass_rl.training import (balance_classes, build_policy, draw_prompts, init_weights_from,
-                                 READER_SCHEDULES, pretrain_reader)
+from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
+                                 init_weights_from, READER_SCHEDULES, pretrain_reader)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"hidden": 32, "layers": 2}
@@ -303,6 +303,26 @@ def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, pro
     assert seen == list(range(1, 101))
     with pytest.raises(ConfigError, match="train.reader_schedule='linear'"):
         pretrain_reader(policy, prompts, steps=1, lr=3e-3, schedule="linear")
+
+
+def test_z_statistics_come_from_the_training_programs_alone(tiny, prompts):
+    """Programs loaded only to test on (here the last prompt's two traces) shape no
+    standardisation statistic."""
+    policy = loop_policy(tiny, prompts)
+    train, test = prompts[:-1], prompts[-1:]
+    calibrate_reasoner(policy, train)
+    f = policy.rest_feedback(torch.zeros(()), (2 * len(prompts),))
+    with torch.no_grad():
+        policy.reasoner.reset_standardisation()
+        raw = policy.reasoner.step(f, torch.arange(2 * len(prompts)))
+    policy.reasoner.calibrate(raw[: 2 * len(train)])
+    from_train = policy.reasoner.z_mean.clone()
+    calibrate_reasoner(policy, train)
+    torch.testing.assert_close(policy.reasoner.z_mean, from_train)
+    calibrate_reasoner(policy)  # every loaded program, the test prompt's included
+    assert not torch.allclose(policy.reasoner.z_mean, from_train)
+    with pytest.raises(ValueError, match="no prompts"):
+        calibrate_reasoner(policy, [])
 
 
 def loop_backbone_of_width(width):
