@@ -171,7 +171,8 @@ class TraceStore:
 
 def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
                     sampling: SamplingConfig, seed: int = 0, rose: int = 8,
-                    batch_size: int = 16, progress: bool = True) -> dict:
+                    batch_size: int = 16, mix_prompts: bool = False,
+                    progress: bool = True) -> dict:
     """Make sure ``store`` holds ``k`` traces of every prompt; sample the missing ones.
 
     Traces are sampled with the full LM, up to ``batch_size`` traces of one prompt per
@@ -181,6 +182,13 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
     after a corruption or an interruption holds exactly the traces the first run sampled,
     whatever the other prompts. A prompt's entry is written as soon as its traces are
     complete, so an interrupted run loses at most the prompt in flight.
+
+    ``mix_prompts=True`` fills each call with traces of several prompts of the same length
+    in tokens (so none is padded), for speed where prompts have few traces each (k = 1:
+    one row per call otherwise). Each trace still draws from its own seed, but its logits
+    are computed in a batch of other prompts, so an entry regenerated later may differ
+    from it wherever float rounding moves a pick, and an interruption loses the prompts of
+    the call in flight.
 
     Returns:
         Counts: ``prompts``, ``reused``, ``sampled`` (traces), ``corrupt`` (regenerated).
@@ -194,6 +202,7 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
     stats = {"prompts": len(prompts), "reused": 0, "sampled": 0, "corrupt": 0}
     have: dict[str, TraceSet] = {}
     batches: list[list[tuple[str, int]]] = []
+    by_width: dict[int, list[tuple[str, int]]] = {}  # mix_prompts: missing traces per length
     for prompt in dict.fromkeys(prompts):
         key = store.key(prompt, rose=rose, sampling=sampling, seed=seed)
         try:
@@ -205,6 +214,12 @@ def generate_traces(engine, store: TraceStore, prompts: list[str], *, k: int,
         if len(found) >= k:
             stats["reused"] += 1
         missing = [(prompt, j) for j in range(len(found), k)]
+        if mix_prompts:
+            width = len(engine.prompt_ids(prompt, rose=rose))
+            by_width.setdefault(width, []).extend(missing)
+        else:
+            batches += [missing[i:i + batch_size] for i in range(0, len(missing), batch_size)]
+    for missing in by_width.values():
         batches += [missing[i:i + batch_size] for i in range(0, len(missing), batch_size)]
     remaining = Counter(prompt for batch in batches for prompt, _ in batch)
     bar = tqdm(total=sum(remaining.values()), desc=f"traces ({engine.config.name})",
@@ -230,7 +245,7 @@ def trace_seed(seed: int, prompt: str, index: int) -> int:
     return int(_digest([seed, prompt, index])[:8], 16)
 
 
-class _RowSampler(LogitsProcessor):
+class RowSampler(LogitsProcessor):
     """Samples every row's next token with that row's own uniform draws.
 
     Each row draws its ``max_new_tokens`` uniforms up front from a generator seeded by its
@@ -238,9 +253,15 @@ class _RowSampler(LogitsProcessor):
     ``generate``'s order), picks by inverse CDF with the step's uniform, and leaves only
     that token's score finite, so greedy decoding emits it. A row's draws depend on its
     seed alone, never on the rows that share its batch.
+
+    The warpers and the CDF run on the top-k candidates alone (the rest of a vocabulary of
+    up to 262k tokens has probability zero after top-k); where a tie at the top-k boundary
+    or among the candidates would make that differ from transformers' warpers over the
+    whole vocabulary, the step runs them instead.
     """
 
     def __init__(self, sampling: SamplingConfig, seeds: list[int], device):
+        self.sampling = sampling
         self.warpers = [TemperatureLogitsWarper(sampling.temperature),
                         TopKLogitsWarper(top_k=sampling.top_k)]
         if sampling.top_p < 1.0:
@@ -251,15 +272,41 @@ class _RowSampler(LogitsProcessor):
         self.step = 0
 
     def __call__(self, input_ids: torch.LongTensor, scores: torch.FloatTensor) -> torch.FloatTensor:
+        u = self.uniforms[self.step].unsqueeze(1)
+        self.step += 1
+        picks = self.pick_among_top_k(scores, u)
+        if picks is None:
+            picks = self.pick_full(input_ids, scores, u)
+        only = torch.full_like(scores, float("-inf"))
+        return only.scatter_(1, picks, 0.0)
+
+    def pick_full(self, input_ids, scores: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """``[rows, 1]`` picks through transformers' warpers over the whole vocabulary."""
         for warper in self.warpers:
             scores = warper(input_ids, scores)
         cdf = torch.softmax(scores.double(), dim=-1).cumsum(-1)
         cdf = cdf / cdf[:, -1:]
-        u = self.uniforms[self.step].unsqueeze(1)
-        self.step += 1
-        picks = torch.searchsorted(cdf, u, right=True).clamp_(max=scores.shape[-1] - 1)
-        only = torch.full_like(scores, float("-inf"))
-        return only.scatter_(1, picks, 0.0)
+        return torch.searchsorted(cdf, u, right=True).clamp_(max=scores.shape[-1] - 1)
+
+    def pick_among_top_k(self, scores: torch.Tensor, u: torch.Tensor) -> torch.Tensor | None:
+        """:meth:`pick_full` on the top-k candidates; None where ties make them differ."""
+        k = min(self.sampling.top_k, scores.shape[-1])
+        scaled = scores / self.sampling.temperature
+        vals, idx = scaled.topk(k, dim=-1)  # descending
+        if (not torch.isfinite(vals).all() or (vals[:, 1:] == vals[:, :-1]).any()
+                or ((scaled >= vals[:, -1:]).sum(-1) != k).any()):
+            return None
+        keep = torch.ones_like(vals, dtype=torch.bool)
+        if self.sampling.top_p < 1.0:  # TopPLogitsWarper on the candidates, ascending
+            mass = vals.flip(-1).softmax(-1).cumsum(-1)
+            remove = mass <= (1 - self.sampling.top_p)
+            remove[..., -1:] = False
+            keep = ~remove.flip(-1)
+        order = idx.argsort(-1)  # the CDF runs in vocabulary order, as over the whole
+        idx, vals, keep = idx.gather(-1, order), vals.gather(-1, order), keep.gather(-1, order)
+        cdf = vals.double().masked_fill(~keep, float("-inf")).softmax(-1).cumsum(-1)
+        cdf = cdf / cdf[:, -1:]
+        return idx.gather(-1, torch.searchsorted(cdf, u, right=True).clamp_(max=k - 1))
 
 
 @torch.no_grad()
@@ -292,7 +339,7 @@ def sample_traces(engine, prompts: list[str], *, sampling: SamplingConfig,
     for row, p in enumerate(prompt_ids):
         ids[row, width - len(p):] = torch.tensor(p)
         mask[row, width - len(p):] = 1
-    sampler = _RowSampler(sampling, list(seeds), engine.device)
+    sampler = RowSampler(sampling, list(seeds), engine.device)
     out = engine.model.generate(
         input_ids=ids.to(engine.device), attention_mask=mask.to(engine.device),
         do_sample=False, temperature=None, top_p=None, top_k=None,

@@ -37,7 +37,8 @@ def main(cfg: DictConfig) -> None:
     # sampling
     stats = generate_traces(engine, store, prompts, k=int(cfg.k), sampling=sampling,
                             seed=int(cfg.seed), rose=int(cfg.rose),
-                            batch_size=int(cfg.batch_size), progress=bool(cfg.progress))
+                            batch_size=int(cfg.batch_size), mix_prompts=bool(cfg.mix_prompts),
+                            progress=bool(cfg.progress))
     print(json.dumps({**stats, "traces_dir": str(store.root), "engine": engine_config.name}))
 
 

@@ -208,6 +208,18 @@ def test_lm_latent_benchmark_runs_on_tiny():
     assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated
 
 
+def test_trace_sampling_benchmark_runs_on_tiny():
+    proc = _run(["benchmarks/trace_sampling.py", "--engine", "tiny", "--prompts", "8", "--alone",
+                 "2", "--batch", "4", "--tokens", "4"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"trace_sampling_mixed_speedup_vs_one_prompt=\d+\.\d+", lines[-1])
+    assert "| sampling step, 4 rows: on the top-k candidates |" in proc.stdout
+    bad = _run(["benchmarks/trace_sampling.py", "--engine", "tiny", "--prompts", "2", "--alone",
+                "2"])
+    assert bad.returncode != 0 and "--alone < --prompts" in bad.stderr
+
+
 def test_language_probe_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/language_probe.py", "--engine", "tiny", "--per-class", "8",
                  "--test-per-class", "2", "--ridge", "10"])

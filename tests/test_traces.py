@@ -92,6 +92,51 @@ def test_traces_do_not_depend_on_the_prompts_sharing_a_batch(tiny, tmp_path):
     assert alone == [together.get(_key(together, "stop")).token_ids[1]]
 
 
+@pytest.mark.parametrize("temperature, top_p, top_k", [(0.6, 0.95, 20), (1.0, 1.0, 5),
+                                                       (0.3, 0.5, 50), (0.6, 0.95, 1)])
+def test_sampling_on_the_top_k_candidates_picks_what_the_full_warpers_pick(temperature, top_p,
+                                                                          top_k):
+    import torch
+
+    sampler = traces_mod.RowSampler(SamplingConfig(temperature=temperature, top_p=top_p,
+                                                    top_k=top_k, max_new_tokens=1),
+                                     seeds=list(range(6)), device="cpu")
+    gen = torch.Generator().manual_seed(top_k)
+    for scale in (0.5, 2.0, 8.0):
+        scores = torch.randn(6, 50_000, generator=gen) * scale
+        for _ in range(20):
+            u = torch.rand(6, 1, generator=gen, dtype=torch.float64)
+            fast = sampler.pick_among_top_k(scores, u)
+            assert fast is not None and torch.equal(fast, sampler.pick_full(None, scores, u))
+    # ties at the top-k boundary or among the candidates: the full warpers decide
+    tied = torch.randn(6, 50_000, generator=gen)
+    tied[:, :top_k + 1] = 9.0
+    u = torch.rand(6, 1, generator=gen, dtype=torch.float64)
+    assert sampler.pick_among_top_k(tied, u) is None
+    sampler.uniforms, sampler.step = u.T, 0
+    out = sampler(None, tied)
+    assert torch.equal(out.isfinite().nonzero()[:, 1:], sampler.pick_full(None, tied, u))
+
+
+def test_mixed_prompts_share_calls_by_length_and_every_entry_is_written(tiny, store,
+                                                                       monkeypatch):
+    prompts = ["go east", "go west", "head north now", "stop", "steer to SE"]
+    widths = {p: len(tiny.prompt_ids(p)) for p in prompts}
+    calls = []
+    real = traces_mod.sample_traces
+
+    def record(engine, batch, **kwargs):
+        calls.append(batch)
+        return real(engine, batch, **kwargs)
+
+    monkeypatch.setattr(traces_mod, "sample_traces", record)
+    stats = generate_traces(tiny, store, prompts, k=1, sampling=SHORT, progress=False,
+                            batch_size=16, mix_prompts=True)
+    assert stats["sampled"] == 5 and len(calls) == len(set(widths.values())) < 5
+    assert all(len({widths[p] for p in batch}) == 1 for batch in calls)
+    assert all(len(store.get(_key(store, p))) == 1 for p in prompts)
+
+
 def test_regenerated_entry_reproduces_the_original(tiny, store):
     _generate(tiny, store, 3)
     original = store.get(_key(store, "steer to SE"))

@@ -12,9 +12,12 @@ k: 4
 seed: 0
 # multiple-choice wrapper: 8 (8-point rose + Stop) or 16 (16-point rose, zero-shot)
 rose: 8
-# traces of one prompt sampled per generate call (prompts never share one, so a
-# regenerated entry reproduces the original)
+# traces sampled per generate call, all of one prompt unless mix_prompts (so a regenerated
+# entry reproduces the original)
 batch_size: 16
+# fill each call with traces of several prompts of one length (faster where k is small; a
+# regenerated entry then reproduces the original only up to float rounding)
+mix_prompts: false
 # the store's folder; one folder per engine and wrapper version
 traces_dir: outputs/traces/${engine.name}
 # show a progress bar
