@@ -64,7 +64,8 @@ traces:
     top_p: 0.95
     # top-k cut (paper: 20)
     top_k: 20
-    # thinking length in tokens (paper: 160; 0: no thinking, the default for SmolLM2-135M, see docs/results.md)
+    # thinking length in tokens (paper: 160; 0: no thinking, the default: the embedded LMs'
+    # sampled traces make z read worse, see docs/results.md#thinking-traces)
     max_new_tokens: 0
 
 prefix_cache:
