@@ -94,7 +94,8 @@ def make_training_policy(cfg: DictConfig, *, obs_dim: int, prompts: list,
                                           OmegaConf.to_container(cfg.traces.sampling))
         programs, rows, stats = load_programs(
             engine, store, prompts, k=cfg.traces.k, sampling=sampling, seed=cfg.traces.seed,
-            rose=cfg.traces.rose, cue=cfg.traces.cue, progress=progress)
+            rose=cfg.traces.rose, cue=cfg.traces.cue,
+            mix_prompts=bool(cfg.traces.get("mix_prompts", False)), progress=progress)
         log.info(f"traces: {stats}; {len(programs)} programs")
     policy = build_policy(**policy_kwargs(OmegaConf.to_container(cfg)), obs_dim=obs_dim,
                           engine=engine, programs=programs, rows=rows,

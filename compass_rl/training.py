@@ -22,13 +22,14 @@ from compass_rl.traces import TraceStore, generate_traces, programs_for
 
 
 def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, sampling,
-                  seed: int, rose: int = 8, cue: str = "", progress: bool = False
-                  ) -> tuple[list[list[int]], dict[int, list[int]], dict]:
+                  seed: int, rose: int = 8, cue: str = "", mix_prompts: bool = False,
+                  progress: bool = False) -> tuple[list[list[int]], dict[int, list[int]], dict]:
     """Programs P ‖ T ‖ cue of ``k`` traces per prompt (sampling the missing ones).
 
     ``cue`` is fixed text the program ends with after the trace, before f and g (e.g.
     "The fleet should fly"): the reply's opening words, which make the LM's state at the
-    end of the program a prediction of the answer.
+    end of the program a prediction of the answer. ``mix_prompts``: see
+    :func:`~compass_rl.traces.generate_traces`.
 
     Returns:
         ``(distinct programs, {corpus index: program rows}, trace-generation counts)``.
@@ -36,7 +37,7 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
     texts = [p.text for p in prompts]
     cue_ids = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
     stats = generate_traces(engine, store, texts, k=k, sampling=sampling, seed=seed, rose=rose,
-                            progress=progress)
+                            mix_prompts=mix_prompts, progress=progress)
     flat, owner = [], []
     for p in prompts:
         traces = store.get(store.key(p.text, rose=rose, sampling=sampling, seed=seed))

@@ -336,8 +336,10 @@ def loop_backbone_of_width(width):
 def test_recipe_smoke_run_per_backbone(tmp_path, name):
     config = BACKBONES[name]  # the full loop, or the furthest stage an ablation trains in
     stage = "loop" if "loop" in config.stages else config.stages[-1]
+    mixed = ["traces.mix_prompts=true"] if name == "mast" else []  # traces sampled mixed
     proc = run(recipe_args(tmp_path / "run", tmp_path / "traces", f"policy={name}",
-                           f"stage={stage}", f"context={config.contexts[-1]}", "train.epochs=2"))
+                           f"stage={stage}", f"context={config.contexts[-1]}", "train.epochs=2",
+                           *mixed))
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["stage"] == stage and summary["policy"] == name
@@ -346,6 +348,7 @@ def test_recipe_smoke_run_per_backbone(tmp_path, name):
     assert (tmp_path / "run" / "training_curves.png").stat().st_size > 10_000
     hparams = next((tmp_path / "run" / "logs" / "texts").glob("hparams*")).read_text()
     assert "train.lr: 0.001" in hparams and f"policy.name: {name}" in hparams
+    assert f"traces.mix_prompts: {str(bool(mixed)).lower()}" in hparams.lower()
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert state["epoch"] == 2 and state["fingerprint"]["policy"]["name"] == name
     # fly.py flies the checkpoint on a command it never saw, thinking on the spot.

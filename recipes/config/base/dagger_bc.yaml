@@ -57,6 +57,9 @@ traces:
   rose: 8
   # fixed text the program ends with after the trace, before f and g ("": none)
   cue: The fleet should fly
+  # sample missing traces of several prompts of one length per generate call (faster at
+  # small k; a regenerated entry then matches the original only up to float rounding)
+  mix_prompts: false
   sampling:
     # softmax temperature (paper: 0.6)
     temperature: 0.6
