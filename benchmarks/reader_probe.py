@@ -40,14 +40,10 @@ from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.evaluation import MISREAD_DEG, seeded_pick
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.precision import cpu_flags, keep_freed_memory, peak_rss_gb
-from compass_rl.traces import SamplingConfig, TraceStore, generate_traces
+from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts, load_programs,
                                  pretrain_reader)
 from language_probe import BASE_CONFIG  # the recipe's settings (a sibling script)
-
-
-#: Traces sampled per generate call where ``traces.sampling.max_new_tokens`` asks for them.
-TRACE_BATCH = 64
 
 
 @torch.no_grad()
@@ -89,12 +85,9 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
     store = TraceStore(f"{scratch}/traces", engine=engine.identity)
     sampling = SamplingConfig(**OmegaConf.to_container(recipe.traces.sampling))
     # a scratch store: traces (where sampled) fill each call from several prompts
-    generate_traces(engine, store, [p.text for p in train + test + extra], k=1,
-                    sampling=sampling, seed=recipe.traces.seed, rose=recipe.traces.rose,
-                    batch_size=TRACE_BATCH, mix_prompts=True, progress=True)
     programs, rows, _ = load_programs(engine, store, train + test + extra, k=1, sampling=sampling,
                                       seed=recipe.traces.seed, rose=recipe.traces.rose,
-                                      cue=recipe.traces.cue)
+                                      cue=recipe.traces.cue, mix_prompts=True, progress=True)
     t = recipe.train
     torch.manual_seed(recipe.seed)
     policy = build_policy(stage="language", policy_name="mast", policy_settings={},

@@ -132,9 +132,8 @@ def calibrate_reasoner(policy: CompassPolicy, prompts: list[Prompt] | None = Non
     if prompts is None:
         picked = torch.arange(reasoner.num_programs)
     else:
-        table, count = policy.programs.table, policy.programs.count
-        picked = torch.tensor(sorted({int(r) for p in prompts
-                                      for r in table[p.index, :int(count[p.index])]}),
+        rows = policy.programs.rows()
+        picked = torch.tensor(sorted({r for p in prompts for r in rows[p.index]}),
                               dtype=torch.long)
         if not len(picked):
             raise ValueError("calibrate_reasoner: no prompts given to take z's statistics from")
@@ -146,7 +145,7 @@ def calibrate_reasoner(policy: CompassPolicy, prompts: list[Prompt] | None = Non
     raw = torch.cat([reasoner.step(f[: len(rows)], rows)
                      for rows in tqdm(picked.split(chunk), desc="calibrate z", unit="chunk",
                                       disable=not progress)])
-    if len(picked) < 2:
+    if n < 2:
         raw = torch.cat([raw, raw + 1e-3])
     reasoner.calibrate(raw)
 
