@@ -17,7 +17,11 @@ without grouping. Every measure runs once per ``--dtypes`` entry (``engine.dtype
 one process, one table. The last lines are
 ``latent_update_speedup_vs_full_forward=<ratio>`` (in the last dtype) and
 ``latent_update_bfloat16_speedup_vs_float32=<ratio>`` (the cached update, no grad).
-``--goal-tokens m`` (m > 1) also times the update with m learned goal tokens
+With f held at rest (the language stage, the reader's pretraining) the step keeps f's keys
+and values beside each program and runs g alone (``LMReasoner.step_at_rest``); its rows
+time that against the two-token step on the same f, and the very last line is
+``latent_update_at_rest_train_speedup_vs_two_token=<ratio>`` (forward + backward to g, in
+the last dtype). ``--goal-tokens m`` (m > 1) also times the update with m learned goal tokens
 (``train.goal_tokens``: m + 1 loop tokens) and ends with
 ``latent_update_goal_tokens_<m>_cost_vs_1=<ratio>`` (its time over the paper's two-token
 update's, no grad, one program per robot, in the last dtype).
@@ -90,6 +94,18 @@ def measure(args, dtype: str) -> dict:
         reasoner.step(f_grad, index).square().mean().backward()
 
     out["train"] = _best_of(train_step, args.repeats)
+    rest = f[0]
+    with torch.no_grad():
+        reasoner.cache.forget_rest()
+        first = _best_of(lambda: reasoner.step_at_rest(rest, index), 1)  # keeps f's keys
+        out["rest_step"] = _best_of(lambda: reasoner.step_at_rest(rest, index), args.repeats)
+        out["rest_keep"] = max(first - out["rest_step"], 0.0)
+        out["rest_err"] = float((reasoner.step_at_rest(rest, index)
+                                 - reasoner.step(rest.expand_as(f), index)).abs().max())
+    out["rest_train_pair"] = _best_of(
+        lambda: reasoner.step(rest.expand_as(f), index).square().mean().backward(), args.repeats)
+    out["rest_train"] = _best_of(
+        lambda: reasoner.step_at_rest(rest, index).square().mean().backward(), args.repeats)
     shared, shared_rows = unique_programs([p for p in programs(args.shared)
                                            for _ in range(args.robots // args.shared)])
     out["dedup_bytes"] = reasoner.encode(shared).nbytes
@@ -147,6 +163,10 @@ def main(argv=None) -> None:
     row("the same, each robot gathering its program's keys (no grouping)", "gathered_step", ms,
         " ms")
     row("cached 2-token update, fwd + bwd", "train", ms, " ms")
+    row("f at rest: 2-token update, fwd + bwd to g", "rest_train_pair", ms, " ms")
+    row("f at rest, its keys kept: g alone, fwd + bwd to g", "rest_train", ms, " ms")
+    row("f at rest, its keys kept: g alone, no grad", "rest_step", ms, " ms")
+    row("keeping f's keys and values at rest (once per program)", "rest_keep", ms, " ms")
     m = args.goal_tokens
     if m > 1:
         row(f"cached {m + 1}-token update ({m} goal tokens), no grad, one program per robot",
@@ -164,6 +184,11 @@ def main(argv=None) -> None:
     print("| cached update vs full forward | " + " | ".join(speedups) + " | - |")
     print("| max abs difference cached vs full | "
           + " | ".join(f"{runs[d]['err']:.2e}" for d in dtypes) + " | - |")
+    print("| max abs difference at rest: f kept vs 2-token | "
+          + " | ".join(f"{runs[d]['rest_err']:.2e}" for d in dtypes) + " | - |")
+    print("| f at rest, training: f kept vs 2-token | " + " | ".join(
+        f"{runs[d]['rest_train_pair'] / runs[d]['rest_train']:.2f}× faster" for d in dtypes)
+          + " | - |")
     last = runs[dtypes[-1]]
     print(f"latent_update_speedup_vs_full_forward={last['full'] / last['step']:.1f}")
     if len(dtypes) > 1:
@@ -171,6 +196,8 @@ def main(argv=None) -> None:
         print(f"latent_update_{dtypes[-1]}_speedup_vs_{dtypes[0]}={ratio:.2f}")
     if m > 1:
         print(f"latent_update_goal_tokens_{m}_cost_vs_1={last['goal_step'] / last['step']:.2f}")
+    print(f"latent_update_at_rest_train_speedup_vs_two_token="
+          f"{last['rest_train_pair'] / last['rest_train']:.2f}")
 
 
 if __name__ == "__main__":

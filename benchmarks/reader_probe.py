@@ -50,8 +50,7 @@ from language_probe import BASE_CONFIG  # the recipe's settings (a sibling scrip
 def read_commands(policy, prompts) -> tuple[np.ndarray, np.ndarray]:
     """The reader's heading [deg] and speed [m/s] of each prompt's first program, f = rest."""
     rows = torch.tensor([int(policy.programs.table[p.index, 0]) for p in prompts])
-    est = torch.cat([policy.reader(policy.reasoner.step(
-        policy.rest_feedback(torch.zeros(()), (len(chunk),)), chunk)) for chunk in rows.split(64)])
+    est = torch.cat([policy.reader(policy.z_at_rest(chunk)) for chunk in rows.split(64)])
     return (velocity_to_heading(est[:, :2]).numpy(),
             (est[:, 2] * CRUISE_SPEED).numpy())
 

@@ -159,7 +159,6 @@ def command_spread(policy, prompt_indices: list[int]) -> float:
     which z tells commands apart, to set :func:`feedback_sensitivity`'s ``dz_feedback``
     against."""
     index = torch.tensor(prompt_indices).reshape(1, -1)
-    z = policy.reasoner.step(policy.rest_feedback(policy.feedback.rest, index.shape),
-                             policy.programs.lookup(index))[0].float()
+    z = policy.z_at_rest(policy.programs.lookup(index))[0].float()
     d = torch.cdist(z, z)
     return _median(d[~torch.eye(len(prompt_indices), dtype=torch.bool)])

@@ -137,8 +137,7 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
     rows = torch.cat([policy.programs.table[p.index, :int(policy.programs.count[p.index])]
                       for p in balance_classes(prompts)])  # every class as often
     with torch.no_grad():
-        z = torch.cat([policy.reasoner.step(policy.rest_feedback(torch.zeros(()), (len(r),)), r)
-                       for r in rows.split(64)])
+        z = torch.cat([policy.z_at_rest(r) for r in rows.split(64)])
     student, losses = distil_reader(reader.cpu(), z.cpu(), student_hidden=student_hidden,
                                     steps=steps, noise=noise, seed=seed)
     encoder = policy.backbone.encoder

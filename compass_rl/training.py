@@ -141,8 +141,7 @@ def calibrate_reasoner(policy: CompassPolicy, prompts: list[Prompt] | None = Non
     if reasoner.cache.plan.budget_bytes is not None and n > sample:
         picked = picked[torch.randperm(n, generator=torch.Generator().manual_seed(seed))[:sample]]
     chunk = min(chunk, reasoner.cache.plan.slots)
-    f = policy.rest_feedback(torch.zeros(()), (min(chunk, n),))
-    raw = torch.cat([reasoner.step(f[: len(rows)], rows)
+    raw = torch.cat([policy.z_at_rest(rows)
                      for rows in tqdm(picked.split(chunk), desc="calibrate z", unit="chunk",
                                       disable=not progress)])
     if n < 2:
@@ -204,11 +203,10 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
               if schedule == "cosine" else None)
     gen = torch.Generator().manual_seed(seed)
     batch = min(batch, len(rows))
-    rest = policy.rest_feedback(torch.zeros(()), (batch,))
     losses = []
     for _ in tqdm(range(steps), desc="pretrain reader", unit="step", disable=not progress):
         pick = torch.randint(len(rows), (batch,), generator=gen)
-        z = policy.reasoner.step(rest, rows_t[pick])
+        z = policy.z_at_rest(rows_t[pick])
         loss = (policy.reader(z) - target[pick]).square().sum(-1).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()

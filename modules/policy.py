@@ -247,10 +247,18 @@ class CompassPolicy(TensorDictModuleBase):
     def rest_feedback(self, like: torch.Tensor, shape) -> torch.Tensor:
         """``[*shape, d_LM]`` feedback of robots that have none (an episode's first step, the
         language stage): ψ's rest token (see :class:`FeedbackAdapter`), or 0 without ψ."""
-        d = self.reasoner.embedding_dim
+        return self.rest_token.to(like.dtype).expand(*shape, self.reasoner.embedding_dim).clone()
+
+    @property
+    def rest_token(self) -> torch.Tensor:
+        """``[d_LM]`` f at rest: ψ's rest token, or 0 without ψ."""
         if self.feedback is None:
-            return like.new_zeros(*shape, d)
-        return self.feedback.rest.to(like.dtype).expand(*shape, d).clone()
+            return torch.zeros(self.reasoner.embedding_dim, device=self.reasoner.engine.device)
+        return self.feedback.rest
+
+    def z_at_rest(self, rows: torch.Tensor) -> torch.Tensor:
+        """z of robots reading programs ``rows`` with f at rest (the language stage)."""
+        return self.reasoner.step_at_rest(self.rest_token, rows)
 
     @property
     def z_changes(self) -> bool:
@@ -280,8 +288,7 @@ class CompassPolicy(TensorDictModuleBase):
         if self.stage != "language":
             return self.reasoner.step(feedback, rows)
         distinct, inverse = torch.unique(rows, return_inverse=True)
-        z = self.reasoner.step(self.rest_feedback(feedback, (distinct.numel(),)), distinct)
-        return z[inverse]
+        return self.z_at_rest(distinct)[inverse]
 
     def context(self, td: TensorDictBase, z: torch.Tensor | None) -> torch.Tensor:
         if self.stage == "oracle":

@@ -55,6 +55,11 @@ class PrefixGroups:
         every_program: ``programs`` is ``0 .. U-1``, so the stored rows are read in place.
         in_place: robot ``r`` sits at slot ``r`` and no slot is padding, so queries need no
             copy into the group layout.
+        tail_keys: per layer ``[U, kv_heads, 1, head_dim]``: one more stored token after
+            each program (a held feedback token), or None.
+        tail_values: per layer, as ``tail_keys``.
+        captured: when a list, each layer appends the loop tokens' rotated keys and values
+            ``[R, kv_heads, Q, head_dim]`` to it (how a held token's are computed to keep).
     """
 
     keys: list[torch.Tensor]
@@ -66,11 +71,17 @@ class PrefixGroups:
     lengths: torch.Tensor
     every_program: bool = False
     in_place: bool = False
+    tail_keys: list[torch.Tensor] | None = None
+    tail_values: list[torch.Tensor] | None = None
+    captured: list | None = None
     _masks: dict = field(default_factory=dict, repr=False)
 
     @classmethod
-    def build(cls, *, keys, values, mask, lengths, index: torch.Tensor) -> "PrefixGroups":
-        """Group robots reading programs ``index`` ``[R]`` of a cache of ``mask`` ``[U, T]``."""
+    def build(cls, *, keys, values, mask, lengths, index: torch.Tensor,
+              tail: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None,
+              capture: bool = False) -> "PrefixGroups":
+        """Group robots reading programs ``index`` ``[R]`` of a cache of ``mask`` ``[U, T]``;
+        ``tail``: (keys, values) of one more token after every program, read as its last."""
         programs, inverse, counts = torch.unique(index, return_inverse=True, return_counts=True)
         rows, width = index.numel(), int(counts.max())
         if programs.numel() * width > MAX_PADDING * rows:
@@ -85,9 +96,15 @@ class PrefixGroups:
             programs, torch.arange(mask.shape[0], device=programs.device))
         in_place = programs.numel() * width == rows and torch.equal(
             slots, torch.arange(rows, device=slots.device))
+        key_mask, lengths = mask[programs].bool(), lengths[programs]
+        if tail is not None:
+            key_mask = torch.cat([key_mask, key_mask.new_ones(key_mask.shape[0], 1)], dim=-1)
+            lengths = lengths + 1
         return cls(keys=keys, values=values, programs=programs, slots=slots, width=width,
-                   key_mask=mask[programs].bool(), lengths=lengths[programs],
-                   every_program=every, in_place=in_place)
+                   key_mask=key_mask, lengths=lengths, every_program=every, in_place=in_place,
+                   tail_keys=None if tail is None else tail[0],
+                   tail_values=None if tail is None else tail[1],
+                   captured=[] if capture else None)
 
     def attend(self, layer: int, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
                *, scaling: float, sliding_window: int | None = None) -> torch.Tensor:
@@ -102,9 +119,14 @@ class PrefixGroups:
         kv = key.shape[1]
         gq = H // kv * Q  # query rows per key/value head and robot
         G, W = self.programs.numel(), self.width
+        if self.captured is not None:
+            self.captured.append((key, value))
         K, V = self.keys[layer], self.values[layer]
         if not self.every_program:  # else group k reads program k: no copy
             K, V = K.index_select(0, self.programs), V.index_select(0, self.programs)
+        if self.tail_keys is not None:
+            K = torch.cat([K, self.tail_keys[layer].index_select(0, self.programs)], dim=-2)
+            V = torch.cat([V, self.tail_values[layer].index_select(0, self.programs)], dim=-2)
         K, V = K.to(query.dtype), V.to(query.dtype)
         T = K.shape[-2]
         if self._fused_pays(query, key, value, T):

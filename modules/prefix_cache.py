@@ -159,6 +159,12 @@ class ProgramCache:
         self.encoded = 0
         self._slot_table = torch.full((len(programs),), -1, dtype=torch.long,
                                       device=probe.mask.device)
+        #: per layer ``[slots, kv_heads, 1, head_dim]``: keys and values of a held feedback
+        #: token after each slot's program (:meth:`LMReasoner.step_at_rest`), valid where
+        #: :attr:`rest_ready`; None until first kept
+        self.rest_keys: list[torch.Tensor] | None = None
+        self.rest_values: list[torch.Tensor] | None = None
+        self.rest_ready = torch.zeros(slots, dtype=torch.bool, device=probe.mask.device)
         if budget_bytes is None:  # program p in slot p (free slots are taken from 0 up)
             self._load(torch.arange(len(programs), device=probe.mask.device), progress=progress)
 
@@ -176,6 +182,22 @@ class ProgramCache:
         if self.plan.budget_bytes is None:  # every program holds its own slot: slot p is p
             return index
         return self._load(index)
+
+    def forget_rest(self) -> None:
+        """Drop the kept keys and values of the held feedback token (it changed)."""
+        self.rest_ready.zero_()
+
+    def keep_rest(self, slots: torch.Tensor, keys: list[torch.Tensor],
+                  values: list[torch.Tensor]) -> None:
+        """Keep the held feedback token's keys and values ``[len(slots), kv, 1, D]`` per
+        layer after the programs in ``slots``."""
+        if self.rest_keys is None:
+            self.rest_keys = [k.new_zeros(self.plan.slots, *k.shape[1:]) for k in keys]
+            self.rest_values = [v.new_zeros(self.plan.slots, *v.shape[1:]) for v in values]
+        for store, new in ((self.rest_keys, keys), (self.rest_values, values)):
+            for layer, t in enumerate(new):
+                store[layer][slots] = t
+        self.rest_ready[slots] = True
 
     def extended(self, programs: list[list[int]]) -> "ProgramCache":
         """A cache of ``programs`` (every one resident, no budget) that copies the keys and
@@ -230,6 +252,7 @@ class ProgramCache:
             self.pool.mask[slot].zero_()
             self.pool.mask[slot, self.width - enc.mask.shape[-1]:] = enc.mask[row]
             self.pool.lengths[slot] = enc.lengths[row]
+            self.rest_ready[slot] = False
             self._slot_of[p] = slot
             self._slot_table[p] = slot
         self.encoded += len(ids)

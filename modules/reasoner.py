@@ -104,6 +104,8 @@ class LMReasoner(TensorDictModuleBase):
         self.register_buffer("z_std", torch.ones(d, device=engine.device))
         #: the stored programs (:meth:`set_programs`)
         self.cache: ProgramCache | None = None
+        # the f whose keys and values the cache keeps (:meth:`step_at_rest`)
+        self._rest: torch.Tensor | None = None
         # Grouped-query attention inside SDPA instead of repeating K/V per query head: the
         # loop step is bound by K/V memory traffic, and on CPU this saves ~40% of it.
         self.sdpa_gqa = engine.device.type == "cpu"
@@ -188,18 +190,12 @@ class LMReasoner(TensorDictModuleBase):
         Returns:
             ``[*, d_LM]`` standardised reasoning states (float32).
         """
-        if prefix is None and self.cache is None:
-            raise RuntimeError("the reasoner has no programs: call set_programs(...) first")
         lead = index.shape
         if feedback.shape != (*lead, self.embedding_dim):
             raise ValueError(f"feedback has shape {tuple(feedback.shape)}, expected "
                              f"{(*lead, self.embedding_dim)} (d_LM of engine "
                              f"{self.engine.config.name!r})")
-        count = self.num_programs if prefix is None else len(prefix)
-        flat = index.reshape(-1).to(self.engine.device)
-        if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= count):
-            raise IndexError(f"program_index must lie in [0, {count}): the reasoner holds "
-                             f"{count} programs")
+        flat = self._checked_rows(index, prefix)
         rows = flat.numel()
         if rows == 0:
             return feedback.new_zeros(*lead, self.embedding_dim, dtype=torch.float32)
@@ -208,20 +204,95 @@ class LMReasoner(TensorDictModuleBase):
         groups = PrefixGroups.build(keys=prefix.keys, values=prefix.values, mask=prefix.mask,
                                     lengths=prefix.lengths, index=flat)
         dtype = self.engine.dtype
-        f = feedback.reshape(rows, 1, -1).to(dtype)
-        positions = (prefix.lengths[flat][:, None]
-                     + torch.arange(self.loop_tokens, device=flat.device))
-        with lm_kernels.active(self._compiles(rows)):
-            out = self.engine.decoder()(inputs_embeds=torch.cat([f, self._goals(rows, dtype)],
-                                                                dim=1),
-                                        position_ids=positions, use_cache=False,
-                                        compass_prefix=groups)
-        z = out.last_hidden_state[:, -1].float()
-        return self._standardise(z).reshape(*lead, -1)
+        tokens = torch.cat([feedback.reshape(rows, 1, -1).to(dtype), self._goals(rows, dtype)],
+                           dim=1)
+        positions = prefix.lengths[flat][:, None] + torch.arange(self.loop_tokens,
+                                                                 device=flat.device)
+        return self._run(tokens, positions, groups).reshape(*lead, -1)
 
-    def _compiles(self, robots: int) -> bool:
-        """Whether a step of ``robots`` robots runs the compiled LM blocks."""
-        return self.engine.compiled_kernels and robots * self.loop_tokens >= lm_kernels.MIN_ROWS
+    def step_at_rest(self, rest: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+        """:meth:`step` with every robot's f held at ``rest`` (``[d_LM]``; the language
+        stage, the reader's pretraining, z's statistics).
+
+        f then depends on the program alone, and so do its keys and values at every layer:
+        they are computed once per stored program (without gradients: nothing learned
+        reaches f) and kept beside its prefix, and a step runs only the goal tokens through
+        the LM, about half the work of :meth:`step` forward and backward. The states equal
+        :meth:`step`'s on ``rest`` to float rounding; gradients reach g and the goal prefix
+        as there. The kept keys are recomputed for a new ``rest`` and for a program
+        encoded again after eviction.
+
+        Args:
+            rest: ``[d_LM]`` the feedback token every robot holds.
+            index: ``[*]`` program each robot reads.
+
+        Returns:
+            ``[*, d_LM]`` standardised reasoning states (float32).
+        """
+        if rest.shape != (self.embedding_dim,):
+            raise ValueError(f"rest has shape {tuple(rest.shape)}, expected "
+                             f"({self.embedding_dim},): one feedback token for every robot")
+        lead = index.shape
+        flat = self._checked_rows(index, None)
+        rows = flat.numel()
+        if rows == 0:
+            return rest.new_zeros(*lead, self.embedding_dim, dtype=torch.float32)
+        slots = self.cache.slots(flat)
+        self._keep_rest(rest.detach(), slots)
+        pool = self.cache.pool
+        groups = PrefixGroups.build(keys=pool.keys, values=pool.values, mask=pool.mask,
+                                    lengths=pool.lengths, index=slots,
+                                    tail=(self.cache.rest_keys, self.cache.rest_values))
+        positions = (pool.lengths[slots][:, None] + 1
+                     + torch.arange(self.loop_tokens - 1, device=slots.device))
+        z = self._run(self._goals(rows, self.engine.dtype), positions, groups)
+        return z.reshape(*lead, -1)
+
+    def _checked_rows(self, index: torch.Tensor, prefix: PrefixCache | None) -> torch.Tensor:
+        """``index`` flattened onto the engine's device, refused unless every entry names a
+        program of ``prefix`` (default: the loaded programs)."""
+        if prefix is None and self.cache is None:
+            raise RuntimeError("the reasoner has no programs: call set_programs(...) first")
+        count = self.num_programs if prefix is None else len(prefix)
+        flat = index.reshape(-1).to(self.engine.device)
+        if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= count):
+            raise IndexError(f"program_index must lie in [0, {count}): the reasoner holds "
+                             f"{count} programs")
+        return flat
+
+    def _run(self, tokens: torch.Tensor, positions: torch.Tensor,
+             groups: PrefixGroups) -> torch.Tensor:
+        """Standardised z at the last of ``tokens`` ``[R, Q, d_LM]`` after the first ℓ
+        layers, their attention reading ``groups``."""
+        with lm_kernels.active(self._compiles(tokens.shape[0] * tokens.shape[1])):
+            out = self.engine.decoder()(inputs_embeds=tokens, position_ids=positions,
+                                        use_cache=False, compass_prefix=groups)
+        return self._standardise(out.last_hidden_state[:, -1].float())
+
+    @torch.no_grad()
+    def _keep_rest(self, rest: torch.Tensor, slots: torch.Tensor) -> None:
+        """Compute and keep the keys and values of f = ``rest`` after the programs in
+        ``slots`` that have none for this ``rest`` yet."""
+        cache = self.cache
+        if self._rest is None or not torch.equal(self._rest, rest):
+            cache.forget_rest()
+            self._rest = rest.clone()
+        wanted = torch.unique(slots)
+        need = wanted[~cache.rest_ready[wanted]]
+        if not need.numel():
+            return
+        pool = cache.pool
+        groups = PrefixGroups.build(keys=pool.keys, values=pool.values, mask=pool.mask,
+                                    lengths=pool.lengths, index=need, capture=True)
+        f = rest.to(self.engine.dtype).expand(need.numel(), 1, -1)
+        with lm_kernels.active(False):
+            self.engine.decoder()(inputs_embeds=f, position_ids=pool.lengths[need][:, None],
+                                  use_cache=False, compass_prefix=groups)
+        cache.keep_rest(need, [k for k, _ in groups.captured], [v for _, v in groups.captured])
+
+    def _compiles(self, token_rows: int) -> bool:
+        """Whether a step of ``token_rows`` token rows runs the compiled LM blocks."""
+        return self.engine.compiled_kernels and token_rows >= lm_kernels.MIN_ROWS
 
     def _goals(self, rows: int, dtype: torch.dtype) -> torch.Tensor:
         """``[rows, goal_tokens, d_LM]``: the goal prefix, then g."""
@@ -234,7 +305,7 @@ class LMReasoner(TensorDictModuleBase):
         """Build the compiled blocks (``engine.kernels``) of a step of ``robots`` robots now,
         by one discarded step on program 0, so that a flight timed against the wall clock
         does not compile in its first reasoning step. A no-op where that step runs eager."""
-        if self.cache is None or not self._compiles(robots):
+        if self.cache is None or not self._compiles(robots * self.loop_tokens):
             return
         self.step(torch.zeros(robots, self.embedding_dim, device=self.engine.device),
                   torch.zeros(robots, dtype=torch.long, device=self.engine.device))

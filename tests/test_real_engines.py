@@ -74,6 +74,11 @@ def test_real_traces_feed_the_reasoner_and_the_cache_matches_the_full_program(re
     z.square().mean().backward()
     assert reasoner.goal.grad.abs().sum() > 0 and f.grad.abs().sum() > 0
     assert all(p.grad is None for p in real.model.parameters())
+    # f held at rest: its keys kept per program, g alone through the LM
+    rest = f[0].detach()
+    kept = reasoner.step_at_rest(rest, index)
+    reference = reasoner.full_forward(rest.expand(len(index), -1), [unique[i] for i in index])
+    assert (kept - reference).abs().max().item() < 1e-4 * reference.abs().max().item()
 
 
 @native_bf16_only

@@ -30,6 +30,15 @@ def tiny():
     return tiny_engine()
 
 
+def _sliding(engine, window=8):
+    engine.model.config.sliding_window = window
+    engine.model.config.layer_types = ["sliding_attention"] * engine.num_layers
+    engine.model.model.has_sliding_layers = True
+    for layer in engine.model.model.layers:
+        layer.self_attn.sliding_window = window
+    return engine
+
+
 def assert_step_matches(z, reference, dtype):
     """The cached step equals the full program: to 1e-4 in float32, to the bf16 tolerance."""
     if dtype == "float32":
@@ -110,12 +119,7 @@ def test_grouped_and_gathered_layouts_agree(tiny):
 def test_sliding_window_engines_match_the_full_program():
     # Gemma-style models pass a sliding window to attention: prefix keys further back than
     # the window are masked in the cached step exactly as in the full program.
-    engine = tiny_engine()
-    engine.model.config.sliding_window = 8
-    engine.model.config.layer_types = ["sliding_attention"] * engine.num_layers
-    engine.model.model.has_sliding_layers = True
-    for layer in engine.model.model.layers:
-        layer.self_attn.sliding_window = 8
+    engine = _sliding(tiny_engine())
     reasoner = LMReasoner(engine=engine)
     programs = _programs(engine, 3)
     reasoner.set_programs(programs)
@@ -334,3 +338,59 @@ def test_fused_kernel_runs_only_where_robots_share_programs(tiny):
     shared = torch.zeros(T, dtype=torch.long)  # T robots on one program: T <= 2 T rows
     assert pays(shared) and not pays(shared, grad=True)
     assert not pays(torch.arange(4))  # a program per robot
+
+
+
+@pytest.mark.parametrize("goal_tokens", [1, 3])
+@pytest.mark.parametrize("grad", [True, False], ids=["explicit", "fused"])
+@pytest.mark.parametrize("layout", ["own", "mixed", "sliding"])
+def test_step_at_rest_equals_the_two_token_step_and_the_full_program(goal_tokens, grad, layout,
+                                                                     monkeypatch):
+    # f's keys and values are kept per program and only the goal tokens run: the same z
+    # as running f with them, and the same gradient to g
+    from compass_rl.modules import prefix_attention
+
+    monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
+    engine = _sliding(tiny_engine()) if layout == "sliding" else tiny_engine()
+    reasoner = LMReasoner(engine=engine, goal_tokens=goal_tokens)
+    programs = _programs(engine, 5)
+    reasoner.set_programs(programs)
+    index = torch.arange(5) if layout != "mixed" else torch.tensor([[4, 0, 0, 2], [1, 4, 3, 3]])
+    rest = _feedback(engine, 1)[0]
+    with torch.set_grad_enabled(grad):
+        kept = reasoner.step_at_rest(rest, index)
+        pair = reasoner.step(rest.expand(*index.shape, -1), index)
+    assert kept.shape == (*index.shape, engine.hidden_size)
+    torch.testing.assert_close(kept, pair, atol=1e-5, rtol=1e-5)
+    full = reasoner.full_forward(rest.expand(index.numel(), -1),
+                                 [programs[i] for i in index.reshape(-1)])
+    torch.testing.assert_close(kept.reshape(-1, engine.hidden_size), full, atol=1e-4, rtol=1e-4)
+    if grad:
+        params = [p for p in (reasoner.goal, reasoner.goal_prefix) if p is not None]
+        g_kept = torch.autograd.grad(kept.square().sum(), params)
+        g_pair = torch.autograd.grad(pair.square().sum(), params)
+        for a, b in zip(g_kept, g_pair):
+            assert (a - b).abs().max() <= 1e-3 * b.abs().max()
+
+
+def test_step_at_rest_keeps_f_until_rest_or_the_program_changes(tiny):
+    # the kept keys belong to one rest token and one stored program: a new rest recomputes
+    # them, and so does a program that was evicted and encoded again into the slot
+    programs = _programs(tiny, 6)
+    reasoner = LMReasoner(engine=tiny)
+    probe = LMReasoner(engine=tiny)
+    probe.set_programs(programs[:1])
+    slot = probe.prefix.nbytes * max(len(p) for p in programs) // len(programs[0])
+    reasoner.set_programs(programs, budget_bytes=2 * slot + slot // 2)  # two slots
+    rest, other = _feedback(tiny, 2)
+    for read, f in (([0, 1], rest), ([0, 1], other), ([2, 3], other), ([0], other),
+                    ([0, 1], rest)):
+        index = torch.tensor(read)
+        kept = reasoner.step_at_rest(f, index)
+        pair = reasoner.step(f.expand(len(read), -1), index)
+        torch.testing.assert_close(kept, pair, atol=1e-5, rtol=1e-5)
+    assert reasoner.cache.encoded > 4  # slots were refilled along the way
+    with pytest.raises(ValueError, match="one feedback token"):
+        reasoner.step_at_rest(torch.zeros(3, tiny.hidden_size), torch.arange(3))
+    with pytest.raises(IndexError, match="program_index"):
+        reasoner.step_at_rest(rest, torch.tensor([6]))

@@ -201,9 +201,10 @@ def test_lm_latent_benchmark_runs_on_tiny():
                  "--goal-tokens", "3"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
-    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-3])
-    assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-2])
-    assert re.fullmatch(r"latent_update_goal_tokens_3_cost_vs_1=\d+\.\d+", lines[-1])
+    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-4])
+    assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-3])
+    assert re.fullmatch(r"latent_update_goal_tokens_3_cost_vs_1=\d+\.\d+", lines[-2])
+    assert re.fullmatch(r"latent_update_at_rest_train_speedup_vs_two_token=\d+\.\d+", lines[-1])
     assert "cached 4-token update (3 goal tokens), fwd + bwd" in proc.stdout
     assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated
 
