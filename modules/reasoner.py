@@ -8,6 +8,8 @@ input embeddings: f and g (the paper), or f, ``goal_tokens - 1`` further learned
 their attention reads the stored tensors, which are never modified
 (:mod:`compass_rl.modules.prefix_attention`). Because of causal masking no language token
 attends to a loop token, so the cached step equals a full forward of the whole program.
+With f held at rest, f's keys and values depend on the program alone; they are kept beside
+it and only the goal tokens run (:meth:`LMReasoner.step_at_rest`).
 """
 
 from __future__ import annotations
