@@ -30,6 +30,8 @@ from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
 
 #: f and g: the paper's loop tokens (``goal_tokens=1``).
 LOOP_TOKENS = 2
+#: programs per pass when the keys and values of f at rest are computed to keep
+REST_CHUNK = 64
 
 
 def unique_programs(programs: list[list[int]]) -> tuple[list[list[int]], torch.Tensor]:
@@ -276,21 +278,26 @@ class LMReasoner(TensorDictModuleBase):
         """Compute and keep the keys and values of f = ``rest`` after the programs in
         ``slots`` that have none for this ``rest`` yet."""
         cache = self.cache
-        if self._rest is None or not torch.equal(self._rest, rest):
+        if (self._rest is None or self._rest.device != rest.device
+                or not torch.equal(self._rest, rest)):
             cache.forget_rest()
             self._rest = rest.clone()
-        wanted = torch.unique(slots)
-        need = wanted[~cache.rest_ready[wanted]]
-        if not need.numel():
-            return
         pool = cache.pool
-        groups = PrefixGroups.build(keys=pool.keys, values=pool.values, mask=pool.mask,
-                                    lengths=pool.lengths, index=need, capture=True)
-        f = rest.to(self.engine.dtype).expand(need.numel(), 1, -1)
-        with lm_kernels.active(False):
-            self.engine.decoder()(inputs_embeds=f, position_ids=pool.lengths[need][:, None],
-                                  use_cache=False, compass_prefix=groups)
-        cache.keep_rest(need, [k for k, _ in groups.captured], [v for _, v in groups.captured])
+        # Every stored program at once, in fixed chunks, where none is ever evicted: a
+        # program's kept keys then never depend on which step first read it (a resumed run
+        # equals an uninterrupted one bit for bit); a bounded cache keeps those it reads.
+        wanted = (torch.arange(len(pool), device=slots.device)
+                  if cache.plan.budget_bytes is None else torch.unique(slots))
+        need = wanted[~cache.rest_ready[wanted]]
+        for chunk in need.split(REST_CHUNK) if need.numel() else ():
+            groups = PrefixGroups.build(keys=pool.keys, values=pool.values, mask=pool.mask,
+                                        lengths=pool.lengths, index=chunk, capture=True)
+            f = rest.to(self.engine.dtype).expand(chunk.numel(), 1, -1)
+            with lm_kernels.active(False):
+                self.engine.decoder()(inputs_embeds=f, position_ids=pool.lengths[chunk][:, None],
+                                      use_cache=False, compass_prefix=groups)
+            cache.keep_rest(chunk, [k for k, _ in groups.captured],
+                            [v for _, v in groups.captured])
 
     def _compiles(self, token_rows: int) -> bool:
         """Whether a step of ``token_rows`` token rows runs the compiled LM blocks."""

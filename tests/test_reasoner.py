@@ -394,3 +394,17 @@ def test_step_at_rest_keeps_f_until_rest_or_the_program_changes(tiny):
         reasoner.step_at_rest(torch.zeros(3, tiny.hidden_size), torch.arange(3))
     with pytest.raises(IndexError, match="program_index"):
         reasoner.step_at_rest(rest, torch.tensor([6]))
+
+
+def test_kept_rest_keys_do_not_depend_on_which_step_reads_a_program_first(tiny):
+    # every stored program's f is kept in fixed chunks at the first step at rest, so a run
+    # resumed mid-way (reading programs in another order) computes the same z bit for bit
+    programs = _programs(tiny, 9)
+    rest = _feedback(tiny, 1)[0]
+    first, second = LMReasoner(engine=tiny), LMReasoner(engine=tiny)
+    first.set_programs(programs)
+    second.set_programs(programs)
+    first.step_at_rest(rest, torch.tensor([7]))
+    index = torch.arange(9)
+    assert torch.equal(first.step_at_rest(rest, index), second.step_at_rest(rest, index))
+    assert bool(second.cache.rest_ready.all())
