@@ -275,8 +275,9 @@ class LMReasoner(TensorDictModuleBase):
 
     @torch.no_grad()
     def _keep_rest(self, rest: torch.Tensor, slots: torch.Tensor) -> None:
-        """Compute and keep the keys and values of f = ``rest`` after the programs in
-        ``slots`` that have none for this ``rest`` yet."""
+        """Compute and keep the keys and values of f = ``rest`` that are missing for this
+        ``rest``: after every stored program without a cache budget, else after those in
+        ``slots``."""
         cache = self.cache
         if (self._rest is None or self._rest.device != rest.device
                 or not torch.equal(self._rest, rest)):
