@@ -77,8 +77,10 @@ class MemoryPlan:
         programs: distinct programs.
         tokens: the longest program (every slot is that wide).
         layers: layers whose keys and values are stored (ℓ).
-        slot_bytes: bytes of one slot (keys and values of every layer).
-        budget_bytes: the byte budget (None: no bound).
+        slot_bytes: bytes of one slot's program (keys and values of every layer).
+        rest_bytes: bytes of the held feedback token kept beside each slot's program (one
+            token per layer, :meth:`LMReasoner.step_at_rest`).
+        budget_bytes: the byte budget (None: no bound); it holds a slot and its rest token.
         slots: slots in the pool.
     """
 
@@ -86,20 +88,26 @@ class MemoryPlan:
     tokens: int
     layers: int
     slot_bytes: int
+    rest_bytes: int
     budget_bytes: int | None
     slots: int
 
     @property
+    def held_bytes(self) -> int:
+        """Bytes one slot holds: its program and the kept rest token."""
+        return self.slot_bytes + self.rest_bytes
+
+    @property
     def all_bytes(self) -> int:
-        return self.programs * self.slot_bytes
+        return self.programs * self.held_bytes
 
     def describe(self) -> str:
         gb = 1e9
         budget = "no budget" if self.budget_bytes is None else f"budget {self.budget_bytes / gb:.2f} GB"
-        return (f"prefix cache: {self.programs} programs x {self.tokens} tokens x {self.layers} "
-                f"layers x {self.slot_bytes / self.tokens / self.layers / 1e3:.2f} kB K/V per "
-                f"token and layer = {self.all_bytes / gb:.2f} GB for all; {budget}: "
-                f"{self.slots} slots ({self.slots * self.slot_bytes / gb:.2f} GB)")
+        return (f"prefix cache: {self.programs} programs x ({self.tokens} tokens + 1 rest token) "
+                f"x {self.layers} layers x {self.slot_bytes / self.tokens / self.layers / 1e3:.2f} "
+                f"kB K/V per token and layer = {self.all_bytes / gb:.2f} GB for all; {budget}: "
+                f"{self.slots} slots ({self.slots * self.held_bytes / gb:.2f} GB)")
 
 
 def device_memory(device: torch.device) -> int:
@@ -134,11 +142,12 @@ class ProgramCache:
         longest = max(range(len(programs)), key=lambda i: len(programs[i]))
         probe = encode([programs[longest]])  # the layout of one slot, per layer
         slot_bytes = probe.nbytes
-        slots = len(programs) if budget_bytes is None else min(len(programs),
-                                                                budget_bytes // slot_bytes)
+        rest_bytes = sum(t.nbytes // t.shape[-2] for t in (*probe.keys, *probe.values))
+        slots = len(programs) if budget_bytes is None else min(
+            len(programs), budget_bytes // (slot_bytes + rest_bytes))
         self.plan = MemoryPlan(programs=len(programs), tokens=self.width,
                                layers=len(probe.keys), slot_bytes=slot_bytes,
-                               budget_bytes=budget_bytes, slots=int(slots))
+                               rest_bytes=rest_bytes, budget_bytes=budget_bytes, slots=int(slots))
         room = device_memory(probe.mask.device)
         if budget_bytes is None and self.plan.all_bytes > room:
             raise ValueError(f"storing every program needs {self.plan.all_bytes / 1e9:.1f} GB, "
@@ -146,7 +155,8 @@ class ProgramCache:
                              "prefix_cache.budget_gb to bound it")
         if slots < 1:
             raise ValueError(f"the prefix cache budget ({budget_bytes / 1e9:.3f} GB) holds no "
-                             f"program: one needs {slot_bytes / 1e9:.3f} GB; raise the budget")
+                             f"program: one needs {(slot_bytes + rest_bytes) / 1e9:.3f} GB; "
+                             "raise the budget")
         self.pool = PrefixCache(
             keys=[k.new_zeros(slots, *k.shape[1:]) for k in probe.keys],
             values=[v.new_zeros(slots, *v.shape[1:]) for v in probe.values],

@@ -78,7 +78,8 @@ def test_memory_plan_counts_programs_tokens_layers_and_bytes(tiny):
     kv = tiny.model.config.num_key_value_heads * tiny.model.config.head_dim
     assert (plan.programs, plan.tokens, plan.layers, plan.slots) == (5, longest, tiny.ell, 2)
     assert plan.slot_bytes == 2 * tiny.ell * longest * kv * 4  # keys + values, float32
-    assert plan.all_bytes == 5 * plan.slot_bytes
+    assert plan.rest_bytes == 2 * tiny.ell * kv * 4  # the kept rest token: one per layer
+    assert plan.all_bytes == 5 * (plan.slot_bytes + plan.rest_bytes)
     assert "5 programs" in plan.describe() and "2 slots" in plan.describe()
 
 

@@ -72,9 +72,9 @@ traces:
     max_new_tokens: 0
 
 prefix_cache:
-  # bound on the stored keys and values of the programs [GB]: programs are then encoded when
-  # first read and the least recently read give their slots up; null: every program is
-  # encoded up front (refused when that exceeds the device's memory)
+  # bound on the stored keys and values of the programs, each with its kept rest token [GB]:
+  # programs are then encoded when first read and the least recently read give their slots
+  # up; null: every program is encoded up front (refused when that exceeds the device's memory)
   budget_gb: null
 
 env:
