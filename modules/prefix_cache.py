@@ -143,8 +143,9 @@ class ProgramCache:
         probe = encode([programs[longest]])  # the layout of one slot, per layer
         slot_bytes = probe.nbytes
         rest_bytes = sum(t.nbytes // t.shape[-2] for t in (*probe.keys, *probe.values))
-        slots = len(programs) if budget_bytes is None else min(
-            len(programs), budget_bytes // (slot_bytes + rest_bytes))
+        held_bytes = slot_bytes + rest_bytes  # MemoryPlan.held_bytes
+        slots = len(programs) if budget_bytes is None else min(len(programs),
+                                                                budget_bytes // held_bytes)
         self.plan = MemoryPlan(programs=len(programs), tokens=self.width,
                                layers=len(probe.keys), slot_bytes=slot_bytes,
                                rest_bytes=rest_bytes, budget_bytes=budget_bytes, slots=int(slots))
@@ -155,8 +156,7 @@ class ProgramCache:
                              "prefix_cache.budget_gb to bound it")
         if slots < 1:
             raise ValueError(f"the prefix cache budget ({budget_bytes / 1e9:.3f} GB) holds no "
-                             f"program: one needs {(slot_bytes + rest_bytes) / 1e9:.3f} GB; "
-                             "raise the budget")
+                             f"program: one needs {held_bytes / 1e9:.3f} GB; raise the budget")
         self.pool = PrefixCache(
             keys=[k.new_zeros(slots, *k.shape[1:]) for k in probe.keys],
             values=[v.new_zeros(slots, *v.shape[1:]) for v in probe.values],
