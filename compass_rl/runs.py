@@ -45,6 +45,11 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
         raise ConfigError(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
                           "in this process) or the number of collector processes")
     check_reader_schedule(cfg.train.reader_schedule)
+    for key in ("train.lr", "train.feedback_lr", "train.backbone_lr"):
+        value = OmegaConf.select(cfg, key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                  or value < 0):
+            raise ConfigError(f"{key}={value} must be a learning rate of at least 0")
     if cfg.train.freeze_backbone and (cfg.stage == "oracle" or not (cfg.init_from or cfg.resume)):
         raise ConfigError("train.freeze_backbone=true keeps a trained backbone: use it with "
                           "stage=language or loop and init_from=<an earlier stage's checkpoint>")
@@ -65,7 +70,9 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             "freeze_backbone": cfg.train.freeze_backbone,
             "compute_dtype": cfg.compute_dtype, "world_size": world_size,
             # only when set, so that a run made without the key still resumes
-            **({"prompts_by_class": part(by_class)} if by_class else {})}
+            **({"prompts_by_class": part(by_class)} if by_class else {}),
+            # a separate backbone rate adds an optimizer group: a resume must keep it
+            **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {})}
 
 
 def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:

@@ -41,7 +41,9 @@ def test_paper_scale_config_composes():
 
 @pytest.mark.parametrize("override, message", [
     ("train.goal_tokens=0", "train.goal_tokens=0 must be a whole number of at least 1"),
-    ("train.reader_schedule=linear", "train.reader_schedule='linear'")])
+    ("train.reader_schedule=linear", "train.reader_schedule='linear'"),
+    ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
+    ("train.lr=fast", "train.lr=fast must be a learning rate")])
 def test_run_config_refuses_a_bad_reasoner_setting_in_one_line(override, message):
     from compass_rl.errors import ConfigError
     from compass_rl.modules.policy import STAGES

@@ -205,6 +205,25 @@ def test_the_policy_is_its_pipeline_and_a_swapped_part_flies(tiny, prompts):
     assert torch.allclose(swapped, expected, atol=1e-6)
 
 
+@pytest.mark.parametrize("backbone_lr", [None, 1e-5])
+def test_the_backbone_learns_at_its_own_rate_when_one_is_set(tiny, prompts, backbone_lr):
+    from hydra import compose, initialize_config_dir
+
+    from compass_rl.builders import make_trainer
+
+    rate = "null" if backbone_lr is None else backbone_lr
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc", overrides=["stage=loop", f"train.backbone_lr={rate}"])
+    policy = loop_policy(tiny, prompts)
+    groups = make_trainer(cfg, policy).optimizer.param_groups
+    lr_of = {id(q): g["lr"] for g in groups for q in g["params"]}
+    trainable = [q for q in policy.parameters() if q.requires_grad]
+    assert len(lr_of) == len(trainable) == sum(len(g["params"]) for g in groups)
+    assert {lr_of[id(q)] for q in policy.feedback.parameters()} == {cfg.train.feedback_lr}
+    assert {lr_of[id(q)] for q in policy.backbone.parameters()} == {backbone_lr or cfg.train.lr}
+    assert lr_of[id(policy.reasoner.goal)] == cfg.train.lr
+
+
 def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):
     policy = loop_policy(tiny, prompts)
     buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0)

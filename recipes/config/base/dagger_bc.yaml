@@ -132,6 +132,8 @@ train:
   grad_clip: 1.0
   # width of the feedback adapter's hidden layer
   feedback_hidden: 256
+  # AdamW learning rate of the backbone (cosine-annealed like train.lr); null: train.lr
+  backbone_lr: null
   # keep the backbone of init_from fixed (stage language or loop): g, the reader and psi
   # learn, the BC loss reaches them through it; false: the backbone learns too (the paper)
   freeze_backbone: false
