@@ -28,6 +28,8 @@ install: $(STAMP)
 #   language  the paper's wiring (context=latent): the reader distilled and folded into the
 #             backbone's input MLP, then BC alone with every weight learning, f at rest;
 #   loop      the full loop f = rest + psi(pi) at 1 Hz, TBPTT, BC alone: the flown policy.
+# In the last two stages the backbone learns at a tenth of the other weights' rate
+# (SLOW_BACKBONE), so fitting z does not unlearn the oracle's flocking.
 # Every stage imitates the neighbour-only expert and is scored on the same test flights (16
 # test-split prompts per class, never trained on; Hold has 6). Everything lands in $(DEMO).
 DEMO ?= outputs/demo
@@ -37,6 +39,7 @@ TEST_FLIGHTS := data.test_prompts_per_class=16
 #   make demo DEMO_ARGS="data.prompts_by_class={numeric:960} train.reader_hidden=1024"
 DEMO_ARGS ?=
 PAPER_WIRING := context=latent train.aux_weight=0
+SLOW_BACKBONE := train.backbone_lr=1e-5
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40 \
@@ -45,10 +48,10 @@ demo: $(STAMP)
 		train.lr=3e-4 dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/reader
 	$(PY) recipes/dagger_bc.py stage=language engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.fold_reader=true \
-		train.epochs=4 train.lr=1e-4 dagger.start=0.25 $(TEST_FLIGHTS) $(DEMO_ARGS) \
+		train.epochs=4 train.lr=1e-4 $(SLOW_BACKBONE) dagger.start=0.25 $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/reader/checkpoints/last.pt out_dir=$(DEMO)/language
 	$(PY) recipes/dagger_bc.py stage=loop engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.epochs=2 \
-		train.lr=1e-4 train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 \
+		train.lr=1e-4 $(SLOW_BACKBONE) train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 \
 		dagger.start=0.5 $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
 	$(PY) recipes/compare_runs.py $(DEMO)/oracle $(DEMO)/reader $(DEMO)/language $(DEMO)/loop \
