@@ -1,5 +1,6 @@
 """Training components and the dagger_bc recipe (tiny engine, small backbones)."""
 
+import dataclasses
 import json
 import re
 import shlex
@@ -57,6 +58,13 @@ def run(args, timeout=600):
 @pytest.fixture(scope="module")
 def tiny():
     return make_engine(engine_config("tiny"))
+
+
+@pytest.fixture(scope="module")
+def tiny32():
+    """The tiny engine in float32, for comparisons to the last digit: bf16 rounds a step
+    differently by batch shape, float32 agrees across batchings."""
+    return make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
 
 
 @pytest.fixture(scope="module")
@@ -324,10 +332,10 @@ def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, pro
         pretrain_reader(policy, prompts, steps=1, lr=3e-3, schedule="linear")
 
 
-def test_z_statistics_come_from_the_training_programs_alone(tiny, prompts):
+def test_z_statistics_come_from_the_training_programs_alone(tiny32, prompts):
     """Programs loaded only to test on (here the last prompt's two traces) shape no
     standardisation statistic."""
-    policy = loop_policy(tiny, prompts)
+    policy = loop_policy(tiny32, prompts)
     train, test = prompts[:-1], prompts[-1:]
     calibrate_reasoner(policy, train)
     f = policy.rest_feedback(torch.zeros(()), (2 * len(prompts),))
