@@ -185,15 +185,15 @@ def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) ->
     """AdamW over the learnable weights (ψ at its own ``train.feedback_lr``: the LM is very
     sensitive to f; the backbone at ``train.backbone_lr`` when set), a cosine schedule over
     the run's updates, and the TBPTT loss."""
-    own = {}  # parameter group -> its learning rate, apart from train.lr
+    own = []  # (parameters, learning rate) of each part apart from train.lr
     if policy.feedback is not None:
-        own["feedback"] = (list(policy.feedback.parameters()), cfg.train.feedback_lr)
+        own.append((list(policy.feedback.parameters()), cfg.train.feedback_lr))
     if cfg.train.get("backbone_lr") is not None:
-        own["backbone"] = (list(policy.backbone.parameters()), cfg.train.backbone_lr)
-    apart = {id(q) for params, _ in own.values() for q in params}
+        own.append((list(policy.backbone.parameters()), cfg.train.backbone_lr))
+    apart = {id(q) for params, _ in own for q in params}
     groups = [{"params": [q for q in policy.parameters() if q.requires_grad and id(q) not in apart]}]
     groups += [{"params": [q for q in params if q.requires_grad], "lr": lr}
-               for params, lr in own.values() if any(q.requires_grad for q in params)]
+               for params, lr in own if any(q.requires_grad for q in params)]
     optimizer = torch.optim.AdamW(groups, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
     total = cfg.train.epochs * cfg.train.updates_per_epoch
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, total))

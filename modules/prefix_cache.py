@@ -81,7 +81,6 @@ class MemoryPlan:
         rest_bytes: bytes of the held feedback token kept beside each slot's program (one
             token per layer, :meth:`LMReasoner.step_at_rest`).
         budget_bytes: the byte budget (None: no bound); it holds a slot and its rest token.
-        slots: slots in the pool.
     """
 
     programs: int
@@ -90,12 +89,18 @@ class MemoryPlan:
     slot_bytes: int
     rest_bytes: int
     budget_bytes: int | None
-    slots: int
 
     @property
     def held_bytes(self) -> int:
         """Bytes one slot holds: its program and the kept rest token."""
         return self.slot_bytes + self.rest_bytes
+
+    @property
+    def slots(self) -> int:
+        """Slots in the pool: one per program, or as many as the budget holds."""
+        if self.budget_bytes is None:
+            return self.programs
+        return min(self.programs, self.budget_bytes // self.held_bytes)
 
     @property
     def all_bytes(self) -> int:
@@ -143,12 +148,10 @@ class ProgramCache:
         probe = encode([programs[longest]])  # the layout of one slot, per layer
         slot_bytes = probe.nbytes
         rest_bytes = sum(t.nbytes // t.shape[-2] for t in (*probe.keys, *probe.values))
-        held_bytes = slot_bytes + rest_bytes  # MemoryPlan.held_bytes
-        slots = len(programs) if budget_bytes is None else min(len(programs),
-                                                                budget_bytes // held_bytes)
         self.plan = MemoryPlan(programs=len(programs), tokens=self.width,
                                layers=len(probe.keys), slot_bytes=slot_bytes,
-                               rest_bytes=rest_bytes, budget_bytes=budget_bytes, slots=int(slots))
+                               rest_bytes=rest_bytes, budget_bytes=budget_bytes)
+        slots = self.plan.slots
         room = device_memory(probe.mask.device)
         if budget_bytes is None and self.plan.all_bytes > room:
             raise ValueError(f"storing every program needs {self.plan.all_bytes / 1e9:.1f} GB, "
@@ -156,7 +159,8 @@ class ProgramCache:
                              "prefix_cache.budget_gb to bound it")
         if slots < 1:
             raise ValueError(f"the prefix cache budget ({budget_bytes / 1e9:.3f} GB) holds no "
-                             f"program: one needs {held_bytes / 1e9:.3f} GB; raise the budget")
+                             f"program: one needs {self.plan.held_bytes / 1e9:.3f} GB; raise the "
+                             "budget")
         self.pool = PrefixCache(
             keys=[k.new_zeros(slots, *k.shape[1:]) for k in probe.keys],
             values=[v.new_zeros(slots, *v.shape[1:]) for v in probe.values],
