@@ -13,8 +13,10 @@ compiled form only inside :func:`active` (what :meth:`LMReasoner.step
 <compass_rl.modules.LMReasoner.step>` opens for steps of at least :data:`MIN_ROWS`
 token rows), without gradients; everywhere else (prefix encoding, full forwards,
 generation, training through the LM) it runs transformers' own forward. Each block compiles
-once per step shape, a few seconds; should compilation fail (no C++ compiler), the
-blocks fall back to eager with one warning.
+for the first shape it meets with static sizes, a few seconds, and once more, with the sizes
+that changed made symbolic, at the first other shape (dynamo's automatic dynamic shapes), so
+a run over many fleet sizes stays compiled within dynamo's recompile limit; should
+compilation fail (no C++ compiler), the blocks fall back to eager with one warning.
 """
 
 from __future__ import annotations
@@ -77,7 +79,8 @@ def _gated_mlp(x, gate, up, down, act: str):
 
 @functools.cache
 def _compiled(fn):
-    return torch.compile(fn, dynamic=False)
+    # dynamic=None: static kernels for the first shape, symbolic sizes after a change
+    return torch.compile(fn, dynamic=None)
 
 
 def _wrap(module: nn.Module, fn, inputs) -> None:

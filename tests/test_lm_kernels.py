@@ -146,3 +146,19 @@ def test_warm_up_compiles_the_flight_step_ahead_and_only_where_it_compiles(monke
     assert calls == []
     fast.warm_up(ROBOTS)
     assert lm_kernels._gated_mlp in calls
+
+
+def test_changing_fleet_sizes_compile_a_few_graphs_and_match_eager():
+    """Each block compiles for its first shape and once more with the changed sizes
+    symbolic, so a run over many fleet sizes stays compiled instead of exhausting dynamo's
+    recompile limit (8 per block) and falling back to eager."""
+    from torch._dynamo.utils import counters
+
+    fast, eager = reasoner("compiled"), reasoner("eager")
+    before = counters["stats"]["unique_graphs"]
+    with torch.no_grad():
+        for robots in (ROBOTS, ROBOTS + 40, ROBOTS + 104, 2 * ROBOTS, 3 * ROBOTS):
+            f, index = step_inputs(fast, robots)
+            assert torch.allclose(fast.step(f, index), eager.step(f, index), atol=1e-4,
+                                  rtol=1e-4)
+    assert counters["stats"]["unique_graphs"] - before <= 6

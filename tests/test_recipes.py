@@ -209,6 +209,18 @@ def test_lm_latent_benchmark_runs_on_tiny():
     assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated
 
 
+def test_fleet_sizes_benchmark_runs_on_tiny():
+    proc = _run(["benchmarks/fleet_sizes.py", "--engine", "tiny", "--sizes", "256", "320",
+                 "--repeats", "1", "--threads", "1"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"fleet_sizes_dynamic_speedup_vs_eager=\d+\.\d+", lines[-2])
+    assert re.fullmatch(r"fleet_sizes_dynamic_speedup_vs_static=\d+\.\d+", lines[-1])
+    assert lines[-4].startswith("static: ") and "| 320 |" in proc.stdout
+    bad = _run(["benchmarks/fleet_sizes.py", "--engine", "tiny", "--sizes", "64"])
+    assert bad.returncode != 0 and "--sizes must be >= 256 robots" in bad.stderr
+
+
 def test_trace_sampling_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/trace_sampling.py", "--engine", "tiny", "--prompts", "8", "--alone",
                  "2", "--batch", "4", "--tokens", "4"])

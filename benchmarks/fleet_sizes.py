@@ -1,0 +1,109 @@
+"""The compiled latent step over changing fleet sizes: automatic dynamic shapes against
+static ones.
+
+    python benchmarks/fleet_sizes.py                     # gemma3-270m, N = 256 .. 2048
+    python benchmarks/fleet_sizes.py --engine tiny --sizes 256 320 384 448
+
+A run that flies many fleet sizes (``recipes/evaluate.py experiment=all``, DAgger rounds of
+different sizes) steps the LM at each of them. Its compiled RMSNorms and MLPs
+(``engine.kernels``, :mod:`compass_rl.modules.lm_kernels`) either compile once per step shape
+with static sizes (``dynamic=False``), so that after dynamo's recompile limit (8 graphs per
+block) every new shape runs eager, or compile static for the first shape and once more with
+the changed sizes symbolic (``dynamic=None``, the library's setting). Each mode steps a fleet
+of each ``--sizes`` in turn, on ``--programs`` shared programs (the engine's wrapped
+prompts of real commands), from a fresh dynamo cache and no inductor graph cache: the first step (compilation
+included) and the best of ``--repeats`` more. Baseline: the eager step. The last lines
+are the whole sequence's wall time per mode and
+``fleet_sizes_dynamic_speedup_vs_static=<x>`` (the steady steps summed over the sizes).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import functools
+import time
+
+import torch
+import torch._dynamo
+import torch._inductor.config
+from torch._dynamo.utils import counters
+
+from compass_rl.engines import engine_config, make_engine
+from compass_rl.modules import lm_kernels
+from compass_rl.modules.reasoner import LMReasoner
+from compass_rl.precision import cpu_flags, keep_freed_memory
+
+COMMANDS = ("go east", "head north", "stop", "fly heading 294.5", "toward three o'clock",
+            "the opposite of South", "to the left side of the map", "SE")
+MODES = {"eager": None, "static": False, "dynamic": None}
+
+
+def run_mode(reasoner: LMReasoner, mode: str, sizes: list[int], repeats: int) -> dict:
+    """``{size: (first step s, best steady step s)}``, the graphs compiled and the wall time."""
+    torch._dynamo.reset()
+    lm_kernels._compiled.cache_clear()
+    saved = lm_kernels._compiled
+    lm_kernels._compiled = functools.cache(
+        functools.partial(torch.compile, dynamic=MODES[mode]))
+    reasoner.engine.compiled_kernels = mode != "eager"
+    graphs, t0, out = counters["stats"]["unique_graphs"], time.perf_counter(), {}
+    try:
+        with torch.no_grad():
+            for n in sizes:
+                f = torch.randn(n, reasoner.embedding_dim,
+                                generator=torch.Generator().manual_seed(n)) * 0.1
+                index = torch.arange(n) % reasoner.num_programs
+                times = []
+                for _ in range(repeats + 1):
+                    t = time.perf_counter()
+                    reasoner.step(f, index)
+                    times.append(time.perf_counter() - t)
+                out[n] = (times[0], min(times[1:]))
+    finally:
+        lm_kernels._compiled = saved
+    return {"steps": out, "graphs": counters["stats"]["unique_graphs"] - graphs,
+            "wall": time.perf_counter() - t0}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--engine", default="gemma3-270m")
+    parser.add_argument("--sizes", type=int, nargs="+",
+                        default=[256, 384, 512, 768, 1024, 1536, 2048])
+    parser.add_argument("--programs", type=int, default=8, help="shared programs (<= 8)")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None)
+    args = parser.parse_args(argv)
+    if not 1 <= args.programs <= len(COMMANDS) or args.repeats < 1:
+        raise SystemExit(f"--programs must lie in [1, {len(COMMANDS)}] and --repeats be >= 1")
+    if min(args.sizes) * 2 < lm_kernels.MIN_ROWS:
+        raise SystemExit(f"--sizes must be >= {lm_kernels.MIN_ROWS // 2} robots: smaller "
+                         "steps run eager in every mode")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    keep_freed_memory()
+    torch._inductor.config.fx_graph_cache = False  # every mode compiles from cold
+    engine = make_engine(dataclasses.replace(engine_config(args.engine), kernels="compiled"))
+    reasoner = LMReasoner(engine=engine)
+    reasoner.set_programs([engine.prompt_ids(c) for c in COMMANDS[: args.programs]])
+    print(f"engine {args.engine} ({engine.model.dtype}, ell = {engine.ell}), "
+          f"{args.programs} shared programs, {torch.get_num_threads()} threads, CPU "
+          f"{cpu_flags()}; baseline: eager")
+    results = {mode: run_mode(reasoner, mode, args.sizes, args.repeats) for mode in MODES}
+    print("| robots | eager step | static: first / steady | dynamic: first / steady "
+          "| steady, static / dynamic |")
+    print("|---|---|---|---|---|")
+    for n in args.sizes:
+        (_, e), (sf, ss), (df, ds) = (results[m]["steps"][n] for m in MODES)
+        print(f"| {n} | {e:.3f} s | {sf:.2f} / {ss:.3f} s | {df:.2f} / {ds:.3f} s "
+              f"| {ss / ds:.2f} |")
+    for mode, r in results.items():
+        print(f"{mode}: {r['graphs']} graphs compiled, the whole sequence {r['wall']:.1f} s")
+    steady = {m: sum(s for _, s in results[m]["steps"].values()) for m in MODES}
+    print(f"fleet_sizes_dynamic_speedup_vs_eager={steady['eager'] / steady['dynamic']:.2f}")
+    print(f"fleet_sizes_dynamic_speedup_vs_static={steady['static'] / steady['dynamic']:.2f}")
+
+
+if __name__ == "__main__":
+    main()
