@@ -20,7 +20,8 @@ Hold: the fastest estimated stop speed. Baseline: the first size. The last line 
 share on its test prompts at the last size against the first. ``--curve K`` also reads
 every prompt set every K steps (rows ``step K``): how the read-out of unseen commands moves
 as the fit goes on. A second table splits the varied class's moving test prompts by
-template (trained, then held-out), one column per run.
+template (trained, then held-out), one column per run; ``--list-misread`` lists each run's
+misread test prompts with the heading read.
 """
 
 from __future__ import annotations
@@ -122,8 +123,19 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
                              weight_decay=t.weight_decay, schedule=t.reader_schedule,
                              seed=recipe.seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
-    return {**read_all(), "templates": by_template(),
+    return {**read_all(), "templates": by_template(), "misread": misread(policy, test),
             "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
+
+
+def misread(policy, prompts) -> list[str]:
+    """One table row per moving prompt read more than 10° off: class, text, held-out
+    template, commanded and read heading."""
+    moving = [p for p in prompts if p.heading is not None]
+    heading, _ = read_commands(policy, moving)
+    err = heading_error(heading, np.array([p.heading for p in moving]))
+    return [f"| {p.klass} | {p.text} | {'yes' if p.heldout_template else 'no'} | "
+            f"{p.heading:.1f}° | {h:.1f}° |"
+            for p, h, e in zip(moving, heading, err) if e > MISREAD_DEG]
 
 
 def template_of(prompt) -> str:
@@ -196,6 +208,8 @@ def main(argv=None) -> None:
     parser.add_argument("--curve", type=int, default=0, metavar="K",
                         help="also read the test prompts every K pretraining steps (a row "
                              "per point, labelled 'step K'; 0: only at the end)")
+    parser.add_argument("--list-misread", action="store_true",
+                        help="also list each run's moving test prompts read more than 10° off")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="recipe overrides, e.g. train.reader_hidden=1024")
     args = parser.parse_args(argv)
@@ -239,6 +253,11 @@ def main(argv=None) -> None:
             r = results[n] = probe(engine, recipe, train, test, extra, args, scratch)
             print(row(str(n), r), flush=True)
     print("\n" + "\n".join(template_table(args.vary, results)))
+    if args.list_misread:
+        for n, r in results.items():
+            print(f"\nmisread test prompts, {n} {args.vary} prompts ({len(r['misread'])})\n"
+                  "| class | prompt | held-out template | commanded | read |\n|---|---|---|---|---|")
+            print("\n".join(r["misread"]))
     print(f"peak RSS {peak_rss_gb():.1f} GB")
     first, last = (results[n]["test"][args.vary][1] for n in (sizes[0], sizes[-1]))
     print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="

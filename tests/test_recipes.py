@@ -265,6 +265,20 @@ def test_reader_probe_benchmark_runs_on_tiny():
     assert "| go on bearing {s} | yes |" in proc.stdout
 
 
+def test_reader_probe_lists_the_misread_prompts():
+    proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--per-class", "4",
+                 "--steps", "2", "--test-per-class", "2", "--set", "train.reader_hidden=24",
+                 "--list-misread"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.strip().splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("misread test prompts"))
+    count = int(lines[start].rsplit("(", 1)[1].rstrip(")"))
+    assert lines[start + 1] == "| class | prompt | held-out template | commanded | read |"
+    rows = lines[start + 3:start + 3 + count]
+    assert 0 < count <= 12 and all(re.fullmatch(r"\| \w+ \| .+ \| (yes|no) \| [\d.]+° \| "
+                                                r"[\d.-]+° \|", row) for row in rows)
+
+
 @pytest.mark.parametrize("item", ["train.reader_hiden=24", "train.reader_hidden=wide", "train"])
 def test_reader_probe_refuses_a_bad_override_in_one_line(item):
     proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--set", item])
