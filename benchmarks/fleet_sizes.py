@@ -36,7 +36,7 @@ from compass_rl.precision import cpu_flags, keep_freed_memory
 
 COMMANDS = ("go east", "head north", "stop", "fly heading 294.5", "toward three o'clock",
             "the opposite of South", "to the left side of the map", "SE")
-MODES = {"eager": None, "static": False, "dynamic": None}
+MODES = ("eager", "static", "dynamic")  # dynamic: the library's own lm_kernels._compiled
 
 
 def run_mode(reasoner: LMReasoner, mode: str, sizes: list[int], repeats: int) -> dict:
@@ -44,8 +44,8 @@ def run_mode(reasoner: LMReasoner, mode: str, sizes: list[int], repeats: int) ->
     torch._dynamo.reset()
     lm_kernels._compiled.cache_clear()
     saved = lm_kernels._compiled
-    lm_kernels._compiled = functools.cache(
-        functools.partial(torch.compile, dynamic=MODES[mode]))
+    if mode == "static":
+        lm_kernels._compiled = functools.cache(functools.partial(torch.compile, dynamic=False))
     reasoner.engine.compiled_kernels = mode != "eager"
     graphs, t0, out = counters["stats"]["unique_graphs"], time.perf_counter(), {}
     try:
