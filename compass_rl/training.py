@@ -3,6 +3,7 @@ reader, drawing prompts, and rebuilding a trained policy from its checkpoint."""
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable, Mapping
 from pathlib import Path
 
@@ -219,9 +220,48 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     return losses
 
 
+#: Heading strata of a draw: the eight rose sectors, 45° wide, centred on the rose points.
+DRAW_SECTORS = 8
+
+
+def class_seed(seed: int, klass: str) -> int:
+    """The seed of ``klass``'s draw: the run's seed and the class's name, so that classes whose
+    pools are laid out alike do not pick the same positions."""
+    return zlib.crc32(f"{seed}:{klass}".encode())  # torch's CPU generator keeps 32 bits
+
+
+def balanced_pick(pool: list[Prompt], n: int, seed: int) -> list[Prompt]:
+    """``n`` prompts of ``pool`` spread evenly over the rose: each heading sector (and stop)
+    gives ``n / sectors`` of them, ±1, and within a sector in-training and held-out templates
+    alternate; at random otherwise, returned in the pool's order."""
+    gen = torch.Generator().manual_seed(seed)
+
+    def sector(i: int) -> int:
+        h = pool[i].heading
+        return -1 if h is None else round(h / (360 / DRAW_SECTORS)) % DRAW_SECTORS
+
+    def spread(items: list[int], key) -> list[list[int]]:
+        """``items`` grouped by ``key``, each group and the groups' order shuffled."""
+        groups: dict = {}
+        for j in torch.randperm(len(items), generator=gen).tolist():
+            groups.setdefault(key(items[j]), []).append(items[j])
+        return [list(groups.values())[j] for j in torch.randperm(len(groups), generator=gen)]
+
+    by_sector = [_round_robin(spread(members, lambda i: pool[i].heldout_template))
+                 for members in spread(list(range(len(pool))), sector)]
+    return [pool[i] for i in sorted(_round_robin(by_sector)[:n])]
+
+
+def _round_robin(queues: list[list[int]]) -> list[int]:
+    """The queues' items taken one from each in turn, until all are empty."""
+    longest = max(map(len, queues), default=0)
+    return [q[k] for k in range(longest) for q in queues if k < len(q)]
+
+
 def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | None,
                  seed: int, sizes: dict[str, int | None] | None = None) -> list[Prompt]:
-    """A seeded draw of ``per_class`` prompts of each class from ``split`` (None: all);
+    """A seeded draw of ``per_class`` prompts of each class from ``split`` (None: all),
+    balanced over the rose (:func:`balanced_pick`) and seeded per class (:func:`class_seed`);
     ``sizes`` overrides the count for the classes it names."""
     sizes = dict(sizes or {})
     unknown = sorted(set(sizes) - set(classes))
@@ -239,9 +279,7 @@ def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | Non
             raise ConfigError(f"{klass} would draw {n!r} prompts: a per-class count is a whole "
                               "number of at least 1, or null for all of them")
         if n is not None and n < len(pool):
-            gen = torch.Generator().manual_seed(seed)
-            pool = [pool[i] for i in sorted(torch.randperm(len(pool), generator=gen)[:n]
-                                            .tolist())]
+            pool = balanced_pick(pool, n, class_seed(seed, klass))
         out += pool
     return out
 

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import pytest
@@ -71,6 +72,29 @@ def tiny32():
 def prompts():
     return draw_prompts(build_corpus(0), classes=["plain", "hold"], split="train", per_class=2,
                         seed=0)
+
+
+MOVING = ["plain", "abbreviation", "opposite", "map", "clock", "numeric"]
+
+
+def test_draws_spread_over_the_rose_and_templates_and_differ_by_class():
+    corpus = build_corpus(0)
+    sector = lambda p: round(p.heading / 45) % 8  # noqa: E731
+    test = draw_prompts(corpus, classes=MOVING + ["hold"], split="test", per_class=16, seed=0)
+    positions = {}
+    for klass in MOVING:
+        drawn = [p for p in test if p.klass == klass]
+        assert sorted(Counter(map(sector, drawn)).values()) == [2] * 8, klass
+        assert sum(p.heldout_template for p in drawn) == 8, klass
+        pool = corpus.select(split="test", klass=klass)
+        positions[klass] = tuple(pool.index(p) for p in drawn)
+    # pools laid out alike do not give every class the same picks
+    assert len(set(positions.values())) == len(MOVING)
+    assert sum(p.klass == "hold" for p in test) == 6  # all of Hold's test split
+    few = draw_prompts(corpus, classes=["plain"], split="train", per_class=12, seed=3)
+    assert sorted(Counter(map(sector, few)).values()) == [1] * 4 + [2] * 4
+    assert few == draw_prompts(corpus, classes=["plain"], split="train", per_class=12, seed=3)
+    assert few != draw_prompts(corpus, classes=["plain"], split="train", per_class=12, seed=4)
 
 
 def loop_policy(tiny, prompts, name="mast"):
