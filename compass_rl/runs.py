@@ -9,7 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 from compass_rl.errors import ConfigError
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
-from compass_rl.training import check_reader_schedule
+from compass_rl.training import PROMPT_DRAW, check_reader_schedule
 
 log = get_logger(__name__)
 
@@ -69,6 +69,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             "feedback_rest": cfg.train.feedback_rest if lm else None,
             "freeze_backbone": cfg.train.freeze_backbone,
             "compute_dtype": cfg.compute_dtype, "world_size": world_size,
+            "prompt_draw": PROMPT_DRAW,
             # only when set, so that a run made without the key still resumes
             **({"prompts_by_class": part(by_class)} if by_class else {}),
             # a separate backbone rate adds an optimizer group: a resume must keep it

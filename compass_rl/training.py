@@ -220,6 +220,8 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     return losses
 
 
+#: The prompt draw a run's fingerprint names: a run drawn another way does not resume.
+PROMPT_DRAW = "rose-balanced, seeded per class"
 #: Heading strata of a draw: the eight rose sectors, 45° wide, centred on the rose points.
 DRAW_SECTORS = 8
 

@@ -193,6 +193,19 @@ def test_prompts_by_class_sets_one_class_draw_and_leaves_the_rest():
     assert run_fingerprint(more_cfg, world_size=1)["prompts_by_class"] == {"numeric": 9}
 
 
+def test_a_run_drawn_another_way_does_not_resume(tmp_path):
+    from compass_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+    from compass_rl.runs import run_fingerprint
+
+    fingerprint = run_fingerprint(compose_recipe(), world_size=1)
+    older = {k: v for k, v in fingerprint.items() if k != "prompt_draw"}
+    path = save_checkpoint(tmp_path / "last.pt", {"fingerprint": older, "epoch": 1,
+                                                  "policy": {}, "config": {}})
+    with pytest.raises(CheckpointError, match=r"different \['prompt_draw'\]"):
+        load_checkpoint(path, fingerprint=fingerprint)
+    assert load_checkpoint(path, fingerprint=older)["epoch"] == 1
+
+
 @pytest.mark.parametrize("value,message", [("{vague:5}", "not in data.classes"),
                                            ("{numeric:0}", "at least 1"),
                                            ("{numeric:many}", "whole number"),

@@ -35,7 +35,8 @@ progress: true
 data:
   # corpus classes to train on (the paper's seven training classes)
   classes: [plain, abbreviation, opposite, map, clock, numeric, hold]
-  # training prompts drawn per class from the train split (seeded; Hold has 13); null: all
+  # training prompts drawn per class from the train split (seeded per class, spread evenly
+  # over the rose sectors; Hold has 13); null: all
   prompts_per_class: 192
   # counts for the classes named, in place of prompts_per_class, e.g. {numeric: 960}; null: none
   prompts_by_class: null
