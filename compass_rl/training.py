@@ -247,7 +247,8 @@ def balanced_pick(pool: list[Prompt], n: int, seed: int) -> list[Prompt]:
         groups: dict = {}
         for j in torch.randperm(len(items), generator=gen).tolist():
             groups.setdefault(key(items[j]), []).append(items[j])
-        return [list(groups.values())[j] for j in torch.randperm(len(groups), generator=gen)]
+        values = list(groups.values())
+        return [values[j] for j in torch.randperm(len(values), generator=gen).tolist()]
 
     by_sector = [_round_robin(spread(members, lambda i: pool[i].heldout_template))
                  for members in spread(list(range(len(pool))), sector)]
