@@ -17,7 +17,8 @@ from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import TrainingState, load_checkpoint
 from compass_rl.config import EnvConfig, dataclass_from_mapping
-from compass_rl.dagger import DAggerCollector, MultiProcessDAggerCollector, make_buffer
+from compass_rl.dagger import (DAggerCollector, MultiProcessDAggerCollector, fleet_commands,
+                               make_buffer)
 from compass_rl.distributed import wrap_ddp
 from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.envs import make_env
@@ -172,8 +173,10 @@ def make_collectors(cfg: DictConfig, *, envs: dict, policy, expert, buffers: dic
     """One DAgger collector per team size: in this process (``collector.workers=0``) or in
     torchrl MultiSyncCollector workers, whose seeds move on with the rank and the epoch."""
     steps = int(round(cfg.env.episode_seconds / cfg.env.dt))
-    common = dict(learner=policy, expert=expert, prompts=prompts, episode_steps=steps,
-                  store_feedback=cfg.stage == "loop")
+    commands = fleet_commands(prompts, phrasings=int(cfg.data.get("phrasings_per_fleet", 1)),
+                              seed=cfg.seed)
+    common = dict(learner=policy, expert=expert, prompts=prompts, commands=commands,
+                  episode_steps=steps, store_feedback=cfg.stage == "loop")
     if cfg.collector.workers == 0:
         return {n: DAggerCollector(env=envs[n], buffer=buffers[n], **common) for n in envs}
     return {n: MultiProcessDAggerCollector(

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import zlib
 from dataclasses import dataclass
 
 import torch
@@ -97,10 +98,43 @@ def make_buffer(*, capacity: int, slice_steps: int, batch_slices: int, scratch_d
         batch_size=slice_steps * batch_slices)
 
 
-def command_for(prompt: Prompt) -> CommandSchedule:
-    """The env schedule that commands ``prompt`` with its ground truth."""
+def command_for(prompt: Prompt, partners: tuple[Prompt, ...] = ()) -> CommandSchedule:
+    """The env schedule that commands ``prompt`` with its ground truth; with ``partners``
+    (prompts of the same command), robot i reads phrasing i mod (1 + len(partners)), the
+    first being ``prompt``."""
+    index = prompt.index if not partners else tuple(p.index for p in (prompt, *partners))
     return CommandSchedule.constant(Command(text=prompt.text, heading=prompt.heading,
-                                            speed=prompt.speed, prompt_index=prompt.index))
+                                            speed=prompt.speed, prompt_index=index))
+
+
+def fleet_commands(prompts: list[Prompt], *, phrasings: int = 1,
+                   seed: int = 0) -> list[CommandSchedule]:
+    """One schedule per prompt of ``prompts`` (in order): the prompt alone (``phrasings=1``),
+    or the prompt and ``phrasings - 1`` other prompts of ``prompts`` with the same command
+    (heading and speed), drawn per prompt by ``(seed, prompt index)``, so that a fleet's
+    robots read several phrasings of one command as the diversity experiment flies them. A
+    command with fewer phrasings in ``prompts`` gives what it has (a Numeric bearing often
+    only itself)."""
+    if phrasings < 1:
+        raise ValueError(f"data.phrasings_per_fleet={phrasings} is invalid: use >= 1 "
+                         "(1: every robot of a fleet reads the fleet's prompt)")
+    unique = list({p.index: p for p in prompts}.values())
+    by_command: dict[tuple, list[Prompt]] = {}
+    for p in unique:
+        by_command.setdefault(_command_key(p), []).append(p)
+    groups: dict[int, tuple[Prompt, ...]] = {}
+    for p in unique:
+        others = [q for q in by_command[_command_key(p)] if q.index != p.index]
+        gen = torch.Generator().manual_seed(zlib.crc32(f"{seed}:{p.index}".encode()))
+        order = torch.randperm(len(others), generator=gen).tolist()[:phrasings - 1]
+        groups[p.index] = tuple(others[j] for j in order)
+    return [command_for(p, groups[p.index]) for p in prompts]
+
+
+def _command_key(prompt: Prompt) -> tuple:
+    """What two prompts share when they command the same: heading (to 1e-3°) and speed."""
+    heading = None if prompt.heading is None else round(float(prompt.heading), 3)
+    return heading, float(prompt.speed)
 
 
 class DAggerMixture(TensorDictModuleBase):
@@ -172,15 +206,19 @@ class DAggerCollector:
         expert: the centralised expert writing ``("agents", "expert_action")``.
         buffer: where fleet-steps go (see :func:`make_buffer`).
         prompts: the training prompts; each fleet draws one per round.
+        commands: the schedule each prompt is flown with, in the order of ``prompts``
+            (:func:`fleet_commands`; default: each prompt alone).
         episode_steps: control steps per episode (paper: 10 s = 100).
         store_feedback: also store the feedback token of every step (the loop stage's TBPTT
             restarts from it at a slice start), in the LM's dtype.
     """
 
     def __init__(self, *, env, learner: CompassPolicy, expert, buffer, prompts: list[Prompt],
-                 episode_steps: int, store_feedback: bool):
+                 episode_steps: int, store_feedback: bool,
+                 commands: list[CommandSchedule] | None = None):
         _check_round(prompts, episode_steps)
         self.env, self.buffer = env, buffer
+        self.commands = _check_commands(prompts, commands)
         self.mixture = DAggerMixture(learner=learner, expert=expert)
         self.prompts, self.episode_steps, self.store_feedback = prompts, episode_steps, store_feedback
         self.feedback_dtype = _feedback_dtype(learner)
@@ -192,7 +230,7 @@ class DAggerCollector:
         env = self.env
         B = env.batch_size[0]
         picks = torch.randint(len(self.prompts), (B,), generator=generator).tolist()
-        env.set_schedule([command_for(self.prompts[i]) for i in picks])
+        env.set_schedule([self.commands[i] for i in picks])
         env.set_seed(int(torch.randint(2 ** 31 - 1, (1,), generator=generator)))
         self.mixture.beta.fill_(beta)
         self.mixture.generator = generator
@@ -214,14 +252,25 @@ class DAggerCollector:
                 "prompts": [self.prompts[i].text for i in picks]}
 
 
-def make_pool_env(*, config: EnvConfig, prompts: list[Prompt]):
-    """A training env whose fleets draw a training prompt at every reset and truncate after
-    ``config.max_steps`` (what a collector worker runs; picklable through ``partial``)."""
+def make_pool_env(*, config: EnvConfig, commands: list[CommandSchedule]):
+    """A training env whose fleets draw one of ``commands`` (a training prompt's schedule) at
+    every reset and truncate after ``config.max_steps`` (what a collector worker runs;
+    picklable through ``partial``)."""
     from compass_rl.envs import make_env
 
-    env = make_env(config=config, schedule=command_for(prompts[0]))
-    env.set_command_pool([command_for(p) for p in prompts])
+    env = make_env(config=config, schedule=commands[0])
+    env.set_command_pool(commands)
     return env
+
+
+def _check_commands(prompts: list[Prompt],
+                    commands: list[CommandSchedule] | None) -> list[CommandSchedule]:
+    if commands is None:
+        return [command_for(p) for p in prompts]
+    if len(commands) != len(prompts):
+        raise ValueError(f"{len(commands)} commands for {len(prompts)} prompts: give one "
+                         "schedule per prompt (fleet_commands)")
+    return list(commands)
 
 
 class MultiProcessDAggerCollector:
@@ -239,14 +288,14 @@ class MultiProcessDAggerCollector:
     Args:
         config: the env config of one worker (``max_steps`` is set to ``episode_steps``).
         workers: collector processes (>= 1).
-        learner, expert, buffer, prompts, episode_steps, store_feedback: as
+        learner, expert, buffer, prompts, episode_steps, store_feedback, commands: as
             :class:`DAggerCollector`.
         seed: seeds the workers' envs and RNGs.
     """
 
     def __init__(self, *, config: EnvConfig, workers: int, learner: CompassPolicy, expert,
                  buffer, prompts: list[Prompt], episode_steps: int, store_feedback: bool,
-                 seed: int = 0):
+                 seed: int = 0, commands: list[CommandSchedule] | None = None):
         from torchrl.collectors import MultiSyncCollector
 
         if workers < 1:
@@ -259,7 +308,8 @@ class MultiProcessDAggerCollector:
         self.episode_steps, self.workers = episode_steps, workers
         self.mixture = DAggerMixture(learner=learner, expert=expert)
         self.collector = MultiSyncCollector(
-            [functools.partial(make_pool_env, config=config, prompts=prompts)] * workers,
+            [functools.partial(make_pool_env, config=config,
+                               commands=_check_commands(prompts, commands))] * workers,
             policy=self.mixture, frames_per_batch=workers * config.batch_size * episode_steps,
             total_frames=-1, cat_results="stack", auto_register_policy_transforms=False)
         self.collector.set_seed(seed)

@@ -61,6 +61,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     lm = cfg.stage != "oracle"
     part = OmegaConf.to_container
     by_class = cfg.data.get("prompts_by_class")
+    phrasings = int(cfg.data.get("phrasings_per_fleet", 1))
     return {"stage": cfg.stage, "policy": part(cfg.policy), "expert": part(cfg.expert),
             "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
@@ -72,6 +73,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             "prompt_draw": PROMPT_DRAW,
             # only when set, so that a run made without the key still resumes
             **({"prompts_by_class": part(by_class)} if by_class else {}),
+            **({"phrasings_per_fleet": phrasings} if phrasings != 1 else {}),
             # a separate backbone rate adds an optimizer group: a resume must keep it
             **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {})}
 

@@ -299,6 +299,10 @@ def run_prompts(cfg) -> tuple[list[Prompt], list[Prompt]]:
     if not isinstance(by_class, Mapping):
         raise ConfigError(f"data.prompts_by_class={by_class} must map classes to counts, "
                           "e.g. data.prompts_by_class={numeric:960}")
+    phrasings = cfg.data.get("phrasings_per_fleet", 1)
+    if not isinstance(phrasings, int) or isinstance(phrasings, bool) or phrasings < 1:
+        raise ConfigError(f"data.phrasings_per_fleet={phrasings!r} is invalid: use a whole "
+                          "number >= 1 (1: every robot of a fleet reads the fleet's prompt)")
     return (draw_prompts(corpus, classes=classes, split="train",
                          per_class=cfg.data.prompts_per_class, seed=cfg.seed, sizes=by_class),
             draw_prompts(corpus, classes=classes, split="val",

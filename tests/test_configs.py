@@ -219,6 +219,24 @@ def test_prompts_by_class_refuses_a_bad_entry_in_one_line(value, message):
     assert "\n" not in str(err.value)
 
 
+@pytest.mark.parametrize("value", ["0", "-2", "many", "1.5"])
+def test_phrasings_per_fleet_refuses_a_bad_count_in_one_line(value):
+    from compass_rl.errors import ConfigError
+    from compass_rl.training import run_prompts
+
+    with pytest.raises(ConfigError, match="phrasings_per_fleet") as err:
+        run_prompts(compose_recipe(f"data.phrasings_per_fleet={value}"))
+    assert "\n" not in str(err.value)
+
+
+def test_phrasings_per_fleet_enters_the_fingerprint_only_when_set():
+    from compass_rl.runs import run_fingerprint
+
+    assert "phrasings_per_fleet" not in run_fingerprint(compose_recipe(), world_size=1)
+    mixed = run_fingerprint(compose_recipe("data.phrasings_per_fleet=4"), world_size=1)
+    assert mixed["phrasings_per_fleet"] == 4
+
+
 def test_a_checkpoints_config_rebuilds_its_goal_tokens():
     """Flying a checkpoint builds its policy from the run's config: its goal tokens, and the
     paper's single g for a config written before the key existed."""

@@ -18,7 +18,8 @@ import torch
 from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.corpus import build_corpus
-from compass_rl.dagger import BetaConfig, BetaSchedule, DAggerCollector, make_buffer
+from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector, command_for,
+                               fleet_commands, make_buffer)
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
@@ -129,6 +130,48 @@ def test_dagger_relabels_the_states_the_learner_visited(tiny, prompts, tmp_path)
     # Each episode of each fleet is one trajectory; the robots got their prompts.
     assert sorted(set(stored["traj_id"].tolist())) == [0, 1]
     assert set(stored[keys.PROMPT_INDEX].unique().tolist()) <= {p.index for p in prompts}
+
+
+def test_mixed_fleets_read_several_phrasings_of_one_command(tiny, tmp_path):
+    corpus = build_corpus(0)
+    pool = draw_prompts(corpus, classes=["plain", "clock", "numeric", "hold"], split="train",
+                        per_class=24, seed=0)
+    commands = fleet_commands(pool, phrasings=4, seed=0)
+    by_index = {p.index: p for p in pool}
+    sizes = Counter()
+    for p, schedule in zip(pool, commands):
+        index = schedule.commands[0].prompt_index
+        group = [by_index[i] for i in index] if isinstance(index, tuple) else [p]
+        assert group[0] == p and len({q.index for q in group}) == len(group) <= 4
+        assert all((q.heading, q.speed) == (p.heading, p.speed) for q in group)
+        sizes[p.klass, len(group)] += 1
+    # a rose point has phrasings in several classes; a bearing in digits seldom has a twin
+    assert sizes["plain", 4] == sizes["clock", 4] == 24 and sizes["hold", 4] == 13
+    assert sizes["numeric", 1] > 12
+    assert fleet_commands(pool, phrasings=4, seed=0) == commands
+    assert fleet_commands(pool, phrasings=4, seed=1) != commands
+    assert fleet_commands(pool) == [command_for(p) for p in pool]
+    with pytest.raises(ValueError, match="phrasings_per_fleet"):
+        fleet_commands(pool, phrasings=0)
+    # a collected round: robot i of a fleet reads phrasing i mod 4, labelled with one command
+    policy = loop_policy(tiny, pool)
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=2), schedule=make_schedule(command="go east"))
+    expert = make_expert(config=ExpertConfig(), env_config=env.config, relabel=True)
+    buffer = make_buffer(capacity=200, slice_steps=5, batch_slices=2, scratch_dir=tmp_path)
+    moving = [p for p, c in zip(pool, commands) if p.klass == "plain"][:2]
+    collector = DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer,
+                                prompts=moving, commands=fleet_commands(moving + pool, phrasings=4)[:2],
+                                episode_steps=5, store_feedback=True)
+    collector.collect(beta=0.5, generator=torch.Generator().manual_seed(0))
+    stored = buffer[:]
+    read = stored[keys.PROMPT_INDEX][:, :4]  # [fleet-steps, robots 0-3]
+    assert all(len(set(row)) == 4 for row in read.tolist())
+    assert torch.equal(read, stored[keys.PROMPT_INDEX][:, 4:])
+    headings = {round(by_index[i].heading, 3) for i in read.unique().tolist()}
+    assert headings <= {round(p.heading, 3) for p in moving}
+    with pytest.raises(ValueError, match="one schedule per prompt"):
+        DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer, prompts=moving,
+                        commands=commands[:1], episode_steps=5, store_feedback=True)
 
 
 def test_tbptt_gradients_cross_reasoning_steps_and_stop_at_the_slice_start(tiny, prompts,

@@ -40,6 +40,10 @@ data:
   prompts_per_class: 192
   # counts for the classes named, in place of prompts_per_class, e.g. {numeric: 960}; null: none
   prompts_by_class: null
+  # phrasings a training fleet reads: robot i reads phrasing i mod M, the fleet's prompt and
+  # M - 1 other training prompts of the same command (heading and speed), as the diversity
+  # experiment flies them; 1: every robot reads the fleet's prompt
+  phrasings_per_fleet: 1
   # validation prompts per class (fixed; they steer beta)
   val_prompts_per_class: 2
   # test prompts per class for the final evaluation (never trained on)
