@@ -127,6 +127,21 @@ def test_checkpoint_of_another_engine_is_refused(tiny_runs, tmp_path):
     assert not (tmp_path / "report.md").exists()
 
 
+@pytest.mark.slow
+def test_diversity_flies_the_hard_phrasings_of_the_class_it_is_given(tiny_runs, tmp_path):
+    proc = evaluate("experiment=diversity", f"checkpoint={tiny_runs['compass']}",
+                    "scale.diversity.hard_class=clock", f"out_dir={tmp_path / 'clock'}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    with open(tmp_path / "clock" / "diversity" / "diversity.csv", newline="") as f:
+        setups = {row["setup"] for row in csv.DictReader(f)}
+    assert setups == {"same clock prompt", "four clock phrasings", "four phrasings, one easy"}
+    assert "o'clock" in (tmp_path / "clock" / "diversity" / "diversity.md").read_text()
+    proc = evaluate("experiment=diversity", f"checkpoint={tiny_runs['compass']}",
+                    "scale.diversity.hard_class=numeric", f"out_dir={tmp_path / 'numeric'}")
+    assert proc.returncode != 0
+    assert "fewer than 4 numeric phrasings" in proc.stderr.strip().splitlines()[-1]
+
+
 def test_missing_checkpoint_is_refused_before_flying(tmp_path):
     proc = evaluate("experiment=stop_switch", f"checkpoint={tmp_path / 'nope.pt'}",
                     f"out_dir={tmp_path}")

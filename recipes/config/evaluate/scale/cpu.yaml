@@ -18,6 +18,9 @@ centralized_llm:
 diversity:
   # commanded heading of the vague phrasings [deg]
   heading: 90
+  # class of the four hard phrasings (test split, first template): vague (the paper's
+  # concepts, never trained on) or a training class such as clock
+  hard_class: vague
   # team sizes
   sizes: [16, 64]
   # trials per N (paper: 10)
