@@ -218,22 +218,22 @@ def rose16(ctx: EvalContext) -> Section:
 
 # ----------------------------------------------------------------------------- diversity
 def diversity(ctx: EvalContext) -> Section:
-    """Structured diversity: the same vague prompt, four vague phrasings, or four phrasings
+    """Structured diversity: the same hard (vague) prompt, four hard phrasings, or four phrasings
     of which one (a quarter of the fleet) is easy."""
     s = ctx.settings
     out = ctx.folder("diversity")
     corpus = build_corpus(0)
     heading, klass = float(s["heading"]), s.get("hard_class", "vague")
-    vague = seeded_pick([p for p in corpus.select(split="test", klass=klass)
-                         if p.heading == heading and p.template == 0], 4, ctx.seed)
-    if len(vague) < 4:
+    hard = seeded_pick([p for p in corpus.select(split="test", klass=klass)
+                        if p.heading == heading and p.template == 0], 4, ctx.seed)
+    if len(hard) < 4:
         raise ValueError(f"diversity.heading={heading:g} has fewer than 4 {klass} phrasings "
                          "(test split, first template): use a cardinal or intercardinal "
                          "heading and diversity.hard_class vague or clock")
     easy = next(p for p in corpus.select(split="test", klass="plain")
                 if p.heading == heading and not p.heldout_template)
-    setups = {f"same {klass} prompt": [vague[0]] * 4, f"four {klass} phrasings": vague,
-              "four phrasings, one easy": [easy, *vague[1:]]}
+    setups = {f"same {klass} prompt": [hard[0]] * 4, f"four {klass} phrasings": hard,
+              "four phrasings, one easy": [easy, *hard[1:]]}
     rows = []
     for setup, phrasing in setups.items():
         for n in s["sizes"]:
@@ -269,7 +269,7 @@ def diversity(ctx: EvalContext) -> Section:
 
     table = markdown_table(["setup", *[f"N={n}" for n in s["sizes"]]],
                            [[k, *[cell(k, n) for n in s["sizes"]]] for k in setups])
-    body = (f"Heading {heading:g}°; {klass} phrasings {[p.text for p in vague]}, easy phrasing "
+    body = (f"Heading {heading:g}°; {klass} phrasings {[p.text for p in hard]}, easy phrasing "
             f"{easy.text!r}; robot i reads phrasing i mod 4; {s['trials']} trials per N, "
             f"{s['duration']:g} s. Cells: median COM speed over the flight / median settled "
             f"heading error.\n\n{table}\n\n![diversity](diversity/diversity.png)\n\n"
