@@ -4,6 +4,7 @@
     python benchmarks/reader_probe.py --vary numeric --per-class 192 960 --steps 600
     python benchmarks/reader_probe.py --per-class 192 960 --set train.reader_hidden=1024
     python benchmarks/reader_probe.py --per-class 192 --steps 3000 --curve 250
+    python benchmarks/reader_probe.py --cues "The fleet should fly" "The fleet should fly|So"
 
 The demo's reader stage starts by fitting the goal token g and the 16-anchor command reader
 to the commanded velocity of every training program, z at f = rest (``pretrain_reader``),
@@ -21,7 +22,11 @@ share on its test prompts at the last size against the first. ``--curve K`` also
 every prompt set every K steps (rows ``step K``): how the read-out of unseen commands moves
 as the fit goes on. A second table splits the varied class's moving test prompts by
 template (trained, then held-out), one column per run; ``--list-misread`` lists each run's
-misread test prompts with the heading read.
+misread test prompts with the heading read. ``--cues`` runs once per entry instead, the
+programs ending with each of its '|'-separated cues in turn (``traces.cue`` as a list): a
+prompt is then read as the mean of its programs' estimates, what a fleet whose robots read
+the cues in turn flies about, and a line after the row reads each cue alone; the last line
+is then ``reader_probe_misread_all_<W>cues_vs_<first>cues=<ratio>`` over all moving prompts.
 """
 
 from __future__ import annotations
@@ -42,24 +47,33 @@ from compass_rl.evaluation import MISREAD_DEG, seeded_pick
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.precision import cpu_flags, keep_freed_memory, peak_rss_gb
 from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import (build_policy, calibrate_reasoner, draw_prompts, load_programs,
-                                 pretrain_reader)
+from compass_rl.training import (build_policy, calibrate_reasoner, cue_texts, draw_prompts,
+                                 load_programs, pretrain_reader)
 from language_probe import BASE_CONFIG  # the recipe's settings (a sibling script)
 
 
 @torch.no_grad()
-def read_commands(policy, prompts) -> tuple[np.ndarray, np.ndarray]:
-    """The reader's heading [deg] and speed [m/s] of each prompt's first program, f = rest."""
-    rows = torch.tensor([int(policy.programs.table[p.index, 0]) for p in prompts])
+def read_commands(policy, prompts, variant: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The reader's heading [deg] and speed [m/s] of each prompt, f = rest: its program
+    ``variant`` (mod its count), or with ``None`` the mean of the estimates over all its
+    programs (one per trace and cue; a fleet's robots read them in turn)."""
+    count = policy.programs.count
+    pairs = [(i, int(policy.programs.table[p.index, r]))
+             for i, p in enumerate(prompts)
+             for r in (range(int(count[p.index])) if variant is None
+                       else [variant % int(count[p.index])])]
+    owner, rows = (torch.tensor(c) for c in zip(*pairs))
     est = torch.cat([policy.reader(policy.z_at_rest(chunk)) for chunk in rows.split(64)])
+    est = torch.zeros(len(prompts), est.shape[-1]).index_add_(0, owner, est) / torch.bincount(
+        owner, minlength=len(prompts)).unsqueeze(-1)
     return (velocity_to_heading(est[:, :2]).numpy(),
             (est[:, 2] * CRUISE_SPEED).numpy())
 
 
-def score(policy, prompts) -> dict[str, tuple[str, float | None]]:
+def score(policy, prompts, variant: int | None = None) -> dict[str, tuple[str, float | None]]:
     """``{class: (cell, misread share)}`` and ``"all"`` (the moving classes together): the
     median error / misread share; Hold: the fastest estimated stop speed (no share)."""
-    heading, speed = read_commands(policy, prompts)
+    heading, speed = read_commands(policy, prompts, variant)
     cells, errors = {}, []
     for klass in dict.fromkeys(p.klass for p in prompts):
         pick = [i for i, p in enumerate(prompts) if p.klass == klass]
@@ -78,7 +92,7 @@ def _cell(err: np.ndarray) -> tuple[str, float]:
     return f"{np.median(err):.1f}° / {misread:.0%}", misread
 
 
-def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
+def probe(engine, recipe, train, test, extra, args, scratch, cues) -> dict:
     """One pretraining from fresh weights on ``train``; then the test prompts, ``extra``
     test prompts of the varied class (split by template) and a draw of its training
     prompts, read with what it learnt."""
@@ -87,7 +101,7 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
     # a scratch store: traces (where sampled) fill each call from several prompts
     programs, rows, _ = load_programs(engine, store, train + test + extra, k=1, sampling=sampling,
                                       seed=recipe.traces.seed, rose=recipe.traces.rose,
-                                      cue=recipe.traces.cue, mix_prompts=True, progress=True)
+                                      cue=cues, mix_prompts=True, progress=True)
     t = recipe.train
     torch.manual_seed(recipe.seed)
     policy = build_policy(stage="language", policy_name="mast", policy_settings={},
@@ -101,10 +115,14 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
     split = {name: [p for p in extra if p.heldout_template == held]
              for name, held in (("in", False), ("held", True))}
 
+    variants = int(policy.programs.count.max())
+
     def read_all() -> dict:
         return {"test": score(policy, test), "train": score(policy, fitted)["all"][0],
                 **{name: score(policy, ps)["all"][0] if ps else "-"
-                   for name, ps in split.items()}}
+                   for name, ps in split.items()},
+                "variants": [score(policy, test, v)["all"][0] for v in range(variants)]
+                if variants > 1 else []}
 
     def by_template() -> dict[tuple[str, bool], str]:
         varied = [p for p in test + extra if p.klass == args.vary and p.heading is not None]
@@ -116,7 +134,10 @@ def probe(engine, recipe, train, test, extra, args, scratch) -> dict:
 
     def curve_point(step: int) -> None:
         if args.curve and step % args.curve == 0 and step < args.steps:
-            print(row(f"step {step}", read_all()), flush=True)
+            r = read_all()
+            print(row(f"step {step}", r), flush=True)
+            if r["variants"]:
+                print(variant_line(r), flush=True)
 
     t0 = time.perf_counter()
     losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
@@ -136,6 +157,15 @@ def misread(policy, prompts) -> list[str]:
     return [f"| {p.klass} | {p.text} | {'yes' if p.heldout_template else 'no'} | "
             f"{p.heading:.1f}° | {h:.1f}° |"
             for p, h, e in zip(moving, heading, err) if e > MISREAD_DEG]
+
+
+def variant_line(r: dict) -> str:
+    """All moving test prompts read by each program variant alone (one per trace and cue),
+    where a prompt has several; the row's "all moving" cell is their mean estimate."""
+    if not r["variants"]:
+        return ""
+    return ("all moving, one program each: "
+            + ", ".join(f"#{v} {cell}" for v, cell in enumerate(r["variants"])))
 
 
 def template_of(prompt) -> str:
@@ -210,6 +240,9 @@ def main(argv=None) -> None:
                              "per point, labelled 'step K'; 0: only at the end)")
     parser.add_argument("--list-misread", action="store_true",
                         help="also list each run's moving test prompts read more than 10° off")
+    parser.add_argument("--cues", nargs="+", default=None, metavar="CUE[|CUE...]",
+                        help="one run per entry, its programs ending with each of the "
+                             "'|'-separated cues in turn (default: the recipe's traces.cue)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="recipe overrides, e.g. train.reader_hidden=1024")
     args = parser.parse_args(argv)
@@ -246,20 +279,33 @@ def main(argv=None) -> None:
           f"test, in-training templates | {args.vary} test, held-out templates | {args.vary} "
           "training prompts | loss first → last 50 | pretraining |")
     print("|---|" + "---|" * (len(classes) + 6), flush=True)
+    cue_sets = ([c.split("|") for c in args.cues] if args.cues
+                else [cue_texts(recipe.traces.cue)])
+    runs = {(f"{n}" if len(cue_sets) == 1 else f"{n}, {len(c)} cue{'s' * (len(c) > 1)}"):
+            (n, c) for n in sizes for c in cue_sets}
     results = {}
     with tempfile.TemporaryDirectory() as scratch:
-        for n in sizes:  # each row as soon as its run ends: a stopped probe keeps the others
+        for label, (n, cues) in runs.items():  # each row as its run ends: a stop keeps the rest
             train = others + draw("train", [args.vary], n)
-            r = results[n] = probe(engine, recipe, train, test, extra, args, scratch)
-            print(row(str(n), r), flush=True)
+            r = results[label] = probe(engine, recipe, train, test, extra, args, scratch, cues)
+            print(row(label, r), flush=True)
+            if r["variants"]:
+                print(variant_line(r), flush=True)
     print("\n" + "\n".join(template_table(args.vary, results)))
     if args.list_misread:
-        for n, r in results.items():
-            print(f"\nmisread test prompts, {n} {args.vary} prompts ({len(r['misread'])})\n"
-                  "| class | prompt | held-out template | commanded | read |\n|---|---|---|---|---|")
+        for label, r in results.items():
+            print(f"\nmisread test prompts, {label} {args.vary} prompts "
+                  f"({len(r['misread'])})\n| class | prompt | held-out template | commanded | "
+                  "read |\n|---|---|---|---|---|")
             print("\n".join(r["misread"]))
     print(f"peak RSS {peak_rss_gb():.1f} GB")
-    first, last = (results[n]["test"][args.vary][1] for n in (sizes[0], sizes[-1]))
+    labels = list(results)
+    if len(cue_sets) > 1:
+        first, last = (results[k]["test"]["all"][1] for k in (labels[0], labels[-1]))
+        print(f"reader_probe_misread_all_{len(cue_sets[-1])}cues_vs_{len(cue_sets[0])}cues="
+              f"{last / first if first else float('nan'):.2f}")
+        return
+    first, last = (results[k]["test"][args.vary][1] for k in (labels[0], labels[-1]))
     print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="
           f"{last / first if first else float('nan'):.2f}")
 

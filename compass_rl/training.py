@@ -22,27 +22,45 @@ from compass_rl.modules.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandRead
 from compass_rl.traces import TraceStore, generate_traces, programs_for
 
 
+def cue_texts(cue) -> list[str]:
+    """The cues a run's programs end with: ``traces.cue`` as one text or a list of texts.
+
+    Raises:
+        ConfigError: an empty list, or an entry that is not text.
+    """
+    cues = [cue] if isinstance(cue, str) else [""] if cue is None else list(cue)
+    if not cues or not all(isinstance(c, str) for c in cues):
+        raise ConfigError(f"traces.cue={cue!r} is invalid: give one text (e.g. 'The fleet "
+                          "should fly') or a non-empty list of texts, one per robot in turn")
+    return cues
+
+
 def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, sampling,
-                  seed: int, rose: int = 8, cue: str = "", mix_prompts: bool = False,
+                  seed: int, rose: int = 8, cue: str | list[str] = "",
+                  mix_prompts: bool = False,
                   progress: bool = False) -> tuple[list[list[int]], dict[int, list[int]], dict]:
     """Programs P ‖ T ‖ cue of ``k`` traces per prompt (sampling the missing ones).
 
     ``cue`` is fixed text the program ends with after the trace, before f and g (e.g.
     "The fleet should fly"): the reply's opening words, which make the LM's state at the
-    end of the program a prediction of the answer. ``mix_prompts``: see
-    :func:`~compass_rl.traces.generate_traces`.
+    end of the program a prediction of the answer. A list of W cues gives every prompt
+    ``k × W`` programs, trace-major: robot i of a fleet reads row ``i mod kW``, i.e. cue
+    ``i mod W`` after trace ``(i // W) mod k``, so that neighbouring robots read the command
+    under different cues. ``mix_prompts``: see :func:`~compass_rl.traces.generate_traces`.
 
     Returns:
         ``(distinct programs, {corpus index: program rows}, trace-generation counts)``.
     """
     texts = [p.text for p in prompts]
-    cue_ids = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
+    cue_ids = [engine.tokenizer(c, add_special_tokens=False)["input_ids"] if c else []
+               for c in cue_texts(cue)]
     stats = generate_traces(engine, store, texts, k=k, sampling=sampling, seed=seed, rose=rose,
                             mix_prompts=mix_prompts, progress=progress)
     flat, owner = [], []
     for p in prompts:
         traces = store.get(store.key(p.text, rose=rose, sampling=sampling, seed=seed))
-        progs = [prog + list(cue_ids) for prog in programs_for(engine, traces, rose=rose)[:k]]
+        progs = [prog + list(ids) for prog in programs_for(engine, traces, rose=rose)[:k]
+                 for ids in cue_ids]
         flat += progs
         owner += [p.index] * len(progs)
     programs, index = unique_programs(flat)
@@ -56,7 +74,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                  engine=None, programs=None, rows=None, feedback_hidden: int = 256,
                  context: str = "latent", reader_hidden: int = 256, reader_anchors: int = 0,
                  reason_every: int = 10, dt: float = 0.1, seed: int = 0,
-                 prompt_texts: dict[int, str] | None = None, rose: int = 8, cue: str = "",
+                 prompt_texts: dict[int, str] | None = None, rose: int = 8,
+                 cue: str | list[str] = "",
                  feedback_rest: str = "", goal_tokens: int = 1, compute_dtype: str = "float32",
                  prefix_cache_gb: float | None = None, progress: bool = False) -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
@@ -108,7 +127,12 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                            anchors=reader_anchors, seed=seed)
     describer = None
     if language_only:
-        cue_ids = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
+        cues = cue_texts(cue)
+        if len(cues) > 1:
+            raise ConfigError(f"policy=language_only writes one program per robot: give "
+                              f"traces.cue one text, not {len(cues)}")
+        cue_ids = (engine.tokenizer(cues[0], add_special_tokens=False)["input_ids"]
+                   if cues[0] else [])
         describer = NeighbourText(engine=engine, prompts=prompt_texts, config=config, rose=rose,
                                   cue_ids=cue_ids)
     policy = CompassPolicy(backbone=backbone, stage=stage, reasoner=reasoner, feedback=psi,

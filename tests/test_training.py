@@ -30,8 +30,10 @@ from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import load_checkpoint, save_checkpoint
 from compass_rl.errors import ConfigError
-from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, draw_prompts,
-                                 init_weights_from, READER_SCHEDULES, pretrain_reader)
+from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, cue_texts,
+                                 draw_prompts, init_weights_from, load_programs,
+                                 READER_SCHEDULES, pretrain_reader)
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = {"hidden": 32, "layers": 2}
@@ -172,6 +174,31 @@ def test_mixed_fleets_read_several_phrasings_of_one_command(tiny, tmp_path):
     with pytest.raises(ValueError, match="one schedule per prompt"):
         DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer, prompts=moving,
                         commands=commands[:1], episode_steps=5, store_feedback=True)
+
+
+def test_a_list_of_cues_gives_neighbouring_robots_different_cues(tiny, tmp_path):
+    east = build_corpus(0).find("go east")
+    store = TraceStore(tmp_path, engine=tiny.identity)
+    cues = ["The fleet should fly", "So the fleet heads", "The right option is"]
+    load = dict(k=2, sampling=SamplingConfig(max_new_tokens=4), seed=0, rose=8)
+    one, one_rows, _ = load_programs(tiny, store, [east], cue=cues[0], **load)
+    programs, rows, _ = load_programs(tiny, store, [east], cue=cues, **load)
+    assert len(rows[east.index]) == 6 and len(set(map(tuple, programs))) == 6
+    ids = [tiny.tokenizer(c, add_special_tokens=False)["input_ids"] for c in cues]
+    table = ProgramTable(rows)
+    read = table.lookup(torch.tensor([[east.index] * 12]))[0].tolist()
+    for robot, row in enumerate(read):  # robot i: cue i mod 3 after trace (i // 3) mod 2
+        cue, trace = ids[robot % 3], one[one_rows[east.index][(robot // 3) % 2]]
+        assert programs[row] == trace[:len(trace) - len(ids[0])] + cue
+    # one cue given as a list of one is the single cue
+    assert load_programs(tiny, store, [east], cue=cues[:1], **load)[0] == one
+    for bad in ([], ["go", 3]):
+        with pytest.raises(ConfigError, match="traces.cue"):
+            cue_texts(bad)
+    with pytest.raises(ConfigError, match="one text"):
+        build_policy(stage="language", policy_name="language_only", obs_dim=5, engine=tiny,
+                     programs=programs, rows=rows, policy_settings={}, cue=cues,
+                     prompt_texts={east.index: east.text})
 
 
 def test_tbptt_gradients_cross_reasoning_steps_and_stop_at_the_slice_start(tiny, prompts,

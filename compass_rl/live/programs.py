@@ -32,21 +32,26 @@ class TraceSettings:
         sampling: how missing traces are sampled.
         seed: the trace store's seed.
         rose: the multiple-choice wrapper (8 or 16 directions).
-        cue: the text every program ends with.
+        cue: the text every program ends with, or the texts robots read in turn.
     """
 
     k: int
     sampling: SamplingConfig
     seed: int
     rose: int
-    cue: str = ""
+    cue: str | tuple[str, ...] = ""
 
     @classmethod
     def from_config(cls, traces: dict) -> "TraceSettings":
         """From a checkpoint config's ``traces`` group."""
         return cls(k=int(traces["k"]), sampling=SamplingConfig(**traces["sampling"]),
                    seed=int(traces["seed"]), rose=int(traces["rose"]),
-                   cue=traces.get("cue", "") or "")
+                   cue=_cue(traces.get("cue", "") or ""))
+
+
+def _cue(cue) -> str | tuple[str, ...]:
+    """A config's ``traces.cue`` as one text or a tuple of texts (the settings stay frozen)."""
+    return cue if isinstance(cue, str) else tuple(cue)
 
 
 @dataclass
