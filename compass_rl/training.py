@@ -44,9 +44,10 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
     ``cue`` is fixed text the program ends with after the trace, before f and g (e.g.
     "The fleet should fly"): the reply's opening words, which make the LM's state at the
     end of the program a prediction of the answer. A list of W cues gives every prompt
-    ``k × W`` programs, trace-major: robot i of a fleet reads row ``i mod kW``, i.e. cue
-    ``i mod W`` after trace ``(i // W) mod k``, so that neighbouring robots read the command
-    under different cues. ``mix_prompts``: see :func:`~compass_rl.traces.generate_traces`.
+    ``k × W`` programs, trace-major: the j-th robot to read a prompt reads row ``j mod kW``
+    (:class:`~compass_rl.modules.policy.ProgramTable`), i.e. cue ``j mod W`` after trace
+    ``(j // W) mod k``, so that neighbouring robots read the command under different cues.
+    ``mix_prompts``: see :func:`~compass_rl.traces.generate_traces`.
 
     Returns:
         ``(distinct programs, {corpus index: program rows}, trace-generation counts)``.

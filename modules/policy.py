@@ -55,8 +55,11 @@ def oracle_context(heading: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
 
 
 class ProgramTable(nn.Module):
-    """Which prefix-cache row each robot reads: robot i of a fleet commanded with corpus
-    prompt p reads trace ``i mod K_p`` of p (each robot its own trace where enough exist).
+    """Which prefix-cache row each robot reads: the j-th robot of a fleet (in robot order)
+    to read corpus prompt p reads row ``j mod K_p`` of p, one of its traces (each robot its
+    own trace where enough exist). With one prompt per fleet, robot i reads row ``i mod
+    K_p``; where robots of one fleet read several prompts (mixed phrasings, live
+    sub-fleets), each prompt's robots still cycle through all of its rows.
 
     Args:
         rows: ``{corpus prompt index: [prefix rows of its traces]}``; key ``-1`` holds the
@@ -95,8 +98,20 @@ class ProgramTable(nn.Module):
             missing = sorted(set(p[~known].tolist()))[:5]
             raise KeyError(f"corpus prompts {missing} have no thinking traces loaded: generate "
                            "them (recipes/generate_traces.py) or add them to the program table")
-        robot = torch.arange(p.shape[-1], device=p.device).expand_as(p)
-        return self.table[p, robot % self.count[p]]
+        return self.table[p, _rank_within_prompt(p) % self.count[p]]
+
+
+def _rank_within_prompt(prompt: torch.Tensor) -> torch.Tensor:
+    """``[*, N]`` -> ``[*, N]``: how many robots before robot i (along the last dim) read
+    the same prompt, e.g. ``[4, 7, 4, 4, 7] -> [0, 0, 1, 2, 1]``."""
+    flat = prompt.reshape(-1, prompt.shape[-1])
+    ordered, order = flat.sort(dim=-1, stable=True)
+    pos = torch.arange(flat.shape[-1], device=flat.device).expand_as(flat)
+    start = torch.ones_like(ordered, dtype=torch.bool)
+    start[:, 1:] = ordered[:, 1:] != ordered[:, :-1]
+    first = torch.where(start, pos, torch.zeros_like(pos)).cummax(dim=-1).values
+    rank = torch.empty_like(pos).scatter_(-1, order, pos - first)
+    return rank.reshape(prompt.shape)
 
 
 class CommandReader(nn.Module):

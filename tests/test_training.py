@@ -348,10 +348,16 @@ def test_beta_drops_only_when_the_learner_keeps_up():
         BetaConfig(start=0.2, minimum=0.5)
 
 
-def test_program_table_reads_trace_i_mod_k_and_names_missing_prompts():
+def test_program_table_cycles_each_prompts_rows_and_names_missing_prompts():
     table = ProgramTable({4: [0, 1, 2], 7: [3], -1: [5]})
     rows = table.lookup(torch.tensor([[4, 4, 4, 4, 7, -1]]))
     assert rows.tolist() == [[0, 1, 2, 0, 3, 5]]
+    # robots of two prompts alternating: each prompt's robots still read every row in turn
+    assert table.lookup(torch.tensor([[4, 7, 4, 7, 4, 7, 4]])).tolist() == [[0, 3, 1, 3, 2, 3, 0]]
+    fleet = torch.tensor([4, 4, 4, 4, 7, 7, 7, 7] * 2)
+    rows = table.lookup(torch.stack([fleet, fleet.flip(0)]))  # a batch of fleets, each apart
+    assert rows.tolist() == [[0, 1, 2, 0, 3, 3, 3, 3, 1, 2, 0, 1, 3, 3, 3, 3],
+                             [3, 3, 3, 3, 0, 1, 2, 0, 3, 3, 3, 3, 1, 2, 0, 1]]
     with pytest.raises(KeyError, match=r"\[5\].*generate_traces"):
         table.lookup(torch.tensor([[5]]))
 
