@@ -35,6 +35,12 @@ def cue_texts(cue) -> list[str]:
     return cues
 
 
+def cue_token_ids(engine, cue) -> list[list[int]]:
+    """Token ids of each of ``traces.cue``'s texts (:func:`cue_texts`; ``""``: no tokens)."""
+    return [engine.tokenizer(c, add_special_tokens=False)["input_ids"] if c else []
+            for c in cue_texts(cue)]
+
+
 def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, sampling,
                   seed: int, rose: int = 8, cue: str | list[str] = "",
                   mix_prompts: bool = False,
@@ -53,8 +59,7 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
         ``(distinct programs, {corpus index: program rows}, trace-generation counts)``.
     """
     texts = [p.text for p in prompts]
-    cue_ids = [engine.tokenizer(c, add_special_tokens=False)["input_ids"] if c else []
-               for c in cue_texts(cue)]
+    cue_ids = cue_token_ids(engine, cue)
     stats = generate_traces(engine, store, texts, k=k, sampling=sampling, seed=seed, rose=rose,
                             mix_prompts=mix_prompts, progress=progress)
     flat, owner = [], []
@@ -128,14 +133,12 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                            anchors=reader_anchors, seed=seed)
     describer = None
     if language_only:
-        cues = cue_texts(cue)
-        if len(cues) > 1:
+        cue_ids = cue_token_ids(engine, cue)
+        if len(cue_ids) > 1:
             raise ConfigError(f"policy=language_only writes one program per robot: give "
-                              f"traces.cue one text, not {len(cues)}")
-        cue_ids = (engine.tokenizer(cues[0], add_special_tokens=False)["input_ids"]
-                   if cues[0] else [])
+                              f"traces.cue one text, not {len(cue_ids)}")
         describer = NeighbourText(engine=engine, prompts=prompt_texts, config=config, rose=rose,
-                                  cue_ids=cue_ids)
+                                  cue_ids=cue_ids[0])
     policy = CompassPolicy(backbone=backbone, stage=stage, reasoner=reasoner, feedback=psi,
                            programs=ProgramTable(rows), reader=reader, context=context,
                            reason_every=reason_every, dt=dt, describer=describer)

@@ -98,6 +98,8 @@ class ProgramTable(nn.Module):
             missing = sorted(set(p[~known].tolist()))[:5]
             raise KeyError(f"corpus prompts {missing} have no thinking traces loaded: generate "
                            "them (recipes/generate_traces.py) or add them to the program table")
+        if self.table.shape[1] == 1:  # one row per prompt (no traces): nothing to rank
+            return self.table[p, 0]
         return self.table[p, _rank_within_prompt(p) % self.count[p]]
 
 
