@@ -99,11 +99,11 @@ def probe_sets(corpus, s: dict, seed: int) -> tuple[list, dict[str, list]]:
     cardinal = [p for p in corpus.select(split="train", klass="plain") if p.heading in CARDINALS]
     test = [p for p in corpus.select(split="test", klass="plain") if p.heading in CARDINALS]
     concept = [p for p in corpus.select(split="test", klass="vague") if p.heading in CARDINALS]
-    k = s["test_prompts"]
-    return seeded_pick(cardinal, s["train_prompts"], seed), {
-        "in-training templates": seeded_pick([p for p in test if not p.heldout_template], k, seed),
-        "held-out templates": seeded_pick([p for p in test if p.heldout_template], k, seed),
-        "concept": seeded_pick(concept, k, seed)}
+    k = s["test_prompts"] // len(CARDINALS)
+    return cardinal_pick(cardinal, s["train_prompts"] // len(CARDINALS), seed), {
+        "in-training templates": cardinal_pick([p for p in test if not p.heldout_template], k, seed),
+        "held-out templates": cardinal_pick([p for p in test if p.heldout_template], k, seed),
+        "concept": cardinal_pick(concept, k, seed)}
 
 
 def probe(engine, train, tests: dict[str, list], sweep: bool) -> tuple[dict, list | None]:

@@ -22,6 +22,7 @@ from compass_rl.fleet_experiments import delays, scalability
 from compass_rl.llm_controller import LLMUnavailable
 from compass_rl.metrics import Trajectory, nn_cv_series
 from compass_rl.plots import plt, save_figure
+from compass_rl.training import balanced_pick
 
 DIRECTION_COLOURS = {0.0: "tab:blue", 90.0: "tab:orange", 180.0: "tab:green", 270.0: "tab:red"}
 
@@ -140,23 +141,31 @@ def _trained_classes(ctx: EvalContext) -> list[str]:
 
 
 # ----------------------------------------------------------------------------- 16-point rose
-def rose16(ctx: EvalContext) -> Section:
-    """The 16-point wrapper, zero-shot: secondary intercardinals and held-out bearings."""
-    s = ctx.settings
-    out = ctx.folder("rose16")
-    corpus = build_corpus(0)
+def rose16_prompts(corpus, trials: dict[str, int], seed: int) -> dict[str, list]:
+    """The 16-point rose's test prompts per direction family, ``trials[family]`` of each
+    spread evenly over the family's headings (the 16-point rose's sectors for the secondary
+    intercardinals, 45° sectors for the others)."""
     test = corpus.select(split="test")
     plain = [p for p in test if p.klass == "plain" and not p.heldout_template]
-    families = {
+    pools = {
         "cardinals (trained)": [p for p in plain if p.heading % 90 == 0],
         "intercardinals (trained)": [p for p in plain if p.heading % 90 == 45],
         "secondary intercardinals (zero-shot)": corpus.select(split="test", klass="secondary"),
         "numeric bearings (zero-shot)": [p for p in test if p.klass == "numeric"
                                          and p.heldout_template],
     }
+    return {family: balanced_pick(pool, trials[family.split(" (")[0]], seed,
+                                  sectors=16 if family.startswith("secondary") else 8)
+            for family, pool in pools.items()}
+
+
+def rose16(ctx: EvalContext) -> Section:
+    """The 16-point wrapper, zero-shot: secondary intercardinals and held-out bearings."""
+    s = ctx.settings
+    out = ctx.folder("rose16")
+    families = rose16_prompts(build_corpus(0), s["trials"], ctx.seed)
     rows = []
-    for family, pool in families.items():
-        prompts = seeded_pick(pool, s["trials"][family.split(" (")[0]], ctx.seed)
+    for family, prompts in families.items():
         commands = [command_for(p).commands[0] for p in prompts]
         rollout, metrics, _ = fly_policy(ctx, "compass", [command_for(p) for p in prompts],
                                          n_agents=s["n_agents"], duration=s["duration"],

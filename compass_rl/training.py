@@ -260,15 +260,17 @@ def class_seed(seed: int, klass: str) -> int:
     return zlib.crc32(f"{seed}:{klass}".encode())  # torch's CPU generator keeps 32 bits
 
 
-def balanced_pick(pool: list[Prompt], n: int, seed: int) -> list[Prompt]:
-    """``n`` prompts of ``pool`` spread evenly over the rose: each heading sector (and stop)
-    gives ``n / sectors`` of them, ±1, and within a sector in-training and held-out templates
-    alternate; at random otherwise, returned in the pool's order."""
+def balanced_pick(pool: list[Prompt], n: int, seed: int,
+                  sectors: int = DRAW_SECTORS) -> list[Prompt]:
+    """``n`` prompts of ``pool`` spread evenly over the rose: each of the ``sectors`` heading
+    sectors (centred on the points of a ``sectors``-point rose) that holds prompts, and stop,
+    gives ``n / occupied sectors`` of them, ±1, and within a sector in-training and held-out
+    templates alternate; at random otherwise, returned in the pool's order."""
     gen = torch.Generator().manual_seed(seed)
 
     def sector(i: int) -> int:
         h = pool[i].heading
-        return -1 if h is None else round(h / (360 / DRAW_SECTORS)) % DRAW_SECTORS
+        return -1 if h is None else round(h / (360 / sectors)) % sectors
 
     def spread(items: list[int], key) -> list[list[int]]:
         """``items`` grouped by ``key``, each group and the groups' order shuffled."""

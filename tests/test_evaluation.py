@@ -111,6 +111,31 @@ def test_reference_table_matches_the_paper():
             assert re.search(rf"(?<![\d.]){re.escape(number)}(?![\d])", source), (quantity, number)
 
 
+def test_rose16_and_probe_draws_are_spread_evenly_over_their_headings():
+    from collections import Counter
+
+    from compass_rl.corpus import build_corpus
+    from compass_rl.engine_table import probe_sets
+
+    corpus = build_corpus(0)
+    trials = {"cardinals": 8, "intercardinals": 8, "secondary intercardinals": 16,
+              "numeric bearings": 8}
+    families = experiments.rose16_prompts(corpus, trials, seed=0)
+    counts = {f: Counter(p.heading for p in prompts) for f, prompts in families.items()}
+    assert counts["cardinals (trained)"] == Counter({h: 2 for h in (0.0, 90.0, 180.0, 270.0)})
+    assert counts["intercardinals (trained)"] == Counter({h: 2 for h in (45.0, 135.0, 225.0, 315.0)})
+    assert counts["secondary intercardinals (zero-shot)"] == Counter(
+        {22.5 + 45 * k: 2 for k in range(8)})
+    bearings = families["numeric bearings (zero-shot)"]
+    assert sorted(round(p.heading / 45) % 8 for p in bearings) == list(range(8))
+    assert all(p.heldout_template for p in bearings)
+    assert families == experiments.rose16_prompts(corpus, trials, seed=0)
+    train, tests = probe_sets(corpus, {"train_prompts": 16, "test_prompts": 8}, seed=0)
+    for drawn in [train, *tests.values()]:
+        assert Counter(p.heading for p in drawn) == Counter(
+            {h: len(drawn) // 4 for h in (0.0, 90.0, 180.0, 270.0)})
+
+
 def test_unknown_experiment_lists_the_names(tmp_path):
     proc = evaluate("experiment=swarm_dance", f"out_dir={tmp_path}")
     assert proc.returncode != 0

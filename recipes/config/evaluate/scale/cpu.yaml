@@ -58,16 +58,18 @@ rose16:
   duration: 30.0
   # settled window [s]
   settle: 10.0
-  # flights per direction family (paper: 20, 20, 24, 16)
+  # flights per direction family, spread evenly over its headings (paper: 20, 20, 24, 16)
   trials: {cardinals: 8, intercardinals: 8, secondary intercardinals: 16, numeric bearings: 8}
 engines:
   # engines compared, the reference first (hub engines are skipped when not cached locally)
   engines: [smollm2, gemma3-270m, tiny, qwen3-0.6b, qwen3-1.7b, qwen3-4b]
   # engine whose layers are swept
   sweep_engine: smollm2
-  # training prompts of the probe's linear head (plain class, cardinal directions)
+  # training prompts of the probe's linear head (plain class, split evenly over the four
+  # cardinal headings)
   train_prompts: 128
-  # test-split prompts per probe test set (in-training templates, held-out templates, concepts)
+  # test-split prompts per probe test set (in-training templates, held-out templates,
+  # concepts), split evenly over the four cardinal headings
   test_prompts: 64
   # COMPASS-MLP flights per cardinal direction (N = 1, test-split plain prompts)
   per_direction: 4

@@ -36,16 +36,18 @@ rose16:
   duration: 60.0
   # settled window [s]
   settle: 15.0
-  # flights per direction family
+  # flights per direction family, spread evenly over its headings
   trials: {cardinals: 20, intercardinals: 20, secondary intercardinals: 24, numeric bearings: 16}
 engines:
   # engines compared, the reference first (hub engines are skipped when not cached locally)
   engines: [qwen3-0.6b, qwen3-1.7b, qwen3-4b, smollm2, gemma3-270m, tiny]
   # engine whose layers are swept
   sweep_engine: qwen3-1.7b
-  # training prompts of the probe's linear head (plain class, cardinal directions)
+  # training prompts of the probe's linear head (plain class, split evenly over the four
+  # cardinal headings)
   train_prompts: 256
-  # test-split prompts per probe test set (in-training templates, held-out templates, concepts)
+  # test-split prompts per probe test set (in-training templates, held-out templates,
+  # concepts), split evenly over the four cardinal headings
   test_prompts: 128
 delays:
   # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)

@@ -56,16 +56,18 @@ rose16:
   duration: 2.0
   # settled window [s]
   settle: 1.0
-  # flights per direction family
+  # flights per direction family, spread evenly over its headings
   trials: {cardinals: 2, intercardinals: 2, secondary intercardinals: 4, numeric bearings: 2}
 engines:
   # engines compared, the reference first (hub engines are skipped when not cached locally)
   engines: [tiny]
   # engine whose layers are swept
   sweep_engine: tiny
-  # training prompts of the probe's linear head (plain class, cardinal directions)
+  # training prompts of the probe's linear head (plain class, split evenly over the four
+  # cardinal headings)
   train_prompts: 16
-  # test-split prompts per probe test set (in-training templates, held-out templates, concepts)
+  # test-split prompts per probe test set (in-training templates, held-out templates,
+  # concepts), split evenly over the four cardinal headings
   test_prompts: 8
   # COMPASS-MLP flights per cardinal direction (N = 1, test-split plain prompts)
   per_direction: 1
