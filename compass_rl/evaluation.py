@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from compass_rl.confidence import flight_intervals
 from compass_rl.config import Command, CommandSchedule, EnvConfig, ExpertConfig
 from compass_rl.corpus import Prompt
 from compass_rl.dagger import command_for
@@ -371,7 +372,8 @@ def _where(per_flight, prompts, keep):
 def summarise_flights(per_flight: list[dict], prompts: list[Prompt]) -> dict:
     """Medians over the moving flights, and the measures the demo's targets are stated in:
     the share of moving flights misread (more than :data:`MISREAD_DEG` off), the share in
-    one fragment, and the median and the highest speed of the stop flights."""
+    one fragment, the median and the highest speed of the stop flights, and 95 % intervals
+    of the median heading error and of the misread share (:mod:`compass_rl.confidence`)."""
     numeric = [{k: v for k, v in m.items()
                 if not isinstance(v, (str, bool)) and k not in ("target_heading", "com_heading_deg")}
                for m in per_flight]
@@ -382,6 +384,7 @@ def summarise_flights(per_flight: list[dict], prompts: list[Prompt]) -> dict:
     if moving:
         summary["misread_rate"] = float(np.mean([m["heading_error_deg"] > MISREAD_DEG
                                                  for m in moving]))
+        summary.update(flight_intervals([m["heading_error_deg"] for m in moving], MISREAD_DEG))
     stops = [m for m, p in zip(numeric, prompts) if p.speed == 0]
     if stops:
         summary["stop_mean_speed"] = float(np.median([m["mean_speed"] for m in stops]))

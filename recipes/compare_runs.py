@@ -5,7 +5,10 @@
 
 Reads each run's ``metrics.json`` (written by ``recipes/dagger_bc.py``; every run of one
 config flies the same test prompts from the same initial conditions), prints a markdown
-table against the demo's targets (then per class and per template), and writes the rows as one JSON file.
+table against the demo's targets with 95 % intervals of the median heading error and of the
+misread share, then per class and per template, then each run against the one before it
+flight by flight (:func:`compass_rl.confidence.paired_comparison`), and writes the rows as
+one JSON file.
 """
 
 import argparse
@@ -13,6 +16,8 @@ import json
 import sys
 from pathlib import Path
 
+from compass_rl.confidence import flight_intervals, moving_errors, paired_comparison
+from compass_rl.evaluation import MISREAD_DEG
 from compass_rl.io import write_json_atomic
 
 #: (metric, heading, format, target text, pass test)
@@ -30,14 +35,39 @@ COLUMNS = (
 #: the per-class and per-template tables
 GROUP_COLUMNS = ("heading_error_deg", "misread_rate", "one_fragment_rate", "stop_max_speed",
                  "flights")
+#: the 95 % interval printed after a metric, where the row has one
+INTERVALS = {"heading_error_deg": "heading_error_ci95", "misread_rate": "misread_ci95"}
 
 
 def _cells(row: dict, columns) -> list[str]:
     cells = []
     for key, _, fmt, _, ok in columns:
         v = row.get(key)
-        cells.append("–" if v is None else fmt.format(v) + ("" if ok is None or ok(v) else " ✗"))
+        ci = row.get(INTERVALS.get(key))
+        cells.append("–" if v is None else fmt.format(v)
+                     + (f" ({fmt.format(ci[0])} to {fmt.format(ci[1])})" if ci else "")
+                     + ("" if ok is None or ok(v) else " ✗"))
     return cells
+
+
+def paired_table(runs: list[dict]) -> tuple[list[str], list[dict]]:
+    """Each run against the one before it on the same moving test flights."""
+    lines = ["| run | against | moving flights | misread by both | by the run only | by the other "
+             "only | McNemar p | median error difference | Wilcoxon p |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    rows = []
+    for before, run in zip(runs, runs[1:]):
+        names = f"| {Path(run['run']).name} | {Path(before['run']).name} |"
+        try:
+            c = paired_comparison(run["per_flight"], before["per_flight"], MISREAD_DEG)
+        except ValueError as e:
+            lines.append(f"{names} {e} |" + " |" * 6)
+            continue
+        rows.append({"run": run["run"], "against": before["run"], **c})
+        lines.append(f"{names} {c['flights']} | {c['misread_both']} | {c['misread_only_a']} | "
+                     f"{c['misread_only_b']} | {c['mcnemar_p']:.2g} | "
+                     f"{c['median_error_difference_deg']:+.2f}° | {c['wilcoxon_p']:.2g} |")
+    return lines, rows
 
 
 def group_table(rows: list[dict], group: str) -> list[str]:
@@ -57,12 +87,18 @@ def main(argv=None) -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders holding metrics.json")
     parser.add_argument("--out", type=Path, default=None, help="write the rows here (JSON)")
     args = parser.parse_args(argv)
-    rows = []
+    rows, flown = [], []
     for run in args.runs:
         path = run / "metrics.json"
         if not path.is_file():
             raise SystemExit(f"{path} is missing: train that run first (recipes/dagger_bc.py)")
-        rows.append({"run": str(run), **json.loads(path.read_text())["summary"]})
+        metrics = json.loads(path.read_text())
+        per_flight = metrics.get("per_flight")
+        rows.append({"run": str(run), **metrics["summary"],
+                     **(flight_intervals(moving_errors(per_flight), MISREAD_DEG)
+                        if per_flight else {})})
+        if per_flight:
+            flown.append({"run": str(run), "per_flight": per_flight})
     lines = ["| run | stage | " + " | ".join(c[1] for c in COLUMNS) + " |",
              "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
     for row in rows:
@@ -72,9 +108,13 @@ def main(argv=None) -> int:
     for group in ("by_class", "by_template"):
         if any(group in row for row in rows):
             lines += ["", *group_table(rows, group)]
+    paired = []
+    if len(flown) > 1:
+        paired_lines, paired = paired_table(flown)
+        lines += ["", *paired_lines]
     print("\n".join(lines))
     if args.out is not None:
-        write_json_atomic(args.out, {"runs": rows, "table": lines})
+        write_json_atomic(args.out, {"runs": rows, "paired": paired, "table": lines})
         print(f"wrote {args.out}", file=sys.stderr)
     return 0
 

@@ -179,3 +179,41 @@ def test_training_curves_read_the_newest_value_of_each_logged_step(tmp_path):
     series = read_scalars(tmp_path)
     assert series == {"train/loss": [(3.0, 2.0), (6.0, 1.25), (9.0, 1.0)]}
     assert save_figure(training_curves(series), tmp_path / "c.png").stat().st_size > 5_000
+
+
+def test_intervals_cover_the_figure_and_narrow_with_more_flights():
+    from compass_rl import confidence
+
+    rng = np.random.default_rng(1)
+    few, many = rng.exponential(3.0, 24), rng.exponential(3.0, 384)
+    for errors in (few, many):
+        lo, hi = confidence.median_interval(errors)
+        assert lo < np.median(errors) < hi
+    assert np.diff(confidence.median_interval(many)) < np.diff(confidence.median_interval(few))
+    assert confidence.median_interval(few) == confidence.median_interval(few)  # seeded
+    # Wilson: 29 of 96 misread (the demo's loop) lies within 22-40 %
+    assert np.allclose(confidence.share_interval(29, 96), [0.219, 0.400], atol=1e-3)
+    assert confidence.share_interval(0, 96)[0] == 0.0
+    got = confidence.flight_intervals([1.0, 2.0, 30.0], misread_deg=10.0)
+    assert got["misread_ci95"][0] < 1 / 3 < got["misread_ci95"][1]
+    assert confidence.flight_intervals([], misread_deg=10.0) == {}
+
+
+def test_paired_comparison_tells_a_real_difference_from_noise_and_refuses_other_flights():
+    from compass_rl import confidence
+
+    def flights(errors, prompts=None):
+        return [{"prompt": p, "target_speed": 5.0, "heading_error_deg": float(e)}
+                for p, e in zip(prompts or [f"p{i}" for i in range(len(errors))], errors)]
+
+    rng = np.random.default_rng(0)
+    base = rng.exponential(4.0, 96)
+    same = confidence.paired_comparison(flights(base + rng.normal(0, 0.1, 96)),
+                                        flights(base), misread_deg=10.0)
+    better = confidence.paired_comparison(flights(base * 0.3), flights(base), misread_deg=10.0)
+    assert same["wilcoxon_p"] > 0.01 and same["mcnemar_p"] > 0.05
+    assert better["wilcoxon_p"] < 1e-6 and better["median_error_difference_deg"] < 0
+    assert better["misread_only_a"] == 0 and better["misread_only_b"] == int((base > 10).sum())
+    with pytest.raises(ValueError, match="different test flights"):
+        confidence.paired_comparison(flights(base[:3], ["a", "b", "c"]),
+                                     flights(base[:3], ["a", "b", "d"]), misread_deg=10.0)

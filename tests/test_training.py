@@ -578,22 +578,36 @@ def test_readme_training_commands_run(tmp_path):
     assert torch.equal(language["reasoner.z_mean"], loop["reasoner.z_mean"])
 
 
-def test_compare_runs_tables_runs_against_the_targets(tmp_path):
+def _flights(errors: list[float]) -> list[dict]:
+    return [{"prompt": f"command {i}", "target_speed": 5.0, "heading_error_deg": e}
+            for i, e in enumerate(errors)] + [
+        {"prompt": "stop", "target_speed": 0.0, "heading_error_deg": None}]
+
+
+def test_compare_runs_tables_runs_against_the_targets_with_intervals_and_pairs(tmp_path):
+    errors = {"oracle": [0.5] * 20, "language": [12.0] * 12 + [1.0] * 8}
     for name, heading, stop in (("oracle", 0.5, 0.05), ("language", 12.0, 0.9)):
         summary = {"stage": name, "heading_error_deg": heading, "one_fragment_rate": 0.95,
-                   "misread_rate": 0.0, "mean_speed": 5.1, "stop_max_speed": stop,
-                   "wall_s": 60.0, "by_class": {"plain": {"heading_error_deg": heading,
-                                                          "flights": 16}}}
+                   "misread_rate": 0.6 if name == "language" else 0.0, "mean_speed": 5.1,
+                   "stop_max_speed": stop, "wall_s": 60.0,
+                   "by_class": {"plain": {"heading_error_deg": heading, "flights": 16}}}
         (tmp_path / name).mkdir()
-        (tmp_path / name / "metrics.json").write_text(json.dumps({"summary": summary}))
+        (tmp_path / name / "metrics.json").write_text(
+            json.dumps({"summary": summary, "per_flight": _flights(errors[name])}))
     proc = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "oracle"),
                 str(tmp_path / "language"), "--out", str(tmp_path / "all.json")])
     assert proc.returncode == 0, proc.stderr
     rows = proc.stdout.strip().splitlines()
-    assert "0.50°" in rows[2] and "✗" not in rows[2]
-    assert "12.00° ✗" in rows[3] and "0.900 m/s ✗" in rows[3]
+    # every oracle flight reads 0.5° off: the interval is that value; none of 20 misread
+    assert "0.50° (0.50° to 0.50°)" in rows[2] and "0% (0% to 16%)" in rows[2]
+    assert "✗" not in rows[2]
+    assert "12.00° (" in rows[3] and "60% (39% to 78%) ✗" in rows[3]
+    assert "0.900 m/s ✗" in rows[3]
     assert "| language | plain | 12.00° ✗ |" in proc.stdout
-    assert len(json.loads((tmp_path / "all.json").read_text())["runs"]) == 2
+    # 12 flights misread by the language run only: McNemar's exact p = 2 / 2**12
+    assert "| language | oracle | 20 | 0 | 12 | 0 | 0.00049 | +11.50° |" in proc.stdout
+    out = json.loads((tmp_path / "all.json").read_text())
+    assert len(out["runs"]) == 2 and out["paired"][0]["misread_only_a"] == 12
     missing = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "nowhere")])
     assert missing.returncode != 0 and "train that run first" in missing.stderr
 
