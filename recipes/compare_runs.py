@@ -6,9 +6,9 @@
 Reads each run's ``metrics.json`` (written by ``recipes/dagger_bc.py``; every run of one
 config flies the same test prompts from the same initial conditions), prints a markdown
 table against the demo's targets with 95 % intervals of the median heading error and of the
-misread share, then per class and per template, then each run against the one before it
-flight by flight (:func:`compass_rl.confidence.paired_comparison`), and writes the rows as
-one JSON file.
+misread share, then per class and per template (with their intervals), then each run
+against the one before it flight by flight (:func:`compass_rl.confidence.paired_comparison`),
+and writes the rows as one JSON file.
 """
 
 import argparse
@@ -48,6 +48,22 @@ def _cells(row: dict, columns) -> list[str]:
                      + (f" ({fmt.format(ci[0])} to {fmt.format(ci[1])})" if ci else "")
                      + ("" if ok is None or ok(v) else " ✗"))
     return cells
+
+
+#: how a group of the per-class and per-template tables picks its flights
+GROUPS = {"by_class": lambda m: m.get("klass"),
+          "by_template": lambda m: {False: "in_training", True: "held_out"}.get(
+              m.get("heldout_template"))}
+
+
+def with_intervals(row: dict, per_flight: list[dict]) -> None:
+    """Add the 95 % intervals of the run's moving flights to ``row``, and of each group's
+    flights to its per-class and per-template summaries."""
+    row.update(flight_intervals(moving_errors(per_flight), MISREAD_DEG))
+    for group, key in GROUPS.items():
+        for name, sub in row.get(group, {}).items():
+            sub.update(flight_intervals(
+                moving_errors([m for m in per_flight if key(m) == name]), MISREAD_DEG))
 
 
 def paired_table(runs: list[dict]) -> tuple[list[str], list[dict]]:
@@ -94,10 +110,9 @@ def main(argv=None) -> int:
             raise SystemExit(f"{path} is missing: train that run first (recipes/dagger_bc.py)")
         metrics = json.loads(path.read_text())
         per_flight = metrics.get("per_flight")
-        rows.append({"run": str(run), **metrics["summary"],
-                     **(flight_intervals(moving_errors(per_flight), MISREAD_DEG)
-                        if per_flight else {})})
+        rows.append({"run": str(run), **metrics["summary"]})
         if per_flight:
+            with_intervals(rows[-1], per_flight)
             flown.append({"run": str(run), "per_flight": per_flight})
     lines = ["| run | stage | " + " | ".join(c[1] for c in COLUMNS) + " |",
              "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]

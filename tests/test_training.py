@@ -579,18 +579,20 @@ def test_readme_training_commands_run(tmp_path):
 
 
 def _flights(errors: list[float]) -> list[dict]:
-    return [{"prompt": f"command {i}", "target_speed": 5.0, "heading_error_deg": e}
-            for i, e in enumerate(errors)] + [
-        {"prompt": "stop", "target_speed": 0.0, "heading_error_deg": None}]
+    return [{"prompt": f"command {i}", "klass": "plain", "target_speed": 5.0,
+             "heading_error_deg": e} for i, e in enumerate(errors)] + [
+        {"prompt": "stop", "klass": "hold", "target_speed": 0.0, "heading_error_deg": None}]
 
 
 def test_compare_runs_tables_runs_against_the_targets_with_intervals_and_pairs(tmp_path):
     errors = {"oracle": [0.5] * 20, "language": [12.0] * 12 + [1.0] * 8}
     for name, heading, stop in (("oracle", 0.5, 0.05), ("language", 12.0, 0.9)):
+        misread = 0.6 if name == "language" else 0.0
         summary = {"stage": name, "heading_error_deg": heading, "one_fragment_rate": 0.95,
-                   "misread_rate": 0.6 if name == "language" else 0.0, "mean_speed": 5.1,
-                   "stop_max_speed": stop, "wall_s": 60.0,
-                   "by_class": {"plain": {"heading_error_deg": heading, "flights": 16}}}
+                   "misread_rate": misread, "mean_speed": 5.1, "stop_max_speed": stop,
+                   "wall_s": 60.0, "by_class": {"plain": {"heading_error_deg": heading,
+                                                          "misread_rate": misread,
+                                                          "flights": 20}}}
         (tmp_path / name).mkdir()
         (tmp_path / name / "metrics.json").write_text(
             json.dumps({"summary": summary, "per_flight": _flights(errors[name])}))
@@ -603,7 +605,9 @@ def test_compare_runs_tables_runs_against_the_targets_with_intervals_and_pairs(t
     assert "✗" not in rows[2]
     assert "12.00° (" in rows[3] and "60% (39% to 78%) ✗" in rows[3]
     assert "0.900 m/s ✗" in rows[3]
-    assert "| language | plain | 12.00° ✗ |" in proc.stdout
+    # the per-class rows get their class's intervals from the flights
+    plain = next(r for r in rows if r.startswith("| language | plain |"))
+    assert "| language | plain | 12.00° (" in plain and "60% (39% to 78%) ✗" in plain
     # 12 flights misread by the language run only: McNemar's exact p = 2 / 2**12
     assert "| language | oracle | 20 | 0 | 12 | 0 | 0.00049 | +11.50° |" in proc.stdout
     out = json.loads((tmp_path / "all.json").read_text())
