@@ -13,6 +13,12 @@ prompts: the median heading error and the share read more than 10° off (the dem
 for the Numeric prompts a ridge head to the bearing as a number (degrees, no wrap).
 Baseline: the same probe on the last layer. The last line is ``probe_best_misread=<share>``
 (best layer).
+
+``--answer "Answer:"`` asks the engine itself instead: for each test prompt, the wrapper's
+option it scores most likely as its reply (after the given prefix), raw and calibrated
+(each option's score less its score for a command with no content, "N/A"), with the share
+of moving prompts answered more than 10° off per class, how often Hold is answered Stop and
+what it answers. Its last line is ``probe_answer_misread=<share>`` (calibrated).
 """
 
 from __future__ import annotations
@@ -26,8 +32,11 @@ import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from compass_rl.corpus import build_corpus
-from compass_rl.engine_table import bearing_head_error, layer_states, number_line_error
+from collections import Counter
+
+from compass_rl.corpus import ROSE8, ROSE8_HEADINGS, build_corpus
+from compass_rl.engine_table import (bearing_head_error, layer_states, number_line_error,
+                                     option_scores)
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.evaluation import MISREAD_DEG
 from compass_rl.precision import cpu_flags
@@ -72,6 +81,34 @@ def number_line(train_x, train, test_x, test, *, ridges: list[float]) -> None:
               f"{(err > MISREAD_DEG).mean():.0%} more than 10° off")
 
 
+def answer_probe(engine, test: list, prefix: str) -> None:
+    """The engine's own answer to the wrapper on each test prompt, raw and calibrated."""
+    options = [*ROSE8, "Stop"]
+    t0 = time.perf_counter()
+    raw = option_scores(engine, [p.text for p in test], options, prefix=prefix)
+    calibrated = raw - option_scores(engine, ["N/A"], options, prefix=prefix)
+    print(f"{len(test)} test prompts, answer prefix {prefix!r}, "
+          f"{time.perf_counter() - t0:.0f} s")
+    print("| answer | class | answered > 10° off (moving) or Stop (hold) | answers |")
+    print("|---|---|---|---|")
+    share = 0.0
+    for name, scores in (("raw", raw), ("calibrated", calibrated)):
+        picks = [options[k] for k in scores.argmax(-1).tolist()]
+        wrong = [p.heading is not None and (a == "Stop" or abs(
+            (ROSE8_HEADINGS[a] - p.heading + 180) % 360 - 180) > MISREAD_DEG)
+                 for p, a in zip(test, picks)]
+        for klass in dict.fromkeys(p.klass for p in test):
+            rows = [i for i, p in enumerate(test) if p.klass == klass]
+            shown = (f"{sum(picks[i] == 'Stop' for i in rows)} of {len(rows)} Stop"
+                     if klass == "hold" else f"{np.mean([wrong[i] for i in rows]):.0%}")
+            common = ", ".join(f"{a} {n}" for a, n in Counter(picks[i] for i in rows).most_common(3))
+            print(f"| {name} | {klass} | {shown} | {common} |")
+        moving = [w for w, p in zip(wrong, test) if p.heading is not None]
+        share = float(np.mean(moving))
+        print(f"| {name} | all moving | {share:.0%} | |")
+    print(f"probe_answer_misread={share:.3f}")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--engine", default="smollm2")
@@ -81,6 +118,9 @@ def main(argv=None) -> None:
     parser.add_argument("--test-per-class", type=int, default=16)
     parser.add_argument("--ridge", type=float, nargs="+", default=[10.0, 100.0, 1000.0])
     parser.add_argument("--cue", default=None, help="text after the prompt (default: the recipe's)")
+    parser.add_argument("--answer", default=None, metavar="PREFIX",
+                        help='score the engine\'s own answer after PREFIX (e.g. "Answer:") '
+                             "instead of fitting the probe")
     args = parser.parse_args(argv)
     recipe = OmegaConf.load(BASE_CONFIG)
     cue = recipe.traces.cue if args.cue is None else args.cue
@@ -93,6 +133,11 @@ def main(argv=None) -> None:
         return [p for p in draw_prompts(corpus, classes=classes, split=split, per_class=n,
                                         seed=recipe.seed) if p.heading is not None]
 
+    if args.answer is not None:
+        answer_probe(engine, draw_prompts(corpus, classes=classes, split="test",
+                                          per_class=args.test_per_class, seed=recipe.seed),
+                     args.answer)
+        return
     train, test = moving("train", per_class), moving("test", args.test_per_class)
     suffix = engine.tokenizer(cue, add_special_tokens=False)["input_ids"] if cue else []
     t0 = time.perf_counter()

@@ -68,6 +68,33 @@ def layer_states(engine, prompts, *, suffix: list[int] | None = None,
     return torch.cat(out, dim=1)
 
 
+def option_scores(engine, texts: list[str], options: list[str], *,
+                  prefix: str = "") -> torch.Tensor:
+    """``[P, K]`` log-probability the engine gives each option as its reply to each wrapped
+    command (after the token ids of ``prefix``, e.g. "Answer:"): the engine's own answer
+    to the wrapper's question, summed over the option's tokens."""
+    from compass_rl.modules.reasoner import _left_pad
+
+    lead = " " if prefix else ""
+    after = engine.tokenizer(prefix, add_special_tokens=False)["input_ids"] if prefix else []
+    replies = [engine.tokenizer(lead + o, add_special_tokens=False)["input_ids"] for o in options]
+    out = torch.empty(len(texts), len(options))
+    for i, text in enumerate(texts):
+        base = engine.prompt_ids(text) + after
+        ids = [base + r for r in replies]
+        # right-aligned, so every row's reply ends at the last position
+        tokens, mask = _left_pad(ids, max(map(len, ids)), pad=engine.tokenizer.pad_token_id,
+                                 device=engine.device)
+        width = max(map(len, replies))
+        with torch.no_grad():
+            logp = engine.model(input_ids=tokens, attention_mask=mask,
+                                logits_to_keep=width + 1).logits.float().log_softmax(-1)
+        for k, r in enumerate(replies):
+            steps = logp[k, width - len(r):width]  # the positions that predict r's tokens
+            out[i, k] = steps.gather(1, torch.tensor(r, device=steps.device)[:, None]).sum()
+    return out
+
+
 def ridge_predict(train_x, y, test_x, ridge: float) -> torch.Tensor:
     """Ridge least squares on standardised states: fitted on ``train_x`` -> ``y`` ``[P, k]``,
     predictions ``[P', k]`` (float64) for ``test_x``."""

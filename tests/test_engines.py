@@ -157,3 +157,24 @@ def test_a_failed_assembly_leaves_no_gguf_behind(tmp_path, monkeypatch):
     with pytest.raises(ValueError, match="sha256"):
         make_engine(config)
     assert list((tmp_path / "cache" / "gguf").iterdir()) == []
+
+
+def test_option_scores_are_the_log_probability_of_each_reply():
+    """The batched, right-aligned scoring equals each reply's log-probability from its own
+    unpadded forward pass, and differs between commands."""
+    from compass_rl.engine_table import option_scores
+
+    engine = make_engine(engine_config("tiny"))
+    options = ["North", "Southeast", "Stop"]
+    scores = option_scores(engine, ["go east", "stop."], options, prefix="Answer:")
+    after = engine.tokenizer("Answer:", add_special_tokens=False)["input_ids"]
+    for i, text in enumerate(["go east", "stop."]):
+        base = engine.prompt_ids(text) + after
+        for k, option in enumerate(options):
+            reply = engine.tokenizer(" " + option, add_special_tokens=False)["input_ids"]
+            with torch.no_grad():
+                logp = engine.model(input_ids=torch.tensor([base + reply])).logits[0].float()
+            logp = logp.log_softmax(-1)
+            want = sum(logp[len(base) - 1 + j, t] for j, t in enumerate(reply))
+            assert scores[i, k] == pytest.approx(float(want), abs=1e-4)
+    assert not torch.allclose(scores[0], scores[1])
