@@ -26,19 +26,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
 import torch
 from omegaconf import OmegaConf
 
-from collections import Counter
-
 from compass_rl.corpus import ROSE8, ROSE8_HEADINGS, build_corpus
 from compass_rl.engine_table import (bearing_head_error, layer_states, number_line_error,
                                      option_scores)
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.evaluation import MISREAD_DEG
+from compass_rl.metrics import heading_error_deg
 from compass_rl.precision import cpu_flags
 from compass_rl.training import draw_prompts
 
@@ -94,9 +94,8 @@ def answer_probe(engine, test: list, prefix: str) -> None:
     share = 0.0
     for name, scores in (("raw", raw), ("calibrated", calibrated)):
         picks = [options[k] for k in scores.argmax(-1).tolist()]
-        wrong = [p.heading is not None and (a == "Stop" or abs(
-            (ROSE8_HEADINGS[a] - p.heading + 180) % 360 - 180) > MISREAD_DEG)
-                 for p, a in zip(test, picks)]
+        wrong = [p.heading is not None and (a == "Stop" or heading_error_deg(
+            ROSE8_HEADINGS[a], p.heading) > MISREAD_DEG) for p, a in zip(test, picks)]
         for klass in dict.fromkeys(p.klass for p in test):
             rows = [i for i, p in enumerate(test) if p.klass == klass]
             shown = (f"{sum(picks[i] == 'Stop' for i in rows)} of {len(rows)} Stop"

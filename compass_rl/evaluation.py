@@ -355,11 +355,13 @@ def evaluate(policy, prompts: list[Prompt], *, env_config: EnvConfig,
                            for k in dict.fromkeys(p.klass for p in prompts)}
     summary["by_template"] = {
         name: summarise_flights(*_where(per_flight, prompts, lambda p: p.heldout_template == held))
-        for name, held in (("in_training", False), ("held_out", True))
+        for name, held in TEMPLATE_GROUPS.items()
         if any(p.heldout_template == held for p in prompts)}
     return {"summary": summary, "per_flight": per_flight}
 
 
+#: The per-template summaries' names: flights of in-training and of held-out templates.
+TEMPLATE_GROUPS = {"in_training": False, "held_out": True}
 #: A moving flight is misread when its settled heading is further off than this [deg].
 MISREAD_DEG = 10.0
 

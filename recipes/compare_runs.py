@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 
 from compass_rl.confidence import flight_intervals, moving_errors, paired_comparison
-from compass_rl.evaluation import MISREAD_DEG
+from compass_rl.evaluation import MISREAD_DEG, TEMPLATE_GROUPS
 from compass_rl.io import write_json_atomic
 
 #: (metric, heading, format, target text, pass test)
@@ -51,19 +51,18 @@ def _cells(row: dict, columns) -> list[str]:
 
 
 #: how a group of the per-class and per-template tables picks its flights
-GROUPS = {"by_class": lambda m: m.get("klass"),
-          "by_template": lambda m: {False: "in_training", True: "held_out"}.get(
-              m.get("heldout_template"))}
+GROUPS = {"by_class": lambda m, name: m.get("klass") == name,
+          "by_template": lambda m, name: m.get("heldout_template") == TEMPLATE_GROUPS.get(name)}
 
 
 def with_intervals(row: dict, per_flight: list[dict]) -> None:
     """Add the 95 % intervals of the run's moving flights to ``row``, and of each group's
     flights to its per-class and per-template summaries."""
     row.update(flight_intervals(moving_errors(per_flight), MISREAD_DEG))
-    for group, key in GROUPS.items():
+    for group, member in GROUPS.items():
         for name, sub in row.get(group, {}).items():
             sub.update(flight_intervals(
-                moving_errors([m for m in per_flight if key(m) == name]), MISREAD_DEG))
+                moving_errors([m for m in per_flight if member(m, name)]), MISREAD_DEG))
 
 
 def paired_table(runs: list[dict]) -> tuple[list[str], list[dict]]:
