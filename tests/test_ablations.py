@@ -9,7 +9,7 @@ import pytest
 import torch
 from conftest import manual_text
 from tensordict import TensorDict
-from test_training import recipe_args, run
+from recipe_runs import recipe_args, run
 
 from compass_rl import keys
 from compass_rl.corpus import build_corpus

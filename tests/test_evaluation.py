@@ -9,7 +9,7 @@ import sys
 
 import pytest
 from conftest import manual_text
-from test_training import ROOT, recipe_args, run
+from recipe_runs import ROOT, recipe_args, run
 
 from compass_rl import evaluation, experiments
 from compass_rl.config import ExpertConfig

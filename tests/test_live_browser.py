@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 from browser import Chromium, find_chromium, session_pids
-from test_training import recipe_args, run
+from recipe_runs import recipe_args, run
 
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line

@@ -24,7 +24,7 @@ from compass_rl.runs import plan_resumed_schedule, resume_changes
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
-from test_training import recipe_args, run  # noqa: E402
+from recipe_runs import recipe_args, run  # noqa: E402
 
 
 class _Marker:

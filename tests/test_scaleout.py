@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import manual_text
-from test_training import ROOT, recipe_args, run
+from recipe_runs import recipe_args, run
 
 from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig

@@ -1,16 +1,8 @@
-"""Training components and the dagger_bc recipe (tiny engine, small backbones)."""
+"""Training components: DAgger, TBPTT, the policy pipeline, the reader and ψ (tiny engine,
+small backbones)."""
 
 import dataclasses
-import json
-import re
-import shlex
-import os
-import signal
-import subprocess
-import sys
-import time
 from collections import Counter
-from pathlib import Path
 
 import pytest
 import torch
@@ -25,38 +17,17 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import clip_norm
 from compass_rl.flight import make_expert
-from compass_rl.modules import BACKBONES, backbone_config, make_backbone
+from compass_rl.modules import backbone_config, make_backbone
 from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
-from compass_rl.checkpoint import load_checkpoint, save_checkpoint
+from compass_rl.checkpoint import save_checkpoint
 from compass_rl.errors import ConfigError
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, cue_texts,
                                  draw_prompts, init_weights_from, load_programs,
                                  READER_SCHEDULES, pretrain_reader)
 
-ROOT = Path(__file__).resolve().parents[1]
-SMALL = {"hidden": 32, "layers": 2}
-
-
-def small_settings(name):
-    return {**SMALL, **({"heads": 2} if name == "mast" else {})}
-
-
-def recipe_args(out_dir, traces_dir, *extra):
-    return [sys.executable, "recipes/dagger_bc.py", "engine=tiny", f"out_dir={out_dir}",
-            f"traces.dir={traces_dir}", "train.updates_per_epoch=3", "eval.every=1",
-            "eval.duration=2", "eval.final_duration=2", "eval.n_agents=16", "env.fleets=2",
-            "env.team_sizes=[8,16]", "env.episode_seconds=3", "policy.hidden=32",
-            "policy.layers=2", "data.prompts_per_class=2", "data.val_prompts_per_class=1",
-            "data.test_prompts_per_class=1", "traces.k=2", "traces.sampling.max_new_tokens=8",
-            "buffer.batch_slices=2", "train.reader_pretrain_steps=5", "train.fold_steps=100",
-            "progress=false",
-            "logger.backend=csv", *extra]
-
-
-def run(args, timeout=600):
-    return subprocess.run(args, capture_output=True, text=True, cwd=ROOT, timeout=timeout)
+from recipe_runs import ROOT, SMALL, small_settings
 
 
 @pytest.fixture(scope="module")
@@ -458,164 +429,6 @@ def loop_backbone_of_width(width):
     return make_backbone(backbone_config("mlp", SMALL), context_dim=width, obs_dim=5)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(BACKBONES))
-def test_recipe_smoke_run_per_backbone(tmp_path, name):
-    config = BACKBONES[name]  # the full loop, or the furthest stage an ablation trains in
-    stage = "loop" if "loop" in config.stages else config.stages[-1]
-    mixed = ["traces.mix_prompts=true"] if name == "mast" else []  # traces sampled mixed
-    proc = run(recipe_args(tmp_path / "run", tmp_path / "traces", f"policy={name}",
-                           f"stage={stage}", f"context={config.contexts[-1]}", "train.epochs=2",
-                           *mixed))
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["stage"] == stage and summary["policy"] == name
-    assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
-    assert (tmp_path / "run" / "logs" / "scalars" / "train" / "loss.csv").is_file()
-    assert (tmp_path / "run" / "training_curves.png").stat().st_size > 10_000
-    hparams = next((tmp_path / "run" / "logs" / "texts").glob("hparams*")).read_text()
-    assert "train.lr: 0.001" in hparams and f"policy.name: {name}" in hparams
-    assert f"traces.mix_prompts: {str(bool(mixed)).lower()}" in hparams.lower()
-    state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    assert state["epoch"] == 2 and state["fingerprint"]["policy"]["name"] == name
-    # fly.py flies the checkpoint on a command it never saw, thinking on the spot.
-    fly = run([sys.executable, "recipes/fly.py", f"checkpoint={tmp_path / 'run/checkpoints/last.pt'}",
-               "command=go the opposite of South", "n_agents=8", "duration=2", "progress=false",
-               f"out_dir={tmp_path / 'fly'}"])
-    assert fly.returncode == 0, fly.stderr[-3000:]
-    assert json.loads(fly.stdout.strip().splitlines()[-1])["policy"] == f"{stage}-{name}"
-
-
-def _weights(path):
-    return load_checkpoint(path)["policy"]
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("stage", ["oracle", "language"])  # step sampler, slice sampler
-def test_kill_and_resume_equals_an_uninterrupted_run(tmp_path, stage):
-    common = (f"stage={stage}", "train.epochs=4", "checkpoint.every=2", "eval.every=2")
-    whole = run(recipe_args(tmp_path / "whole", tmp_path / "traces", *common))
-    assert whole.returncode == 0, whole.stderr[-3000:]
-    killed_dir = tmp_path / "killed"
-    proc = subprocess.Popen(recipe_args(killed_dir, tmp_path / "traces", *common), cwd=ROOT,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    ckpt = killed_dir / "checkpoints" / "last.pt"
-    deadline = time.time() + 300
-    while not ckpt.exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    assert load_checkpoint(ckpt)["epoch"] == 2, "the run finished before it could be killed"
-    resumed = run(recipe_args(killed_dir, tmp_path / "traces", *common, "resume=true"))
-    assert resumed.returncode == 0, resumed.stderr[-3000:]
-    a, b = _weights(tmp_path / "whole/checkpoints/last.pt"), _weights(ckpt)
-    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
-
-
-@pytest.mark.slow
-def test_bad_runs_fail_clearly_and_overwrite_nothing(tmp_path):
-    first = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle", "train.epochs=1"))
-    assert first.returncode == 0, first.stderr[-3000:]
-    ckpt = tmp_path / "run" / "checkpoints" / "last.pt"
-    stamp = ckpt.stat().st_mtime_ns
-    again = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle", "train.epochs=1"))
-    assert again.returncode != 0 and "resume=true" in again.stderr
-    other = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle",
-                            "train.epochs=2", "resume=true", "policy=gnn"))
-    assert other.returncode != 0 and "different ['policy']" in other.stderr
-    assert ckpt.stat().st_mtime_ns == stamp
-    unknown = run(recipe_args(tmp_path / "x", tmp_path / "traces", "policy=transformer"))
-    assert unknown.returncode != 0 and "mast" in unknown.stderr and "gnn" in unknown.stderr
-
-
-@pytest.mark.slow
-def test_a_frozen_backbone_keeps_the_oracle_and_the_reader_learns(tmp_path):
-    oracle = run(recipe_args(tmp_path / "oracle", tmp_path / "traces", "stage=oracle",
-                             "train.epochs=1"))
-    assert oracle.returncode == 0, oracle.stderr[-3000:]
-    start = f"init_from={tmp_path / 'oracle/checkpoints/last.pt'}"
-    frozen = run(recipe_args(tmp_path / "language", tmp_path / "traces", "stage=language",
-                             "context=command", "train.epochs=1", "train.freeze_backbone=true",
-                             start))
-    assert frozen.returncode == 0, frozen.stderr[-3000:]
-    before, after = _weights(tmp_path / "oracle/checkpoints/last.pt"), _weights(
-        tmp_path / "language/checkpoints/last.pt")
-    backbone = [k for k in before if k.startswith("backbone.")]
-    assert backbone and all(torch.equal(before[k], after[k]) for k in backbone)
-    # the optimiser holds g, the reader and psi, and nothing of the backbone
-    groups = load_checkpoint(tmp_path / "language/checkpoints/last.pt")["optimizer"]["param_groups"]
-    learned = [k for k in after if k.split(".")[0] in ("reader", "feedback") or k == "reasoner.goal"]
-    assert sum(len(g["params"]) for g in groups) == len(learned)
-    # nothing to keep: the oracle stage, no init_from, or a backbone init_from cannot fill
-    for extra, message in ((("stage=oracle", start), "stage=language or loop"),
-                           (("stage=language",), "init_from="),
-                           (("stage=language", "context=latent", start), "does not hold")):
-        bad = run(recipe_args(tmp_path / "bad", tmp_path / "traces", "train.epochs=1",
-                              "train.freeze_backbone=true", *extra))
-        assert bad.returncode != 0 and message in bad.stderr, bad.stderr[-2000:]
-
-
-@pytest.mark.slow
-def test_readme_training_commands_run(tmp_path):
-    """The README's training block, verbatim but on the tiny engine, small and short."""
-    readme = (ROOT / "README.md").read_text()
-    block = re.search(r"## Training.*?```bash\n(.*?)```", readme, re.S).group(1)
-    lines = [line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
-    assert [line.split()[1] for line in lines] == ["recipes/dagger_bc.py"] * 4 + ["recipes/fly.py"]
-    small = recipe_args("X", tmp_path / "traces", "train.epochs=1")[3:]
-    small.remove("out_dir=X")
-    for line in lines:
-        line = line.replace("engine=smollm2", "engine=tiny").replace("outputs/", f"{tmp_path}/")
-        extra = small if "dagger_bc" in line else ["n_agents=8", "duration=2", "progress=false",
-                                                  f"out_dir={tmp_path}/fly"]
-        proc = subprocess.run(["bash", "-c", f"{shlex.quote(sys.executable)} {line[7:]} "
-                               + " ".join(shlex.quote(a) for a in extra)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=600)
-        assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
-    # the loop stage keeps the z statistics its reader was fitted on in the language stage
-    language, loop = (_weights(tmp_path / f"train/{s}/checkpoints/last.pt")
-                      for s in ("language", "loop"))
-    assert torch.equal(language["reasoner.z_mean"], loop["reasoner.z_mean"])
-
-
-def _flights(errors: list[float]) -> list[dict]:
-    return [{"prompt": f"command {i}", "klass": "plain", "target_speed": 5.0,
-             "heading_error_deg": e} for i, e in enumerate(errors)] + [
-        {"prompt": "stop", "klass": "hold", "target_speed": 0.0, "heading_error_deg": None}]
-
-
-def test_compare_runs_tables_runs_against_the_targets_with_intervals_and_pairs(tmp_path):
-    errors = {"oracle": [0.5] * 20, "language": [12.0] * 12 + [1.0] * 8}
-    for name, heading, stop in (("oracle", 0.5, 0.05), ("language", 12.0, 0.9)):
-        misread = 0.6 if name == "language" else 0.0
-        summary = {"stage": name, "heading_error_deg": heading, "one_fragment_rate": 0.95,
-                   "misread_rate": misread, "mean_speed": 5.1, "stop_max_speed": stop,
-                   "wall_s": 60.0, "by_class": {"plain": {"heading_error_deg": heading,
-                                                          "misread_rate": misread,
-                                                          "flights": 20}}}
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "metrics.json").write_text(
-            json.dumps({"summary": summary, "per_flight": _flights(errors[name])}))
-    proc = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "oracle"),
-                str(tmp_path / "language"), "--out", str(tmp_path / "all.json")])
-    assert proc.returncode == 0, proc.stderr
-    rows = proc.stdout.strip().splitlines()
-    # every oracle flight reads 0.5° off: the interval is that value; none of 20 misread
-    assert "0.50° (0.50° to 0.50°)" in rows[2] and "0% (0% to 16%)" in rows[2]
-    assert "✗" not in rows[2]
-    assert "12.00° (" in rows[3] and "60% (39% to 78%) ✗" in rows[3]
-    assert "0.900 m/s ✗" in rows[3]
-    # the per-class rows get their class's intervals from the flights
-    plain = next(r for r in rows if r.startswith("| language | plain |"))
-    assert "| language | plain | 12.00° (" in plain and "60% (39% to 78%) ✗" in plain
-    # 12 flights misread by the language run only: McNemar's exact p = 2 / 2**12
-    assert "| language | oracle | 20 | 0 | 12 | 0 | 0.00049 | +11.50° |" in proc.stdout
-    out = json.loads((tmp_path / "all.json").read_text())
-    assert len(out["runs"]) == 2 and out["paired"][0]["misread_only_a"] == 12
-    missing = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "nowhere")])
-    assert missing.returncode != 0 and "train that run first" in missing.stderr
-
-
 def test_a_silent_feedback_adapter_starts_at_zero_and_still_learns():
     from compass_rl.modules import FeedbackAdapter
 
@@ -647,43 +460,3 @@ def test_feedback_rests_at_a_token_through_both_stages(tiny, prompts):
         assert torch.allclose(out[REC_FEEDBACK], rest.expand(1, 6, -1))
     with pytest.raises(ValueError, match="has no token"):
         tiny.token_embedding("")
-
-
-@pytest.mark.slow
-def test_precision_flights_compare_a_trained_checkpoint_in_both_dtypes(tmp_path):
-    trained = run(recipe_args(tmp_path / "language", tmp_path / "traces", "stage=language",
-                              "train.epochs=1", "compute_dtype=float32", "engine.dtype=float32"))
-    assert trained.returncode == 0, trained.stderr[-3000:]
-    summary = json.loads(trained.stdout.strip().splitlines()[-1])
-    assert (summary["engine_dtype"], summary["compute_dtype"]) == ("float32", "float32")
-    assert summary["peak_rss_gb"] > 0
-    proc = run([sys.executable, "benchmarks/precision_flights.py",
-                str(tmp_path / "language/checkpoints/last.pt"), "--emulated"])
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    lines = proc.stdout.strip().splitlines()
-    assert re.fullmatch(r"precision_max_heading_diff_deg=\d+\.\d+", lines[-3])
-    assert re.fullmatch(r"precision_fragments_differ=\d+", lines[-2])
-    assert re.fullmatch(r"precision_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
-    assert sum(line.startswith("| ") for line in lines) >= 2 + 3  # header, rule, 3 test flights
-
-
-@pytest.mark.slow
-def test_paper_config_runs_end_to_end_with_a_bounded_prefix_cache(tmp_path):
-    """``--config-name dagger_bc_paper`` itself (the full loop, z into MAST, seven classes,
-    k traces per prompt, BC alone), with only sizes overridden: the prefix cache holds fewer
-    programs than the run reads, so programs are encoded on demand and evicted."""
-    # float32 on every CPU, so the budget means the same slots everywhere: 56 programs of
-    # 285 tokens, 18 of them read per reasoning step, 29 slots
-    args = recipe_args(tmp_path / "run", tmp_path / "traces", "train.epochs=1",
-                       "engine.dtype=float32", "prefix_cache.budget_gb=0.0085")
-    proc = run([*args[:2], "--config-name", "dagger_bc_paper", *args[2:]])
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["stage"] == "loop" and summary["policy"] == "mast"
-    plan = next(line for line in proc.stderr.splitlines() if line.startswith("prefix cache:"))
-    programs, slots = (int(re.search(rf"(\d+) {w}", plan).group(1)) for w in ("programs", "slots"))
-    assert 0 < slots < programs, plan
-    saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    cfg = saved["config"]
-    assert cfg["context"] == "latent" and cfg["train"]["aux_weight"] == 0.0
-    assert len(cfg["data"]["classes"]) == 7 and cfg["traces"]["k"] == 2
