@@ -9,7 +9,7 @@ import pytest
 import torch
 from conftest import manual_text
 from tensordict import TensorDict
-from recipe_runs import recipe_args, run
+from recipe_runs import SMALL, recipe_args, run
 
 from compass_rl import keys
 from compass_rl.corpus import build_corpus
@@ -17,8 +17,6 @@ from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules import LanguageOnlyConfig, NeighbourText, backbone_config, make_backbone
 from compass_rl.tbptt import SliceLoss
 from compass_rl.training import build_policy, draw_prompts
-
-SMALL = {"hidden": 32, "layers": 2}
 
 
 @pytest.fixture(scope="module")

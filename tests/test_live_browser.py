@@ -12,16 +12,14 @@ import subprocess
 import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 from browser import Chromium, find_chromium, session_pids
-from recipe_runs import recipe_args, run
+from recipe_runs import ROOT, recipe_args, run
 
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line
 
-ROOT = Path(__file__).resolve().parents[1]
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
