@@ -5,6 +5,7 @@
     python benchmarks/reader_probe.py --per-class 192 960 --set train.reader_hidden=1024
     python benchmarks/reader_probe.py --per-class 192 --steps 3000 --curve 250
     python benchmarks/reader_probe.py --cues "The fleet should fly" "The fleet should fly|So"
+    python benchmarks/reader_probe.py --per-class 192 --fit-seeds 0 1 2
 
 The demo's reader stage starts by fitting the goal token g and the 16-anchor command reader
 to the commanded velocity of every training program, z at f = rest (``pretrain_reader``),
@@ -27,6 +28,11 @@ programs ending with each of its '|'-separated cues in turn (``traces.cue`` as a
 prompt is then read as the mean of its programs' estimates, what a fleet whose robots read
 the cues in turn flies about, and a line after the row reads each cue alone; the last line
 is then ``reader_probe_misread_all_<W>cues_vs_<first>cues=<ratio>`` over all moving prompts.
+``--fit-seeds`` repeats every run once per seed of the fit (g's and the reader's initial
+weights and the batch order; the prompt draws keep the recipe's seed): a line per draw gives
+each seed's share of all moving prompts misread and their range, and the last line is then
+``reader_probe_misread_all_max_vs_min_over_<k>_fit_seeds=<ratio>``, how far one fit of the
+same settings lies from another.
 """
 
 from __future__ import annotations
@@ -92,10 +98,10 @@ def _cell(err: np.ndarray) -> tuple[str, float]:
     return f"{np.median(err):.1f}° / {misread:.0%}", misread
 
 
-def probe(engine, recipe, train, test, extra, args, scratch, cues) -> dict:
-    """One pretraining from fresh weights on ``train``; then the test prompts, ``extra``
-    test prompts of the varied class (split by template) and a draw of its training
-    prompts, read with what it learnt."""
+def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int) -> dict:
+    """One pretraining from fresh weights on ``train`` (initial g and reader and batch order
+    from ``fit_seed``); then the test prompts, ``extra`` test prompts of the varied class
+    (split by template) and a draw of its training prompts, read with what it learnt."""
     store = TraceStore(f"{scratch}/traces", engine=engine.identity)
     sampling = SamplingConfig(**OmegaConf.to_container(recipe.traces.sampling))
     # a scratch store: traces (where sampled) fill each call from several prompts
@@ -103,12 +109,12 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues) -> dict:
                                       seed=recipe.traces.seed, rose=recipe.traces.rose,
                                       cue=cues, mix_prompts=True, progress=True)
     t = recipe.train
-    torch.manual_seed(recipe.seed)
+    torch.manual_seed(fit_seed)
     policy = build_policy(stage="language", policy_name="mast", policy_settings={},
                           obs_dim=OBS_DIM, engine=engine, programs=programs, rows=rows,
                           context="command", reader_hidden=t.reader_hidden,
                           reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
-                          goal_tokens=t.goal_tokens, seed=recipe.seed,
+                          goal_tokens=t.goal_tokens, seed=fit_seed,
                           prefix_cache_gb=args.cache_gb)
     calibrate_reasoner(policy, train)  # z statistics from the training programs, as the recipe
     fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)
@@ -142,7 +148,7 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues) -> dict:
     t0 = time.perf_counter()
     losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
                              weight_decay=t.weight_decay, schedule=t.reader_schedule,
-                             seed=recipe.seed, progress=True, on_step=curve_point)
+                             seed=fit_seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
     return {**read_all(), "templates": by_template(), "misread": misread(policy, test),
             "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
@@ -199,6 +205,19 @@ def row(label, r: dict) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+def seed_spread(results: dict, runs: dict) -> str:
+    """Per training draw and cue set, the share of all moving test prompts misread by each
+    fit seed, and their range: how far one fit is from another on the same prompts."""
+    groups: dict[tuple, list[float]] = {}
+    for label, (n, cues, _) in runs.items():
+        groups.setdefault((n, len(cues)), []).append(results[label]["test"]["all"][1])
+    return "\n".join(f"all moving misread over fit seeds, {n} prompts"
+                     f"{f', {c} cues' if c > 1 else ''}: "
+                     + ", ".join(f"{v:.0%}" for v in vs)
+                     + f" (range {100 * (max(vs) - min(vs)):.0f} points)"
+                     for (n, c), vs in groups.items())
+
+
 def with_overrides(recipe, items: list[str]):
     """``recipe`` with ``KEY=VALUE`` overrides of keys it has, each keeping its key's type."""
     for item in items:
@@ -243,6 +262,10 @@ def main(argv=None) -> None:
     parser.add_argument("--cues", nargs="+", default=None, metavar="CUE[|CUE...]",
                         help="one run per entry, its programs ending with each of the "
                              "'|'-separated cues in turn (default: the recipe's traces.cue)")
+    parser.add_argument("--fit-seeds", type=int, nargs="+", default=None, metavar="SEED",
+                        help="one run per seed of the fit (g's and the reader's initial "
+                             "weights, the batch order), the prompt draws unchanged "
+                             "(default: the recipe's seed)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
                         help="recipe overrides, e.g. train.reader_hidden=1024")
     args = parser.parse_args(argv)
@@ -253,6 +276,8 @@ def main(argv=None) -> None:
     args.steps = recipe.train.reader_pretrain_steps if args.steps is None else args.steps
     if args.steps < 1 or min(sizes) < 1 or args.test_per_class < 1 or args.curve < 0:
         raise SystemExit("--steps, --per-class and --test-per-class must be >= 1, --curve >= 0")
+    if args.fit_seeds and len(set(args.fit_seeds)) < len(args.fit_seeds):
+        raise SystemExit(f"--fit-seeds {' '.join(map(str, args.fit_seeds))}: give each seed once")
     classes = list(recipe.data.classes)
     if args.vary not in classes:
         raise SystemExit(f"--vary {args.vary} is not a training class: choose one of {classes}")
@@ -281,13 +306,16 @@ def main(argv=None) -> None:
     print("|---|" + "---|" * (len(classes) + 6), flush=True)
     cue_sets = ([c.split("|") for c in args.cues] if args.cues
                 else [cue_texts(recipe.traces.cue)])
-    runs = {(f"{n}" if len(cue_sets) == 1 else f"{n}, {len(c)} cue{'s' * (len(c) > 1)}"):
-            (n, c) for n in sizes for c in cue_sets}
+    seeds = args.fit_seeds or [recipe.seed]
+    runs = {(f"{n}" + ("" if len(cue_sets) == 1 else f", {len(c)} cue{'s' * (len(c) > 1)}")
+             + ("" if len(seeds) == 1 else f", fit seed {s}")): (n, c, s)
+            for n in sizes for c in cue_sets for s in seeds}
     results = {}
     with tempfile.TemporaryDirectory() as scratch:
-        for label, (n, cues) in runs.items():  # each row as its run ends: a stop keeps the rest
+        for label, (n, cues, seed) in runs.items():  # each row as its run ends: a stop keeps the rest
             train = others + draw("train", [args.vary], n)
-            r = results[label] = probe(engine, recipe, train, test, extra, args, scratch, cues)
+            r = results[label] = probe(engine, recipe, train, test, extra, args, scratch, cues,
+                                       fit_seed=seed)
             print(row(label, r), flush=True)
             if r["variants"]:
                 print(variant_line(r), flush=True)
@@ -300,6 +328,12 @@ def main(argv=None) -> None:
             print("\n".join(r["misread"]))
     print(f"peak RSS {peak_rss_gb():.1f} GB")
     labels = list(results)
+    if len(seeds) > 1:
+        print(seed_spread(results, runs))
+        shares = [results[k]["test"]["all"][1] for k in labels]
+        print(f"reader_probe_misread_all_max_vs_min_over_{len(seeds)}_fit_seeds="
+              f"{max(shares) / min(shares) if min(shares) else float('nan'):.2f}")
+        return
     if len(cue_sets) > 1:
         first, last = (results[k]["test"]["all"][1] for k in (labels[0], labels[-1]))
         print(f"reader_probe_misread_all_{len(cue_sets[-1])}cues_vs_{len(cue_sets[0])}cues="

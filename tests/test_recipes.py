@@ -279,6 +279,31 @@ def test_reader_probe_lists_the_misread_prompts():
                                                 r"[\d.-]+° \|", row) for row in rows)
 
 
+def test_reader_probe_fit_seeds_rerun_the_fit_on_the_same_prompts():
+    """A run per fit seed; the recipe's seed reproduces the single run, another seed fits
+    the same prompts from other weights, and the spread line gives each seed's share."""
+    args = ["benchmarks/reader_probe.py", "--engine", "tiny", "--per-class", "4", "--steps", "3",
+            "--test-per-class", "2", "--set", "train.reader_hidden=24"]
+    single, seeds = _run(args), _run(args + ["--fit-seeds", "0", "5"])
+    assert single.returncode == 0 and seeds.returncode == 0, seeds.stderr[-2000:]
+
+    def rows(proc):  # each run's row without its wall time
+        return {line.split(" | ")[0]: line.rsplit(" | ", 1)[0]
+                for line in proc.stdout.splitlines() if re.match(r"\| \d+[ ,]", line)}
+    one, two = rows(single), rows(seeds)
+    assert list(two) == ["| 4, fit seed 0", "| 4, fit seed 5"]
+    assert two["| 4, fit seed 0"].split(" | ")[1:] == one["| 4"].split(" | ")[1:]
+    assert two["| 4, fit seed 5"].split(" | ")[-1] != two["| 4, fit seed 0"].split(" | ")[-1]
+    lines = seeds.stdout.strip().splitlines()
+    assert re.fullmatch(r"all moving misread over fit seeds, 4 prompts: \d+%, \d+% "
+                        r"\(range \d+ points\)", lines[-2])
+    assert re.fullmatch(r"reader_probe_misread_all_max_vs_min_over_2_fit_seeds=(\d+\.\d\d|nan)",
+                        lines[-1])
+    refused = _run(args + ["--fit-seeds", "1", "1"])
+    assert refused.returncode != 0
+    assert refused.stderr.strip().splitlines()[-1] == "--fit-seeds 1 1: give each seed once"
+
+
 @pytest.mark.parametrize("item", ["train.reader_hiden=24", "train.reader_hidden=wide", "train"])
 def test_reader_probe_refuses_a_bad_override_in_one_line(item):
     proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--set", item])
