@@ -236,6 +236,52 @@ def with_overrides(recipe, items: list[str]):
     return recipe
 
 
+def print_header(args, recipe, engine, n_test: int, baseline: int) -> None:
+    """The run's settings, then the head of the results table."""
+    print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
+          f"steps of 64 programs, {n_test} test prompts, {torch.get_num_threads()} threads, "
+          f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
+          f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}, lr "
+          f"{recipe.train.reader_lr} "
+          f"({recipe.train.reader_schedule})"
+          f"{' (' + ' '.join(args.set) + ')' if args.set else ''}; baseline: {baseline} "
+          f"{args.vary} prompts")
+    print(f"| {args.vary} prompts | " + " | ".join(recipe.data.classes)
+          + f" | all moving | {args.vary} test, in-training templates | {args.vary} test, "
+          f"held-out templates | {args.vary} "
+          "training prompts | loss first → last 50 | pretraining |")
+    print("|---|" + "---|" * (len(recipe.data.classes) + 6), flush=True)
+
+
+def print_summary(args, results: dict, runs: dict, sizes: list[int], n_cue_sets: int,
+                  n_seeds: int) -> None:
+    """After every run: the template table, the misread lists, peak RSS and the last line."""
+    print("\n" + "\n".join(template_table(args.vary, results)))
+    if args.list_misread:
+        for label, r in results.items():
+            print(f"\nmisread test prompts, {label} {args.vary} prompts "
+                  f"({len(r['misread'])})\n| class | prompt | held-out template | commanded | "
+                  "read |\n|---|---|---|---|---|")
+            print("\n".join(r["misread"]))
+    print(f"peak RSS {peak_rss_gb():.1f} GB")
+    labels = list(results)
+    if n_seeds > 1:
+        print(seed_spread(results, runs))
+        shares = [results[k]["test"]["all"][1] for k in labels]
+        print(f"reader_probe_misread_all_max_vs_min_over_{n_seeds}_fit_seeds="
+              f"{max(shares) / min(shares) if min(shares) else float('nan'):.2f}")
+        return
+    if n_cue_sets > 1:
+        first, last = (results[k]["test"]["all"][1] for k in (labels[0], labels[-1]))
+        print(f"reader_probe_misread_all_{len(runs[labels[-1]][1])}cues_vs_"
+              f"{len(runs[labels[0]][1])}cues="
+              f"{last / first if first else float('nan'):.2f}")
+        return
+    first, last = (results[k]["test"][args.vary][1] for k in (labels[0], labels[-1]))
+    print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="
+          f"{last / first if first else float('nan'):.2f}")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--engine", default="gemma3-270m", help="the demo's engine by default")
@@ -292,18 +338,7 @@ def main(argv=None) -> None:
     test = draw("test", classes, args.test_per_class)
     others = draw("train", [c for c in classes if c != args.vary], base)
     extra = [p for p in draw("test", [args.vary], args.diagnostic) if p not in test]
-    print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
-          f"steps of 64 programs, {len(test)} test prompts, {torch.get_num_threads()} threads, "
-          f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
-          f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}, lr "
-          f"{recipe.train.reader_lr} "
-          f"({recipe.train.reader_schedule})"
-          f"{' (' + ' '.join(args.set) + ')' if args.set else ''}; baseline: {sizes[0]} "
-          f"{args.vary} prompts")
-    print(f"| {args.vary} prompts | " + " | ".join(classes) + f" | all moving | {args.vary} "
-          f"test, in-training templates | {args.vary} test, held-out templates | {args.vary} "
-          "training prompts | loss first → last 50 | pretraining |")
-    print("|---|" + "---|" * (len(classes) + 6), flush=True)
+    print_header(args, recipe, engine, len(test), sizes[0])
     cue_sets = ([c.split("|") for c in args.cues] if args.cues
                 else [cue_texts(recipe.traces.cue)])
     seeds = args.fit_seeds or [recipe.seed]
@@ -312,37 +347,15 @@ def main(argv=None) -> None:
             for n in sizes for c in cue_sets for s in seeds}
     results = {}
     with tempfile.TemporaryDirectory() as scratch:
-        for label, (n, cues, seed) in runs.items():  # each row as its run ends: a stop keeps the rest
+        # each row as its run ends: a stop keeps the rest
+        for label, (n, cues, seed) in runs.items():
             train = others + draw("train", [args.vary], n)
             r = results[label] = probe(engine, recipe, train, test, extra, args, scratch, cues,
                                        fit_seed=seed)
             print(row(label, r), flush=True)
             if r["variants"]:
                 print(variant_line(r), flush=True)
-    print("\n" + "\n".join(template_table(args.vary, results)))
-    if args.list_misread:
-        for label, r in results.items():
-            print(f"\nmisread test prompts, {label} {args.vary} prompts "
-                  f"({len(r['misread'])})\n| class | prompt | held-out template | commanded | "
-                  "read |\n|---|---|---|---|---|")
-            print("\n".join(r["misread"]))
-    print(f"peak RSS {peak_rss_gb():.1f} GB")
-    labels = list(results)
-    if len(seeds) > 1:
-        print(seed_spread(results, runs))
-        shares = [results[k]["test"]["all"][1] for k in labels]
-        print(f"reader_probe_misread_all_max_vs_min_over_{len(seeds)}_fit_seeds="
-              f"{max(shares) / min(shares) if min(shares) else float('nan'):.2f}")
-        return
-    if len(cue_sets) > 1:
-        first, last = (results[k]["test"]["all"][1] for k in (labels[0], labels[-1]))
-        print(f"reader_probe_misread_all_{len(cue_sets[-1])}cues_vs_{len(cue_sets[0])}cues="
-              f"{last / first if first else float('nan'):.2f}")
-        return
-    first, last = (results[k]["test"][args.vary][1] for k in (labels[0], labels[-1]))
-    print(f"reader_probe_misread_{args.vary}_{sizes[-1]}_vs_{sizes[0]}="
-          f"{last / first if first else float('nan'):.2f}")
-
+    print_summary(args, results, runs, sizes, n_cue_sets=len(cue_sets), n_seeds=len(seeds))
 
 if __name__ == "__main__":
     main()
