@@ -30,9 +30,12 @@ the cues in turn flies about, and a line after the row reads each cue alone; the
 is then ``reader_probe_misread_all_<W>cues_vs_<first>cues=<ratio>`` over all moving prompts.
 ``--fit-seeds`` repeats every run once per seed of the fit (g's and the reader's initial
 weights and the batch order; the prompt draws keep the recipe's seed): a line per draw gives
-each seed's share of all moving prompts misread and their range, and the last line is then
-``reader_probe_misread_all_max_vs_min_over_<k>_fit_seeds=<ratio>``, how far one fit of the
-same settings lies from another.
+each seed's share of all moving prompts misread, their range and how many prompts every fit
+and some fit misread, then a row reads each test prompt as the mean of the fits' estimates
+(robots carrying one fit each). The last two lines are then how far one fit of the same
+settings lies from another, ``reader_probe_misread_all_max_vs_min_over_<k>_fit_seeds=<ratio>``,
+and the mean reading against the first seed's fit alone (of the last draw),
+``reader_probe_misread_all_mean_of_<k>_fits_vs_fit_seed_<first>=<ratio>``.
 """
 
 from __future__ import annotations
@@ -59,8 +62,8 @@ from language_probe import BASE_CONFIG  # the recipe's settings (a sibling scrip
 
 
 @torch.no_grad()
-def read_commands(policy, prompts, variant: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The reader's heading [deg] and speed [m/s] of each prompt, f = rest: its program
+def estimates(policy, prompts, variant: int | None = None) -> torch.Tensor:
+    """The reader's estimate [v_east/5, v_north/5, s/5] of each prompt, f = rest: its program
     ``variant`` (mod its count), or with ``None`` the mean of the estimates over all its
     programs (one per trace and cue; a fleet's robots read them in turn)."""
     count = policy.programs.count
@@ -70,16 +73,24 @@ def read_commands(policy, prompts, variant: int | None = None) -> tuple[np.ndarr
                        else [variant % int(count[p.index])])]
     owner, rows = (torch.tensor(c) for c in zip(*pairs))
     est = torch.cat([policy.reader(policy.z_at_rest(chunk)) for chunk in rows.split(64)])
-    est = torch.zeros(len(prompts), est.shape[-1]).index_add_(0, owner, est) / torch.bincount(
+    return torch.zeros(len(prompts), est.shape[-1]).index_add_(0, owner, est) / torch.bincount(
         owner, minlength=len(prompts)).unsqueeze(-1)
-    return (velocity_to_heading(est[:, :2]).numpy(),
-            (est[:, 2] * CRUISE_SPEED).numpy())
+
+
+def read_commands(est: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+    """Heading [deg] and speed [m/s] of each estimate."""
+    return velocity_to_heading(est[:, :2]).numpy(), (est[:, 2] * CRUISE_SPEED).numpy()
 
 
 def score(policy, prompts, variant: int | None = None) -> dict[str, tuple[str, float | None]]:
     """``{class: (cell, misread share)}`` and ``"all"`` (the moving classes together): the
     median error / misread share; Hold: the fastest estimated stop speed (no share)."""
-    heading, speed = read_commands(policy, prompts, variant)
+    return score_estimates(estimates(policy, prompts, variant), prompts)
+
+
+def score_estimates(est: torch.Tensor, prompts) -> dict[str, tuple[str, float | None]]:
+    """:func:`score` of given estimates, one row per prompt."""
+    heading, speed = read_commands(est)
     cells, errors = {}, []
     for klass in dict.fromkeys(p.klass for p in prompts):
         pick = [i for i, p in enumerate(prompts) if p.klass == klass]
@@ -151,6 +162,7 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
                              seed=fit_seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
     return {**read_all(), "templates": by_template(), "misread": misread(policy, test),
+            "estimates": estimates(policy, test),
             "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
 
 
@@ -158,7 +170,7 @@ def misread(policy, prompts) -> list[str]:
     """One table row per moving prompt read more than 10° off: class, text, held-out
     template, commanded and read heading."""
     moving = [p for p in prompts if p.heading is not None]
-    heading, _ = read_commands(policy, moving)
+    heading, _ = read_commands(estimates(policy, moving))
     err = heading_error(heading, np.array([p.heading for p in moving]))
     return [f"| {p.klass} | {p.text} | {'yes' if p.heldout_template else 'no'} | "
             f"{p.heading:.1f}° | {h:.1f}° |"
@@ -205,17 +217,32 @@ def row(label, r: dict) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def seed_spread(results: dict, runs: dict) -> str:
-    """Per training draw and cue set, the share of all moving test prompts misread by each
-    fit seed, and their range: how far one fit is from another on the same prompts."""
-    groups: dict[tuple, list[float]] = {}
+def seed_spread(results: dict, runs: dict, test) -> list[str]:
+    """Per training draw and cue set: each fit seed's share of all moving test prompts
+    misread and their range; how many prompts every fit and some fit misread; and a row
+    reading each prompt as the mean of the fits' estimates (robots carrying one fit each,
+    a fleet flying about the mean of their readings)."""
+    groups: dict[tuple, list[str]] = {}
     for label, (n, cues, _) in runs.items():
-        groups.setdefault((n, len(cues)), []).append(results[label]["test"]["all"][1])
-    return "\n".join(f"all moving misread over fit seeds, {n} prompts"
-                     f"{f', {c} cues' if c > 1 else ''}: "
-                     + ", ".join(f"{v:.0%}" for v in vs)
-                     + f" (range {100 * (max(vs) - min(vs)):.0f} points)"
-                     for (n, c), vs in groups.items())
+        groups.setdefault((n, len(cues)), []).append(label)
+    moving = np.array([p.heading is not None for p in test])
+    commanded = np.array([p.heading if p.heading is not None else 0.0 for p in test])
+    lines = []
+    for (n, c), labels in groups.items():
+        draw = f"{n} prompts{f', {c} cues' if c > 1 else ''}"
+        shares = [results[k]["test"]["all"][1] for k in labels]
+        wrong = np.stack([heading_error(read_commands(results[k]["estimates"])[0], commanded)
+                          > MISREAD_DEG for k in labels])[:, moving]
+        mean = torch.stack([results[k]["estimates"] for k in labels]).mean(0)
+        lines += [f"all moving misread over fit seeds, {draw}: "
+                  + ", ".join(f"{v:.0%}" for v in shares)
+                  + f" (range {100 * (max(shares) - min(shares)):.0f} points); misread by every "
+                  f"fit {int(wrong.all(0).sum())}, by some fit {int(wrong.any(0).sum())} of "
+                  f"{int(moving.sum())}",
+                  row(f"{draw}, mean of {len(labels)} fits",
+                      {"test": score_estimates(mean, test), "in": "-", "held": "-",
+                       "train": "-"})]
+    return lines
 
 
 def with_overrides(recipe, items: list[str]):
@@ -253,7 +280,7 @@ def print_header(args, recipe, engine, n_test: int, baseline: int) -> None:
     print("|---|" + "---|" * (len(recipe.data.classes) + 6), flush=True)
 
 
-def print_summary(args, results: dict, runs: dict, sizes: list[int], n_cue_sets: int,
+def print_summary(args, results: dict, runs: dict, test, sizes: list[int], n_cue_sets: int,
                   n_seeds: int) -> None:
     """After every run: the template table, the misread lists, peak RSS and the last line."""
     print("\n" + "\n".join(template_table(args.vary, results)))
@@ -266,10 +293,15 @@ def print_summary(args, results: dict, runs: dict, sizes: list[int], n_cue_sets:
     print(f"peak RSS {peak_rss_gb():.1f} GB")
     labels = list(results)
     if n_seeds > 1:
-        print(seed_spread(results, runs))
+        print("\n".join(seed_spread(results, runs, test)))
         shares = [results[k]["test"]["all"][1] for k in labels]
+        mean = score_estimates(torch.stack([results[k]["estimates"] for k in labels[-n_seeds:]])
+                               .mean(0), test)["all"][1]
         print(f"reader_probe_misread_all_max_vs_min_over_{n_seeds}_fit_seeds="
               f"{max(shares) / min(shares) if min(shares) else float('nan'):.2f}")
+        first = results[labels[-n_seeds]]["test"]["all"][1]
+        print(f"reader_probe_misread_all_mean_of_{n_seeds}_fits_vs_fit_seed_"
+              f"{runs[labels[-n_seeds]][2]}={mean / first if first else float('nan'):.2f}")
         return
     if n_cue_sets > 1:
         first, last = (results[k]["test"]["all"][1] for k in (labels[0], labels[-1]))
@@ -355,7 +387,7 @@ def main(argv=None) -> None:
             print(row(label, r), flush=True)
             if r["variants"]:
                 print(variant_line(r), flush=True)
-    print_summary(args, results, runs, sizes, n_cue_sets=len(cue_sets), n_seeds=len(seeds))
+    print_summary(args, results, runs, test, sizes, n_cue_sets=len(cue_sets), n_seeds=len(seeds))
 
 if __name__ == "__main__":
     main()

@@ -289,15 +289,22 @@ def test_reader_probe_fit_seeds_rerun_the_fit_on_the_same_prompts():
 
     def rows(proc):  # each run's row without its wall time
         return {line.split(" | ")[0]: line.rsplit(" | ", 1)[0]
-                for line in proc.stdout.splitlines() if re.match(r"\| \d+[ ,]", line)}
+                for line in proc.stdout.splitlines() if re.match(r"\| \d+( \||, fit seed)", line)}
     one, two = rows(single), rows(seeds)
     assert list(two) == ["| 4, fit seed 0", "| 4, fit seed 5"]
     assert two["| 4, fit seed 0"].split(" | ")[1:] == one["| 4"].split(" | ")[1:]
     assert two["| 4, fit seed 5"].split(" | ")[-1] != two["| 4, fit seed 0"].split(" | ")[-1]
     lines = seeds.stdout.strip().splitlines()
-    assert re.fullmatch(r"all moving misread over fit seeds, 4 prompts: \d+%, \d+% "
-                        r"\(range \d+ points\)", lines[-2])
+    spread = re.fullmatch(r"all moving misread over fit seeds, 4 prompts: \d+%, \d+% \(range "
+                          r"\d+ points\); misread by every fit (\d+), by some fit (\d+) of 12",
+                          lines[-4])
+    assert spread and int(spread[1]) <= int(spread[2]) <= 12, lines[-4]
+    mean_row = lines[-3].split(" | ")
+    assert mean_row[0] == "| 4 prompts, mean of 2 fits" and len(mean_row) == len(one["| 4"]
+                                                                                  .split(" | ")) + 1
     assert re.fullmatch(r"reader_probe_misread_all_max_vs_min_over_2_fit_seeds=(\d+\.\d\d|nan)",
+                        lines[-2])
+    assert re.fullmatch(r"reader_probe_misread_all_mean_of_2_fits_vs_fit_seed_0=(\d+\.\d\d|nan)",
                         lines[-1])
     refused = _run(args + ["--fit-seeds", "1", "1"])
     assert refused.returncode != 0
