@@ -125,7 +125,7 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
                           obs_dim=OBS_DIM, engine=engine, programs=programs, rows=rows,
                           context="command", reader_hidden=t.reader_hidden,
                           reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
-                          goal_tokens=t.goal_tokens, seed=fit_seed,
+                          goal_tokens=t.goal_tokens, goal_init=t.goal_init, seed=fit_seed,
                           prefix_cache_gb=args.cache_gb)
     calibrate_reasoner(policy, train)  # z statistics from the training programs, as the recipe
     fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)
@@ -268,7 +268,8 @@ def print_header(args, recipe, engine, n_test: int, baseline: int) -> None:
     print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
           f"steps of 64 programs, {n_test} test prompts, {torch.get_num_threads()} threads, "
           f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
-          f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}, lr "
+          f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}"
+          f"{f' (g from {recipe.train.goal_init!r})' if recipe.train.goal_init else ''}, lr "
           f"{recipe.train.reader_lr} "
           f"({recipe.train.reader_schedule})"
           f"{' (' + ' '.join(args.set) + ')' if args.set else ''}; baseline: {baseline} "

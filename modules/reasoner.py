@@ -63,6 +63,8 @@ class LMReasoner(TensorDictModuleBase):
         chunk_size: programs encoded per batch when the prefix cache is built.
         goal_tokens: learned tokens after f; z is read at the last, g (1: the paper's single
             goal token). Each one adds a token to every reasoning step's LM pass.
+        goal_init: ``[d_LM]`` where g starts (e.g. a token's embedding); None: a random
+            direction drawn from ``seed`` at the scale of the LM's tokens.
 
     Examples:
         >>> from compass_rl.engines import engine_config, make_engine
@@ -77,7 +79,7 @@ class LMReasoner(TensorDictModuleBase):
     """
 
     def __init__(self, *, engine: Engine, seed: int = 0, chunk_size: int = 16,
-                 goal_tokens: int = 1):
+                 goal_tokens: int = 1, goal_init: torch.Tensor | None = None):
         super().__init__()
         if not isinstance(engine, Engine):
             raise TypeError(f"engine must be a compass_rl Engine, got {type(engine).__name__}: "
@@ -96,6 +98,11 @@ class LMReasoner(TensorDictModuleBase):
         direction = torch.randn(goal_tokens, d, generator=gen)
         # On the scale of the LM's own tokens; they need not lie on the language manifold.
         tokens = direction / direction.norm(dim=-1, keepdim=True) * engine.embedding_norm()
+        if goal_init is not None:
+            if goal_init.shape != (d,):
+                raise ValueError(f"goal_init has shape {tuple(goal_init.shape)}: give one "
+                                 f"token's embedding, shape ({d},)")
+            tokens[0] = goal_init.detach().float().cpu()
         tokens = tokens.to(device=engine.device, dtype=torch.float32)
         # float32 master copies (AdamW on bf16 weights loses small updates); cast per step.
         # g is the last (drawn first, so goal_tokens=1 keeps the paper's g of this seed).

@@ -248,6 +248,23 @@ def test_goal_token_starts_on_the_token_scale(tiny):
     assert reasoner.goal.norm().item() == pytest.approx(tiny.embedding_norm(), rel=1e-4)
 
 
+def test_goal_init_starts_g_at_a_token_and_refuses_another_shape(tiny):
+    from compass_rl.training import build_policy
+
+    token = tiny.token_embedding(" toward")
+    reasoner = LMReasoner(engine=tiny, seed=3, goal_init=token)
+    assert torch.equal(reasoner.goal.detach(), token)
+    other = LMReasoner(engine=tiny, seed=4, goal_init=token)
+    assert torch.equal(other.goal.detach(), reasoner.goal.detach())  # the seed no longer draws g
+    with pytest.raises(ValueError, match=r"give one token's embedding, shape \(64,\)"):
+        LMReasoner(engine=tiny, goal_init=token[:10])
+    programs = _programs(tiny, 2)
+    policy = build_policy(stage="language", policy_name="mast", obs_dim=6, engine=tiny,
+                          programs=programs, rows={0: [0], 1: [1]}, goal_init=" toward",
+                          policy_settings={"hidden": 32, "layers": 1})
+    assert torch.equal(policy.reasoner.goal.detach(), token)
+
+
 def test_calibrate_standardises_per_dimension(tiny):
     reasoner = LMReasoner(engine=tiny)
     programs = _programs(tiny, 6)

@@ -150,6 +150,9 @@ train:
   # learned tokens after f in every reasoning step; z is read at the last, g (1: the paper's
   # single goal token; m > 1 adds m - 1 learned positions and m - 1 tokens to each LM pass)
   goal_tokens: 1
+  # text whose last token's embedding g starts at ("": a random direction at the scale of the
+  # LM's tokens, drawn from seed)
+  goal_init: ""
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256
   # reader output: 0 (regress the command) | K (softmax mix of K headings 360/K apart and
