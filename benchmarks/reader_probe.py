@@ -135,7 +135,9 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
     variants = int(policy.programs.count.max())
 
     def read_all() -> dict:
-        return {"test": score(policy, test), "train": score(policy, fitted)["all"][0],
+        est = estimates(policy, test)
+        return {"test": score_estimates(est, test), "estimates": est,
+                "train": score(policy, fitted)["all"][0],
                 **{name: score(policy, ps)["all"][0] if ps else "-"
                    for name, ps in split.items()},
                 "variants": [score(policy, test, v)["all"][0] for v in range(variants)]
@@ -162,7 +164,6 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
                              seed=fit_seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
     return {**read_all(), "templates": by_template(), "misread": misread(policy, test),
-            "estimates": estimates(policy, test),
             "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
 
 
@@ -217,32 +218,34 @@ def row(label, r: dict) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
-def seed_spread(results: dict, runs: dict, test) -> list[str]:
+def seed_spread(results: dict, runs: dict, test) -> tuple[list[str], float]:
     """Per training draw and cue set: each fit seed's share of all moving test prompts
     misread and their range; how many prompts every fit and some fit misread; and a row
     reading each prompt as the mean of the fits' estimates (robots carrying one fit each,
-    a fleet flying about the mean of their readings)."""
+    a fleet flying about the mean of their readings). Also the mean reading's misread
+    share of the last group."""
     groups: dict[tuple, list[str]] = {}
     for label, (n, cues, _) in runs.items():
         groups.setdefault((n, len(cues)), []).append(label)
     moving = np.array([p.heading is not None for p in test])
     commanded = np.array([p.heading if p.heading is not None else 0.0 for p in test])
-    lines = []
+    lines, mean_share = [], float("nan")
     for (n, c), labels in groups.items():
         draw = f"{n} prompts{f', {c} cues' if c > 1 else ''}"
         shares = [results[k]["test"]["all"][1] for k in labels]
         wrong = np.stack([heading_error(read_commands(results[k]["estimates"])[0], commanded)
                           > MISREAD_DEG for k in labels])[:, moving]
-        mean = torch.stack([results[k]["estimates"] for k in labels]).mean(0)
+        mean = score_estimates(torch.stack([results[k]["estimates"] for k in labels]).mean(0),
+                               test)
+        mean_share = mean["all"][1]
         lines += [f"all moving misread over fit seeds, {draw}: "
                   + ", ".join(f"{v:.0%}" for v in shares)
                   + f" (range {100 * (max(shares) - min(shares)):.0f} points); misread by every "
                   f"fit {int(wrong.all(0).sum())}, by some fit {int(wrong.any(0).sum())} of "
                   f"{int(moving.sum())}",
                   row(f"{draw}, mean of {len(labels)} fits",
-                      {"test": score_estimates(mean, test), "in": "-", "held": "-",
-                       "train": "-"})]
-    return lines
+                      {"test": mean, "in": "-", "held": "-", "train": "-"})]
+    return lines, mean_share
 
 
 def with_overrides(recipe, items: list[str]):
@@ -294,10 +297,9 @@ def print_summary(args, results: dict, runs: dict, test, sizes: list[int], n_cue
     print(f"peak RSS {peak_rss_gb():.1f} GB")
     labels = list(results)
     if n_seeds > 1:
-        print("\n".join(seed_spread(results, runs, test)))
+        lines, mean = seed_spread(results, runs, test)
+        print("\n".join(lines))
         shares = [results[k]["test"]["all"][1] for k in labels]
-        mean = score_estimates(torch.stack([results[k]["estimates"] for k in labels[-n_seeds:]])
-                               .mean(0), test)["all"][1]
         print(f"reader_probe_misread_all_max_vs_min_over_{n_seeds}_fit_seeds="
               f"{max(shares) / min(shares) if min(shares) else float('nan'):.2f}")
         first = results[labels[-n_seeds]]["test"]["all"][1]
@@ -389,6 +391,7 @@ def main(argv=None) -> None:
             if r["variants"]:
                 print(variant_line(r), flush=True)
     print_summary(args, results, runs, test, sizes, n_cue_sets=len(cue_sets), n_seeds=len(seeds))
+
 
 if __name__ == "__main__":
     main()
