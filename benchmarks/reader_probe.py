@@ -57,7 +57,7 @@ from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.precision import cpu_flags, keep_freed_memory, peak_rss_gb
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (build_policy, calibrate_reasoner, cue_texts, draw_prompts,
-                                 load_programs, pretrain_reader)
+                                 load_programs, pretrain_reader, reader_fit_loss)
 from language_probe import BASE_CONFIG  # the recipe's settings (a sibling script)
 
 
@@ -164,7 +164,7 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
                              seed=fit_seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
     return {**read_all(), "templates": by_template(), "misread": misread(policy, test),
-            "loss": (losses[0], float(np.mean(losses[-50:]))), "seconds": seconds}
+            "loss": (losses[0], reader_fit_loss(losses)), "seconds": seconds}
 
 
 def misread(policy, prompts) -> list[str]:

@@ -251,6 +251,29 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     return losses
 
 
+#: Steps whose mean loss is a reader fit's final loss (the last ones of its pretraining).
+FIT_WINDOW = 50
+
+
+def reader_fit_loss(losses: list[float]) -> float:
+    """The final loss of a :func:`pretrain_reader` fit: the mean of its last
+    :data:`FIT_WINDOW` steps (one step alone moves with its batch)."""
+    tail = losses[-FIT_WINDOW:]
+    return sum(tail) / len(tail)
+
+
+def reader_fit_warning(losses: list[float], limit: float) -> str | None:
+    """A one-line warning when a reader fit ends above ``limit`` (``train.reader_warn_loss``;
+    0 or less: never), else None."""
+    if not losses or limit <= 0 or reader_fit_loss(losses) <= limit:
+        return None
+    return (f"reader pretraining ended at loss {reader_fit_loss(losses):.4f} (mean of its last "
+            f"{min(len(losses), FIT_WINDOW)} steps), above train.reader_warn_loss={limit:g}: "
+            "g and the reader have not fitted their programs and will misread many commands; "
+            "rerun with another seed, a train.goal_init token or more "
+            "train.reader_pretrain_steps")
+
+
 #: The prompt draw a run's fingerprint names: a run drawn another way does not resume.
 PROMPT_DRAW = "rose-balanced, seeded per class"
 #: Heading strata of a draw: the eight rose sectors, 45° wide, centred on the rose points.

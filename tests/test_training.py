@@ -25,7 +25,8 @@ from compass_rl.errors import ConfigError
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, cue_texts,
                                  draw_prompts, init_weights_from, load_programs,
-                                 READER_SCHEDULES, pretrain_reader)
+                                 FIT_WINDOW, READER_SCHEDULES, pretrain_reader,
+                                 reader_fit_loss, reader_fit_warning)
 
 from recipe_runs import ROOT, SMALL, small_settings
 
@@ -399,6 +400,14 @@ def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, pro
     assert len(before) == min(goal_tokens, 2)
     assert all(not torch.equal(b, q) for b, q in zip(before, policy.reasoner.parameters()))
     assert seen == list(range(1, 101))
+    # the fit's final loss is its last steps' mean; a fit ending above the limit is warned of
+    final = reader_fit_loss(losses)
+    assert final == pytest.approx(sum(losses[-FIT_WINDOW:]) / FIT_WINDOW) and final < losses[0]
+    assert reader_fit_warning(losses, limit=2 * final) is None
+    assert reader_fit_warning(losses, limit=0) is None
+    warning = reader_fit_warning(losses, limit=final / 2)
+    assert "train.reader_warn_loss" in warning and f"{final:.4f}" in warning
+    assert "\n" not in warning
     with pytest.raises(ConfigError, match="train.reader_schedule='linear'"):
         pretrain_reader(policy, prompts, steps=1, lr=3e-3, schedule="linear")
 
