@@ -22,9 +22,9 @@ install: $(STAMP)
 # training classes, with the embedded Gemma 3 270M as the reasoning engine (DEMO_ENGINE;
 # `make demo DEMO_ENGINE=smollm2 DEMO=outputs/demo-smollm2` runs it on SmolLM2-135M):
 #   oracle    MAST on the true command (the upper bound of the language channel);
-#   reader    the reader variant (context=command): g and a 16-anchor reader on z (2000
-#             pretraining steps), the oracle's backbone frozen; its own row in the table, and
-#             the next stage's start;
+#   reader    the reader variant (context=command): g, started at the embedding of the token
+#             " toward" (GOAL_INIT), and a 16-anchor reader on z (2000 pretraining steps), the
+#             oracle's backbone frozen; its own row in the table, and the next stage's start;
 #   language  the paper's wiring (context=latent): the reader distilled and folded into the
 #             backbone's input MLP, then BC alone with every weight learning, f at rest;
 #   loop      the full loop f = rest + psi(pi) at 1 Hz, TBPTT, BC alone: the flown policy.
@@ -40,17 +40,21 @@ TEST_FLIGHTS := data.test_prompts_per_class=16
 DEMO_ARGS ?=
 PAPER_WIRING := context=latent train.aux_weight=0
 SLOW_BACKBONE := train.backbone_lr=1e-5
+# where g starts: a token's embedding fits g and the reader from any seed (a random direction,
+# GOAL_INIT=, fails from some; docs/results.md, "g from a token")
+GOAL_INIT ?= 'train.goal_init=" toward"'
+LM_STAGE := engine=$(DEMO_ENGINE) $(GOAL_INIT)
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40 \
 		train.updates_per_epoch=50 $(TEST_FLIGHTS) $(DEMO_ARGS)
-	$(PY) recipes/dagger_bc.py stage=language engine=$(DEMO_ENGINE) context=command train.epochs=10 \
+	$(PY) recipes/dagger_bc.py stage=language $(LM_STAGE) context=command train.epochs=10 \
 		train.lr=3e-4 dagger.start=0.5 train.freeze_backbone=true $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/oracle/checkpoints/last.pt out_dir=$(DEMO)/reader
-	$(PY) recipes/dagger_bc.py stage=language engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.fold_reader=true \
+	$(PY) recipes/dagger_bc.py stage=language $(LM_STAGE) $(PAPER_WIRING) train.fold_reader=true \
 		train.epochs=4 train.lr=1e-4 $(SLOW_BACKBONE) dagger.start=0.25 $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/reader/checkpoints/last.pt out_dir=$(DEMO)/language
-	$(PY) recipes/dagger_bc.py stage=loop engine=$(DEMO_ENGINE) $(PAPER_WIRING) train.epochs=2 \
+	$(PY) recipes/dagger_bc.py stage=loop $(LM_STAGE) $(PAPER_WIRING) train.epochs=2 \
 		train.lr=1e-4 $(SLOW_BACKBONE) train.updates_per_epoch=10 buffer.batch_slices=2 buffer.capacity=4000 \
 		dagger.start=0.5 $(TEST_FLIGHTS) $(DEMO_ARGS) \
 		init_from=$(DEMO)/language/checkpoints/last.pt out_dir=$(DEMO)/loop
