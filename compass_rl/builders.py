@@ -32,9 +32,9 @@ from compass_rl.modules.policy import CompassPolicy
 from compass_rl.runs import flat_config, plan_resumed_schedule
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import (FIT_WINDOW, build_policy, calibrate_reasoner,
-                                 init_weights_from, load_programs, pretrain_reader,
-                                 reader_fit_loss, reader_fit_warning)
+from compass_rl.training import (build_policy, calibrate_reasoner, init_weights_from,
+                                 load_programs, pretrain_reader, reader_fit_summary,
+                                 reader_fit_warning)
 
 log = get_logger(__name__)
 
@@ -148,8 +148,7 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
                                  schedule=cfg.train.reader_schedule, seed=cfg.seed,
                                  progress=progress)
         if losses:
-            log.info(f"reader pretrained: loss {losses[0]:.4f} -> {reader_fit_loss(losses):.4f} "
-                     f"(mean of the last {min(len(losses), FIT_WINDOW)} steps)")
+            log.info(f"reader pretrained: {reader_fit_summary(losses)}")
             warning = reader_fit_warning(losses, cfg.train.get("reader_warn_loss", 0.0))
             if warning:
                 log.warning(warning)

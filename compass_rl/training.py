@@ -262,13 +262,19 @@ def reader_fit_loss(losses: list[float]) -> float:
     return sum(tail) / len(tail)
 
 
+def reader_fit_summary(losses: list[float]) -> str:
+    """A fit's first and final loss, as the log gives them."""
+    return (f"loss {losses[0]:.4f} -> {reader_fit_loss(losses):.4f} (mean of its last "
+            f"{min(len(losses), FIT_WINDOW)} steps)")
+
+
 def reader_fit_warning(losses: list[float], limit: float) -> str | None:
     """A one-line warning when a reader fit ends above ``limit`` (``train.reader_warn_loss``;
     0 or less: never), else None."""
     if not losses or limit <= 0 or reader_fit_loss(losses) <= limit:
         return None
-    return (f"reader pretraining ended at loss {reader_fit_loss(losses):.4f} (mean of its last "
-            f"{min(len(losses), FIT_WINDOW)} steps), above train.reader_warn_loss={limit:g}: "
+    return (f"reader pretraining ended at {reader_fit_summary(losses)}, above "
+            f"train.reader_warn_loss={limit:g}: "
             "g and the reader have not fitted their programs and will misread many commands; "
             "rerun with another seed, a train.goal_init token or more "
             "train.reader_pretrain_steps")
