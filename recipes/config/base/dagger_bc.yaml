@@ -167,8 +167,9 @@ train:
   # its schedule over the steps: constant (reader_lr throughout) | cosine (annealed to 0)
   reader_schedule: constant
   # warn when that pretraining ends above this loss (mean of its last 50 steps): a fit that
-  # has not converged misreads most commands; 0: never warn
-  reader_warn_loss: 0.05
+  # has not converged misreads most commands (measured fits reading 20-28 % of the test
+  # prompts wrong end at 0.01-0.08, one misreading 74 % at 0.12); 0: never warn
+  reader_warn_loss: 0.1
   # start a context=latent run from the reader variant (init_from a context=command run): its
   # anchor reader is distilled into an MLP and folded, with the oracle's input MLP, into this
   # backbone's input MLP (compass_rl.fold), whose widths are then set to hold it
