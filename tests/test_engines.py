@@ -164,7 +164,8 @@ def test_option_scores_are_the_log_probability_of_each_reply():
     unpadded forward pass, and differs between commands."""
     from compass_rl.engine_table import option_scores
 
-    engine = make_engine(engine_config("tiny"))
+    # float32 whatever the CPU: the claim is the alignment, not bf16 rounding
+    engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
     options = ["North", "Southeast", "Stop"]
     scores = option_scores(engine, ["go east", "stop."], options, prefix="Answer:")
     after = engine.tokenizer("Answer:", add_special_tokens=False)["input_ids"]
