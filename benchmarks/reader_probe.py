@@ -268,7 +268,8 @@ def with_overrides(recipe, items: list[str]):
 
 def print_header(args, recipe, engine, n_test: int, baseline: int) -> None:
     """The run's settings, then the head of the results table."""
-    print(f"engine {args.engine} ({args.dtype}, ell = {engine.ell}), {args.steps} pretraining "
+    dtype = str(engine.dtype).removeprefix("torch.")
+    print(f"engine {args.engine} ({dtype}, ell = {engine.ell}), {args.steps} pretraining "
           f"steps of 64 programs, {n_test} test prompts, {torch.get_num_threads()} threads, "
           f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
           f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}"
@@ -331,7 +332,9 @@ def main(argv=None) -> None:
                         help="test prompts of the --vary class drawn for its template split")
     parser.add_argument("--cache-gb", type=float, default=None,
                         help="prefix-cache budget [GB] (default: every program stored)")
-    parser.add_argument("--dtype", default="float32", help="engine dtype")
+    parser.add_argument("--dtype", default=None,
+                        help="engine dtype (default: the engine config's, auto: what the "
+                             "recipe's stages run in on this machine)")
     parser.add_argument("--ell", type=int, default=None,
                         help="extraction depth: z after the first ell layers (default: the "
                              "engine config's)")
@@ -364,7 +367,7 @@ def main(argv=None) -> None:
         raise SystemExit(f"--vary {args.vary} is not a training class: choose one of {classes}")
     corpus = build_corpus(recipe.data.corpus_seed)
     config = engine_config(args.engine)
-    engine = make_engine(dataclasses.replace(config, dtype=args.dtype,
+    engine = make_engine(dataclasses.replace(config, dtype=args.dtype or config.dtype,
                                              ell=config.ell if args.ell is None else args.ell))
 
     def draw(split, klasses, n):
