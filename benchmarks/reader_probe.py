@@ -54,7 +54,7 @@ from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.evaluation import MISREAD_DEG, seeded_pick
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
-from compass_rl.precision import cpu_flags, keep_freed_memory, peak_rss_gb
+from compass_rl.precision import cpu_flags, dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (build_policy, calibrate_reasoner, cue_texts, draw_prompts,
                                  load_programs, pretrain_reader, reader_fit_loss)
@@ -268,9 +268,8 @@ def with_overrides(recipe, items: list[str]):
 
 def print_header(args, recipe, engine, n_test: int, baseline: int) -> None:
     """The run's settings, then the head of the results table."""
-    dtype = str(engine.dtype).removeprefix("torch.")
-    print(f"engine {args.engine} ({dtype}, ell = {engine.ell}), {args.steps} pretraining "
-          f"steps of 64 programs, {n_test} test prompts, {torch.get_num_threads()} threads, "
+    print(f"engine {args.engine} ({dtype_name(engine.dtype)}, ell = {engine.ell}), "
+          f"{args.steps} pretraining steps of 64 programs, {n_test} test prompts, {torch.get_num_threads()} threads, "
           f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
           f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}"
           f"{f' (g from {recipe.train.goal_init!r})' if recipe.train.goal_init else ''}, lr "
