@@ -269,7 +269,8 @@ def with_overrides(recipe, items: list[str]):
 def print_header(args, recipe, engine, n_test: int, baseline: int) -> None:
     """The run's settings, then the head of the results table."""
     print(f"engine {args.engine} ({dtype_name(engine.dtype)}, ell = {engine.ell}), "
-          f"{args.steps} pretraining steps of 64 programs, {n_test} test prompts, {torch.get_num_threads()} threads, "
+          f"{args.steps} pretraining steps of 64 programs, {n_test} test prompts, "
+          f"{torch.get_num_threads()} threads, "
           f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
           f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}"
           f"{f' (g from {recipe.train.goal_init!r})' if recipe.train.goal_init else ''}, lr "
