@@ -111,7 +111,10 @@ def feedback_sensitivity(policy, env, *, duration: float = 10.0, eps: float = 0.
 
     Returns:
         Medians over robots and reasoning steps: ``pi_norm``; ``feedback_norm`` (|ψ(π)|,
-        the part of f that π sets) against ``rest_norm``; ``dz_feedback`` (|z_loop - z_rest|)
+        the part of f that π sets) against ``rest_norm``; ``f_resolved`` (the share of f's
+        elements that differ from the rest token's once cast to the engine's dtype, the
+        input the LM reads: 1.0 in float32, the elements where ψ(π) crosses a rounding
+        step in bfloat16); ``dz_feedback`` (|z_loop - z_rest|)
         against ``z_norm``; ``dz_dpi`` (|Δz| / |δ|); ``action_change`` (|a(z_loop) -
         a(z_rest)| in the same state, m/s^2); ``steps`` probed.
     """
@@ -123,8 +126,9 @@ def feedback_sensitivity(policy, env, *, duration: float = 10.0, eps: float = 0.
         raise ValueError(f"feedback_sensitivity probes a loop-stage policy, not {policy.stage!r}")
     gen = torch.Generator().manual_seed(seed)
     rest = policy.feedback.rest
-    stats = {k: [] for k in ("pi_norm", "feedback_norm", "dz_feedback", "z_norm", "dz_dpi",
-                             "action_change")}
+    stats = {k: [] for k in ("pi_norm", "feedback_norm", "f_resolved", "dz_feedback", "z_norm",
+                             "dz_dpi", "action_change")}
+    lm_dtype = policy.reasoner.engine.dtype
     td = env.reset()
     for step in range(int(round(duration / env.config.dt))):
         pi = td.get(REC_PI, None)
@@ -141,6 +145,8 @@ def feedback_sensitivity(policy, env, *, duration: float = 10.0, eps: float = 0.
                    for z in (z_loop, z_rest)]
             stats["pi_norm"].append(pi.norm(dim=-1).flatten())
             stats["feedback_norm"].append((f - rest).norm(dim=-1).flatten())
+            stats["f_resolved"].append((f.to(lm_dtype) != rest.to(lm_dtype)).float()
+                                       .mean(-1).flatten())
             stats["dz_feedback"].append((z_loop - z_rest).norm(dim=-1).flatten())
             stats["z_norm"].append(z_rest.norm(dim=-1).flatten())
             stats["dz_dpi"].append(((z_moved - z_loop).norm(dim=-1)

@@ -175,14 +175,17 @@ class EvalContext:
                              "last.pt (recipes/dagger_bc.py writes it)")
         return self.checkpoint
 
-    def trained(self, path: str, commands: list[Command], *, rose: int | None = None):
-        """A trained policy (cached per checkpoint, commands and wrapper)."""
+    def trained(self, path: str, commands: list[Command], *, rose: int | None = None,
+                engine_dtype: str | None = None):
+        """A trained policy (cached per checkpoint, commands, wrapper and engine dtype;
+        ``engine_dtype`` None: the checkpoint's)."""
         from compass_rl.training import load_trained_policy
 
-        key = (path, tuple(c.text for c in commands), rose)
+        key = (path, tuple(c.text for c in commands), rose, engine_dtype)
         if key not in self._cache:
             self._cache.clear()  # one LM in memory at a time
             self._cache[key] = load_trained_policy(path, commands=commands, rose=rose,
+                                                   engine_dtype=engine_dtype,
                                                    progress=self.progress)
         return self._cache[key]
 

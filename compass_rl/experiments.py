@@ -22,6 +22,7 @@ from compass_rl.fleet_experiments import delays, scalability
 from compass_rl.llm_controller import LLMUnavailable
 from compass_rl.metrics import Trajectory, nn_cv_series
 from compass_rl.plots import plt, save_figure
+from compass_rl.precision import dtype_name
 from compass_rl.training import balanced_pick
 
 DIRECTION_COLOURS = {0.0: "tab:blue", 90.0: "tab:orange", 180.0: "tab:green", 270.0: "tab:red"}
@@ -353,6 +354,66 @@ def centralized_llm(ctx: EvalContext) -> Section:
     no_data = "" if flown or not failed else f"every LLM flight failed: {failed[0][:160]}"
     return Section("centralized_llm", "Centralised LLM controller", body, no_data=no_data)
 
+
+# ----------------------------------------------------------------------------- feedback loop
+def feedback(ctx: EvalContext) -> Section:
+    """What the loop moves: per test prompt of each moving class, how far f = rest + ψ(π)
+    moves z from z(rest), how far z moves per unit change of π, and the action change."""
+    from compass_rl.diagnostics import command_spread, feedback_sensitivity
+    from compass_rl.envs import make_env
+
+    s = ctx.settings
+    out = ctx.folder("feedback")
+    corpus = build_corpus(0)
+    prompts = [p for k in _trained_classes(ctx) if k != "hold"
+               for p in balanced_pick(corpus.select(split="test", klass=k), s["per_class"],
+                                      ctx.seed)]
+    commands = [command_for(p).commands[0] for p in prompts]
+    policy = ctx.trained(ctx.require_checkpoint(), commands, engine_dtype=s.get("engine_dtype"))
+    title = "What the feedback loop moves"
+    if policy.stage != "loop":
+        return Section("feedback", title, f"Not measured: the checkpoint is a {policy.stage}-"
+                       "stage policy (no feedback loop); pass a `stage=loop` checkpoint.")
+    rows = []
+    for p in prompts:
+        env = make_env(config=ctx.env_config(s["n_agents"], 1), schedule=command_for(p))
+        stats = feedback_sensitivity(policy, env, duration=s["duration"], eps=s["eps"],
+                                     seed=ctx.seed)
+        rows.append({"class": p.klass, "prompt": p.text, **stats})
+    spread = command_spread(policy, [p.index for p in prompts])
+    psi_out = float(policy.feedback.net[-1].weight.detach().norm())
+    write_csv(out / "feedback.csv", rows)
+    fig, ax = plt.subplots(figsize=(8, 3.8), constrained_layout=True)
+    x = np.arange(len(rows))
+    for shift, key, label in ((-0.2, "dz_feedback", "|z(rest + ψ(π)) − z(rest)|"),
+                              (0.2, "dz_dpi", "|Δz| / |Δπ|")):
+        ax.bar(x + shift, [r[key] for r in rows], width=0.4, label=label)
+    ax.axhline(spread, color="0.3", linestyle="--", label="median |z| distance between prompts")
+    ax.set_xticks(x, [r["class"] for r in rows], rotation=30, fontsize=8)
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    save_figure(fig, out / "feedback.png")
+    table = markdown_table(
+        ["class", "prompt", "|π|", "|ψ(π)| (rest token)", "f's elements off rest",
+         "|Δz| from the loop (|z|)", "|Δz| / |Δπ|", "action change [m/s²]"],
+        [[r["class"], r["prompt"], r["pi_norm"], f"{fmt_cell(r['feedback_norm'])} "
+          f"({fmt_cell(r['rest_norm'])})", f"{r['f_resolved']:.1%}",
+          f"{fmt_cell(r['dz_feedback'])} "
+          f"({fmt_cell(r['z_norm'])})", r["dz_dpi"], r["action_change"]] for r in rows])
+    dtype = dtype_name(policy.reasoner.engine.dtype)
+    body = (f"N = {s['n_agents']}, {s['duration']:g} s per prompt (test split, never trained "
+            f"on), the LM in {dtype}, every reasoning step after the first, medians over "
+            "robots and steps. f's elements off rest: the share of the feedback token's "
+            f"elements that differ from the rest token's in {dtype}, as the LM reads f. "
+            "|Δz| from the loop: z read with f = rest + ψ(π) against z with f at rest (the "
+            f"language stage's reading); |Δz| / |Δπ|: z's move under a random change of π of "
+            f"{s['eps']:.0%} of its norm; action change: the backbone's acceleration from the "
+            "two z in the same state. The median distance between the z of two of these "
+            f"prompts is {spread:.3g}; ψ's output layer has norm {psi_out:.3g} (0 when the "
+            f"loop stage starts).\n\n{table}\n\n![feedback](feedback/feedback.png)\n\n")
+    return Section("feedback", title, body)
+
+
 #: Experiment name -> function (``experiment=<name>``; ``all`` runs them in this order).
 EXPERIMENTS: dict[str, Callable[[EvalContext], Section]] = {
     "scalability": scalability,
@@ -363,4 +424,5 @@ EXPERIMENTS: dict[str, Callable[[EvalContext], Section]] = {
     "rose16": rose16,
     "engines": engines,
     "delays": delays,
+    "feedback": feedback,
 }

@@ -54,6 +54,9 @@ def test_every_experiment_writes_csv_figures_and_its_report_section(tiny_runs, t
         if name == "centralized_llm":  # not configured: the section says so
             assert "Not flown: no llm.model configured" in (folder / f"{name}.md").read_text()
             continue
+        if name == "feedback":  # a language-stage policy has no loop to measure
+            assert "Not measured: the checkpoint is a language-stage policy" in report
+            continue
         assert (folder / f"{name}.csv").read_text().count("\n") >= 2, name
         assert (folder / f"{name}.png").stat().st_size > 5_000, name
     # the scalability table has COMPASS, the expert and the ablation at every N
@@ -72,6 +75,28 @@ def test_every_experiment_writes_csv_figures_and_its_report_section(tiny_runs, t
     for rows in PAPER_REFERENCE.values():
         for quantity, value in rows:
             assert f"| {quantity} | {value} |" in report
+
+
+@pytest.mark.slow
+def test_feedback_experiment_measures_what_a_trained_loop_moves(tiny_runs, tmp_path):
+    loop = tmp_path / "loop"
+    proc = run(recipe_args(loop, tmp_path / "traces", "stage=loop", "train.epochs=1",
+                           f"init_from={tiny_runs['compass']}"))
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = tmp_path / "eval"
+    proc = evaluate("experiment=feedback", f"checkpoint={loop / 'checkpoints' / 'last.pt'}",
+                    f"out_dir={out}")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = list(csv.DictReader((out / "feedback" / "feedback.csv").open()))
+    moving = ["plain", "abbreviation", "opposite", "map", "clock", "numeric"]
+    assert [r["class"] for r in rows] == moving
+    for r in rows:  # the loop stage's updates moved ψ off its silent start: z and a follow
+        assert float(r["steps"]) == 2 and float(r["feedback_norm"]) > 0
+        assert float(r["dz_feedback"]) > 0 and float(r["dz_dpi"]) > 0
+        assert float(r["action_change"]) > 0
+    text = (out / "feedback" / "feedback.md").read_text()
+    assert re.search(r"ψ's output layer has norm [\d.e-]+", text)
+    assert (out / "feedback" / "feedback.png").stat().st_size > 5_000
 
 
 EXCERPTS = ROOT / "tests" / "data" / "paper_excerpts.txt"

@@ -9,6 +9,8 @@ most half the untrained policy's heading error (measured: 150° -> 5° and 125°
 ran before in the process.
 """
 
+import dataclasses
+
 import pytest
 import torch
 
@@ -179,10 +181,33 @@ def test_feedback_sensitivity_measures_what_the_loop_moves(task):
                    schedule=command_for(prompts[0]))
     loud = feedback_sensitivity(policy, env, duration=3.0)
     assert loud["steps"] == 2 and loud["dz_feedback"] > 0 and loud["dz_dpi"] > 0
-    assert loud["feedback_norm"] > 0.1 * loud["rest_norm"]
+    assert loud["feedback_norm"] > 0.1 * loud["rest_norm"] and loud["f_resolved"] > 0.5
     policy.feedback.start_silent()  # f = rest: the loop then reads the language stage's z
     silent = feedback_sensitivity(policy, env, duration=3.0)
-    assert silent["feedback_norm"] == 0 and silent["dz_feedback"] == 0
+    assert silent["feedback_norm"] == silent["f_resolved"] == silent["dz_feedback"] == 0
     assert silent["action_change"] == 0 and command_spread(policy, [p.index for p in prompts]) > 0
     with pytest.raises(ValueError, match="loop-stage"):
         feedback_sensitivity(_policy(engine, prompts, "language"), env)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_feedback_below_the_lm_dtype_resolution_does_not_reach_z(task, dtype):
+    """A ψ(π) a millionth of the token's scale: float32 carries it into z, bfloat16 rounds
+    every element of f back to the rest token's, so z and the action do not move."""
+    from compass_rl.diagnostics import feedback_sensitivity
+
+    _, prompts = task
+    engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype=dtype))
+    policy = _policy(engine, prompts, "loop")
+    with torch.no_grad():
+        policy.feedback.net[-1].weight.mul_(1e-6)
+        policy.feedback.net[-1].bias.mul_(1e-6)
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=1, seed=5),
+                   schedule=command_for(prompts[0]))
+    stats = feedback_sensitivity(policy, env, duration=3.0)
+    assert 0 < stats["feedback_norm"] < 1e-4 * stats["rest_norm"]
+    if dtype == "float32":
+        assert stats["f_resolved"] > 0.9 and stats["dz_feedback"] > 0
+    else:
+        assert stats["f_resolved"] == 0 and stats["dz_feedback"] == 0
+        assert stats["action_change"] == 0

@@ -13,7 +13,7 @@ defaults:
   - _self_
 
 # scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | engines |
-#   delays | all
+#   delays | feedback | all
 experiment: all
 # the COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt)
 checkpoint: null

@@ -90,7 +90,7 @@ engines:
     "env.team_sizes=[8]", env.fleets=4, train.epochs=3, train.updates_per_epoch=25,
     train.reader_pretrain_steps=1000, data.test_prompts_per_class=8]
 delays:
-  # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
+  # robots (on the dense neighbour path: below policy.sparse_from)
   n_agents: 128
   # message delays k [control steps]
   delays: [0, 1, 2, 5, 10]
@@ -102,3 +102,14 @@ delays:
   duration: 20.0
   # settled window [s]
   settle: 10.0
+feedback:
+  # robots
+  n_agents: 64
+  # flight length per prompt [s] (every reasoning step after the first is probed)
+  duration: 8.0
+  # test prompts per moving training class, spread over the rose
+  per_class: 2
+  # size of the random change of π, relative to |π|
+  eps: 0.01
+  # the LM's dtype in these flights (auto | float32 | bfloat16 | float16; null: the checkpoint's)
+  engine_dtype: null

@@ -50,7 +50,7 @@ engines:
   # concepts), split evenly over the four cardinal headings
   test_prompts: 128
 delays:
-  # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
+  # robots (on the dense neighbour path: below policy.sparse_from)
   n_agents: 256
   # fleets per setting
   trials: 4
@@ -58,3 +58,14 @@ delays:
   duration: 30.0
   # settled window [s]
   settle: 15.0
+feedback:
+  # robots
+  n_agents: 64
+  # flight length per prompt [s] (every reasoning step after the first is probed)
+  duration: 30.0
+  # test prompts per moving training class, spread over the rose
+  per_class: 8
+  # size of the random change of π, relative to |π|
+  eps: 0.01
+  # the LM's dtype in these flights (auto | float32 | bfloat16 | float16; null: the checkpoint's)
+  engine_dtype: null

@@ -92,7 +92,7 @@ engines:
     traces.k=1, buffer.batch_slices=2, train.reader_pretrain_steps=5, logger.backend=csv,
     "traces.dir={folder}/traces"]
 delays:
-  # robots (the issue: 256; dense neighbour path, so below policy.sparse_from)
+  # robots (on the dense neighbour path: below policy.sparse_from)
   n_agents: 8
   # message delays k [control steps]
   delays: [0, 2]
@@ -104,3 +104,14 @@ delays:
   duration: 2.0
   # settled window [s]
   settle: 1.0
+feedback:
+  # robots
+  n_agents: 8
+  # flight length per prompt [s] (every reasoning step after the first is probed)
+  duration: 3.0
+  # test prompts per moving training class, spread over the rose
+  per_class: 1
+  # size of the random change of π, relative to |π|
+  eps: 0.01
+  # the LM's dtype in these flights (auto | float32 | bfloat16 | float16; null: the checkpoint's)
+  engine_dtype: null
