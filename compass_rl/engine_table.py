@@ -19,6 +19,7 @@ Hub engines take part only when already in the local cache; the rest are listed 
 from __future__ import annotations
 
 import dataclasses
+import json
 import subprocess
 import sys
 import time
@@ -31,6 +32,7 @@ from compass_rl.corpus import build_corpus
 from compass_rl.dagger import command_for
 from compass_rl.evaluation import (EvalContext, Section, fly_policy, markdown_table, median,
                                    reference_block, seeded_pick, write_csv)
+from compass_rl.io import write_json_atomic
 from compass_rl.plots import plt, save_figure
 from compass_rl.precision import dtype_name
 
@@ -150,6 +152,27 @@ def probe(engine, train, tests: dict[str, list], sweep: bool) -> tuple[dict, lis
     return row, curve
 
 
+#: What a run under ``runs/`` was trained with (engine, seed, recipe overrides): a run is
+#: reused or resumed only under the same settings.
+RUN_SETTINGS = "engine_run.json"
+
+
+def _check_same_settings(run: Path, settings: dict, *, given_key: str) -> None:
+    """Refuse a run folder trained (or started) under other settings than ``settings``."""
+    path = run / RUN_SETTINGS
+    recorded = json.loads(path.read_text()) if path.is_file() else None
+    if recorded == settings:
+        return
+    if recorded is None:
+        why = f"it has no {RUN_SETTINGS} saying what it was trained with"
+    else:
+        changed = sorted(k for k in settings if recorded.get(k) != settings[k])
+        why = f"it was trained with other {', '.join(changed)} ({path})"
+    raise ValueError(f"{run} cannot be reused: {why}; remove it or choose another out_dir to "
+                     f"train it again, or pass engines.checkpoints.{given_key}="
+                     f"{run / 'checkpoints' / 'last.pt'} to fly it as it is")
+
+
 def train_compass(ctx: EvalContext, name: str | None, folder: Path, overrides: list[str],
                   oracle: Path | None = None) -> Path:
     """The checkpoint of engine ``name`` (None: the shared oracle): given in
@@ -162,6 +185,9 @@ def train_compass(ctx: EvalContext, name: str | None, folder: Path, overrides: l
         return Path(given)
     run = folder / (name or "oracle")
     ckpt = run / "checkpoints" / "last.pt"
+    settings = {"engine": name, "seed": ctx.seed, "overrides": list(overrides)}
+    if run.exists():
+        _check_same_settings(run, settings, given_key=name or "oracle")
     if (run / "metrics.json").is_file() and ckpt.is_file():
         return ckpt
     if not RECIPE.is_file():
@@ -173,6 +199,8 @@ def train_compass(ctx: EvalContext, name: str | None, folder: Path, overrides: l
               for o in overrides)]
     if run.exists():
         args.append("resume=true")
+    run.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run / RUN_SETTINGS, settings)
     proc = subprocess.run(args, capture_output=True, text=True)
     folder.mkdir(parents=True, exist_ok=True)
     log = folder / f"{run.name}.log"

@@ -161,6 +161,31 @@ def test_rose16_and_probe_draws_are_spread_evenly_over_their_headings():
             {h: len(drawn) // 4 for h in (0.0, 90.0, 180.0, 270.0)})
 
 
+def test_engine_table_reuses_a_run_only_under_its_recorded_settings(tmp_path):
+    from types import SimpleNamespace
+
+    from compass_rl.engine_table import RUN_SETTINGS, train_compass
+
+    ctx = SimpleNamespace(settings={}, seed=0)
+    run_dir = tmp_path / "runs" / "tiny"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "last.pt").write_bytes(b"weights")
+    (run_dir / "metrics.json").write_text("{}")
+    overrides = ["stage=language", "train.epochs=3"]
+    with pytest.raises(ValueError, match=rf"has no {RUN_SETTINGS} .*remove it or choose another "
+                                         r"out_dir.*engines.checkpoints.tiny="):
+        train_compass(ctx, "tiny", tmp_path / "runs", overrides)
+    (run_dir / RUN_SETTINGS).write_text(json.dumps(
+        {"engine": "tiny", "seed": 0, "overrides": ["stage=language", "train.epochs=1"]}))
+    with pytest.raises(ValueError, match="trained with other overrides"):
+        train_compass(ctx, "tiny", tmp_path / "runs", overrides)
+    assert (run_dir / "checkpoints" / "last.pt").read_bytes() == b"weights"  # left as it was
+    (run_dir / RUN_SETTINGS).write_text(json.dumps(
+        {"engine": "tiny", "seed": 0, "overrides": overrides}))
+    reused = train_compass(ctx, "tiny", tmp_path / "runs", overrides)
+    assert reused == run_dir / "checkpoints" / "last.pt"
+
+
 def test_unknown_experiment_lists_the_names(tmp_path):
     proc = evaluate("experiment=swarm_dance", f"out_dir={tmp_path}")
     assert proc.returncode != 0

@@ -83,10 +83,10 @@ engines:
   oracle: [stage=oracle, policy=mlp, "data.classes=[plain]", "env.team_sizes=[8]", env.fleets=4,
     train.epochs=12, train.updates_per_epoch=25, data.test_prompts_per_class=8]
   # recipes/dagger_bc.py overrides of every engine's run from the oracle ({oracle}: its
-  # checkpoint), the demo's reader stage on the plain class: every engine gets the same
-  # recipe and budget
+  # checkpoint), the demo's reader stage on the plain class (g from the token " toward", as
+  # the Makefile's GOAL_INIT): every engine gets the same recipe and budget
   train: [stage=language, policy=mlp, context=command, train.freeze_backbone=true,
-    "init_from={oracle}", "data.classes=[plain]", data.prompts_per_class=192,
+    'train.goal_init=" toward"', "init_from={oracle}", "data.classes=[plain]", data.prompts_per_class=192,
     "env.team_sizes=[8]", env.fleets=4, train.epochs=3, train.updates_per_epoch=25,
     train.reader_pretrain_steps=1000, data.test_prompts_per_class=8]
 delays:
