@@ -374,6 +374,11 @@ def feedback(ctx: EvalContext) -> Section:
     if policy.stage != "loop":
         return Section("feedback", title, f"Not measured: the checkpoint is a {policy.stage}-"
                        "stage policy (no feedback loop); pass a `stage=loop` checkpoint.")
+    period = policy.reason_every * ctx.env["dt"]
+    if not (s["duration"] > period and s["eps"] > 0):
+        raise ValueError(f"feedback.duration={s['duration']} and feedback.eps={s['eps']}: the "
+                         f"flight must outlast one reasoning period ({period:g} s) and eps "
+                         "must be > 0 (e.g. 8.0 and 0.01)")
     rows = []
     for p in prompts:
         env = make_env(config=ctx.env_config(s["n_agents"], 1), schedule=command_for(p))
@@ -407,7 +412,7 @@ def feedback(ctx: EvalContext) -> Section:
             f"elements that differ from the rest token's in {dtype}, as the LM reads f. "
             "|Δz| from the loop: z read with f = rest + ψ(π) against z with f at rest (the "
             f"language stage's reading); |Δz| / |Δπ|: z's move under a random change of π of "
-            f"{s['eps']:.0%} of its norm; action change: the backbone's acceleration from the "
+            f"{100 * s['eps']:g} % of its norm; action change: the backbone's acceleration from the "
             "two z in the same state. The median distance between the z of two of these "
             f"prompts is {spread:.3g}; ψ's output layer has norm {psi_out:.3g} (0 when the "
             f"loop stage starts).\n\n{table}\n\n![feedback](feedback/feedback.png)\n\n")

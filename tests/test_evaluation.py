@@ -97,6 +97,9 @@ def test_feedback_experiment_measures_what_a_trained_loop_moves(tiny_runs, tmp_p
     text = (out / "feedback" / "feedback.md").read_text()
     assert re.search(r"ψ's output layer has norm [\d.e-]+", text)
     assert (out / "feedback" / "feedback.png").stat().st_size > 5_000
+    proc = evaluate("experiment=feedback", f"checkpoint={loop / 'checkpoints' / 'last.pt'}",
+                    "scale.feedback.eps=0", f"out_dir={tmp_path / 'refused'}")
+    assert proc.returncode != 0 and "eps must be > 0" in proc.stderr
 
 
 EXCERPTS = ROOT / "tests" / "data" / "paper_excerpts.txt"
