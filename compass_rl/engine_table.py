@@ -202,7 +202,6 @@ def train_compass(ctx: EvalContext, name: str | None, folder: Path, overrides: l
     run.mkdir(parents=True, exist_ok=True)
     write_json_atomic(run / RUN_SETTINGS, settings)
     proc = subprocess.run(args, capture_output=True, text=True)
-    folder.mkdir(parents=True, exist_ok=True)
     log = folder / f"{run.name}.log"
     log.write_text(proc.stderr)
     if proc.returncode or not ckpt.is_file():

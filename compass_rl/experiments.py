@@ -388,16 +388,7 @@ def feedback(ctx: EvalContext) -> Section:
     spread = command_spread(policy, [p.index for p in prompts])
     psi_out = float(policy.feedback.net[-1].weight.detach().norm())
     write_csv(out / "feedback.csv", rows)
-    fig, ax = plt.subplots(figsize=(8, 3.8), constrained_layout=True)
-    x = np.arange(len(rows))
-    for shift, key, label in ((-0.2, "dz_feedback", "|z(rest + ψ(π)) − z(rest)|"),
-                              (0.2, "dz_dpi", "|Δz| / |Δπ|")):
-        ax.bar(x + shift, [r[key] for r in rows], width=0.4, label=label)
-    ax.axhline(spread, color="0.3", linestyle="--", label="median |z| distance between prompts")
-    ax.set_xticks(x, [r["class"] for r in rows], rotation=30, fontsize=8)
-    ax.set_yscale("log")
-    ax.legend(fontsize=8)
-    save_figure(fig, out / "feedback.png")
+    _feedback_figure(rows, spread, out / "feedback.png")
     table = markdown_table(
         ["class", "prompt", "|π|", "|ψ(π)| (rest token)", "f's elements off rest",
          "|Δz| from the loop (|z|)", "|Δz| / |Δπ|", "action change [m/s²]"],
@@ -412,11 +403,25 @@ def feedback(ctx: EvalContext) -> Section:
             f"elements that differ from the rest token's in {dtype}, as the LM reads f. "
             "|Δz| from the loop: z read with f = rest + ψ(π) against z with f at rest (the "
             f"language stage's reading); |Δz| / |Δπ|: z's move under a random change of π of "
-            f"{100 * s['eps']:g} % of its norm; action change: the backbone's acceleration from the "
-            "two z in the same state. The median distance between the z of two of these "
+            f"{100 * s['eps']:g} % of its norm; action change: the backbone's acceleration "
+            "from the two z in the same state. The median distance between the z of two of these "
             f"prompts is {spread:.3g}; ψ's output layer has norm {psi_out:.3g} (0 when the "
             f"loop stage starts).\n\n{table}\n\n![feedback](feedback/feedback.png)\n\n")
     return Section("feedback", title, body)
+
+
+def _feedback_figure(rows: list[dict], spread: float, path) -> None:
+    """Per prompt: the loop's move of z and z's move per unit of π, against the spread."""
+    fig, ax = plt.subplots(figsize=(8, 3.8), constrained_layout=True)
+    x = np.arange(len(rows))
+    for shift, key, label in ((-0.2, "dz_feedback", "|z(rest + ψ(π)) − z(rest)|"),
+                              (0.2, "dz_dpi", "|Δz| / |Δπ|")):
+        ax.bar(x + shift, [r[key] for r in rows], width=0.4, label=label)
+    ax.axhline(spread, color="0.3", linestyle="--", label="median |z| distance between prompts")
+    ax.set_xticks(x, [r["class"] for r in rows], rotation=30, fontsize=8)
+    ax.set_yscale("log")
+    ax.legend(fontsize=8)
+    save_figure(fig, path)
 
 
 #: Experiment name -> function (``experiment=<name>``; ``all`` runs them in this order).

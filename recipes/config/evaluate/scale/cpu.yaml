@@ -86,7 +86,8 @@ engines:
   # checkpoint), the demo's reader stage on the plain class (g from the token " toward", as
   # the Makefile's GOAL_INIT): every engine gets the same recipe and budget
   train: [stage=language, policy=mlp, context=command, train.freeze_backbone=true,
-    'train.goal_init=" toward"', "init_from={oracle}", "data.classes=[plain]", data.prompts_per_class=192,
+    'train.goal_init=" toward"', "init_from={oracle}", "data.classes=[plain]",
+    data.prompts_per_class=192,
     "env.team_sizes=[8]", env.fleets=4, train.epochs=3, train.updates_per_epoch=25,
     train.reader_pretrain_steps=1000, data.test_prompts_per_class=8]
 delays:

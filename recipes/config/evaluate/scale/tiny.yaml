@@ -85,7 +85,8 @@ engines:
   # recipes/dagger_bc.py overrides of every engine's run from the oracle ({oracle}: its
   # checkpoint; {folder}: this experiment's runs/)
   train: [stage=language, policy=mlp, context=command, train.freeze_backbone=true,
-    'train.goal_init=" toward"', "init_from={oracle}", "data.classes=[plain]", train.epochs=1, train.updates_per_epoch=3,
+    'train.goal_init=" toward"', "init_from={oracle}", "data.classes=[plain]",
+    train.epochs=1, train.updates_per_epoch=3,
     eval.every=1, eval.duration=2, eval.final_duration=2, eval.n_agents=8, env.fleets=2,
     "env.team_sizes=[8]", env.episode_seconds=3, policy.hidden=32, policy.layers=2,
     data.prompts_per_class=2, data.val_prompts_per_class=1, data.test_prompts_per_class=1,
