@@ -113,7 +113,10 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
     """Start a new run from ``init_from``: take its weights and fold its reader
     (``train.fold_reader``); a fresh reasoner is calibrated and its reader pretrained (a
     taken one keeps the statistics its reader was fitted on). A resumed run only freezes
-    its backbone (``train.freeze_backbone``) again: its weights come from its checkpoint."""
+    its backbone (``train.freeze_backbone``) again: its weights come from its checkpoint.
+    ``train.replay_z`` keeps g (and the other goal tokens) at their start."""
+    if cfg.train.get("replay_z", False):  # the stored z were read with this g: it stays
+        policy.reasoner.requires_grad_(False)
     if resumed:
         if cfg.train.freeze_backbone:
             policy.backbone.requires_grad_(False)
@@ -180,7 +183,8 @@ def make_collectors(cfg: DictConfig, *, envs: dict, policy, expert, buffers: dic
     commands = fleet_commands(prompts, phrasings=int(cfg.data.get("phrasings_per_fleet", 1)),
                               seed=cfg.seed)
     common = dict(learner=policy, expert=expert, prompts=prompts, commands=commands,
-                  episode_steps=steps, store_feedback=cfg.stage == "loop")
+                  episode_steps=steps, store_feedback=cfg.stage == "loop",
+                  store_z=bool(cfg.train.get("replay_z", False)))
     if cfg.collector.workers == 0:
         return {n: DAggerCollector(env=envs[n], buffer=buffers[n], **common) for n in envs}
     return {n: MultiProcessDAggerCollector(
@@ -210,7 +214,7 @@ def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) ->
                         slice_steps=slice_shape(cfg)[0], a_max=cfg.env.a_max,
                         grad_clip=cfg.train.grad_clip,
                         aux_weight=0.0 if cfg.stage == "oracle" else cfg.train.aux_weight,
-                        wrap=wrap)
+                        replay_z=bool(cfg.train.get("replay_z", False)), wrap=wrap)
 
 
 def make_logger(backend: str, *, out_dir: Path, project: str, run_id: str | None = None):

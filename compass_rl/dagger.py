@@ -30,7 +30,7 @@ from tqdm.auto import tqdm
 from compass_rl import keys
 from compass_rl.config import Command, CommandSchedule, EnvConfig
 from compass_rl.corpus import Prompt
-from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy
+from compass_rl.modules.policy import REC_FEEDBACK, REC_Z, CompassPolicy
 from compass_rl.precision import reuse_weight_casts
 
 TRAJ_ID = "traj_id"
@@ -183,13 +183,15 @@ def _feedback_dtype(learner: CompassPolicy) -> torch.dtype:
 
 
 def _records(td: TensorDictBase, traj: torch.Tensor, store_feedback: bool,
-             feedback_dtype: torch.dtype = torch.float32) -> TensorDict:
+             feedback_dtype: torch.dtype = torch.float32, store_z: bool = False) -> TensorDict:
     """What the buffer keeps of fleet-steps ``td`` (any leading batch shape ``S``)."""
     names = ["observation", "position", "velocity", "target_heading", "target_speed",
              "prompt_index", "expert_action"]
     agents = {k: td.get((keys.AGENTS, k)) for k in names}
     if store_feedback:
         agents["feedback"] = td.get(REC_FEEDBACK).to(feedback_dtype)
+    if store_z:  # the z each robot flew this step with, in the LM's dtype
+        agents["z"] = td.get(REC_Z).to(feedback_dtype)
     S = td.get(keys.POSITION).shape[:-2]
     N = td.get(keys.POSITION).shape[-2]
     return TensorDict({keys.AGENTS: TensorDict(agents, batch_size=[*S, N]),
@@ -211,13 +213,15 @@ class DAggerCollector:
         episode_steps: control steps per episode (paper: 10 s = 100).
         store_feedback: also store the feedback token of every step (the loop stage's TBPTT
             restarts from it at a slice start), in the LM's dtype.
+        store_z: also store every robot's z of every step, in the LM's dtype (what
+            ``train.replay_z`` trains on).
     """
 
     def __init__(self, *, env, learner: CompassPolicy, expert, buffer, prompts: list[Prompt],
-                 episode_steps: int, store_feedback: bool,
+                 episode_steps: int, store_feedback: bool, store_z: bool = False,
                  commands: list[CommandSchedule] | None = None):
         _check_round(prompts, episode_steps)
-        self.env, self.buffer = env, buffer
+        self.env, self.buffer, self.store_z = env, buffer, store_z
         self.commands = _check_commands(prompts, commands)
         self.mixture = DAggerMixture(learner=learner, expert=expert)
         self.prompts, self.episode_steps, self.store_feedback = prompts, episode_steps, store_feedback
@@ -244,7 +248,8 @@ class DAggerCollector:
                 td = self.mixture(td)
                 learner_share += float((td.get(keys.ACTION) != td.get(keys.EXPERT_ACTION))
                                        .any(-1).float().mean())
-                records.append(_records(td, traj, self.store_feedback, self.feedback_dtype))
+                records.append(_records(td, traj, self.store_feedback, self.feedback_dtype,
+                                        self.store_z))
                 td = step_mdp(env.step(td), keep_other=True)
         batch = torch.stack(records, dim=1).reshape(-1)  # [B * T], fleet-major
         self.buffer.extend(batch)
@@ -288,14 +293,15 @@ class MultiProcessDAggerCollector:
     Args:
         config: the env config of one worker (``max_steps`` is set to ``episode_steps``).
         workers: collector processes (>= 1).
-        learner, expert, buffer, prompts, episode_steps, store_feedback, commands: as
-            :class:`DAggerCollector`.
+        learner, expert, buffer, prompts, episode_steps, store_feedback, store_z, commands:
+            as :class:`DAggerCollector`.
         seed: seeds the workers' envs and RNGs.
     """
 
     def __init__(self, *, config: EnvConfig, workers: int, learner: CompassPolicy, expert,
                  buffer, prompts: list[Prompt], episode_steps: int, store_feedback: bool,
-                 seed: int = 0, commands: list[CommandSchedule] | None = None):
+                 store_z: bool = False, seed: int = 0,
+                 commands: list[CommandSchedule] | None = None):
         from torchrl.collectors import MultiSyncCollector
 
         if workers < 1:
@@ -304,6 +310,7 @@ class MultiProcessDAggerCollector:
         _check_round(prompts, episode_steps)
         config = dataclasses.replace(config, max_steps=episode_steps)
         self.buffer, self.prompts, self.store_feedback = buffer, prompts, store_feedback
+        self.store_z = store_z
         self.feedback_dtype = _feedback_dtype(learner)
         self.episode_steps, self.workers = episode_steps, workers
         self.mixture = DAggerMixture(learner=learner, expert=expert)
@@ -329,8 +336,8 @@ class MultiProcessDAggerCollector:
         self.next_traj += F
         learner_share = float((batch.get(keys.ACTION) != batch.get(keys.EXPERT_ACTION))
                               .any(-1).float().mean())
-        records = _records(batch, traj, self.store_feedback,
-                           self.feedback_dtype).reshape(-1)  # fleet-major
+        records = _records(batch, traj, self.store_feedback, self.feedback_dtype,
+                           self.store_z).reshape(-1)  # fleet-major
         self.buffer.extend(records)
         text = {p.index: p.text for p in self.prompts}
         prompts = [text[i] for i in batch.get(keys.PROMPT_INDEX)[:, 0, 0].tolist()]

@@ -50,6 +50,12 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                   or value < 0):
             raise ConfigError(f"{key}={value} must be a learning rate of at least 0")
+    if cfg.train.get("replay_z", False) and (cfg.policy.name != "language_only"
+                                             or cfg.train.aux_weight != 0):
+        raise ConfigError("train.replay_z=true trains the language-only ablation on the z its "
+                          "collector stored: use it with policy=language_only and "
+                          f"train.aux_weight=0 (got policy={cfg.policy.name}, "
+                          f"aux_weight={cfg.train.aux_weight})")
     if cfg.train.freeze_backbone and (cfg.stage == "oracle" or not (cfg.init_from or cfg.resume)):
         raise ConfigError("train.freeze_backbone=true keeps a trained backbone: use it with "
                           "stage=language or loop and init_from=<an earlier stage's checkpoint>")
@@ -75,7 +81,9 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             **({"prompts_by_class": part(by_class)} if by_class else {}),
             **({"phrasings_per_fleet": phrasings} if phrasings != 1 else {}),
             # a separate backbone rate adds an optimizer group: a resume must keep it
-            **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {})}
+            **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {}),
+            # g frozen and the buffer holding z: a resume must keep both
+            **({"replay_z": True} if cfg.train.get("replay_z", False) else {})}
 
 
 def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:

@@ -30,10 +30,14 @@ class SliceLoss(nn.Module):
         aux_weight: weight of the auxiliary loss, the squared error of the policy's
             :class:`~compass_rl.modules.policy.CommandReader` against the commanded velocity at
             every reasoning state of the slice (0: off; needs a reader when > 0).
+        replay_z: read the z stored with every step (``keys.Z``, written by a collector
+            with ``store_z``) instead of running the LM again: the language-only
+            ablation with g fixed, whose every update would otherwise encode each robot's
+            neighbour text anew. No gradient reaches g.
     """
 
     def __init__(self, *, policy: CompassPolicy, slice_steps: int, a_max: float,
-                 aux_weight: float = 0.0):
+                 aux_weight: float = 0.0, replay_z: bool = False):
         super().__init__()
         if slice_steps < 1:
             raise ValueError(f"slice_steps={slice_steps} is invalid: it must be >= 1")
@@ -42,6 +46,10 @@ class SliceLoss(nn.Module):
                              "policy that has a CommandReader")
         self.policy, self.slice_steps, self.a_max = policy, slice_steps, a_max
         self.aux_weight = float(aux_weight) if policy.stage != "oracle" else 0.0
+        if replay_z and (policy.stage != "language" or self.aux_weight > 0):
+            raise ValueError("replay_z reads stored z in the language stage with aux_weight=0: "
+                             f"got stage={policy.stage!r}, aux_weight={aux_weight}")
+        self.replay_z = replay_z
         self.last_aux = None  # the last auxiliary loss (for logging)
 
     def forward(self, batch: TensorDictBase) -> torch.Tensor:
@@ -49,6 +57,9 @@ class SliceLoss(nn.Module):
         L = self.slice_steps
         slices = batch.reshape(-1, L)
         p = self.policy
+        if self.replay_z:  # z as flown, every step through the backbone at once
+            _, loss = self._bc_error(slices, p.context(slices, slices.get(keys.Z).float()))
+            return loss
         if not p.z_changes:  # feed-forward: z (if any) is fixed per slice, one backbone call
             return self._feed_forward(slices)
         actions, aux = self.unroll(slices)
@@ -124,16 +135,18 @@ class TBPTTTrainer:
         a_max: labels are norm-clipped to the env's limit, as executed.
         grad_clip: max gradient norm.
         aux_weight: weight of the auxiliary command loss (see :class:`SliceLoss`).
+        replay_z: train on the z stored in the buffer (see :class:`SliceLoss`).
         wrap: applied to the :class:`SliceLoss` module, e.g.
             :func:`compass_rl.distributed.wrap_ddp` to average gradients across ranks.
     """
 
     def __init__(self, *, policy: CompassPolicy, optimizer, scheduler, slice_steps: int,
-                 a_max: float, grad_clip: float = 1.0, aux_weight: float = 0.0, wrap=None):
+                 a_max: float, grad_clip: float = 1.0, aux_weight: float = 0.0,
+                 replay_z: bool = False, wrap=None):
         self.policy, self.optimizer, self.scheduler = policy, optimizer, scheduler
         self.slice_steps, self.grad_clip = slice_steps, grad_clip
         self.loss_module = SliceLoss(policy=policy, slice_steps=slice_steps, a_max=a_max,
-                                     aux_weight=aux_weight)
+                                     aux_weight=aux_weight, replay_z=replay_z)
         self.model = self.loss_module if wrap is None else wrap(self.loss_module)
 
     def loss(self, batch: TensorDictBase) -> torch.Tensor:

@@ -118,6 +118,65 @@ def test_language_only_recomputes_z_at_every_reasoning_step_with_gradient(tiny, 
     assert policy.reasoner.goal.grad.abs().sum() > 0
 
 
+def _collected_slices(policy, prompts, tmp_path, *, episodes=4):
+    """Expert-flown episodes of the language-only ablation on the tiny engine (8 robots,
+    2 s = 2 reasoning steps each), stored with every robot's z, and the buffer."""
+    from compass_rl.config import EnvConfig, ExpertConfig
+    from compass_rl.dagger import DAggerCollector, make_buffer
+    from compass_rl.envs import make_env
+    from compass_rl.envs.builders import make_schedule
+    from compass_rl.flight import make_expert
+
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=2, seed=0, density=0.5),
+                   schedule=make_schedule(command="go east"))
+    expert = make_expert(config=ExpertConfig(), env_config=env.config, relabel=True)
+    buffer = make_buffer(capacity=2000, slice_steps=20, batch_slices=2, scratch_dir=tmp_path)
+    collector = DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer,
+                                prompts=list(prompts), episode_steps=20,
+                                store_feedback=False, store_z=True)
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(episodes // 2):
+        collector.collect(beta=1.0, generator=gen)
+    return buffer
+
+
+def test_replayed_z_gives_the_loss_of_the_re_encoded_text(tiny, prompts, tmp_path):
+    """train.replay_z: the loss on the stored z equals the loss of re-encoding every robot's
+    neighbour text (g fixed), and no LM pass runs."""
+    policy = language_only_policy(tiny, prompts)
+    policy.reasoner.requires_grad_(False)
+    torch.manual_seed(0)
+    batch = _collected_slices(policy, prompts, tmp_path).sample()
+    assert batch.get(keys.Z).shape[-1] == tiny.hidden_size
+    encoded = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)(batch)
+    calls = []
+    original = policy.describer.programs
+    policy.describer.programs = lambda *a: calls.append(1) or original(*a)
+    replayed = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, replay_z=True)(batch)
+    assert calls == [] and torch.allclose(replayed, encoded, rtol=1e-4)
+    with pytest.raises(ValueError, match="replay_z reads stored z in the language stage"):
+        SliceLoss(policy=policy, slice_steps=20, a_max=5.0, replay_z=True, aux_weight=1.0)
+
+
+def test_language_only_learns_from_replayed_z(tiny, prompts, tmp_path):
+    """BC on the stored z: the readout's loss falls by at least 15 % within 150 updates
+    (measured on this task: 9.3 -> 6.7, mean of the first 5 against the last 10; the floor
+    is the expert's answer to neighbours the tiny engine's z barely carries)."""
+    from compass_rl.tbptt import TBPTTTrainer
+
+    policy = language_only_policy(tiny, prompts)
+    policy.reasoner.requires_grad_(False)
+    torch.manual_seed(0)
+    buffer = _collected_slices(policy, prompts, tmp_path, episodes=8)
+    params = [q for q in policy.parameters() if q.requires_grad]
+    trainer = TBPTTTrainer(policy=policy, optimizer=torch.optim.AdamW(params, lr=3e-3),
+                           scheduler=None, slice_steps=20, a_max=5.0, replay_z=True)
+    losses = [trainer.step(buffer.sample())["loss"] for _ in range(150)]
+    first, last = sum(losses[:5]) / 5, sum(losses[-10:]) / 10
+    assert last <= 0.85 * first, (first, last)
+    assert policy.reasoner.goal.grad is None
+
+
 def test_language_only_rejects_other_stages_and_contexts(tiny, prompts):
     with pytest.raises(ValueError, match="trains only in stage language"):
         build_policy(stage="loop", policy_name="language_only", policy_settings=SMALL, obs_dim=5)

@@ -142,6 +142,11 @@ train:
   # keep the backbone of init_from fixed (stage language or loop): g, the reader and psi
   # learn, the BC loss reaches them through it; false: the backbone learns too (the paper)
   freeze_backbone: false
+  # policy=language_only: the BC updates read the z each robot flew with, stored by the
+  # collector, instead of encoding every robot's neighbour text again, and g stays at its
+  # start (goal_init); an update then costs no LM pass (needs aux_weight=0). false: g
+  # learns and every update re-encodes the text (the paper's ablation)
+  replay_z: false
   # AdamW learning rate of the feedback adapter psi (cosine-annealed like train.lr)
   feedback_lr: 1.0e-5
   # text whose last token's embedding f rests at: f = rest + psi(pi), and f = rest in the
