@@ -120,7 +120,7 @@ def test_language_only_recomputes_z_at_every_reasoning_step_with_gradient(tiny, 
 
 def _collected_slices(policy, prompts, tmp_path, *, episodes=4):
     """Expert-flown episodes of the language-only ablation on the tiny engine (8 robots,
-    2 s = 2 reasoning steps each), stored with every robot's z, and the buffer."""
+    2 s = 2 reasoning steps each) in a buffer, stored with every robot's z."""
     from compass_rl.config import EnvConfig, ExpertConfig
     from compass_rl.dagger import DAggerCollector, make_buffer
     from compass_rl.envs import make_env
