@@ -3,6 +3,7 @@
     python benchmarks/lm_latent.py                      # smollm2, N = 64, ~200-token prefixes
     python benchmarks/lm_latent.py --engine tiny --robots 8 --prefix 40
     python benchmarks/lm_latent.py --engine gemma3-270m --goal-tokens 3
+    python benchmarks/lm_latent.py --engine gemma3-270m --deep-goal
 
 Baseline: a full forward of every robot's program [P ‖ T ‖ f ‖ g] through the first ℓ
 layers (what a reasoner without a prefix cache runs at every reasoning step). Measured: the
@@ -24,7 +25,10 @@ time that against the two-token step on the same f, and the very last line is
 the last dtype). ``--goal-tokens m`` (m > 1) also times the update with m learned goal tokens
 (``train.goal_tokens``: m + 1 loop tokens) and ends with
 ``latent_update_goal_tokens_<m>_cost_vs_1=<ratio>`` (its time over the paper's two-token
-update's, no grad, one program per robot, in the last dtype).
+update's, no grad, one program per robot, in the last dtype). ``--deep-goal`` times the
+update with g's learned vector per layer (``train.deep_goal``) and ends with
+``latent_update_deep_goal_cost_vs_paper=<ratio>`` (the same, its time over the paper's;
+``..._train_cost_vs_paper``: forward + backward).
 """
 
 from __future__ import annotations
@@ -117,6 +121,14 @@ def measure(args, dtype: str) -> dict:
             out["goal_step"] = _best_of(lambda: wide.step(f, index), args.repeats)
         out["goal_train"] = _best_of(
             lambda: wide.step(f_grad, index).square().mean().backward(), args.repeats)
+    if args.deep_goal:
+        deep = LMReasoner(engine=engine, deep_goal=True)
+        deep.set_programs(own)
+        with torch.no_grad():
+            deep.goal_layers.normal_().mul_(0.1)
+            out["deep_step"] = _best_of(lambda: deep.step(f, index), args.repeats)
+        out["deep_train"] = _best_of(
+            lambda: deep.step(f_grad, index).square().mean().backward(), args.repeats)
     return out
 
 
@@ -133,6 +145,8 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--goal-tokens", type=int, default=1,
                         help="also time the update with this many goal tokens (1: only the paper's)")
+    parser.add_argument("--deep-goal", action="store_true",
+                        help="also time the update with g's learned vector per layer")
     args = parser.parse_args(argv)
     if args.goal_tokens < 1:
         raise SystemExit(f"--goal-tokens {args.goal_tokens}: give 1 or more")
@@ -172,6 +186,10 @@ def main(argv=None) -> None:
         row(f"cached {m + 1}-token update ({m} goal tokens), no grad, one program per robot",
             "goal_step", ms, " ms")
         row(f"cached {m + 1}-token update ({m} goal tokens), fwd + bwd", "goal_train", ms, " ms")
+    if args.deep_goal:
+        row("cached 2-token update, g's vector per layer, no grad, one program per robot",
+            "deep_step", ms, " ms")
+        row("cached 2-token update, g's vector per layer, fwd + bwd", "deep_train", ms, " ms")
     row("prefix encoding (once per trace)", "prefix", ms, " ms")
     row("prefix cache, one program per robot", "own_bytes", lambda b: f"{b / mib:.1f}", " MiB",
         faster=False)
@@ -196,6 +214,10 @@ def main(argv=None) -> None:
         print(f"latent_update_{dtypes[-1]}_speedup_vs_{dtypes[0]}={ratio:.2f}")
     if m > 1:
         print(f"latent_update_goal_tokens_{m}_cost_vs_1={last['goal_step'] / last['step']:.2f}")
+    if args.deep_goal:
+        print(f"latent_update_deep_goal_cost_vs_paper={last['deep_step'] / last['step']:.2f}")
+        print(f"latent_update_deep_goal_train_cost_vs_paper="
+              f"{last['deep_train'] / last['train']:.2f}")
     print(f"latent_update_at_rest_train_speedup_vs_two_token="
           f"{last['rest_train_pair'] / last['rest_train']:.2f}")
 

@@ -126,6 +126,7 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
                           context="command", reader_hidden=t.reader_hidden,
                           reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
                           goal_tokens=t.goal_tokens, goal_init=t.goal_init, seed=fit_seed,
+                          deep_goal=t.get("deep_goal", False),
                           prefix_cache_gb=args.cache_gb)
     calibrate_reasoner(policy, train)  # z statistics from the training programs, as the recipe
     fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)

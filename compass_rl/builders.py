@@ -55,6 +55,7 @@ def policy_kwargs(cfg: Mapping) -> dict:
                     reader_hidden=train["reader_hidden"], reader_anchors=train["reader_anchors"],
                     feedback_rest=train["feedback_rest"], reason_every=env["reason_every"],
                     goal_tokens=train.get("goal_tokens", 1), goal_init=train.get("goal_init", ""),
+                    deep_goal=train.get("deep_goal", False),
                     dt=env["dt"], seed=cfg["seed"], compute_dtype=cfg["compute_dtype"],
                     rose=cfg["traces"]["rose"], cue=cfg["traces"]["cue"])
     except KeyError as err:

@@ -83,7 +83,9 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             # a separate backbone rate adds an optimizer group: a resume must keep it
             **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {}),
             # g frozen and the buffer holding z: a resume must keep both
-            **({"replay_z": True} if cfg.train.get("replay_z", False) else {})}
+            **({"replay_z": True} if cfg.train.get("replay_z", False) else {}),
+            # g's layer vectors are weights of their own
+            **({"deep_goal": True} if lm and cfg.train.get("deep_goal", False) else {})}
 
 
 def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:

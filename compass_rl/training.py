@@ -83,6 +83,7 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
                  prompt_texts: dict[int, str] | None = None, rose: int = 8,
                  cue: str | list[str] = "",
                  feedback_rest: str = "", goal_tokens: int = 1, goal_init: str = "",
+                 deep_goal: bool = False,
                  compute_dtype: str = "float32",
                  prefix_cache_gb: float | None = None, progress: bool = False) -> CompassPolicy:
     """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
@@ -93,7 +94,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
     at every reasoning step from the robots' states. ``feedback_rest`` is the text whose
     last token's embedding is ψ's rest token (``""``: f rests at 0, the paper's ψ).
     ``goal_tokens`` learned tokens follow f in each reasoning step (:class:`LMReasoner`);
-    g starts at the embedding of ``goal_init``'s last token (``""``: a random direction).
+    g starts at the embedding of ``goal_init``'s last token (``""``: a random direction);
+    ``deep_goal`` also learns a vector of g's per layer (:mod:`~compass_rl.modules.goal_depth`).
     ``compute_dtype`` (``auto``, ``float32``, ``bfloat16``) is the autocast dtype of the
     backbone, the reader and ψ (:meth:`CompassPolicy.set_compute_dtype`).
     ``prefix_cache_gb`` bounds the stored programs' keys and values (None: every program is
@@ -123,7 +125,8 @@ def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim
     width = ORACLE_DIM if context == "command" else engine.hidden_size
     backbone = make_backbone(config, context_dim=width, obs_dim=obs_dim)
     reasoner = LMReasoner(engine=engine, seed=seed, goal_tokens=goal_tokens,
-                          goal_init=engine.token_embedding(goal_init) if goal_init else None)
+                          goal_init=engine.token_embedding(goal_init) if goal_init else None,
+                          deep_goal=deep_goal)
     if prefix_cache_gb is not None and not prefix_cache_gb > 0:
         raise ValueError(f"prefix_cache.budget_gb={prefix_cache_gb} is invalid: give a positive "
                          "size in GB, or null to store every program")

@@ -24,7 +24,7 @@ from transformers import DynamicCache
 
 from compass_rl.engines import Engine
 from compass_rl.keys import FEEDBACK, PROGRAM_INDEX, Z
-from compass_rl.modules import lm_kernels
+from compass_rl.modules import goal_depth, lm_kernels
 from compass_rl.modules.prefix_attention import PrefixGroups
 from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
 
@@ -65,6 +65,9 @@ class LMReasoner(TensorDictModuleBase):
             goal token). Each one adds a token to every reasoning step's LM pass.
         goal_init: ``[d_LM]`` where g starts (e.g. a token's embedding); None: a random
             direction drawn from ``seed`` at the scale of the LM's tokens.
+        deep_goal: also learn one vector per layer after the first, added to g's residual
+            stream before that layer (:mod:`~compass_rl.modules.goal_depth`; they start at
+            0, so at the start z is the paper's). False: the paper's g, at the input only.
 
     Examples:
         >>> from compass_rl.engines import engine_config, make_engine
@@ -79,7 +82,8 @@ class LMReasoner(TensorDictModuleBase):
     """
 
     def __init__(self, *, engine: Engine, seed: int = 0, chunk_size: int = 16,
-                 goal_tokens: int = 1, goal_init: torch.Tensor | None = None):
+                 goal_tokens: int = 1, goal_init: torch.Tensor | None = None,
+                 deep_goal: bool = False):
         super().__init__()
         if not isinstance(engine, Engine):
             raise TypeError(f"engine must be a compass_rl Engine, got {type(engine).__name__}: "
@@ -89,6 +93,12 @@ class LMReasoner(TensorDictModuleBase):
         if isinstance(goal_tokens, bool) or not isinstance(goal_tokens, int) or goal_tokens < 1:
             raise ValueError(f"goal_tokens={goal_tokens!r} is invalid: give a whole number >= 1 "
                              "(1: the paper's single goal token)")
+        if not isinstance(deep_goal, bool):
+            raise ValueError(f"deep_goal={deep_goal!r} is invalid: set train.deep_goal to true or "
+                             "false")
+        if deep_goal and engine.ell < 2:
+            raise ValueError(f"deep_goal=true needs an extraction depth of at least 2 layers, "
+                             f"engine {engine.config.name!r} reads z after {engine.ell}")
         self.in_keys = [FEEDBACK, PROGRAM_INDEX]
         self.out_keys = [Z]
         self.engine = engine  # a plain attribute: the frozen LM is not a parameter of ours
@@ -109,6 +119,12 @@ class LMReasoner(TensorDictModuleBase):
         self.goal = nn.Parameter(tokens[0])
         #: ``[goal_tokens - 1, d_LM]`` learned tokens between f and g (None: the paper's pair)
         self.goal_prefix = nn.Parameter(tokens[1:]) if goal_tokens > 1 else None
+        #: ``[ℓ - 1, d_LM]`` added to g before layers 1 … ℓ - 1 (None: the paper's g)
+        self.goal_layers = None
+        if deep_goal:
+            self.goal_layers = nn.Parameter(torch.zeros(engine.ell - 1, d,
+                                                        device=engine.device))
+            goal_depth.install(engine.model.get_decoder().layers)
         #: tokens of every reasoning step's LM pass: f, the goal prefix and g
         self.loop_tokens = 1 + goal_tokens
         self.register_buffer("z_mean", torch.zeros(d, device=engine.device))
@@ -275,7 +291,8 @@ class LMReasoner(TensorDictModuleBase):
              groups: PrefixGroups) -> torch.Tensor:
         """Standardised z at the last of ``tokens`` ``[R, Q, d_LM]`` after the first ℓ
         layers, their attention reading ``groups``."""
-        with lm_kernels.active(self._compiles(tokens.shape[0] * tokens.shape[1])):
+        with (lm_kernels.active(self._compiles(tokens.shape[0] * tokens.shape[1])),
+              goal_depth.active(self.goal_layers)):
             out = self.engine.decoder()(inputs_embeds=tokens, position_ids=positions,
                                         use_cache=False, compass_prefix=groups)
         return self._standardise(out.last_hidden_state[:, -1].float())
@@ -328,7 +345,8 @@ class LMReasoner(TensorDictModuleBase):
                   torch.zeros(robots, dtype=torch.long, device=self.engine.device))
 
     def full_forward(self, feedback: torch.Tensor, programs: list[list[int]]) -> torch.Tensor:
-        """Reference: the whole program [P ‖ T ‖ f ‖ goal prefix ‖ g] per robot, uncached.
+        """Reference: the whole program [P ‖ T ‖ f ‖ goal prefix ‖ g] per robot, uncached
+        (g's layer vectors added as in :meth:`step`).
 
         Args:
             feedback: ``[R, d_LM]``.
@@ -345,7 +363,7 @@ class LMReasoner(TensorDictModuleBase):
         embeds = torch.cat([self.engine.embed(ids), feedback[:, None].to(dtype),
                             self._goals(rows, dtype)], dim=1)
         mask = torch.cat([mask, mask.new_ones(rows, self.loop_tokens)], dim=-1)
-        with self._attention():
+        with self._attention(), goal_depth.active(self.goal_layers):
             out = self.engine.decoder()(inputs_embeds=embeds, attention_mask=mask,
                                         position_ids=_positions(mask), use_cache=False)
         return self._standardise(out.last_hidden_state[:, -1].float())

@@ -198,12 +198,14 @@ def test_normal_install_imports_from_site_packages(tmp_path):
 def test_lm_latent_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/lm_latent.py", "--engine", "tiny", "--robots", "8", "--prefix",
                  "240", "--shared", "2", "--repeats", "1", "--dtypes", "float32,bfloat16",
-                 "--goal-tokens", "3"])
+                 "--goal-tokens", "3", "--deep-goal"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
-    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-4])
-    assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-3])
-    assert re.fullmatch(r"latent_update_goal_tokens_3_cost_vs_1=\d+\.\d+", lines[-2])
+    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-6])
+    assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-5])
+    assert re.fullmatch(r"latent_update_goal_tokens_3_cost_vs_1=\d+\.\d+", lines[-4])
+    assert re.fullmatch(r"latent_update_deep_goal_cost_vs_paper=\d+\.\d+", lines[-3])
+    assert re.fullmatch(r"latent_update_deep_goal_train_cost_vs_paper=\d+\.\d+", lines[-2])
     assert re.fullmatch(r"latent_update_at_rest_train_speedup_vs_two_token=\d+\.\d+", lines[-1])
     assert "cached 4-token update (3 goal tokens), fwd + bwd" in proc.stdout
     assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated

@@ -158,6 +158,11 @@ train:
   # text whose last token's embedding g starts at ("": a random direction at the scale of the
   # LM's tokens, drawn from seed)
   goal_init: ""
+  # g also learns one vector per LM layer after the first, added to its residual stream
+  # before that layer in units of that state's root-mean-square (deep prompt tuning; they
+  # start at 0, the LM stays frozen and the programs' cached keys and values stay valid).
+  # false: the paper's g, at the input only
+  deep_goal: false
   # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
   reader_hidden: 256
   # reader output: 0 (regress the command) | K (softmax mix of K headings 360/K apart and
