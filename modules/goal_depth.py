@@ -5,8 +5,8 @@ then set by the frozen weights. With ``train.deep_goal=true`` the reasoner also 
 vector per layer after the first, added to g's residual stream just before that layer
 (deep prompt tuning: Liu et al. 2022, *P-Tuning v2*, whose small models gain most from it).
 A vector is in units of g's own root-mean-square at that layer: the residual stream's scale
-grows a hundredfold through the layers (Gemma 3 270M: about 200 at layer 1, 25,000 at
-layer 17), so one learning rate moves every layer's share alike.
+grows several hundredfold through the layers (g's norm on Gemma 3 270M: about 110 before
+layer 1, 33,000 before layer 17), so one learning rate moves every layer's share alike.
 The LM's weights stay frozen, and the programs' cached keys and values stay valid: causal
 masking keeps every program token from attending to g, so nothing upstream of g changes.
 
