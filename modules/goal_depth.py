@@ -10,8 +10,8 @@ layer 1, 33,000 before layer 17), so one learning rate moves every layer's share
 The LM's weights stay frozen, and the programs' cached keys and values stay valid: causal
 masking keeps every program token from attending to g, so nothing upstream of g changes.
 
-:func:`install` puts one forward pre-hook on each of the LM's decoder layers (once per
-model); a hook adds its layer's vector to the last token row only inside :func:`active`,
+:func:`install` puts one forward pre-hook on each of the LM's decoder layers after the
+first (once per model); a hook adds its layer's vector to the last token row only inside :func:`active`,
 which :class:`~compass_rl.modules.LMReasoner` opens for its latent steps. Everywhere else
 (prefix encoding, f's kept keys, thinking, generation) the hooks do nothing.
 """
@@ -36,7 +36,7 @@ def _hook(layer: int):
 
     def pre_hook(module: nn.Module, args: tuple, kwargs: dict):
         offsets = _OFFSETS.get()
-        if offsets is None or layer == 0 or layer > offsets.shape[0]:
+        if offsets is None or layer > offsets.shape[0]:
             return None
         hidden = kwargs["hidden_states"] if "hidden_states" in kwargs else args[0]
         goal = hidden[:, -1:]
@@ -51,11 +51,13 @@ def _hook(layer: int):
 
 
 def install(layers: nn.ModuleList) -> None:
-    """Hook every layer of ``layers`` (the LM's decoder stack); a second call is a no-op."""
+    """Hook every layer of ``layers`` (the LM's decoder stack) after the first; a second
+    call is a no-op."""
     if getattr(layers, _MARK, False):
         return
     for index, layer in enumerate(layers):
-        layer.register_forward_pre_hook(_hook(index), with_kwargs=True)
+        if index:  # g's input embedding is what layer 0 reads
+            layer.register_forward_pre_hook(_hook(index), with_kwargs=True)
     setattr(layers, _MARK, True)
 
 
