@@ -195,13 +195,16 @@ def make_collectors(cfg: DictConfig, *, envs: dict, policy, expert, buffers: dic
 
 def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) -> TBPTTTrainer:
     """AdamW over the learnable weights (ψ at its own ``train.feedback_lr``: the LM is very
-    sensitive to f; the backbone at ``train.backbone_lr`` when set), a cosine schedule over
-    the run's updates, and the TBPTT loss."""
+    sensitive to f; the backbone at ``train.backbone_lr`` and g with its learned tokens and
+    layer vectors at ``train.goal_lr`` when set), a cosine schedule over the run's updates,
+    and the TBPTT loss."""
     own = []  # (parameters, learning rate) of each part apart from train.lr
     if policy.feedback is not None:
         own.append((list(policy.feedback.parameters()), cfg.train.feedback_lr))
     if cfg.train.get("backbone_lr") is not None:
         own.append((list(policy.backbone.parameters()), cfg.train.backbone_lr))
+    if cfg.train.get("goal_lr") is not None and policy.reasoner is not None:
+        own.append((list(policy.reasoner.parameters()), cfg.train.goal_lr))
     apart = {id(q) for params, _ in own for q in params}
     groups = [{"params": [q for q in policy.parameters() if q.requires_grad and id(q) not in apart]}]
     groups += [{"params": [q for q in params if q.requires_grad], "lr": lr}

@@ -45,7 +45,7 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
         raise ConfigError(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
                           "in this process) or the number of collector processes")
     check_reader_schedule(cfg.train.reader_schedule)
-    for key in ("train.lr", "train.feedback_lr", "train.backbone_lr"):
+    for key in ("train.lr", "train.feedback_lr", "train.backbone_lr", "train.goal_lr"):
         value = OmegaConf.select(cfg, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                   or value < 0):
@@ -82,6 +82,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             **({"phrasings_per_fleet": phrasings} if phrasings != 1 else {}),
             # a separate backbone rate adds an optimizer group: a resume must keep it
             **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {}),
+            **({"goal_lr": True} if lm and cfg.train.get("goal_lr") is not None else {}),
             # g frozen and the buffer holding z: a resume must keep both
             **({"replay_z": True} if cfg.train.get("replay_z", False) else {}),
             # g's layer vectors are weights of their own

@@ -43,6 +43,7 @@ def test_paper_scale_config_composes():
     ("train.goal_tokens=0", "train.goal_tokens=0 must be a whole number of at least 1"),
     ("train.reader_schedule=linear", "train.reader_schedule='linear'"),
     ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
+    ("train.goal_lr=-1e-4", "train.goal_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.lr=fast", "train.lr=fast must be a learning rate"),
     ("train.replay_z=true", "use it with policy=language_only and train.aux_weight=0 (got "
                             "policy=mast")])

@@ -279,15 +279,16 @@ def test_the_policy_is_its_pipeline_and_a_swapped_part_flies(tiny, prompts):
     assert torch.allclose(swapped, expected, atol=1e-6)
 
 
-@pytest.mark.parametrize("backbone_lr", [None, 1e-5])
-def test_the_backbone_learns_at_its_own_rate_when_one_is_set(tiny, prompts, backbone_lr):
+@pytest.mark.parametrize(("backbone_lr", "goal_lr"), [(None, None), (1e-5, None), (None, 0.0)])
+def test_the_backbone_and_g_learn_at_their_own_rates_when_set(tiny, prompts, backbone_lr, goal_lr):
     from hydra import compose, initialize_config_dir
 
     from compass_rl.builders import make_trainer
 
-    rate = "null" if backbone_lr is None else backbone_lr
+    rates = [f"train.{key}={'null' if v is None else v}"
+             for key, v in (("backbone_lr", backbone_lr), ("goal_lr", goal_lr))]
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose(config_name="dagger_bc", overrides=["stage=loop", f"train.backbone_lr={rate}"])
+        cfg = compose(config_name="dagger_bc", overrides=["stage=loop", *rates])
     policy = loop_policy(tiny, prompts)
     groups = make_trainer(cfg, policy).optimizer.param_groups
     lr_of = {id(q): g["lr"] for g in groups for q in g["params"]}
@@ -295,7 +296,9 @@ def test_the_backbone_learns_at_its_own_rate_when_one_is_set(tiny, prompts, back
     assert len(lr_of) == len(trainable) == sum(len(g["params"]) for g in groups)
     assert {lr_of[id(q)] for q in policy.feedback.parameters()} == {cfg.train.feedback_lr}
     assert {lr_of[id(q)] for q in policy.backbone.parameters()} == {backbone_lr or cfg.train.lr}
-    assert lr_of[id(policy.reasoner.goal)] == cfg.train.lr
+    assert lr_of[id(policy.reasoner.goal)] == (cfg.train.lr if goal_lr is None else goal_lr)
+    if policy.reader is not None:
+        assert {lr_of[id(q)] for q in policy.reader.parameters()} == {cfg.train.lr}
 
 
 def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):

@@ -139,6 +139,10 @@ train:
   feedback_hidden: 256
   # AdamW learning rate of the backbone (cosine-annealed like train.lr); null: train.lr
   backbone_lr: null
+  # AdamW learning rate of g, its learned tokens and layer vectors in the BC updates
+  # (cosine-annealed like train.lr); null: train.lr; 0 keeps them where the reader
+  # pretraining (or init_from) left them, while the reader and the backbone learn
+  goal_lr: null
   # keep the backbone of init_from fixed (stage language or loop): g, the reader and psi
   # learn, the BC loss reaches them through it; false: the backbone learns too (the paper)
   freeze_backbone: false
