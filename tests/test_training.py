@@ -301,6 +301,24 @@ def test_the_backbone_and_g_learn_at_their_own_rates_when_set(tiny, prompts, bac
         assert {lr_of[id(q)] for q in policy.reader.parameters()} == {cfg.train.lr}
 
 
+def test_goal_lr_zero_keeps_g_while_the_rest_learns(tiny, prompts, tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from compass_rl.builders import make_trainer
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc", overrides=["stage=loop", "train.goal_lr=0"])
+    policy = loop_policy(tiny, prompts)
+    buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0)
+    goal = policy.reasoner.goal.detach().clone()
+    backbone = [q.detach().clone() for q in policy.backbone.parameters()]
+    trainer = make_trainer(cfg, policy)
+    trainer.step(buffer[:].clone())
+    assert torch.equal(policy.reasoner.goal, goal)
+    assert policy.reasoner.goal.grad is not None and policy.reasoner.goal.grad.abs().sum() > 0
+    assert any(not torch.equal(q, b) for q, b in zip(policy.backbone.parameters(), backbone))
+
+
 def test_nan_loss_stops_before_any_update(tiny, prompts, tmp_path):
     policy = loop_policy(tiny, prompts)
     buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0)
