@@ -80,7 +80,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             # only when set, so that a run made without the key still resumes
             **({"prompts_by_class": part(by_class)} if by_class else {}),
             **({"phrasings_per_fleet": phrasings} if phrasings != 1 else {}),
-            # a separate backbone rate adds an optimizer group: a resume must keep it
+            # a separate backbone or goal rate adds an optimizer group: a resume must keep it
             **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {}),
             **({"goal_lr": True} if lm and cfg.train.get("goal_lr") is not None else {}),
             # g frozen and the buffer holding z: a resume must keep both

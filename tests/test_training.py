@@ -279,16 +279,21 @@ def test_the_policy_is_its_pipeline_and_a_swapped_part_flies(tiny, prompts):
     assert torch.allclose(swapped, expected, atol=1e-6)
 
 
-@pytest.mark.parametrize(("backbone_lr", "goal_lr"), [(None, None), (1e-5, None), (None, 0.0)])
-def test_the_backbone_and_g_learn_at_their_own_rates_when_set(tiny, prompts, backbone_lr, goal_lr):
+def recipe_config(*overrides: str):
+    """The recipe's composed config with ``overrides``."""
     from hydra import compose, initialize_config_dir
 
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        return compose(config_name="dagger_bc", overrides=list(overrides))
+
+
+@pytest.mark.parametrize(("backbone_lr", "goal_lr"), [(None, None), (1e-5, None), (None, 0.0)])
+def test_the_backbone_and_g_learn_at_their_own_rates_when_set(tiny, prompts, backbone_lr, goal_lr):
     from compass_rl.builders import make_trainer
 
     rates = [f"train.{key}={'null' if v is None else v}"
              for key, v in (("backbone_lr", backbone_lr), ("goal_lr", goal_lr))]
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose(config_name="dagger_bc", overrides=["stage=loop", *rates])
+    cfg = recipe_config("stage=loop", *rates)
     policy = loop_policy(tiny, prompts)
     groups = make_trainer(cfg, policy).optimizer.param_groups
     lr_of = {id(q): g["lr"] for g in groups for q in g["params"]}
@@ -302,12 +307,9 @@ def test_the_backbone_and_g_learn_at_their_own_rates_when_set(tiny, prompts, bac
 
 
 def test_goal_lr_zero_keeps_g_while_the_rest_learns(tiny, prompts, tmp_path):
-    from hydra import compose, initialize_config_dir
-
     from compass_rl.builders import make_trainer
 
-    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose(config_name="dagger_bc", overrides=["stage=loop", "train.goal_lr=0"])
+    cfg = recipe_config("stage=loop", "train.goal_lr=0")
     policy = loop_policy(tiny, prompts)
     buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0)
     goal = policy.reasoner.goal.detach().clone()
