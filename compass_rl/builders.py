@@ -133,7 +133,8 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
                              "checkpoint>")
         losses = fold_reader_from(policy, cfg.init_from, train_prompts,
                                   student_hidden=cfg.train.fold_hidden, steps=cfg.train.fold_steps,
-                                  noise=cfg.train.fold_noise, seed=cfg.seed)
+                                  noise=cfg.train.fold_noise, mix=cfg.train.fold_mix,
+                                  seed=cfg.seed, schedule=cfg.train.fold_schedule)
         log.info(f"reader folded into the input MLP: distillation loss {losses[0]:.4f} -> "
                  f"{losses[-1]:.4f}")
     if cfg.train.freeze_backbone:  # only g, the reader (and psi) learn; BC still flows through

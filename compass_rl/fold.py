@@ -4,8 +4,9 @@ The reader variant (``context=command``) flies ``E([R(z) ‖ x])``: the command 
 MLP and a softmax over rose anchors) and the oracle backbone's input MLP E. The paper's
 wiring flies ``h⁰ = MLP([z ‖ x])``. A softmax is no MLP layer, so R is first distilled into
 an MLP student S (two GELU layers; its first layer starts as R's), fitted to R's outputs on
-the training programs' z and on noisy copies of them (an MLP fitted on the programs alone
-generalises far worse than R). Then ``E([S(z) ‖ x])`` is written exactly as one MLP on
+blends of two training programs' z with noise added (an MLP fitted on the programs alone
+generalises far worse than R, and one fitted around them alone misses R's sharp stop between
+them). Then ``E([S(z) ‖ x])`` is written exactly as one MLP on
 ``[z ‖ x]``: x crosses S's layers as ``[x, −x]``, since ``GELU(x) − GELU(−x) = x``.
 
 The result is a backbone of the paper's shape (z into its input MLP, every weight
@@ -19,6 +20,7 @@ import torch
 from torch import nn
 
 from compass_rl.modules.policy import ORACLE_DIM, CommandReader
+from compass_rl.training import fit_schedule
 
 
 def fold_widths(*, reader_hidden: int, student_hidden: int, obs_dim: int, hidden: int
@@ -27,12 +29,29 @@ def fold_widths(*, reader_hidden: int, student_hidden: int, obs_dim: int, hidden
     return (reader_hidden + 2 * obs_dim, student_hidden + 2 * obs_dim, hidden)
 
 
+def distil_batch(z: torch.Tensor, *, batch: int, noise: float, mix: float,
+                 gen: torch.Generator) -> torch.Tensor:
+    """``batch`` states drawn from ``z`` ``[M, d]``: a share ``mix`` of them (each with that
+    probability) a blend ``λ z_i + (1 − λ) z_j`` of two, λ uniform in [0, 1], then each with
+    Gaussian noise of a std uniform in ``[0, noise]``."""
+    base = z[torch.randint(len(z), (batch,), generator=gen)]
+    if mix > 0:
+        other = z[torch.randint(len(z), (batch,), generator=gen)]
+        lam = torch.rand(batch, 1, generator=gen)
+        lam[torch.rand(batch, generator=gen) >= mix] = 1.0
+        base = lam * base + (1 - lam) * other
+    scale = noise * torch.rand(batch, 1, generator=gen)
+    return base + scale * torch.randn(batch, z.shape[-1], generator=gen)
+
+
 def distil_reader(reader: CommandReader, z: torch.Tensor, *, student_hidden: int, steps: int,
-                  noise: float, lr: float = 1e-3, batch: int = 512, seed: int = 0
-                  ) -> tuple[nn.Sequential, list[float]]:
-    """An MLP ``z -> command`` fitted to ``reader`` on states ``z`` ``[M, d]``, each drawn
-    with Gaussian noise of a std uniform in ``[0, noise]`` (z is standardised, so 1 is one
-    standard deviation of the programs' spread).
+                  noise: float, mix: float = 0.0, lr: float = 1e-3, batch: int = 512,
+                  seed: int = 0, schedule: str = "constant") -> tuple[nn.Sequential, list[float]]:
+    """An MLP ``z -> command`` fitted to ``reader`` on states drawn from ``z`` ``[M, d]``
+    (:func:`distil_batch`: a share ``mix`` of blends of two, then noise of a std up to
+    ``noise``; z is standardised, so 1 is one standard deviation of the programs' spread),
+    at ``lr`` throughout (``schedule="constant"``) or cosine-annealed to 0 over the steps
+    (``"cosine"``).
 
     Returns:
         The student ``Linear-GELU-Linear-GELU-Linear`` and its loss per step.
@@ -48,19 +67,20 @@ def distil_reader(reader: CommandReader, z: torch.Tensor, *, student_hidden: int
                                 nn.Linear(student_hidden, ORACLE_DIM))
     student[0].load_state_dict(first.state_dict())
     opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=1e-4)
+    anneal = fit_schedule(opt, schedule, steps, key="train.fold_schedule")
     gen = torch.Generator().manual_seed(seed)
     z = z.detach().float()
     losses = []
     for _ in range(steps):
-        pick = torch.randint(len(z), (batch,), generator=gen)
-        scale = noise * torch.rand(batch, 1, generator=gen)
-        noisy = z[pick] + scale * torch.randn(batch, z.shape[-1], generator=gen)
+        noisy = distil_batch(z, batch=batch, noise=noise, mix=mix, gen=gen)
         with torch.no_grad():
             target = reader(noisy)
         loss = (student(noisy) - target).square().sum(-1).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        if anneal is not None:
+            anneal.step()
         losses.append(loss.item())
     return student, losses
 
@@ -110,7 +130,7 @@ def fold_into_encoder(encoder: nn.Sequential, *, student: nn.Sequential,
 
 
 def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, noise: float,
-                     seed: int = 0) -> list[float]:
+                     mix: float = 0.0, seed: int = 0, schedule: str = "constant") -> list[float]:
     """Fold the reader of the reader-variant checkpoint ``path`` into ``policy``'s input MLP
     (``policy`` reads z, its reasoner already holds the checkpoint's g and z statistics).
 
@@ -139,7 +159,8 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
     with torch.no_grad():
         z = torch.cat([policy.z_at_rest(r) for r in rows.split(64)])
     student, losses = distil_reader(reader.cpu(), z.cpu(), student_hidden=student_hidden,
-                                    steps=steps, noise=noise, seed=seed)
+                                    steps=steps, noise=noise, mix=mix, seed=seed,
+                                    schedule=schedule)
     encoder = policy.backbone.encoder
     first = {k: state[f"backbone.encoder.0.{k}"] for k in ("weight", "bias")}
     second = {k: state[f"backbone.encoder.2.{k}"] for k in ("weight", "bias")}

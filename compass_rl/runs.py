@@ -9,7 +9,7 @@ from omegaconf import DictConfig, OmegaConf
 from compass_rl.errors import ConfigError
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
-from compass_rl.training import PROMPT_DRAW, check_reader_schedule
+from compass_rl.training import PROMPT_DRAW, check_schedule
 
 log = get_logger(__name__)
 
@@ -44,7 +44,11 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
     if cfg.collector.workers < 0:
         raise ConfigError(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
                           "in this process) or the number of collector processes")
-    check_reader_schedule(cfg.train.reader_schedule)
+    check_schedule(cfg.train.reader_schedule)
+    check_schedule(cfg.train.fold_schedule, "train.fold_schedule")
+    mix = cfg.train.fold_mix
+    if isinstance(mix, bool) or not isinstance(mix, (int, float)) or not 0 <= mix <= 1:
+        raise ConfigError(f"train.fold_mix={mix} must be a share between 0 and 1 (0: no blends)")
     for key in ("train.lr", "train.feedback_lr", "train.backbone_lr", "train.goal_lr"):
         value = OmegaConf.select(cfg, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))

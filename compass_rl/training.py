@@ -195,15 +195,26 @@ def balance_classes(prompts: list[Prompt]) -> list[Prompt]:
     return [group[i % len(group)] for group in by_class.values() for i in range(most)]
 
 
-#: how the reader pretraining's learning rate moves over its steps
-READER_SCHEDULES = ("constant", "cosine")
+#: how a fit's learning rate moves over its steps (the reader pretraining, the fold's
+#: distillation): constant, or cosine-annealed to 0
+FIT_SCHEDULES = ("constant", "cosine")
 
 
-def check_reader_schedule(schedule: str) -> None:
-    """Refuse a ``train.reader_schedule`` that is not one of :data:`READER_SCHEDULES`."""
-    if schedule not in READER_SCHEDULES:
-        raise ConfigError(f"train.reader_schedule={schedule!r} is unknown: choose one of "
-                          f"{list(READER_SCHEDULES)}")
+def check_schedule(schedule: str, key: str = "train.reader_schedule") -> None:
+    """Refuse a schedule (config ``key``) that is not one of :data:`FIT_SCHEDULES`."""
+    if schedule not in FIT_SCHEDULES:
+        raise ConfigError(f"{key}={schedule!r} is unknown: choose one of {list(FIT_SCHEDULES)}")
+
+
+def fit_schedule(opt: torch.optim.Optimizer, schedule: str, steps: int,
+                 key: str = "train.reader_schedule"
+                 ) -> torch.optim.lr_scheduler.LRScheduler | None:
+    """The learning-rate schedule of a fit of ``steps`` steps (None: constant); ``key``
+    names the setting in the error a wrong ``schedule`` raises."""
+    check_schedule(schedule, key)
+    if schedule == "cosine":
+        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
+    return None
 
 
 def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int, lr: float,
@@ -222,7 +233,7 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     """
     from tqdm.auto import tqdm
 
-    check_reader_schedule(schedule)
+    check_schedule(schedule)
     if steps <= 0:
         return []
     rows, targets = [], []
@@ -234,8 +245,7 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     rows_t, target = torch.tensor(rows), torch.stack(targets)
     params = [*policy.reasoner.parameters(), *policy.reader.parameters()]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    anneal = (torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
-              if schedule == "cosine" else None)
+    anneal = fit_schedule(opt, schedule, steps)
     gen = torch.Generator().manual_seed(seed)
     batch = min(batch, len(rows))
     losses = []

@@ -42,6 +42,8 @@ def test_paper_scale_config_composes():
 @pytest.mark.parametrize("override, message", [
     ("train.goal_tokens=0", "train.goal_tokens=0 must be a whole number of at least 1"),
     ("train.reader_schedule=linear", "train.reader_schedule='linear'"),
+    ("train.fold_schedule=step", "train.fold_schedule='step' is unknown"),
+    ("train.fold_mix=1.5", "train.fold_mix=1.5 must be a share between 0 and 1"),
     ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.goal_lr=-1e-4", "train.goal_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.lr=fast", "train.lr=fast must be a learning rate"),

@@ -172,6 +172,32 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     assert (a - b).abs().max() < 0.1 * a.abs().max()
 
 
+def test_distilling_on_blends_follows_the_reader_between_programs():
+    """The fold's student fitted on blends of two programs' z (``train.fold_mix=1``) reads
+    unseen states between programs as the reader does, at most half as far from it as a
+    student fitted around the programs alone (same steps, noise and seed)."""
+    from compass_rl.fold import distil_batch, distil_reader
+    from compass_rl.modules.policy import CommandReader
+
+    torch.manual_seed(0)
+    reader = CommandReader(embedding_dim=16, hidden=16, anchors=8, seed=0)
+    with torch.no_grad():
+        reader.net[2].weight.mul_(8.0)  # sharp anchor choices, as a fitted reader makes
+    z = torch.randn(12, 16) * 2
+    gen = torch.Generator().manual_seed(1)
+    between = distil_batch(z, batch=2048, noise=0.0, mix=1.0, gen=gen)
+    gaps = {}
+    for mix in (0.0, 1.0):
+        student, losses = distil_reader(reader, z, student_hidden=32, steps=600, noise=0.3,
+                                        mix=mix, schedule="cosine")
+        assert losses[-1] < 0.5 * losses[0]
+        with torch.no_grad():
+            gaps[mix] = (student(between) - reader(between)).square().sum(-1).mean().item()
+    assert gaps[1.0] < 0.5 * gaps[0.0], gaps
+    same = distil_batch(z, batch=4, noise=0.0, mix=0.0, gen=torch.Generator().manual_seed(2))
+    assert all(any(torch.equal(s, row) for row in z) for s in same)  # mix=0: programs only
+
+
 def test_feedback_sensitivity_measures_what_the_loop_moves(task):
     from compass_rl.diagnostics import command_spread, feedback_sensitivity
 

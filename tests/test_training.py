@@ -25,7 +25,7 @@ from compass_rl.errors import ConfigError
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, cue_texts,
                                  draw_prompts, init_weights_from, load_programs,
-                                 FIT_WINDOW, READER_SCHEDULES, pretrain_reader,
+                                 FIT_WINDOW, FIT_SCHEDULES, pretrain_reader,
                                  reader_fit_loss, reader_fit_warning)
 
 from recipe_runs import ROOT, SMALL, small_settings
@@ -403,7 +403,7 @@ def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
                   a_max=5.0, aux_weight=1.0)
 
 
-@pytest.mark.parametrize("schedule, goal_tokens", [(s, 1) for s in READER_SCHEDULES]
+@pytest.mark.parametrize("schedule, goal_tokens", [(s, 1) for s in FIT_SCHEDULES]
                          + [("constant", 3)])
 def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts, schedule,
                                                                        goal_tokens):

@@ -192,9 +192,14 @@ train:
   # second hidden width of the distilled reader
   fold_hidden: 512
   # distillation steps (batches of 512 noisy z)
-  fold_steps: 3000
+  fold_steps: 10000
+  # their learning rate (1e-3): constant | cosine (annealed to 0 over the steps)
+  fold_schedule: cosine
   # largest std of the noise added to z in distillation (z is standardised)
   fold_noise: 1.0
+  # share of each distillation batch drawn as a blend of two programs' z (weights uniform
+  # in [0, 1]) before the noise, so the student also follows the reader between programs
+  fold_mix: 1.0
 
 eval:
   # validation every this many epochs (also when beta may drop)

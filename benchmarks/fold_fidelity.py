@@ -1,0 +1,131 @@
+"""How faithfully the fold carries the reader variant's reading into the paper's wiring.
+
+    python benchmarks/fold_fidelity.py outputs/demo/reader/checkpoints/last.pt
+    python benchmarks/fold_fidelity.py <ckpt> --settings 3000:constant:0 10000:cosine:0.5
+
+The language stage (``train.fold_reader=true``) starts the paper's wiring from a reader
+variant (``context=command``) checkpoint: its anchor reader R is distilled into an MLP
+student S on the training programs' z (and noisy copies, ``train.fold_noise``), and S is
+folded exactly into the backbone's input MLP (``compass_rl.fold``). Whatever S reads
+differently from R, the paper's wiring flies differently from the reader variant before
+its first update. This benchmark distils S once per ``--settings`` entry
+(``steps:schedule:mix``, the fold's ``train.fold_steps``, ``train.fold_schedule`` and
+``train.fold_mix``; the noise is the checkpoint's ``train.fold_noise``) from
+the checkpoint's reader, on its run's training programs, and reads the run's test prompts
+(never trained on) with R and with S, f at rest. Cells: the median and largest heading gap
+between S's and R's estimates over the moving test prompts, how many S reads more than 2°
+from R, the test prompts S misreads (> 10° from the commanded heading) against R's, and
+Hold's fastest estimated stop speed (R, then S). Baseline: the first entry. The last line
+is ``fold_gap_median_<last>_vs_<first>=<ratio>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+from compass_rl.checkpoint import load_checkpoint
+from compass_rl.evaluation import MISREAD_DEG, held_out_flights
+from compass_rl.fold import distil_reader
+from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
+from compass_rl.training import (FIT_SCHEDULES, balance_classes, load_trained_policy,
+                                 run_prompts)
+
+
+@torch.no_grad()
+def z_of(policy, prompts, *, balanced: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """z at f = rest of every program of ``prompts`` (classes repeated to the largest when
+    ``balanced``, as the fold draws them) and the index of each program's prompt."""
+    table, count = policy.programs.table, policy.programs.count
+    group = balance_classes(prompts) if balanced else prompts
+    index = {id(p): i for i, p in enumerate(prompts)}
+    owner = torch.tensor([index[id(p)] for p in group for _ in range(int(count[p.index]))])
+    rows = torch.cat([table[p.index, :int(count[p.index])] for p in group])
+    return torch.cat([policy.z_at_rest(r) for r in rows.split(64)]), owner
+
+
+def per_prompt(est: torch.Tensor, owner: torch.Tensor, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Heading [deg] and speed [m/s] of each prompt's mean estimate over its programs."""
+    mean = torch.zeros(n, est.shape[-1]).index_add_(0, owner, est) / torch.bincount(
+        owner, minlength=n).unsqueeze(-1)
+    return velocity_to_heading(mean[:, :2]).numpy(), (mean[:, 2] * CRUISE_SPEED).numpy()
+
+
+def row(name: str, test, reader_read, student_read, seconds: float) -> tuple[str, float]:
+    """One table row: gaps between S and R, misread prompts of each, Hold's stop speeds."""
+    (h_r, s_r), (h_s, s_s) = reader_read, student_read
+    moving = np.array([p.heading is not None for p in test])
+    truth = np.array([p.heading if p.heading is not None else 0.0 for p in test])
+    gap = heading_error(h_s[moving], h_r[moving])
+    mis_r = int((heading_error(h_r[moving], truth[moving]) > MISREAD_DEG).sum())
+    mis_s = int((heading_error(h_s[moving], truth[moving]) > MISREAD_DEG).sum())
+    stop = ~moving
+    cell = (f"| {name} | {np.median(gap):.2f}° | {gap.max():.1f}° | {int((gap > 2).sum())} of "
+            f"{int(moving.sum())} | {mis_s} (R: {mis_r}) | {s_r[stop].max():.2f} / "
+            f"{s_s[stop].max():.2f} m/s | {seconds:.0f} s |")
+    return cell, float(np.median(gap))
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("checkpoint", help="a context=command (reader variant) checkpoint")
+    parser.add_argument("--settings", nargs="+", default=["3000:constant:0", "10000:cosine:0.5"],
+                        help="steps:schedule:mix per distillation (the first is the baseline)")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    settings = []
+    for entry in args.settings:
+        steps, schedule, mix = (entry.split(":") + ["", ""])[:3]
+        try:
+            settings.append((int(steps), schedule, float(mix)))
+        except ValueError:
+            schedule = None
+        if schedule not in FIT_SCHEDULES:
+            raise SystemExit(f"--settings {entry!r}: write steps:schedule:mix, schedule one of "
+                             f"{list(FIT_SCHEDULES)}, e.g. 10000:cosine:0.5")
+
+    state = load_checkpoint(args.checkpoint, expect=("config", "fingerprint"))
+    if state["fingerprint"].get("context") != "command":
+        raise SystemExit(f"{args.checkpoint} is not a context=command run: the fold starts "
+                         "from the reader variant's checkpoint")
+    cfg = OmegaConf.create(state["config"])
+    train, _ = run_prompts(cfg)
+    test, _ = held_out_flights(cfg)
+    policy = load_trained_policy(args.checkpoint, commands=train + test, progress=True)
+    z_train, _ = z_of(policy, train, balanced=True)
+    z_test, owner = z_of(policy, test, balanced=False)
+    reader = policy.reader.float().cpu()
+    with torch.no_grad():
+        reader_read = per_prompt(reader(z_test.float().cpu()), owner, len(test))
+    t = cfg.train
+    print(f"{args.checkpoint}: {len(z_train)} training programs (classes balanced), "
+          f"{len(test)} test prompts; student width {t.fold_hidden}, noise {t.fold_noise}")
+    print("| fold steps : schedule : mix | median gap S-R | largest | > 2° from R | S misreads | "
+          "Hold, fastest: R / S | distillation |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    gaps = []
+    for steps, schedule, mix in settings:
+        t0 = time.perf_counter()
+        student, losses = distil_reader(reader, z_train.float().cpu(),
+                                        student_hidden=t.fold_hidden, steps=steps,
+                                        noise=t.fold_noise, mix=mix, seed=cfg.seed,
+                                        schedule=schedule)
+        seconds = time.perf_counter() - t0
+        with torch.no_grad():
+            student_read = per_prompt(student(z_test.float().cpu()), owner, len(test))
+        cell, gap = row(f"{steps} : {schedule} : {mix:g} (loss {losses[-1]:.5f})", test, reader_read,
+                        student_read, seconds)
+        print(cell, flush=True)
+        gaps.append(gap)
+    first, last = ("_".join(f"{v:g}" if isinstance(v, float) else str(v) for v in s)
+                   for s in (settings[0], settings[-1]))
+    print(f"fold_gap_median_{last}_vs_{first}={gaps[-1] / max(gaps[0], 1e-9):.3f}")
+
+
+if __name__ == "__main__":
+    main()
