@@ -30,22 +30,10 @@ from omegaconf import OmegaConf
 
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.evaluation import MISREAD_DEG, held_out_flights
-from compass_rl.fold import distil_reader
+from compass_rl.fold import distil_reader, programs_z
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.training import (FIT_SCHEDULES, balance_classes, load_trained_policy,
                                  run_prompts)
-
-
-@torch.no_grad()
-def z_of(policy, prompts, *, balanced: bool) -> tuple[torch.Tensor, torch.Tensor]:
-    """z at f = rest of every program of ``prompts`` (classes repeated to the largest when
-    ``balanced``, as the fold draws them) and the index of each program's prompt."""
-    table, count = policy.programs.table, policy.programs.count
-    group = balance_classes(prompts) if balanced else prompts
-    index = {id(p): i for i, p in enumerate(prompts)}
-    owner = torch.tensor([index[id(p)] for p in group for _ in range(int(count[p.index]))])
-    rows = torch.cat([table[p.index, :int(count[p.index])] for p in group])
-    return torch.cat([policy.z_at_rest(r) for r in rows.split(64)]), owner
 
 
 def per_prompt(est: torch.Tensor, owner: torch.Tensor, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -97,8 +85,8 @@ def main(argv=None) -> None:
     train, _ = run_prompts(cfg)
     test, _ = held_out_flights(cfg)
     policy = load_trained_policy(args.checkpoint, commands=train + test, progress=True)
-    z_train, _ = z_of(policy, train, balanced=True)
-    z_test, owner = z_of(policy, test, balanced=False)
+    z_train, _ = programs_z(policy, balance_classes(train))  # as the fold draws them
+    z_test, owner = programs_z(policy, test)
     reader = policy.reader.float().cpu()
     with torch.no_grad():
         reader_read = per_prompt(reader(z_test.float().cpu()), owner, len(test))

@@ -129,6 +129,16 @@ def fold_into_encoder(encoder: nn.Sequential, *, student: nn.Sequential,
     l3.bias.copy_(oracle_second["bias"])
 
 
+@torch.no_grad()
+def programs_z(policy, prompts) -> tuple[torch.Tensor, torch.Tensor]:
+    """z at f = rest of every program of ``prompts``, in order, and the position in
+    ``prompts`` of each program's prompt."""
+    table, count = policy.programs.table, policy.programs.count
+    owner = torch.tensor([i for i, p in enumerate(prompts) for _ in range(int(count[p.index]))])
+    rows = torch.cat([table[p.index, :int(count[p.index])] for p in prompts])
+    return torch.cat([policy.z_at_rest(r) for r in rows.split(64)]), owner
+
+
 def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, noise: float,
                      mix: float = 0.0, seed: int = 0, schedule: str = "constant") -> list[float]:
     """Fold the reader of the reader-variant checkpoint ``path`` into ``policy``'s input MLP
@@ -154,10 +164,7 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
     reader.load_state_dict({k[len("reader."):]: v for k, v in state.items()
                             if k.startswith("reader.")})
     reader.to(policy.reasoner.engine.device)
-    rows = torch.cat([policy.programs.table[p.index, :int(policy.programs.count[p.index])]
-                      for p in balance_classes(prompts)])  # every class as often
-    with torch.no_grad():
-        z = torch.cat([policy.z_at_rest(r) for r in rows.split(64)])
+    z, _ = programs_z(policy, balance_classes(prompts))  # every class as often
     student, losses = distil_reader(reader.cpu(), z.cpu(), student_hidden=student_hidden,
                                     steps=steps, noise=noise, mix=mix, seed=seed,
                                     schedule=schedule)
