@@ -162,6 +162,7 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
     t0 = time.perf_counter()
     losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
                              weight_decay=t.weight_decay, schedule=t.reader_schedule,
+                             kl_weight=t.reader_kl_weight,
                              seed=fit_seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
     return {**read_all(), "templates": by_template(), "misread": misread(policy, test),

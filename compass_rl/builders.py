@@ -151,7 +151,7 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
         losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
                                  lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,
                                  schedule=cfg.train.reader_schedule, seed=cfg.seed,
-                                 progress=progress)
+                                 kl_weight=cfg.train.reader_kl_weight, progress=progress)
         if losses:
             log.info(f"reader pretrained: {reader_fit_summary(losses)}")
             warning = reader_fit_warning(losses, cfg.train.get("reader_warn_loss", 0.0))
@@ -219,7 +219,8 @@ def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) ->
                         slice_steps=slice_shape(cfg)[0], a_max=cfg.env.a_max,
                         grad_clip=cfg.train.grad_clip,
                         aux_weight=0.0 if cfg.stage == "oracle" else cfg.train.aux_weight,
-                        replay_z=bool(cfg.train.get("replay_z", False)), wrap=wrap)
+                        replay_z=bool(cfg.train.get("replay_z", False)),
+                        reader_kl_weight=cfg.train.reader_kl_weight, wrap=wrap)
 
 
 def make_logger(backend: str, *, out_dir: Path, project: str, run_id: str | None = None):

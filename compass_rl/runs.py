@@ -49,6 +49,11 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
     mix = cfg.train.fold_mix
     if isinstance(mix, bool) or not isinstance(mix, (int, float)) or not 0 <= mix <= 1:
         raise ConfigError(f"train.fold_mix={mix} must be a share between 0 and 1 (0: no blends)")
+    kl = cfg.train.reader_kl_weight
+    if isinstance(kl, bool) or not isinstance(kl, (int, float)) or kl < 0 or (
+            kl > 0 and cfg.train.reader_anchors == 0):
+        raise ConfigError(f"train.reader_kl_weight={kl} must be a number >= 0, and 0 with "
+                          f"train.reader_anchors=0 (got {cfg.train.reader_anchors})")
     for key in ("train.lr", "train.feedback_lr", "train.backbone_lr", "train.goal_lr"):
         value = OmegaConf.select(cfg, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))

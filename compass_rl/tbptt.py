@@ -34,10 +34,12 @@ class SliceLoss(nn.Module):
             with ``store_z``) instead of running the LM again: the language-only
             ablation with g fixed, whose every update would otherwise encode each robot's
             neighbour text anew. No gradient reaches g.
+        reader_kl_weight: the anchor term of the auxiliary loss
+            (:meth:`~compass_rl.modules.policy.CommandReader.error`).
     """
 
     def __init__(self, *, policy: CompassPolicy, slice_steps: int, a_max: float,
-                 aux_weight: float = 0.0, replay_z: bool = False):
+                 aux_weight: float = 0.0, replay_z: bool = False, reader_kl_weight: float = 0.0):
         super().__init__()
         if slice_steps < 1:
             raise ValueError(f"slice_steps={slice_steps} is invalid: it must be >= 1")
@@ -49,7 +51,7 @@ class SliceLoss(nn.Module):
         if replay_z and (policy.stage != "language" or self.aux_weight > 0):
             raise ValueError("replay_z reads stored z in the language stage with aux_weight=0: "
                              f"got stage={policy.stage!r}, aux_weight={aux_weight}")
-        self.replay_z = replay_z
+        self.replay_z, self.reader_kl_weight = replay_z, float(reader_kl_weight)
         self.last_aux = None  # the last auxiliary loss (for logging)
 
     def forward(self, batch: TensorDictBase) -> torch.Tensor:
@@ -119,9 +121,9 @@ class SliceLoss(nn.Module):
         return pi, (p.backbone.act(pi) - target).square().sum(-1).mean()
 
     def _aux_error(self, td: TensorDictBase, z: torch.Tensor) -> torch.Tensor:
-        """The reader's mean squared error against the commanded velocity of ``td``."""
+        """The reader's error against the commanded velocity of ``td``."""
         command = oracle_context(td.get(keys.TARGET_HEADING), td.get(keys.TARGET_SPEED))
-        return (self.policy.reader(z) - command).square().sum(-1).mean()
+        return self.policy.reader.error(z, command, self.reader_kl_weight)
 
 
 class TBPTTTrainer:
@@ -136,17 +138,19 @@ class TBPTTTrainer:
         grad_clip: max gradient norm.
         aux_weight: weight of the auxiliary command loss (see :class:`SliceLoss`).
         replay_z: train on the z stored in the buffer (see :class:`SliceLoss`).
+        reader_kl_weight: the auxiliary loss's anchor term (see :class:`SliceLoss`).
         wrap: applied to the :class:`SliceLoss` module, e.g.
             :func:`compass_rl.distributed.wrap_ddp` to average gradients across ranks.
     """
 
     def __init__(self, *, policy: CompassPolicy, optimizer, scheduler, slice_steps: int,
                  a_max: float, grad_clip: float = 1.0, aux_weight: float = 0.0,
-                 replay_z: bool = False, wrap=None):
+                 replay_z: bool = False, reader_kl_weight: float = 0.0, wrap=None):
         self.policy, self.optimizer, self.scheduler = policy, optimizer, scheduler
         self.slice_steps, self.grad_clip = slice_steps, grad_clip
         self.loss_module = SliceLoss(policy=policy, slice_steps=slice_steps, a_max=a_max,
-                                     aux_weight=aux_weight, replay_z=replay_z)
+                                     aux_weight=aux_weight, replay_z=replay_z,
+                                     reader_kl_weight=reader_kl_weight)
         self.model = self.loss_module if wrap is None else wrap(self.loss_module)
 
     def loss(self, batch: TensorDictBase) -> torch.Tensor:

@@ -219,14 +219,15 @@ def fit_schedule(opt: torch.optim.Optimizer, schedule: str, steps: int,
 
 def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int, lr: float,
                     weight_decay: float = 1e-4, batch: int = 64, seed: int = 0,
-                    schedule: str = "constant", progress: bool = False,
+                    schedule: str = "constant", kl_weight: float = 0.0, progress: bool = False,
                     on_step: Callable[[int], None] | None = None) -> list[float]:
     """Fit the goal token g and the :class:`CommandReader` to regress each training prompt's
     commanded velocity from z at f = rest, before any flight (the auxiliary task alone: no
     rollout, one LM step per sampled program). Each step draws ``batch`` programs, classes
     balanced (:func:`balance_classes`), at ``lr`` throughout (``schedule="constant"``) or
-    cosine-annealed to 0 over the steps (``"cosine"``); ``on_step(k)`` runs after the k-th
-    (1-based).
+    cosine-annealed to 0 over the steps (``"cosine"``); the loss is the reader's
+    :meth:`~compass_rl.modules.policy.CommandReader.error` (``kl_weight``: its anchor term);
+    ``on_step(k)`` runs after the k-th (1-based).
 
     Returns:
         The loss of every step.
@@ -252,7 +253,7 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     for _ in tqdm(range(steps), desc="pretrain reader", unit="step", disable=not progress):
         pick = torch.randint(len(rows), (batch,), generator=gen)
         z = policy.z_at_rest(rows_t[pick])
-        loss = (policy.reader(z) - target[pick]).square().sum(-1).mean()
+        loss = policy.reader.error(z, target[pick], kl_weight)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()

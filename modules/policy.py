@@ -23,7 +23,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
 from compass_rl import keys
-from compass_rl.headings import CRUISE_SPEED, heading_to_velocity
+from compass_rl.headings import CRUISE_SPEED, heading_to_velocity, velocity_to_heading
 from compass_rl.modules.ablations import NeighbourText
 from compass_rl.modules.backbone import Backbone
 from compass_rl.modules.feedback import FeedbackAdapter
@@ -163,6 +163,40 @@ class CommandReader(nn.Module):
         if not self.anchors:
             return out
         return out.softmax(-1) @ self.table
+
+    def anchor_weights(self, command: torch.Tensor) -> torch.Tensor:
+        """Commands ``[*, 3]`` -> the anchor weights ``[*, K + 1]`` that read their headings
+        exactly: its speed share split between the two anchors around its heading (in the
+        ratio that points their mean at it), the rest on stop."""
+        k = self.anchors
+        share = (command[..., 2] / self.table[0, 2]).clamp(0, 1)
+        u = velocity_to_heading(command[..., :2]) / (360.0 / k)
+        gap = 2 * torch.pi / k  # radians between two anchors
+        up, down = torch.sin((u - u.floor()) * gap), torch.sin((1 - u + u.floor()) * gap)
+        t = up / (up + down)
+        lo = u.floor().long() % k
+        weights = torch.zeros(*command.shape[:-1], k + 1, device=command.device)
+        weights.scatter_(-1, lo[..., None], ((1 - t) * share)[..., None])
+        weights.scatter_add_(-1, ((lo + 1) % k)[..., None], (t * share)[..., None])
+        weights[..., k] = 1 - share
+        return weights
+
+    def error(self, z: torch.Tensor, command: torch.Tensor, kl_weight: float = 0.0
+              ) -> torch.Tensor:
+        """The fit's loss: the mean squared error of the read command against ``command``
+        ``[*, 3]``, plus, with ``kl_weight`` > 0, that weight times the KL divergence from
+        :meth:`anchor_weights` to the anchors' softmax (zero when read exactly; its gradient
+        does not vanish as a read-out nears an anchor, the squared error's does)."""
+        if not kl_weight:
+            return (self(z) - command).square().sum(-1).mean()
+        if not self.anchors:
+            raise ValueError("kl_weight > 0 fits an anchor reader's scores: set reader_anchors > 0")
+        with autocast(self.compute_dtype, z.device):
+            logits = self.net(z).float()
+        squared = (logits.softmax(-1) @ self.table - command).square().sum(-1).mean()
+        kl = nn.functional.kl_div(logits.log_softmax(-1), self.anchor_weights(command),
+                                  reduction="none").sum(-1).mean()
+        return squared + kl_weight * kl
 
 
 class CompassPolicy(TensorDictModuleBase):

@@ -10,6 +10,7 @@ ran before in the process.
 """
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -21,6 +22,7 @@ from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import make_expert
+from compass_rl.headings import heading_error, velocity_to_heading
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.evaluation import evaluate
 from compass_rl.training import build_policy, calibrate_reasoner
@@ -237,3 +239,49 @@ def test_feedback_below_the_lm_dtype_resolution_does_not_reach_z(task, dtype):
     else:
         assert stats["f_resolved"] == 0 and stats["dz_feedback"] == 0
         assert stats["action_change"] == 0
+
+
+def test_the_anchor_weights_read_back_the_command():
+    """A command's anchor weights, read through the anchors, give its heading exactly and its
+    speed within the chord between two anchors; a stop puts all its weight on stop."""
+    from compass_rl.modules.policy import CommandReader, oracle_context
+
+    reader = CommandReader(embedding_dim=4, hidden=4, anchors=16)
+    heading = torch.tensor([0.0, 11.25, 100.0, 350.0, 0.0])
+    speed = torch.tensor([5.0, 5.0, 5.0, 5.0, 0.0])
+    command = oracle_context(heading[:, None], speed[:, None])
+    weights = reader.anchor_weights(command)
+    read = weights @ reader.table
+    assert torch.allclose(weights.sum(-1), torch.ones(5))
+    assert heading_error(velocity_to_heading(read[:4, :2]), heading[:4]).max() < 1e-3
+    assert (read[:4, 2] - 1).abs().max() < 1e-5 and weights[4, -1] == 1
+    assert read[:4, :2].norm(dim=-1).min() > math.cos(math.radians(11.25)) - 1e-5
+
+
+def test_the_anchor_term_fits_stops_sharper_than_the_squared_error():
+    """Fitted on the same states and steps, a reader whose loss adds the anchor term
+    (``train.reader_kl_weight``) reads its stop states at under half the speed the squared
+    error alone leaves, and reads the moving ones as well."""
+    from compass_rl.modules.policy import CommandReader, oracle_context
+
+    gen = torch.Generator().manual_seed(0)
+    z = torch.randn(96, 16, generator=gen)
+    heading = torch.rand(96, generator=gen) * 360
+    stop = torch.arange(96) % 4 == 0
+    command = oracle_context(heading[:, None], torch.where(stop, 0.0, 5.0)[:, None])
+    speed, error = {}, {}
+    for weight in (0.0, 1.0):
+        reader = CommandReader(embedding_dim=16, hidden=64, anchors=16, seed=0)
+        opt = torch.optim.Adam(reader.parameters(), lr=3e-3)
+        for _ in range(300):
+            loss = reader.error(z, command, weight)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            read = reader(z)
+        speed[weight] = read[stop, 2].max().item() * 5
+        error[weight] = heading_error(velocity_to_heading(read[~stop, :2]),
+                                      heading[~stop]).median().item()
+    assert speed[1.0] < 0.5 * speed[0.0], speed
+    assert error[1.0] < max(2 * error[0.0], 1.0), error

@@ -174,6 +174,10 @@ train:
   reader_anchors: 16
   # weight of the auxiliary loss: reader(z) against the commanded velocity (0: off)
   aux_weight: 10.0
+  # the reader's fit (its pretraining and the auxiliary loss) adds this weight times the KL
+  # divergence from the command's anchor weights (the two anchors around its heading, or
+  # stop) to the anchors' softmax; 0: the squared error of the read command alone
+  reader_kl_weight: 0.0
   # updates of g and the reader on the auxiliary task alone before the first flight
   reader_pretrain_steps: 2000
   # AdamW learning rate of that pretraining
