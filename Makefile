@@ -23,8 +23,9 @@ install: $(STAMP)
 # `make demo DEMO_ENGINE=smollm2 DEMO=outputs/demo-smollm2` runs it on SmolLM2-135M):
 #   oracle    MAST on the true command (the upper bound of the language channel);
 #   reader    the reader variant (context=command): g, started at the embedding of the token
-#             " toward" (GOAL_INIT), and a 16-anchor reader on z (2000 pretraining steps), the
-#             oracle's backbone frozen; its own row in the table, and the next stage's start;
+#             " toward" (GOAL_INIT), and a 16-anchor reader on z (2000 pretraining steps; the
+#             fit's loss adds the anchor term, READER_FIT), the oracle's backbone frozen; its
+#             own row in the table, and the next stage's start;
 #   language  the paper's wiring (context=latent): the reader distilled and folded into the
 #             backbone's input MLP, then BC alone with every weight learning, f at rest;
 #   loop      the full loop f = rest + psi(pi) at 1 Hz, TBPTT, BC alone: the flown policy.
@@ -43,7 +44,11 @@ SLOW_BACKBONE := train.backbone_lr=1e-5
 # where g starts: a token's embedding fits g and the reader from any seed (a random direction,
 # GOAL_INIT=, fails from some; docs/results.md, "g from a token")
 GOAL_INIT ?= 'train.goal_init=" toward"'
-LM_STAGE := engine=$(DEMO_ENGINE) $(GOAL_INIT)
+# the reader's fit: the squared error plus the KL term on its anchor scores, which reads every
+# stop phrasing at 0.03 m/s (READER_FIT=train.reader_kl_weight=0: the squared error alone;
+# docs/results.md, "the anchor term")
+READER_FIT ?= train.reader_kl_weight=1
+LM_STAGE := engine=$(DEMO_ENGINE) $(GOAL_INIT) $(READER_FIT)
 demo: $(STAMP)
 	rm -rf $(DEMO)
 	$(PY) recipes/dagger_bc.py stage=oracle out_dir=$(DEMO)/oracle train.epochs=40 \

@@ -51,6 +51,9 @@ class SliceLoss(nn.Module):
         if replay_z and (policy.stage != "language" or self.aux_weight > 0):
             raise ValueError("replay_z reads stored z in the language stage with aux_weight=0: "
                              f"got stage={policy.stage!r}, aux_weight={aux_weight}")
+        if reader_kl_weight and (policy.reader is None or not policy.reader.anchors):
+            raise ValueError(f"reader_kl_weight={reader_kl_weight} fits an anchor reader's scores: "
+                             "set train.reader_anchors > 0 or train.reader_kl_weight=0")
         self.replay_z, self.reader_kl_weight = replay_z, float(reader_kl_weight)
         self.last_aux = None  # the last auxiliary loss (for logging)
 

@@ -18,7 +18,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import clip_norm
 from compass_rl.flight import make_expert
 from compass_rl.modules import backbone_config, make_backbone
-from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
+from compass_rl.modules.policy import REC_FEEDBACK, CommandReader, CompassPolicy, ProgramTable
 from compass_rl.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import save_checkpoint
 from compass_rl.errors import ConfigError
@@ -397,6 +397,16 @@ def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
     aux(buffer[:]).backward()
     assert aux.last_aux > 0 and all(p.grad.abs().sum() > 0 for p in policy.reader.parameters())
     assert policy.reasoner.goal.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="anchor reader"):
+        SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0, reader_kl_weight=1.0)
+    policy.reader = CommandReader(embedding_dim=policy.reasoner.embedding_dim, hidden=16,
+                                  anchors=8)
+    squared = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0)
+    squared(buffer[:])
+    with_kl = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0,
+                        reader_kl_weight=1.0)
+    with_kl(buffer[:])
+    assert with_kl.last_aux > squared.last_aux > 0  # the anchor term adds to the squared error
     oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
     with pytest.raises(ValueError, match="CommandReader"):
         SliceLoss(policy=CompassPolicy(backbone=oracle.backbone, stage="oracle"), slice_steps=2,
