@@ -157,9 +157,13 @@ class CommandReader(nn.Module):
             self.register_buffer("table", torch.cat([table, torch.zeros(1, ORACLE_DIM)]),
                                  persistent=False)
 
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
+    def scores(self, z: torch.Tensor) -> torch.Tensor:
+        """The MLP's output in float32: the command itself, or the anchors' scores."""
         with autocast(self.compute_dtype, z.device):
-            out = self.net(z).float()
+            return self.net(z).float()
+
+    def forward(self, z: torch.Tensor) -> torch.Tensor:
+        out = self.scores(z)
         if not self.anchors:
             return out
         return out.softmax(-1) @ self.table
@@ -191,8 +195,7 @@ class CommandReader(nn.Module):
             return (self(z) - command).square().sum(-1).mean()
         if not self.anchors:
             raise ValueError("kl_weight > 0 fits an anchor reader's scores: set reader_anchors > 0")
-        with autocast(self.compute_dtype, z.device):
-            logits = self.net(z).float()
+        logits = self.scores(z)
         squared = (logits.softmax(-1) @ self.table - command).square().sum(-1).mean()
         kl = nn.functional.kl_div(logits.log_softmax(-1), self.anchor_weights(command),
                                   reduction="none").sum(-1).mean()
