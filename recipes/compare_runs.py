@@ -55,6 +55,21 @@ GROUPS = {"by_class": lambda m, name: m.get("klass") == name,
           "by_template": lambda m, name: m.get("heldout_template") == TEMPLATE_GROUPS.get(name)}
 
 
+def run_labels(runs: list[str]) -> dict[str, str]:
+    """Each run folder's label in the tables: its name, with as many parent folders as it
+    takes to tell runs of the same name apart (``demo-a/loop``, ``demo-b/loop``)."""
+    parts = {run: Path(run).parts for run in runs}
+    depth = {run: 1 for run in runs}
+    while True:
+        labels = {run: "/".join(parts[run][-depth[run]:]) for run in runs}
+        clash = [run for run in runs if list(labels.values()).count(labels[run]) > 1
+                 and depth[run] < len(parts[run])]
+        if not clash:
+            return labels
+        for run in clash:
+            depth[run] += 1
+
+
 def with_intervals(row: dict, per_flight: list[dict]) -> None:
     """Add the 95 % intervals of the run's moving flights to ``row``, and of each group's
     flights to its per-class and per-template summaries."""
@@ -65,14 +80,14 @@ def with_intervals(row: dict, per_flight: list[dict]) -> None:
                 moving_errors([m for m in per_flight if member(m, name)]), MISREAD_DEG))
 
 
-def paired_table(runs: list[dict]) -> tuple[list[str], list[dict]]:
+def paired_table(runs: list[dict], label: dict[str, str]) -> tuple[list[str], list[dict]]:
     """Each run against the one before it on the same moving test flights."""
     lines = ["| run | against | moving flights | misread by both | by the run only | by the other "
              "only | McNemar p | median error difference | Wilcoxon p |",
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     rows = []
     for before, run in zip(runs, runs[1:]):
-        names = f"| {Path(run['run']).name} | {Path(before['run']).name} |"
+        names = f"| {label[run['run']]} | {label[before['run']]} |"
         try:
             c = paired_comparison(run["per_flight"], before["per_flight"], MISREAD_DEG)
         except ValueError as e:
@@ -85,14 +100,14 @@ def paired_table(runs: list[dict]) -> tuple[list[str], list[dict]]:
     return lines, rows
 
 
-def group_table(rows: list[dict], group: str) -> list[str]:
+def group_table(rows: list[dict], group: str, label: dict[str, str]) -> list[str]:
     """One line per run and group (``by_class`` or ``by_template``) of the summaries."""
     columns = [c for c in COLUMNS if c[0] in GROUP_COLUMNS]
     lines = [f"| run | {group[3:]} | " + " | ".join(c[1] for c in columns) + " |",
              "| --- | --- | " + " | ".join("---" for _ in columns) + " |"]
     for row in rows:
         for name, sub in row.get(group, {}).items():
-            lines.append(f"| {Path(row['run']).name} | {name} | "
+            lines.append(f"| {label[row['run']]} | {name} | "
                          + " | ".join(_cells(sub, columns)) + " |")
     return lines
 
@@ -113,18 +128,19 @@ def main(argv=None) -> int:
         if per_flight:
             with_intervals(rows[-1], per_flight)
             flown.append({"run": str(run), "per_flight": per_flight})
+    label = run_labels([row["run"] for row in rows])
     lines = ["| run | stage | " + " | ".join(c[1] for c in COLUMNS) + " |",
              "| --- | --- | " + " | ".join("---" for _ in COLUMNS) + " |"]
     for row in rows:
-        lines.append(f"| {Path(row['run']).name} | {row['stage']} | "
+        lines.append(f"| {label[row['run']]} | {row['stage']} | "
                      + " | ".join(_cells(row, COLUMNS)) + " |")
     lines.append("| target | | " + " | ".join(c[3] for c in COLUMNS) + " |")
     for group in ("by_class", "by_template"):
         if any(group in row for row in rows):
-            lines += ["", *group_table(rows, group)]
+            lines += ["", *group_table(rows, group, label)]
     paired = []
     if len(flown) > 1:
-        paired_lines, paired = paired_table(flown)
+        paired_lines, paired = paired_table(flown, label)
         lines += ["", *paired_lines]
     print("\n".join(lines))
     if args.out is not None:

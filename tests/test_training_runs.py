@@ -174,6 +174,15 @@ def test_compare_runs_tables_runs_against_the_targets_with_intervals_and_pairs(t
     assert "| language | oracle | 20 | 0 | 12 | 0 | 0.00049 | +11.50° |" in proc.stdout
     out = json.loads((tmp_path / "all.json").read_text())
     assert len(out["runs"]) == 2 and out["paired"][0]["misread_only_a"] == 12
+    # two runs of one name are told apart by their parent folders in every table
+    for demo, stage in (("demo-a", "language"), ("demo-b", "oracle")):
+        (tmp_path / demo).mkdir()
+        (tmp_path / stage).rename(tmp_path / demo / "loop")
+    same = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "demo-a" / "loop"),
+                str(tmp_path / "demo-b" / "loop")])
+    assert same.returncode == 0, same.stderr
+    assert "| demo-a/loop | language |" in same.stdout and "| demo-b/loop | oracle |" in same.stdout
+    assert "| demo-b/loop | demo-a/loop | 20 | 0 | 0 | 12 |" in same.stdout
     missing = run([sys.executable, "recipes/compare_runs.py", str(tmp_path / "nowhere")])
     assert missing.returncode != 0 and "train that run first" in missing.stderr
 
