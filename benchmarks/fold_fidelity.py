@@ -9,8 +9,9 @@ student S on the training programs' z (and noisy copies, ``train.fold_noise``), 
 folded exactly into the backbone's input MLP (``compass_rl.fold``). Whatever S reads
 differently from R, the paper's wiring flies differently from the reader variant before
 its first update. This benchmark distils S once per ``--settings`` entry
-(``steps:schedule:mix``, the fold's ``train.fold_steps``, ``train.fold_schedule`` and
-``train.fold_mix``; the noise is the checkpoint's ``train.fold_noise``) from
+(``steps:schedule:mix[:target]``, the fold's ``train.fold_steps``, ``train.fold_schedule``,
+``train.fold_mix`` and ``train.fold_target``, default ``command``; the noise is the
+checkpoint's ``train.fold_noise``) from
 the checkpoint's reader, on its run's training programs, and reads the run's test prompts
 (never trained on) with R and with S, f at rest. Cells: the median and largest heading gap
 between S's and R's estimates over the moving test prompts, how many S reads more than 2°
@@ -30,7 +31,7 @@ from omegaconf import OmegaConf
 
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.evaluation import MISREAD_DEG, held_out_flights
-from compass_rl.fold import distil_reader, programs_z
+from compass_rl.fold import FOLD_TARGETS, distil_reader, programs_z
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.training import (FIT_SCHEDULES, balance_classes, load_trained_policy,
                                  run_prompts)
@@ -62,20 +63,22 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", help="a context=command (reader variant) checkpoint")
     parser.add_argument("--settings", nargs="+", default=["3000:constant:0", "10000:cosine:0.5"],
-                        help="steps:schedule:mix per distillation (the first is the baseline)")
+                        help="steps:schedule:mix[:target] per distillation (the first is the "
+                             "baseline)")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     settings = []
     for entry in args.settings:
-        steps, schedule, mix = (entry.split(":") + ["", ""])[:3]
+        steps, schedule, mix, target = (entry.split(":") + ["", "", "command"])[:4]
         try:
-            settings.append((int(steps), schedule, float(mix)))
+            settings.append((int(steps), schedule, float(mix), target))
         except ValueError:
             schedule = None
-        if schedule not in FIT_SCHEDULES:
-            raise SystemExit(f"--settings {entry!r}: write steps:schedule:mix, schedule one of "
-                             f"{list(FIT_SCHEDULES)}, e.g. 10000:cosine:0.5")
+        if schedule not in FIT_SCHEDULES or target not in FOLD_TARGETS:
+            raise SystemExit(f"--settings {entry!r}: write steps:schedule:mix[:target], schedule "
+                             f"one of {list(FIT_SCHEDULES)}, target one of {list(FOLD_TARGETS)}, "
+                             "e.g. 10000:cosine:1:weights")
 
     state = load_checkpoint(args.checkpoint, expect=("config", "fingerprint"))
     if state["fingerprint"].get("context") != "command":
@@ -93,21 +96,21 @@ def main(argv=None) -> None:
     t = cfg.train
     print(f"{args.checkpoint}: {len(z_train)} training programs (classes balanced), "
           f"{len(test)} test prompts; student width {t.fold_hidden}, noise {t.fold_noise}")
-    print("| fold steps : schedule : mix | median gap S-R | largest | > 2° from R | S misreads | "
+    print("| fold steps : schedule : mix : target | median gap S-R | largest | > 2° from R | S misreads | "
           "Hold, fastest: R / S | distillation |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     gaps = []
-    for steps, schedule, mix in settings:
+    for steps, schedule, mix, target in settings:
         t0 = time.perf_counter()
         student, losses = distil_reader(reader, z_train.float().cpu(),
                                         student_hidden=t.fold_hidden, steps=steps,
                                         noise=t.fold_noise, mix=mix, seed=cfg.seed,
-                                        schedule=schedule)
+                                        schedule=schedule, target=target)
         seconds = time.perf_counter() - t0
         with torch.no_grad():
             student_read = per_prompt(student(z_test.float().cpu()), owner, len(test))
-        cell, gap = row(f"{steps} : {schedule} : {mix:g} (loss {losses[-1]:.5f})", test, reader_read,
-                        student_read, seconds)
+        name = f"{steps} : {schedule} : {mix:g} : {target} (loss {losses[-1]:.5f})"
+        cell, gap = row(name, test, reader_read, student_read, seconds)
         print(cell, flush=True)
         gaps.append(gap)
     first, last = ("_".join(f"{v:g}" if isinstance(v, float) else str(v) for v in s)

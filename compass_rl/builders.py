@@ -68,7 +68,8 @@ def input_mlp_widths(cfg: DictConfig) -> list[int]:
     or the widths that hold the folded reader (``train.fold_reader``)."""
     if cfg.train.fold_reader:
         return list(fold_widths(reader_hidden=cfg.train.reader_hidden, obs_dim=OBS_DIM,
-                                student_hidden=cfg.train.fold_hidden, hidden=cfg.policy.hidden))
+                                student_hidden=cfg.train.fold_hidden, hidden=cfg.policy.hidden,
+                                gate=cfg.train.fold_gate))
     source = load_checkpoint(cfg.init_from, expect=("config",))["config"]["policy"]
     return list(source.get("encoder_hidden", []))
 
@@ -134,7 +135,8 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
         losses = fold_reader_from(policy, cfg.init_from, train_prompts,
                                   student_hidden=cfg.train.fold_hidden, steps=cfg.train.fold_steps,
                                   noise=cfg.train.fold_noise, mix=cfg.train.fold_mix,
-                                  seed=cfg.seed, schedule=cfg.train.fold_schedule)
+                                  seed=cfg.seed, schedule=cfg.train.fold_schedule,
+                                  target=cfg.train.fold_target, gate=cfg.train.fold_gate)
         log.info(f"reader folded into the input MLP: distillation loss {losses[0]:.4f} -> "
                  f"{losses[-1]:.4f}")
     if cfg.train.freeze_backbone:  # only g, the reader (and psi) learn; BC still flows through

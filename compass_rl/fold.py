@@ -23,10 +23,31 @@ from compass_rl.modules.policy import ORACLE_DIM, CommandReader
 from compass_rl.training import fit_schedule
 
 
-def fold_widths(*, reader_hidden: int, student_hidden: int, obs_dim: int, hidden: int
-                ) -> tuple[int, int, int]:
-    """The ``encoder_hidden`` a backbone needs to hold the folded reader."""
-    return (reader_hidden + 2 * obs_dim, student_hidden + 2 * obs_dim, hidden)
+#: the stop gate (``train.fold_gate``): GELU(a y) / a is ReLU(y) to within 0.17 / a at gain a;
+#: the speed share below which it shrinks the heading part, its shrink at share 0, and the
+#: share below which the speed part is 0
+GATE_GAIN, GATE_SHARE, GATE_SHRINK, GATE_FLOOR = 50.0, 0.7, 0.2, 0.1
+#: units of each of the gate's two layers
+GATE_UNITS = 6
+
+
+def fold_widths(*, reader_hidden: int, student_hidden: int, obs_dim: int, hidden: int,
+                gate: bool = False) -> tuple[int, ...]:
+    """The ``encoder_hidden`` a backbone needs to hold the folded reader (and its stop gate)."""
+    gated = (GATE_UNITS + 2 * obs_dim,) * 2 if gate else ()
+    return (reader_hidden + 2 * obs_dim, student_hidden + 2 * obs_dim, *gated, hidden)
+
+
+def stop_gate(command: torch.Tensor) -> torch.Tensor:
+    """The stop gate on commands ``[*, 3]`` (``[v / 5, s / 5]``), as two GELU layers compute it:
+    the speed share s' = ReLU(s − GATE_FLOOR) / (1 − GATE_FLOOR), and each heading component
+    shrunk toward 0 by ``GATE_SHRINK · ReLU(GATE_SHARE − s)`` (soft thresholding). A command
+    at cruise speed passes unchanged; one read near stop (s < 0.1, |v| < 0.1) becomes stop."""
+    a, g = GATE_GAIN, nn.functional.gelu
+    v, share = command[..., :2], command[..., 2:]
+    shrink = GATE_SHRINK * g(a * (GATE_SHARE - share)) / a
+    gated = (g(a * (v - shrink)) - g(a * (-v - shrink))) / a
+    return torch.cat([gated, g(a * (share - GATE_FLOOR)) / (a * (1 - GATE_FLOOR))], -1)
 
 
 def distil_batch(z: torch.Tensor, *, batch: int, noise: float, mix: float,
@@ -44,18 +65,32 @@ def distil_batch(z: torch.Tensor, *, batch: int, noise: float, mix: float,
     return base + scale * torch.randn(batch, z.shape[-1], generator=gen)
 
 
+#: what the fold's student is fitted to (``train.fold_target``)
+FOLD_TARGETS = ("command", "weights")
+
+
 def distil_reader(reader: CommandReader, z: torch.Tensor, *, student_hidden: int, steps: int,
                   noise: float, mix: float = 0.0, lr: float = 1e-3, batch: int = 512,
-                  seed: int = 0, schedule: str = "constant") -> tuple[nn.Sequential, list[float]]:
+                  seed: int = 0, schedule: str = "constant", target: str = "command"
+                  ) -> tuple[nn.Sequential, list[float]]:
     """An MLP ``z -> command`` fitted to ``reader`` on states drawn from ``z`` ``[M, d]``
     (:func:`distil_batch`: a share ``mix`` of blends of two, then noise of a std up to
     ``noise``; z is standardised, so 1 is one standard deviation of the programs' spread),
     at ``lr`` throughout (``schedule="constant"``) or cosine-annealed to 0 over the steps
     (``"cosine"``).
 
+    ``target="command"`` fits the student's 3 outputs to the reader's command (squared
+    error). ``target="weights"`` fits K + 1 outputs to the reader's anchor weights (the
+    softmax of its scores; squared error), and the student's last layer is then mapped
+    through the anchor table, so it returns the command all the same: the weighted mean of
+    its fitted weights.
+
     Returns:
-        The student ``Linear-GELU-Linear-GELU-Linear`` and its loss per step.
+        The student ``Linear-GELU-Linear-GELU-Linear`` (``d -> r -> s -> 3``) and its loss
+        per step.
     """
+    if target not in FOLD_TARGETS:
+        raise ValueError(f"train.fold_target={target!r} is unknown: choose one of {FOLD_TARGETS}")
     if reader.anchors == 0 or len(reader.net) != 3:
         raise ValueError("distil_reader folds an anchor reader (train.reader_anchors > 0 with a "
                          "hidden layer); a linear reader folds directly")
@@ -64,7 +99,8 @@ def distil_reader(reader: CommandReader, z: torch.Tensor, *, student_hidden: int
         torch.manual_seed(seed)
         student = nn.Sequential(nn.Linear(first.in_features, first.out_features), nn.GELU(),
                                 nn.Linear(first.out_features, student_hidden), nn.GELU(),
-                                nn.Linear(student_hidden, ORACLE_DIM))
+                                nn.Linear(student_hidden, ORACLE_DIM if target == "command"
+                                          else reader.anchors + 1))
     student[0].load_state_dict(first.state_dict())
     opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=1e-4)
     anneal = fit_schedule(opt, schedule, steps, key="train.fold_schedule")
@@ -74,57 +110,105 @@ def distil_reader(reader: CommandReader, z: torch.Tensor, *, student_hidden: int
     for _ in range(steps):
         noisy = distil_batch(z, batch=batch, noise=noise, mix=mix, gen=gen)
         with torch.no_grad():
-            target = reader(noisy)
-        loss = (student(noisy) - target).square().sum(-1).mean()
+            want = reader(noisy) if target == "command" else reader.scores(noisy).softmax(-1)
+        loss = (student(noisy) - want).square().sum(-1).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         if anneal is not None:
             anneal.step()
         losses.append(loss.item())
+    if target == "weights":  # weights -> their mean anchor, one linear map
+        last, table = student[4], reader.table.to(student[4].weight)
+        student[4] = nn.Linear(student_hidden, ORACLE_DIM)
+        with torch.no_grad():
+            student[4].weight.copy_(table.T @ last.weight)
+            student[4].bias.copy_(table.T @ last.bias)
     return student, losses
+
+
+def _passthrough(layer: nn.Linear, row: int, col: int, o: int) -> None:
+    """Pass x, arriving after a GELU as ``[x, −x]`` at column ``col``, on as ``[x, −x]`` at
+    row ``row`` (x = GELU(x) − GELU(−x))."""
+    eye = torch.eye(o)
+    layer.weight[row:row + o, col:col + o], layer.weight[row:row + o, col + o:col + 2 * o] = eye, -eye
+    layer.weight[row + o:row + 2 * o, col:col + o] = -eye
+    layer.weight[row + o:row + 2 * o, col + o:col + 2 * o] = eye
+
+
+def _write_gate(g1: nn.Linear, g2: nn.Linear, s3: nn.Linear, s: int, o: int) -> None:
+    """S's last layer and :func:`stop_gate`'s first layer into ``g1`` (on S's hidden units),
+    the gate's second into ``g2``; x passes both."""
+    a, k = GATE_GAIN, GATE_UNITS
+    w, b = s3.weight, s3.bias
+    g1.weight[0:2, :s], g1.bias[0:2] = a * w[:2], a * b[:2]  # a v
+    g1.weight[2:4, :s], g1.bias[2:4] = -a * w[:2], -a * b[:2]  # -a v
+    g1.weight[4, :s], g1.bias[4] = -a * w[2], a * (GATE_SHARE - b[2])  # a (share0 - s)
+    g1.weight[5, :s], g1.bias[5] = a * w[2], a * (b[2] - GATE_FLOOR)  # a (s - floor)
+    _passthrough(g1, k, s, o)
+    for i in range(2):  # a (v - shrink) and a (-v - shrink), a v = G(a v) - G(-a v)
+        g2.weight[i, i], g2.weight[i, 2 + i], g2.weight[i, 4] = 1.0, -1.0, -GATE_SHRINK
+        g2.weight[2 + i, i], g2.weight[2 + i, 2 + i], g2.weight[2 + i, 4] = -1.0, 1.0, -GATE_SHRINK
+    g2.weight[4, 5], g2.weight[5, 5] = 1.0, -1.0  # G(a (s - floor)) passed on as [y, -y]
+    _passthrough(g2, k, k, o)
 
 
 @torch.no_grad()
 def fold_into_encoder(encoder: nn.Sequential, *, student: nn.Sequential,
                       oracle_first: dict[str, torch.Tensor],
-                      oracle_second: dict[str, torch.Tensor], obs_dim: int) -> None:
+                      oracle_second: dict[str, torch.Tensor], obs_dim: int,
+                      gate: bool = False) -> None:
     """Write ``E([S(z) ‖ x])`` into ``encoder``, an MLP of widths
-    ``[d + obs, r + 2 obs, s + 2 obs, h, h]`` (:func:`fold_widths`).
+    ``[d + obs, r + 2 obs, s + 2 obs, h, h]`` (:func:`fold_widths`); with ``gate``,
+    ``E([stop_gate(S(z)) ‖ x])`` into one of widths
+    ``[d + obs, r + 2 obs, s + 2 obs, 6 + 2 obs, 6 + 2 obs, h, h]``.
 
     Args:
-        encoder: the backbone's input MLP (``Linear, GELU`` x 3 and a last ``Linear``).
+        encoder: the backbone's input MLP (``Linear, GELU`` layers and a last ``Linear``).
         student: from :func:`distil_reader` (widths ``d -> r -> s -> 3``).
         oracle_first: ``weight`` ``[h, 3 + obs]`` and ``bias`` of E's first layer.
         oracle_second: ``weight`` ``[h, h]`` and ``bias`` of E's second layer.
         obs_dim: width of x.
+        gate: put :func:`stop_gate` between S and E.
     """
     linears = [m for m in encoder if isinstance(m, nn.Linear)]
     s1, s2, s3 = (m for m in student if isinstance(m, nn.Linear))
     r, s, o = s1.out_features, s2.out_features, obs_dim
-    want = [s1.in_features + o, r + 2 * o, s + 2 * o, oracle_first["weight"].shape[0],
-            oracle_second["weight"].shape[0]]
-    have = [linears[0].in_features, *(m.out_features for m in linears)] if len(linears) == 4 else []
+    widths = fold_widths(reader_hidden=r, student_hidden=s, obs_dim=o,
+                         hidden=oracle_first["weight"].shape[0], gate=gate)
+    want = [s1.in_features + o, *widths, oracle_second["weight"].shape[0]]
+    have = ([linears[0].in_features, *(m.out_features for m in linears)]
+            if len(linears) == len(want) - 1 else [])
     if have != want:
         raise ValueError(f"the backbone's input MLP has widths {have or 'of another depth'}; "
                          f"the folded reader needs {want}: set policy.encoder_hidden="
-                         f"{want[1:4]}")
+                         f"{want[1:-1]}")
     eye = torch.eye(o)
-    l0, l1, l2, l3 = linears
     for layer in linears:
         layer.weight.zero_()
         layer.bias.zero_()
+    l0, l1, *rest = linears
     d = s1.in_features
     l0.weight[:r, :d], l0.bias[:r] = s1.weight, s1.bias  # S's first layer on z
     l0.weight[r:r + o, d:], l0.weight[r + o:, d:] = eye, -eye  # [x, -x]
     l1.weight[:s, :r], l1.bias[:s] = s2.weight, s2.bias  # S's second layer
-    # x = GELU(x) - GELU(-x), passed on as [x, -x] again
-    l1.weight[s:s + o, r:r + o], l1.weight[s:s + o, r + o:] = eye, -eye
-    l1.weight[s + o:, r:r + o], l1.weight[s + o:, r + o:] = -eye, eye
+    _passthrough(l1, s, r, o)
     w_c, w_x = oracle_first["weight"][:, :ORACLE_DIM], oracle_first["weight"][:, ORACLE_DIM:]
-    l2.weight[:, :s] = w_c @ s3.weight  # E's first layer on [S(z) ‖ x]
-    l2.weight[:, s:s + o], l2.weight[:, s + o:] = w_x, -w_x
-    l2.bias.copy_(oracle_first["bias"] + w_c @ s3.bias)
+    if gate:
+        g1, g2, l2, l3 = rest
+        _write_gate(g1, g2, s3, s, o)
+        a, k = GATE_GAIN, GATE_UNITS  # E's first layer on [v', s'], each (G(.) - G(-.)) / a
+        l2.weight[:, 0:2], l2.weight[:, 2:4] = w_c[:, :2] / a, -w_c[:, :2] / a
+        speed = w_c[:, 2] / (a * (1 - GATE_FLOOR))
+        l2.weight[:, 4], l2.weight[:, 5] = speed, -speed
+        l2.bias.copy_(oracle_first["bias"])
+        col = k
+    else:
+        l2, l3 = rest
+        l2.weight[:, :s] = w_c @ s3.weight  # E's first layer on [S(z) ‖ x]
+        l2.bias.copy_(oracle_first["bias"] + w_c @ s3.bias)
+        col = s
+    l2.weight[:, col:col + o], l2.weight[:, col + o:] = w_x, -w_x
     l3.weight.copy_(oracle_second["weight"])
     l3.bias.copy_(oracle_second["bias"])
 
@@ -140,7 +224,8 @@ def programs_z(policy, prompts) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, noise: float,
-                     mix: float = 0.0, seed: int = 0, schedule: str = "constant") -> list[float]:
+                     mix: float = 0.0, seed: int = 0, schedule: str = "constant",
+                     target: str = "command", gate: bool = False) -> list[float]:
     """Fold the reader of the reader-variant checkpoint ``path`` into ``policy``'s input MLP
     (``policy`` reads z, its reasoner already holds the checkpoint's g and z statistics).
 
@@ -167,10 +252,10 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
     z, _ = programs_z(policy, balance_classes(prompts))  # every class as often
     student, losses = distil_reader(reader.cpu(), z.cpu(), student_hidden=student_hidden,
                                     steps=steps, noise=noise, mix=mix, seed=seed,
-                                    schedule=schedule)
+                                    schedule=schedule, target=target)
     encoder = policy.backbone.encoder
     first = {k: state[f"backbone.encoder.0.{k}"] for k in ("weight", "bias")}
     second = {k: state[f"backbone.encoder.2.{k}"] for k in ("weight", "bias")}
     fold_into_encoder(encoder, student=student.to(first["weight"].device), oracle_first=first,
-                      oracle_second=second, obs_dim=policy.backbone.obs_dim)
+                      oracle_second=second, obs_dim=policy.backbone.obs_dim, gate=gate)
     return losses

@@ -7,6 +7,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.errors import ConfigError
+from compass_rl.fold import FOLD_TARGETS
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
 from compass_rl.training import PROMPT_DRAW, check_schedule
@@ -49,6 +50,9 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
     mix = cfg.train.fold_mix
     if isinstance(mix, bool) or not isinstance(mix, (int, float)) or not 0 <= mix <= 1:
         raise ConfigError(f"train.fold_mix={mix} must be a share between 0 and 1 (0: no blends)")
+    if cfg.train.fold_target not in FOLD_TARGETS:
+        raise ConfigError(f"train.fold_target={cfg.train.fold_target!r} is unknown: choose one of "
+                          f"{list(FOLD_TARGETS)}")
     kl = cfg.train.reader_kl_weight
     if isinstance(kl, bool) or not isinstance(kl, (int, float)) or kl < 0 or (
             kl > 0 and cfg.train.reader_anchors == 0):

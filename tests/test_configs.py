@@ -44,6 +44,7 @@ def test_paper_scale_config_composes():
     ("train.reader_schedule=linear", "train.reader_schedule='linear'"),
     ("train.fold_schedule=step", "train.fold_schedule='step' is unknown"),
     ("train.fold_mix=1.5", "train.fold_mix=1.5 must be a share between 0 and 1"),
+    ("train.fold_target=scores", "train.fold_target='scores' is unknown"),
     ("train.reader_kl_weight=-1", "train.reader_kl_weight=-1 must be a number >= 0"),
     ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.goal_lr=-1e-4", "train.goal_lr=-0.0001 must be a learning rate of at least 0"),

@@ -174,6 +174,65 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     assert (a - b).abs().max() < 0.1 * a.abs().max()
 
 
+def test_the_stop_gate_passes_cruise_commands_and_folds_exactly():
+    """``train.fold_gate``: commands at cruise speed pass the gate unchanged, ones read near
+    stop leave it as stop, and ``E([stop_gate(S(z)) ‖ x])`` is written exactly as one MLP."""
+    from compass_rl.fold import distil_reader, fold_into_encoder, fold_widths, stop_gate
+    from compass_rl.modules.backbone import mlp
+    from compass_rl.modules.policy import CommandReader, oracle_context
+
+    heading = torch.linspace(0, 359, 50)[:, None]
+    cruise = oracle_context(heading, torch.full_like(heading, 5.0))
+    torch.testing.assert_close(stop_gate(cruise), cruise, atol=1e-4, rtol=0)
+    near_stop = torch.tensor([[0.03, -0.02, -0.1], [0.0, 0.04, 0.05], [-0.1, 0.1, 0.0]])
+    assert stop_gate(near_stop).abs().max() < 1e-3
+    torch.manual_seed(0)
+    reader = CommandReader(embedding_dim=12, hidden=16, anchors=8, seed=0)
+    student = distil_reader(reader, torch.randn(8, 12), student_hidden=24, steps=0, noise=1.0)[0]
+    oracle = mlp([3 + 5, 32, 32])
+    first, second = oracle[0].state_dict(), oracle[2].state_dict()
+    widths = fold_widths(reader_hidden=16, student_hidden=24, obs_dim=5, hidden=32, gate=True)
+    assert widths == (26, 34, 16, 16, 32)
+    encoder = mlp([12 + 5, *widths, 32])
+    fold_into_encoder(encoder, student=student, oracle_first=first, oracle_second=second,
+                      obs_dim=5, gate=True)
+    z, x = torch.randn(10, 12) * 2, torch.randn(10, 5) * 6
+    with torch.no_grad():
+        torch.testing.assert_close(encoder(torch.cat([z, x], -1)),
+                                   oracle(torch.cat([stop_gate(student(z)), x], -1)),
+                                   atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match=r"set policy.encoder_hidden=\[26, 34, 16, 16, 32\]"):
+        fold_into_encoder(mlp([12 + 5, 26, 34, 32, 32]), student=student, oracle_first=first,
+                          oracle_second=second, obs_dim=5, gate=True)
+
+
+def test_the_fold_fits_the_readers_anchor_weights_and_returns_its_command():
+    """``train.fold_target=weights``: the student fits the reader's K + 1 anchor weights, and
+    the student it returns reads the command (3 outputs, its last layer mapped through the
+    anchor table) as close to the reader as a student fitted to the command itself."""
+    from compass_rl.fold import distil_reader
+    from compass_rl.modules.policy import CommandReader
+
+    torch.manual_seed(0)
+    reader = CommandReader(embedding_dim=16, hidden=16, anchors=8, seed=0)
+    with torch.no_grad():
+        reader.net[2].weight.mul_(8.0)
+    z = torch.randn(12, 16) * 2
+    gaps = {}
+    for target in ("command", "weights"):
+        student, losses = distil_reader(reader, z, student_hidden=32, steps=600, noise=0.0,
+                                        schedule="cosine", target=target)
+        assert losses[-1] < 0.05 * losses[0], (target, losses[0], losses[-1])
+        assert student[-1].out_features == 3
+        with torch.no_grad():
+            gaps[target] = (student(z) - reader(z)).square().sum(-1).mean().item()
+    with torch.no_grad():
+        untrained = (reader(z) - reader(z).mean(0)).square().sum(-1).mean().item()
+    assert gaps["weights"] < 0.05 * untrained and gaps["weights"] < 4 * gaps["command"], gaps
+    with pytest.raises(ValueError, match="train.fold_target='logits' is unknown"):
+        distil_reader(reader, z, student_hidden=8, steps=1, noise=0.0, target="logits")
+
+
 def test_distilling_on_blends_follows_the_reader_between_programs():
     """The fold's student fitted on blends of two programs' z (``train.fold_mix=1``) reads
     unseen states between programs as the reader does, at most half as far from it as a

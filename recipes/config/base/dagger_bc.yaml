@@ -191,7 +191,8 @@ train:
   # start a context=latent run from the reader variant (init_from a context=command run): its
   # anchor reader is distilled into an MLP and folded, with the oracle's input MLP, into this
   # backbone's input MLP (compass_rl.fold), whose widths are then set to hold it
-  # (policy.encoder_hidden: [reader_hidden + 2 obs, fold_hidden + 2 obs, hidden])
+  # (policy.encoder_hidden: [reader_hidden + 2 obs, fold_hidden + 2 obs, hidden]; with
+  # fold_gate two more of 6 + 2 obs before hidden)
   fold_reader: false
   # second hidden width of the distilled reader
   fold_hidden: 512
@@ -204,6 +205,14 @@ train:
   # share of each distillation batch drawn as a blend of two programs' z (weights uniform
   # in [0, 1]) before the noise, so the student also follows the reader between programs
   fold_mix: 1.0
+  # what the distilled reader is fitted to: command (the reader's 3-number output) | weights
+  # (its K + 1 anchor weights, the softmax of its scores; the fitted weights are then mapped
+  # through the anchor table, so the fold is the same MLP either way)
+  fold_target: command
+  # put a stop gate between the distilled reader and the oracle's input MLP, as two more GELU
+  # layers of the input MLP (compass_rl.fold.stop_gate): a command read with a speed share
+  # near 0 reaches the oracle's layers as exactly stop, one at cruise speed unchanged
+  fold_gate: false
 
 eval:
   # validation every this many epochs (also when beta may drop)
