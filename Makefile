@@ -27,7 +27,8 @@ install: $(STAMP)
 #             fit's loss adds the anchor term, READER_FIT), the oracle's backbone frozen; its
 #             own row in the table, and the next stage's start;
 #   language  the paper's wiring (context=latent): the reader distilled and folded into the
-#             backbone's input MLP, then BC alone with every weight learning, f at rest;
+#             backbone's input MLP, with the stop gate (train.fold_gate, on by default), then
+#             BC alone with every weight learning, f at rest;
 #   loop      the full loop f = rest + psi(pi) at 1 Hz, TBPTT, BC alone: the flown policy.
 # In the last two stages the backbone learns at a tenth of the other weights' rate
 # (SLOW_BACKBONE), so fitting z does not unlearn the oracle's flocking.

@@ -212,7 +212,7 @@ train:
   # put a stop gate between the distilled reader and the oracle's input MLP, as two more GELU
   # layers of the input MLP (compass_rl.fold.stop_gate): a command read with a speed share
   # near 0 reaches the oracle's layers as exactly stop, one at cruise speed unchanged
-  fold_gate: false
+  fold_gate: true
 
 eval:
   # validation every this many epochs (also when beta may drop)
