@@ -96,8 +96,8 @@ def main(argv=None) -> None:
     t = cfg.train
     print(f"{args.checkpoint}: {len(z_train)} training programs (classes balanced), "
           f"{len(test)} test prompts; student width {t.fold_hidden}, noise {t.fold_noise}")
-    print("| fold steps : schedule : mix : target | median gap S-R | largest | > 2° from R | S misreads | "
-          "Hold, fastest: R / S | distillation |")
+    print("| fold steps : schedule : mix : target | median gap S-R | largest | > 2° from R | "
+          "S misreads | Hold, fastest: R / S | distillation |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     gaps = []
     for steps, schedule, mix, target in settings:

@@ -130,10 +130,9 @@ def distil_reader(reader: CommandReader, z: torch.Tensor, *, student_hidden: int
 def _passthrough(layer: nn.Linear, row: int, col: int, o: int) -> None:
     """Pass x, arriving after a GELU as ``[x, −x]`` at column ``col``, on as ``[x, −x]`` at
     row ``row`` (x = GELU(x) − GELU(−x))."""
-    eye = torch.eye(o)
-    layer.weight[row:row + o, col:col + o], layer.weight[row:row + o, col + o:col + 2 * o] = eye, -eye
-    layer.weight[row + o:row + 2 * o, col:col + o] = -eye
-    layer.weight[row + o:row + 2 * o, col + o:col + 2 * o] = eye
+    eye, pos, neg = torch.eye(o), slice(col, col + o), slice(col + o, col + 2 * o)
+    layer.weight[row:row + o, pos], layer.weight[row:row + o, neg] = eye, -eye
+    layer.weight[row + o:row + 2 * o, pos], layer.weight[row + o:row + 2 * o, neg] = -eye, eye
 
 
 def _write_gate(g1: nn.Linear, g2: nn.Linear, s3: nn.Linear, s: int, o: int) -> None:
