@@ -327,16 +327,19 @@ EVAL_SEED_OFFSET = 10_000
 def held_out_flights(cfg, device: str = "cpu") -> tuple[list[Prompt], EnvConfig]:
     """A run's test prompts and the env its validation and test flights fly in (on
     ``device``), from its config (the hydra config, or the resolved one a checkpoint
-    stores): the flights its final evaluation scored."""
+    stores): the flights its final evaluation scored, seeded by ``eval.seed`` (None: the
+    run's seed), so that runs of other seeds can fly one seed's flights."""
     from compass_rl.corpus import build_corpus
     from compass_rl.training import draw_prompts
 
+    seed = cfg["eval"].get("seed")
+    seed = cfg["seed"] if seed is None else seed
     prompts = draw_prompts(build_corpus(cfg["data"]["corpus_seed"]),
                            classes=list(cfg["data"]["classes"]), split="test",
-                           per_class=cfg["data"]["test_prompts_per_class"], seed=cfg["seed"])
+                           per_class=cfg["data"]["test_prompts_per_class"], seed=seed)
     env = {k: cfg["env"][k] for k in ("dt", "a_max", "r_c", "density", "init_speed")}
     return prompts, EnvConfig(n_agents=cfg["eval"]["n_agents"], batch_size=1,
-                              seed=EVAL_SEED_OFFSET + cfg["seed"], device=device, **env)
+                              seed=EVAL_SEED_OFFSET + seed, device=device, **env)
 
 
 @torch.no_grad()

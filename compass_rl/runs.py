@@ -53,6 +53,11 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
     if cfg.train.fold_target not in FOLD_TARGETS:
         raise ConfigError(f"train.fold_target={cfg.train.fold_target!r} is unknown: choose one of "
                           f"{list(FOLD_TARGETS)}")
+    eval_seed = cfg.eval.get("seed")
+    if eval_seed is not None and (isinstance(eval_seed, bool) or not isinstance(eval_seed, int)
+                                  or eval_seed < 0):
+        raise ConfigError(f"eval.seed={eval_seed} must be a whole number of at least 0, or null "
+                          "(the run's seed)")
     kl = cfg.train.reader_kl_weight
     if isinstance(kl, bool) or not isinstance(kl, (int, float)) or kl < 0 or (
             kl > 0 and cfg.train.reader_anchors == 0):

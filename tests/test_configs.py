@@ -45,6 +45,7 @@ def test_paper_scale_config_composes():
     ("train.fold_schedule=step", "train.fold_schedule='step' is unknown"),
     ("train.fold_mix=1.5", "train.fold_mix=1.5 must be a share between 0 and 1"),
     ("train.fold_target=scores", "train.fold_target='scores' is unknown"),
+    ("eval.seed=-1", "eval.seed=-1 must be a whole number of at least 0, or null"),
     ("train.reader_kl_weight=-1", "train.reader_kl_weight=-1 must be a number >= 0"),
     ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.goal_lr=-1e-4", "train.goal_lr=-0.0001 must be a learning rate of at least 0"),
@@ -257,3 +258,19 @@ def test_a_checkpoints_config_rebuilds_its_goal_tokens():
     assert policy_kwargs(saved)["goal_tokens"] == 3
     del saved["train"]["goal_tokens"]
     assert policy_kwargs(saved)["goal_tokens"] == 1
+
+
+def test_eval_seed_lets_runs_of_other_seeds_fly_one_seeds_test_flights():
+    from compass_rl.evaluation import held_out_flights
+
+    def flights(*overrides):
+        with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
+            cfg = compose(config_name="dagger_bc",
+                          overrides=["data.test_prompts_per_class=4", *overrides])
+        prompts, env = held_out_flights(cfg)
+        return [p.text for p in prompts], env.seed
+
+    seed0 = flights()
+    assert flights("seed=1", "eval.seed=0") == seed0
+    other_prompts, other_env = flights("seed=1")
+    assert other_prompts != seed0[0] and other_env != seed0[1]

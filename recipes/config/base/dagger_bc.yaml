@@ -225,6 +225,9 @@ eval:
   final_duration: 30.0
   # metrics over the last settle_window seconds
   settle_window: 10.0
+  # seed of the test prompts' draw and of the test and validation flights' initial
+  # conditions; null: the run's seed (another seed with eval.seed=0 flies seed 0's flights)
+  seed: null
 
 collector:
   # collector processes per team size (torchrl MultiSyncCollector); 0: collect in this process
