@@ -5,7 +5,7 @@ PYTHON ?= python3
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.compass_rl-installed
 
-.PHONY: install chromium demo demo-expert test test-fast bench
+.PHONY: install chromium demo demo-expert train test test-fast bench
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -68,6 +68,15 @@ demo: $(STAMP)
 		--out $(DEMO)/metrics.json
 	$(PY) recipes/fly.py checkpoint=$(DEMO)/loop/checkpoints/last.pt command="head southeast" \
 		n_agents=64 duration=30 out_dir=$(DEMO)/fly
+
+# The training that produced the released weights (recipes/dagger_bc.py with no argument:
+# every stage preset of the curriculum, resumable), then its test flights against the
+# released weights' on the same 102 flights.
+TRAIN ?= outputs/train/compass
+RELEASED ?= compass_rl/weights/compass
+train: $(STAMP)
+	$(PY) recipes/dagger_bc.py out_dir=$(TRAIN)
+	$(PY) recipes/compare_runs.py $(RELEASED) $(TRAIN)/release --out $(TRAIN)/compare.json
 
 # The centralised expert with 1024 robots under "go east" (about 10 s).
 demo-expert: $(STAMP)

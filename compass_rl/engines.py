@@ -368,7 +368,7 @@ def _cache_root(config: EngineConfig) -> Path:
     return Path(config.cache_dir) if config.cache_dir else DEFAULT_CACHE
 
 
-def _gguf_path(config: EngineConfig) -> Path:
+def gguf_path(config: EngineConfig) -> Path:
     """The GGUF file of a ``gguf`` engine; an assembled one is written into the cache once
     (atomically: a crash leaves no partial file under the final name)."""
     if not config.assemble:
@@ -397,7 +397,7 @@ def _gguf_path(config: EngineConfig) -> Path:
 
 def _dequantised_folder(config: EngineConfig) -> Path:
     """The fp32 folder of a GGUF engine; built once (atomically) on first use."""
-    gguf = _gguf_path(config)
+    gguf = gguf_path(config)
     folder = (_cache_root(config) / "engines"
               / f"{config.name}-{gguf.stem}-{gguf.stat().st_size}")
     if (folder / "config.json").is_file():

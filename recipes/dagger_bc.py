@@ -1,15 +1,20 @@
 """Train COMPASS: behaviour cloning with DAgger relabelling and truncated BPTT.
 
-    python recipes/dagger_bc.py stage=oracle engine=tiny
-    python recipes/dagger_bc.py stage=language engine=smollm2 policy=mast
-    python recipes/dagger_bc.py stage=loop init_from=outputs/train/language-mast-smollm2/checkpoints/last.pt
+    python recipes/dagger_bc.py                          # the curriculum: the released policy
+    python recipes/dagger_bc.py engine=smollm2 out_dir=outputs/train/smollm2   # swap a part
+    python recipes/dagger_bc.py preset=reader init_from=<oracle run>/checkpoints/last.pt
+    python recipes/dagger_bc.py stage=oracle engine=tiny  # one run on the base settings
     python recipes/dagger_bc.py ... resume=true          # continue a killed run
 
-The last line of output is one JSON object with the final test metrics.
+``stage=curriculum`` (the default) runs the stage presets of ``curriculum`` in order, each
+into ``out_dir/<stage>`` (compass_rl.curriculum), and writes the last stage's release into
+``out_dir/release`` (compass_rl.release). The last line of output is one JSON object with
+the final test metrics.
 """
 
 import json
 import shutil
+import sys
 import time
 from pathlib import Path
 
@@ -25,6 +30,7 @@ from compass_rl.builders import (ScalarLog, input_mlp_widths, logger_run_id, mak
                                  warm_start)
 from compass_rl.checkpoint import RunCheckpoints, TrainingState
 from compass_rl.config import dataclass_from_mapping
+from compass_rl.curriculum import check_curriculum, run_curriculum, stage_overrides
 from compass_rl.dagger import BetaConfig, BetaSchedule
 from compass_rl.distributed import barrier, init_distributed, report_replicas, shutdown
 from compass_rl.engines import resolve_device
@@ -36,6 +42,7 @@ from compass_rl.keys import OBSERVATION
 from compass_rl.log import get_logger
 from compass_rl.modules.policy import STAGES
 from compass_rl.precision import dtype_name, keep_freed_memory, peak_rss_gb
+from compass_rl.release import export_release
 from compass_rl.runs import check_run_config, claim_run_folder, open_run, run_fingerprint
 from compass_rl.evaluation import evaluate, held_out_flights
 from compass_rl.training import balance_classes, run_prompts
@@ -49,6 +56,8 @@ def main(cfg: DictConfig) -> None:
     keep_freed_memory()
     # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
     OmegaConf.resolve(cfg)
+    if cfg.stage == "curriculum":
+        return train_curriculum(cfg)
     t_start = time.time()
     check_run_config(cfg, stages=STAGES)
     dist = init_distributed(cfg.distributed.backend)  # rank 0 of 1 without torchrun
@@ -123,6 +132,24 @@ def main(cfg: DictConfig) -> None:
     if dist.is_main:
         log.info(f"wrote {checkpoints.last} and {out_dir / 'metrics.json'}")
         print(json.dumps(summary))
+
+
+def train_curriculum(cfg: DictConfig) -> None:
+    """Every stage of ``cfg.curriculum``, each in its own process, then the release of the
+    last one (its weights, manifest and test flights) into ``out_dir/release``."""
+    script = Path(__file__).resolve()
+    stages = check_curriculum(cfg.curriculum, script.parent / "config" / "preset")
+    hydra_cfg = HydraConfig.get()
+    out_dir = Path(cfg.out_dir)
+    summaries = run_curriculum(script=str(script), out_dir=out_dir, stages=stages,
+                               overrides=stage_overrides(list(hydra_cfg.overrides.task)),
+                               init_from=cfg.init_from, config_name=hydra_cfg.job.config_name)
+    manifest = export_release(out_dir / stages[-1], out_dir / "release",
+                              command=["recipes/dagger_bc.py", *sys.argv[1:]], stages=summaries,
+                              code=script.parents[1])
+    log.info(f"wrote {out_dir / 'release'} (stages: {', '.join(stages)}; "
+             f"{manifest['wall_s']['total']} s)")
+    print(json.dumps(manifest["metrics"]))
 
 
 def train_epochs(cfg: DictConfig, state: TrainingState, *, scalars: ScalarLog,

@@ -2,22 +2,29 @@
 # dagger_bc_paper.yaml (the paper's scale).
 defaults:
   # reasoning engine: tiny | smollm2 | gemma3-270m | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf
-  - /engine: smollm2
+  - /engine: gemma3-270m
   # backbone: mast | gnn | mlp | nocomm (ablation: r_c = 0) | language_only (ablation)
   - /policy: mast
   # expert that labels every state: neighbour (every term observable at r_c) | paper (the
   # paper's centralised oracle)
   - /expert: neighbour
   - _self_
+  # one stage of the curriculum (preset/<name>.yaml: oracle | reader | language | loop), its
+  # settings over these; null: none (stage= and the keys below alone)
+  - /preset: null
 
-# oracle (true command as context) | language (z with f = 0) | loop (full feedback loop)
-stage: language
+# curriculum (every stage of `curriculum` in order, each into out_dir/<stage>: the method) |
+# oracle (true command as context) | language (z with f at rest) | loop (full feedback loop)
+stage: curriculum
+# the stage presets stage=curriculum runs in order, each started from the one before (the
+# first from init_from); a finished stage is not rerun, a killed one resumes
+curriculum: [oracle, reader, language, loop]
 # how z enters the backbone: latent (the paper: z into its input MLP) | command (the reader
 # variant: z -> the reader's estimate of the commanded velocity -> a backbone of the oracle's
 # shape)
 context: latent
 # checkpoint of another stage to start from (weights only; an empty policy.encoder_hidden
-# takes its input MLP's widths); null: fresh weights
+# takes its input MLP's widths; stage=curriculum: the first stage's start); null: fresh weights
 init_from: null
 # continue this run (out_dir) from its newest readable checkpoint (none yet: start it)
 resume: false
@@ -46,8 +53,9 @@ data:
   phrasings_per_fleet: 1
   # validation prompts per class (fixed; they steer beta)
   val_prompts_per_class: 2
-  # test prompts per class for the final evaluation (never trained on)
-  test_prompts_per_class: 4
+  # test prompts per class for the final evaluation (never trained on; 16: the 102 test
+  # flights every stage and released policy is scored on, Hold has 6)
+  test_prompts_per_class: 16
   # seed of the corpus split and the draws
   corpus_seed: 0
 

@@ -1,0 +1,121 @@
+"""The training curriculum: the stage presets of ``recipes/config/preset/`` run in order.
+
+``python recipes/dagger_bc.py`` (``stage=curriculum``, the default) trains every stage of
+``curriculum`` into ``out_dir/<stage>``, each started from the one before (the first from
+``init_from``), then writes the flown stage's release into ``out_dir/release``::
+
+    out_dir/
+        oracle/ reader/ language/ loop/   one run folder per stage (recipes/dagger_bc.py)
+        stages.json                       every stage's test-flight summary and wall time
+        release/                          the last stage's weights and manifest (release.py)
+
+Each stage is its own process (``recipes/dagger_bc.py preset=<stage> ...`` with the
+curriculum's own overrides), so the memory of one stage is returned before the next. A
+stage whose ``metrics.json`` exists is finished and not rerun; one that was killed resumes
+from its newest checkpoint (``resume=true``); a finished stage trained with other overrides
+is refused, never overwritten.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import yaml
+
+from compass_rl.errors import ConfigError
+from compass_rl.io import write_json_atomic
+from compass_rl.log import get_logger
+
+log = get_logger(__name__)
+
+#: Keys the curriculum sets per stage itself; a user's value of them is the curriculum's.
+OWN_KEYS = ("stage", "out_dir", "init_from", "resume", "curriculum")
+
+
+def stage_overrides(task_overrides: list[str]) -> list[str]:
+    """The user's overrides that every stage receives (the curriculum's own keys left out).
+
+    Raises:
+        ConfigError: ``preset=``, which names one stage.
+    """
+    passed = []
+    for item in task_overrides:
+        key = item.lstrip("+~").split("=", 1)[0]
+        if key == "preset":
+            raise ConfigError(f"{item!r} names one stage: stage=curriculum runs every preset of "
+                              "curriculum (drop it, or give stage=<stage> with it for one run)")
+        if key not in OWN_KEYS:
+            passed.append(item)
+    return passed
+
+
+def check_curriculum(stages, preset_dir: Path) -> list[str]:
+    """The curriculum's stage names, each a preset of ``preset_dir``.
+
+    Raises:
+        ConfigError: an empty list, a repeated name or one without a preset.
+    """
+    stages = list(stages or [])
+    known = sorted(p.stem for p in Path(preset_dir).glob("*.yaml"))
+    unknown = [s for s in stages if s not in known]
+    if not stages or unknown or len(set(stages)) != len(stages):
+        raise ConfigError(f"curriculum={stages} is invalid: list stage presets in order, each "
+                          f"once, from {known}")
+    return stages
+
+
+def run_curriculum(*, script: str, out_dir: Path, stages: list[str], overrides: list[str],
+                   init_from: str | None, config_name: str) -> dict:
+    """Train every stage of ``stages`` in order (see the module docstring); returns
+    ``{stage: summary}`` of their test flights.
+
+    Raises:
+        ConfigError: a finished stage that was trained with other overrides.
+        RuntimeError: a stage that failed (its exit status; its output is above it).
+    """
+    out_dir = Path(out_dir)
+    previous, summaries = init_from, {}
+    for name in stages:
+        folder = out_dir / name
+        args = [f"preset={name}", *overrides, f"out_dir={folder}"]
+        args += [f"init_from={previous}"] if previous else []
+        if (folder / "metrics.json").is_file():
+            check_finished(folder, args)
+            log.info(f"stage {name}: finished in {folder}, not rerun")
+        else:
+            resume = (folder / "checkpoints" / "last.pt").is_file() or (
+                folder / "checkpoints" / "previous.pt").is_file()
+            log.info(f"stage {name}: {'resuming' if resume else 'training'} into {folder}")
+            cmd = [sys.executable, script, "--config-name", config_name, *args,
+                   *(["resume=true"] if resume else [])]
+            t0 = time.time()
+            done = subprocess.run(cmd)
+            if done.returncode != 0:
+                raise RuntimeError(f"stage {name} failed (exit {done.returncode}, after "
+                                   f"{time.time() - t0:.0f} s): its output is above; rerun the "
+                                   "same command to resume it")
+        summaries[name] = read_summary(folder)
+        previous = str(folder / "checkpoints" / "last.pt")
+    write_json_atomic(out_dir / "stages.json", summaries)
+    return summaries
+
+
+def check_finished(folder: Path, args: list[str]) -> None:
+    """Refuse a finished stage whose recorded overrides are not ``args``."""
+    recorded = folder / ".hydra" / "overrides.yaml"
+    before = yaml.safe_load(recorded.read_text()) if recorded.is_file() else None
+    before = [a for a in (before or []) if a != "resume=true"]
+    if before != args:
+        changed = sorted(set(before or []) ^ set(args))
+        raise ConfigError(f"{folder} holds a finished stage trained with other overrides "
+                          f"({changed}): give another out_dir, or remove that stage folder to "
+                          "train it again (nothing was overwritten)")
+
+
+def read_summary(folder: Path) -> dict:
+    import json
+
+    return json.loads((folder / "metrics.json").read_text())["summary"]
