@@ -1,6 +1,6 @@
 """The paper's experiments: CSV, PNG figures and a markdown report, side by side with the paper.
 
-    python recipes/evaluate.py experiment=scalability checkpoint=outputs/demo/loop/checkpoints/last.pt
+    python recipes/evaluate.py experiment=scalability               # the released weights
     python recipes/evaluate.py experiment=all checkpoint=<path> baselines.nocomm=<path> scale=paper
 
 Every policy flies from the same seeded initial conditions. Each experiment writes into
@@ -20,6 +20,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
+from compass_rl.release import resolve_checkpoint
 from compass_rl.expert import expert_config_from
 from compass_rl.errors import one_line_errors
 from compass_rl.log import get_logger
@@ -45,6 +46,10 @@ def main(cfg: DictConfig) -> None:
     if unknown:
         raise SystemExit(f"experiment={cfg.experiment!r} is unknown: choose one of "
                          f"{sorted(EXPERIMENTS)} or all")
+    # a release's name or folder becomes its verified weights file
+    cfg.checkpoint = cfg.checkpoint and str(resolve_checkpoint(cfg.checkpoint))
+    for key, path in cfg.baselines.items():
+        cfg.baselines[key] = path and str(resolve_checkpoint(path))
     checkpoints = {"checkpoint": cfg.checkpoint, **{f"baselines.{k}": v
                                                     for k, v in cfg.baselines.items()}}
     engines = {}

@@ -1,8 +1,9 @@
 """Fly a policy under a language command: metrics.json, headline.png, metrics as JSON.
 
+    python recipes/fly.py command="head southeast"           # the released COMPASS weights
     python recipes/fly.py policy=expert n_agents=1024 command="go east" duration=30
     echo "everyone, bear east now" | python recipes/fly.py command_file=-
-    python recipes/fly.py checkpoint=outputs/train/<run>/checkpoints/last.pt command="head north"
+    python recipes/fly.py checkpoint=outputs/train/<run>/loop/checkpoints/last.pt command="head north"
     python recipes/fly.py policy=centralized_llm llm.base_url=http://127.0.0.1:8000/v1 llm.model=<id>
 
 The last line of output is one JSON object with the flight's metrics (the median over
@@ -28,6 +29,7 @@ from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks
 from compass_rl.metrics import Trajectory
 from compass_rl.plots import flight_animation, headline_figure, save_figure
 from compass_rl.precision import keep_freed_memory
+from compass_rl.release import resolve_checkpoint
 from compass_rl.training import load_trained_policy
 
 
@@ -62,8 +64,10 @@ def main(cfg: DictConfig) -> None:
              "heading": None if cfg.heading is None else command.heading}
     # env and policy
     env = make_env(config=env_config, schedule=schedule)
-    if cfg.checkpoint:
-        policy = load_trained_policy(cfg.checkpoint, commands=list(schedule.commands),
+    compass = cfg.policy == "compass"
+    if compass:
+        policy = load_trained_policy(resolve_checkpoint(cfg.checkpoint),
+                                     commands=list(schedule.commands),
                                      progress=bool(cfg.progress), engine_dtype=cfg.engine_dtype,
                                      compute_dtype=cfg.compute_dtype)
     else:
@@ -72,7 +76,7 @@ def main(cfg: DictConfig) -> None:
         policy = make_flight_policy(str(cfg.policy), FlightSetup(
             env_config=env_config, expert_config=expert_config, schedule=schedule,
             llm_config=llm_config))
-    name = policy.label if cfg.checkpoint else str(cfg.policy)
+    name = policy.label if compass else str(cfg.policy)
     for path in earlier:  # overwrite=true: the new flight replaces every file of the old one
         path.unlink()
     # flight and evaluation

@@ -2,7 +2,8 @@
 the control rate, a command box, readouts and controls (docs/live.md).
 
     python recipes/live.py policy=expert n_agents=256
-    python recipes/live.py checkpoint=outputs/demo/loop/checkpoints/last.pt n_agents=256
+    python recipes/live.py n_agents=256                   # the released COMPASS weights
+    python recipes/live.py checkpoint=outputs/train/<run>/loop/checkpoints/last.pt
 
 It prints the page's address to stderr (``live: http://127.0.0.1:8765/``) and serves until
 interrupted; with ``duration=<s>`` it stops after that many wall seconds and prints the
@@ -53,19 +54,21 @@ def main(cfg: DictConfig) -> None:
     try:
         # policy and env
         programs = None
-        if cfg.checkpoint:
+        if cfg.policy == "compass":
+            from compass_rl.release import resolve_checkpoint
             from compass_rl.training import load_trained_policy
 
-            policy = load_trained_policy(cfg.checkpoint, commands=[command],
+            checkpoint = resolve_checkpoint(cfg.checkpoint)
+            policy = load_trained_policy(checkpoint, commands=[command],
                                          progress=bool(cfg.progress),
                                          engine_dtype=cfg.engine_dtype,
                                          compute_dtype=cfg.compute_dtype)
-            programs = bank_for_checkpoint(policy, cfg.checkpoint, command)
+            programs = bank_for_checkpoint(policy, checkpoint, command)
             label = policy.label
         else:
             if cfg.policy != "expert":
-                raise SystemExit(f"policy={cfg.policy!r} cannot fly live: give policy=expert "
-                                 "or checkpoint=<path> (fly.py flies the centralised LLM)")
+                raise SystemExit(f"policy={cfg.policy!r} cannot fly live: give policy=compass "
+                                 "or policy=expert (fly.py flies the centralised LLM)")
             policy = make_flight_policy("expert", FlightSetup(
                 env_config=env_config, expert_config=expert_config, schedule=schedule))
             label = "expert"

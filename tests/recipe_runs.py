@@ -12,8 +12,13 @@ def small_settings(name):
     return {**SMALL, **({"heads": 2} if name == "mast" else {})}
 
 
+#: One run of the base settings (``stage=curriculum``, the recipe's default, runs every preset).
+ONE_RUN = "stage=language"
+
+
 def recipe_args(out_dir, traces_dir, *extra):
-    return [sys.executable, "recipes/dagger_bc.py", "engine=tiny", f"out_dir={out_dir}",
+    """A short tiny-engine run of ``stage=language`` unless ``extra`` names another stage."""
+    return [sys.executable, "recipes/dagger_bc.py", "engine=tiny", ONE_RUN, f"out_dir={out_dir}",
             f"traces.dir={traces_dir}", "train.updates_per_epoch=3", "eval.every=1",
             "eval.duration=2", "eval.final_duration=2", "eval.n_agents=16", "env.fleets=2",
             "env.team_sizes=[8,16]", "env.episode_seconds=3", "policy.hidden=32",

@@ -9,7 +9,7 @@ import pytest
 import torch
 from conftest import manual_text
 from tensordict import TensorDict
-from recipe_runs import SMALL, recipe_args, run
+from recipe_runs import ONE_RUN, SMALL, recipe_args, run
 
 from compass_rl import keys
 from compass_rl.corpus import build_corpus
@@ -196,7 +196,7 @@ def test_readme_ablation_commands_train_and_fly(tmp_path):
                       re.S).group(1)
     lines = [line.split() for line in block.splitlines() if line.strip()]
     assert [line[2].split("=")[1] for line in lines] == ["nocomm", "language_only"]
-    small = [a for a in recipe_args("X", tmp_path / "traces")[2:] if a != "out_dir=X"]
+    small = [a for a in recipe_args("X", tmp_path / "traces")[2:] if a not in ("out_dir=X", ONE_RUN)]
     for line in lines:
         line = [a.replace("outputs/", f"{tmp_path}/") for a in line]
         proc = run([sys.executable, *line[1:], *small, "train.epochs=1"])

@@ -33,7 +33,8 @@ def test_fly_writes_metrics_and_figure(tmp_path):
 
 
 def test_fly_free_text_with_heading_and_stop_switch(tmp_path):
-    proc = _run(["recipes/fly.py", "n_agents=16", "command=head for the hills", "heading=200",
+    proc = _run(["recipes/fly.py", "policy=expert", "n_agents=16", "command=head for the hills",
+                 "heading=200",
                  "switch_to=stop", "switch_at=5", "duration=10", "fleets=2", "progress=false",
                  f"out_dir={tmp_path}"])
     assert proc.returncode == 0, proc.stderr
@@ -59,8 +60,8 @@ def test_fly_bad_input_fails_before_flying(tmp_path, override, message):
 
 
 def _fly(out_dir, *args, **kwargs):
-    return _run(["recipes/fly.py", "n_agents=8", "duration=1", "settle_window=1", "progress=false",
-                 f"out_dir={out_dir}", *args], **kwargs)
+    return _run(["recipes/fly.py", "policy=expert", "n_agents=8", "duration=1", "settle_window=1",
+                 "progress=false", f"out_dir={out_dir}", *args], **kwargs)
 
 
 def test_fly_records_the_heading_in_0_360(tmp_path):
@@ -78,7 +79,7 @@ def test_fly_takes_a_command_with_a_comma(tmp_path, how):
     (tmp_path / "command.txt").write_text(text + "\n")
     out = tmp_path / "fly"
     if how == "quoted":  # hydra's own quoting, as a shell passes it
-        line = f"{shlex.quote(sys.executable)} recipes/fly.py n_agents=8 duration=1 " \
+        line = f"{shlex.quote(sys.executable)} recipes/fly.py policy=expert n_agents=8 duration=1 " \
                f"progress=false out_dir={out} 'command=\"{text}\"'"
         proc = subprocess.run(["bash", "-c", line], cwd=ROOT, capture_output=True, text=True,
                               timeout=600)

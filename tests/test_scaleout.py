@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 from conftest import manual_text
-from recipe_runs import recipe_args, run
+from recipe_runs import ONE_RUN, recipe_args, run
 
 from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig
@@ -88,7 +88,7 @@ def test_readme_scale_out_commands_run(tmp_path):
     lines = [line.split() for line in block.splitlines() if line.strip()]
     assert [line[0] for line in lines] == ["python", "torchrun"]
     torchrun = str(Path(sys.executable).with_name("torchrun"))
-    small = [a for a in recipe_args("X", tmp_path / "traces")[2:] if a != "out_dir=X"]
+    small = [a for a in recipe_args("X", tmp_path / "traces")[2:] if a not in ("out_dir=X", ONE_RUN)]
     for line in lines:
         line = [a.replace("outputs/", f"{tmp_path}/") for a in line]
         cmd = [sys.executable if line[0] == "python" else torchrun, *line[1:], *small,

@@ -15,8 +15,10 @@ defaults:
 # scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | engines |
 #   delays | feedback | all
 experiment: all
-# the COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt)
-checkpoint: null
+# the COMPASS policy: a release's name (compass: the released weights, compass_rl/weights/;
+# paper_g: the paper's g alone) or folder, or a training checkpoint (recipes/dagger_bc.py
+# writes <out_dir>/<stage>/checkpoints/last.pt)
+checkpoint: compass
 # engine the checkpoints must have been trained with (e.g. smollm2); null: any, but one
 engine: null
 # trained ablations flown beside COMPASS (null: skipped, and the report says so)

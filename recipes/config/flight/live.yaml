@@ -1,4 +1,4 @@
-# Steer one fleet from a browser, in real time: python recipes/live.py checkpoint=<ckpt> n_agents=256
+# Steer one fleet from a browser, in real time: python recipes/live.py n_agents=256
 # (or policy=expert). It serves a page on host:port and prints its address to stderr.
 # Every key can be overridden on the command line: python recipes/live.py policy=expert port=0
 
@@ -12,10 +12,13 @@ defaults:
   - override hydra/job_logging: tqdm
   - _self_
 
-# controller that flies: expert (the centralised oracle); ignored when checkpoint is set
-policy: expert
-# a trained COMPASS checkpoint (recipes/dagger_bc.py writes <out_dir>/checkpoints/last.pt); null: policy
-checkpoint: null
+# controller that flies: compass (the COMPASS policy of checkpoint) | expert (the centralised
+# oracle)
+policy: compass
+# the COMPASS policy policy=compass flies: a release's name (compass: the released weights,
+# compass_rl/weights/; paper_g: the paper's g alone) or folder, or a training checkpoint
+# (recipes/dagger_bc.py writes <out_dir>/<stage>/checkpoints/last.pt)
+checkpoint: compass
 # precision of the checkpoint's LM (its engine.dtype): auto | float32 | bfloat16; null: as
 # the checkpoint trained
 engine_dtype: null

@@ -3,6 +3,7 @@
 # variant, whose reader is distilled and folded into the backbone's input MLP (a curriculum
 # aid: the paper's architecture, initialised to fly as the reader variant does), then trains
 # by BC alone with every weight learning.
+# z, read at g with f at rest
 stage: language
 # z straight into the backbone's input MLP, as the paper
 context: latent
@@ -10,6 +11,7 @@ dagger:
   # the expert flies a quarter of the first epoch's actions
   start: 0.25
 train:
+  # four DAgger rounds after the fold
   epochs: 4
   # the paper's learning rate
   lr: 1.0e-4
@@ -19,7 +21,9 @@ train:
   aux_weight: 0.0
   # fold the reader of init_from into the input MLP, with the stop gate (train.fold_gate)
   fold_reader: true
-  # the same g as the reader stage (its start and layer vectors)
+  # g's start, as the reader stage (init_from then sets g itself)
   goal_init: " toward"
+  # the reader's fit, as the reader stage (used by the fold's anchor table)
   reader_kl_weight: 1.0
+  # g's vector per LM layer, carried over from the reader stage
   deep_goal: true

@@ -1,0 +1,147 @@
+"""The curriculum (``python recipes/dagger_bc.py`` with no stage) and its release: every
+preset in order, a killed run resumed at its stage, a finished stage kept, the release's
+manifest checked on load."""
+
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from hydra import compose, initialize_config_dir
+
+from compass_rl.checkpoint import load_checkpoint
+from compass_rl.errors import CheckpointError
+from compass_rl.release import MANIFEST, WEIGHTS, verify_release
+from recipe_runs import ONE_RUN, ROOT, recipe_args, run
+
+PRESETS = ROOT / "recipes" / "config" / "preset"
+STAGES = ["oracle", "reader", "language", "loop"]
+
+
+def curriculum_args(out_dir, traces, *extra):
+    """The tiny-engine settings of recipe_args, as a curriculum (no stage named)."""
+    return [a for a in recipe_args(out_dir, traces, "checkpoint.every=1", *extra)
+            if a != ONE_RUN]
+
+
+@pytest.fixture(scope="module")
+def killed_and_resumed(tmp_path_factory):
+    """A tiny curriculum killed while its reader stage trains, then run again."""
+    tmp = tmp_path_factory.mktemp("curriculum")
+    args = curriculum_args(tmp / "run", tmp / "traces", "train.epochs=3")
+    proc = subprocess.Popen(args, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    reader = tmp / "run" / "reader" / "checkpoints" / "last.pt"
+    deadline = time.time() + 600
+    while not reader.is_file() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert reader.is_file() and not (tmp / "run" / "reader" / "metrics.json").exists()
+    oracle = (tmp / "run" / "oracle" / "checkpoints" / "last.pt").read_bytes()
+    again = run(args)
+    return tmp, args, oracle, again
+
+
+@pytest.mark.slow
+def test_a_killed_curriculum_resumes_at_its_stage(killed_and_resumed):
+    tmp, _, oracle, again = killed_and_resumed
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "stage oracle: finished" in again.stderr and "not rerun" in again.stderr
+    assert "stage reader: resuming" in again.stderr and "stage language: training" in again.stderr
+    assert (tmp / "run" / "oracle" / "checkpoints" / "last.pt").read_bytes() == oracle
+    for stage in STAGES:
+        assert load_checkpoint(tmp / "run" / stage / "checkpoints" / "last.pt")["epoch"] == 3
+    stages = json.loads((tmp / "run" / "stages.json").read_text())
+    assert {name: s["stage"] for name, s in stages.items()} == {
+        "oracle": "oracle", "reader": "language", "language": "language", "loop": "loop"}
+    # the last line is the release's test-flight summary; the release verifies
+    assert json.loads(again.stdout.strip().splitlines()[-1])["stage"] == "loop"
+    assert verify_release(tmp / "run" / "release") == tmp / "run" / "release" / WEIGHTS
+
+
+@pytest.mark.slow
+def test_a_finished_stage_trained_otherwise_is_refused_and_kept(killed_and_resumed):
+    tmp, args, _, _ = killed_and_resumed
+    before = {p: p.read_bytes() for p in (tmp / "run").rglob("*.json")}
+    other = run([*args, "train.lr=5e-4"])
+    assert other.returncode == 2
+    line = other.stderr.strip().splitlines()[-1]
+    assert "holds a finished stage trained with other overrides" in line
+    assert "train.lr=5e-4" in line and "nothing was overwritten" in line
+    assert {p: p.read_bytes() for p in (tmp / "run").rglob("*.json")} == before
+
+
+@pytest.mark.slow
+def test_a_release_that_does_not_match_its_manifest_is_refused(killed_and_resumed, tmp_path):
+    release = killed_and_resumed[0] / "run" / "release"
+    manifest = json.loads((release / MANIFEST).read_text())
+    assert manifest["engine"]["name"] == "tiny" and manifest["command"].startswith(
+        "python recipes/dagger_bc.py engine=tiny")
+    assert {"commit", "clean", "hardware", "metrics", "config", "sha256"} <= set(manifest)
+    assert set(manifest["wall_s"]) == {*STAGES, "total"} and manifest["metrics"]["stage"] == "loop"
+    assert manifest["config"]["stage"] == "loop" and manifest["hardware"]["cores"] >= 1
+    cases = {"weights": (lambda d: (d / WEIGHTS).write_bytes((d / WEIGHTS).read_bytes()[:-1] + b"x"),
+                         "does not match the SHA-256"),
+             "engine": (lambda d: _edit(d, engine={**manifest["engine"], "name": "smollm2"}),
+                        "the engine here differs from the one bad-engine was trained with in "
+                        "['name']"),
+             "manifest": (lambda d: (d / MANIFEST).write_text("{not json"),
+                          "is not a release manifest")}
+    for name, (spoil, message) in cases.items():
+        folder = tmp_path / f"bad-{name}"
+        shutil.copytree(release, folder)
+        spoil(folder)
+        with pytest.raises(CheckpointError, match=re.escape(message)):
+            verify_release(folder)
+        fly = run([sys.executable, "recipes/fly.py", f"checkpoint={folder}", "n_agents=8",
+                   "duration=1", "progress=false", f"out_dir={tmp_path / ('fly-' + name)}"])
+        assert fly.returncode == 2 and message in fly.stderr, fly.stderr[-2000:]
+        assert len(fly.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / f"fly-{name}" / "metrics.json").exists()
+
+
+def _edit(folder: Path, **changes) -> None:
+    path = folder / MANIFEST
+    path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
+
+
+def test_no_argument_is_the_curriculum_of_the_released_configuration():
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc")
+        assert cfg.stage == "curriculum" and list(cfg.curriculum) == STAGES
+        assert cfg.engine.name == "gemma3-270m" and cfg.policy.name == "mast"
+        loop = compose(config_name="dagger_bc", overrides=["preset=loop"])
+        assert loop.stage == "loop" and loop.context == "latent" and loop.train.deep_goal
+        paper = compose(config_name="dagger_bc_paper_g", overrides=["preset=loop"])
+        assert paper.stage == "loop" and not paper.train.deep_goal
+        swapped = compose(config_name="dagger_bc", overrides=["preset=reader", "engine=smollm2",
+                                                              "train.epochs=3"])
+        assert swapped.engine.name == "smollm2" and swapped.train.epochs == 3
+
+
+@pytest.mark.parametrize("stage", STAGES)
+def test_every_preset_key_says_what_it_does(stage):
+    """One comment line right above every key of a stage preset."""
+    lines = (PRESETS / f"{stage}.yaml").read_text().splitlines()
+    assert lines[0] == "# @package _global_"
+    for i, line in enumerate(lines):
+        if line.strip() and not line.lstrip().startswith("#") and not line.rstrip().endswith(":"):
+            assert lines[i - 1].lstrip().startswith("#"), f"{stage}.yaml: {line!r} has no comment"
+    assert yaml.safe_load("\n".join(lines))
+
+
+def test_a_bad_curriculum_is_refused_in_one_line(tmp_path):
+    for extra, message in ((["curriculum=[oracle,fly]"], "curriculum=['oracle', 'fly'] is invalid"),
+                           (["curriculum=[]"], "curriculum=[] is invalid"),
+                           (["preset=loop", "stage=curriculum"], "names one stage")):
+        proc = run(curriculum_args(tmp_path / "run", tmp_path / "traces", *extra))
+        assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
+        assert not any((tmp_path / "run").rglob("*")), "a refused run wrote into its folder"
