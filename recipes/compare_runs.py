@@ -1,11 +1,13 @@
 """Side-by-side table of training runs evaluated on the same test flights.
 
-    python recipes/compare_runs.py outputs/demo/oracle outputs/demo/reader \
-        outputs/demo/language outputs/demo/loop --out outputs/demo/metrics.json
+    python recipes/compare_runs.py outputs/train/compass/oracle outputs/train/compass/reader \
+        outputs/train/compass/language outputs/train/compass/loop --out outputs/train/stages.json
+    python recipes/compare_runs.py compass_rl/weights/compass outputs/train/compass/release
 
-Reads each run's ``metrics.json`` (written by ``recipes/dagger_bc.py``; every run of one
+Reads each run's ``metrics.json`` (written by ``recipes/dagger_bc.py``; a release folder
+holds its last stage's; every run of one
 config flies the same test prompts from the same initial conditions), prints a markdown
-table against the demo's targets with 95 % intervals of the median heading error and of the
+table against the project's targets with 95 % intervals of the median heading error and of the
 misread share, then per class and per template (with their intervals), then each run
 against the one before it flight by flight (:func:`compass_rl.confidence.paired_comparison`),
 and writes the rows as one JSON file.

@@ -241,9 +241,11 @@ def test_readme_evaluation_commands_run(tiny_runs, tmp_path):
     for k, line in enumerate(l for l in block.splitlines() if l.strip()):
         args = line.split()
         assert args[:2] == ["python", "recipes/evaluate.py"]
-        args = [a.replace("outputs/demo/loop/checkpoints/last.pt", str(tiny_runs["compass"]))
+        args = [a.replace("outputs/train/compass/release", str(tiny_runs["compass"]))
                 .replace("outputs/baselines/nocomm/checkpoints/last.pt", str(tiny_runs["nocomm"]))
                 for a in args[2:]]
+        if not any(a.startswith("checkpoint=") for a in args):  # the released weights
+            args.append(f"checkpoint={tiny_runs['compass']}")
         if "experiment=all" in args:
             args.append("experiment=stop_switch")  # the full set runs in the test above
         proc = evaluate(*args, f"out_dir={tmp_path / str(k)}")

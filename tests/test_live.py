@@ -363,5 +363,5 @@ def test_the_manual_live_commands_compose():
     for line in lines:
         with initialize_config_dir(config_dir=str(ROOT / "recipes/config/flight"),
                                    version_base="1.3"):
-            cfg = compose(config_name="live", overrides=line.split()[2:])
+            cfg = compose(config_name="live", overrides=line.split("#")[0].split()[2:])
         assert cfg.n_agents == 256 and (cfg.policy == "expert" or cfg.checkpoint)

@@ -157,11 +157,11 @@ def test_wheel_maps_envs_and_modules_into_the_package(wheel_names):
 
 def test_readme_quick_start_is_two_make_targets():
     readme = (ROOT / "README.md").read_text()
-    block = re.search(r"## Quick start\n.*?```(?:bash)?\n(.*?)```", readme, re.S).group(1)
-    commands = [line for line in block.splitlines() if line.strip()]
-    assert commands == ["make demo", "make test"]
+    block = re.search(r"## Two commands\n.*?```(?:bash)?\n(.*?)```", readme, re.S).group(1)
+    commands = [line.split("#")[0].strip() for line in block.splitlines() if line.strip()]
+    assert commands == ["make demo", "make train"]
     makefile = (ROOT / "Makefile").read_text()
-    assert re.search(r"^demo:", makefile, re.M) and re.search(r"^test:", makefile, re.M)
+    assert all(re.search(rf"^{t}:", makefile, re.M) for t in ("demo", "train", "test"))
     assert "bash" in (ROOT / ".ci" / "run").read_text() and "make test" in (ROOT / ".ci" / "run").read_text()
 
 
@@ -417,7 +417,7 @@ def test_mast_scaling_benchmark_runs_small(dtypes):
 
 def test_readme_is_a_short_manual_and_links_every_docs_page():
     readme = (ROOT / "README.md").read_text()
-    assert len(readme.splitlines()) <= 200
+    assert len(readme.splitlines()) <= 150
     for page in sorted((ROOT / "docs").glob("*.md")):
         assert f"(docs/{page.name})" in readme, page.name
 

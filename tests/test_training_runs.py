@@ -17,7 +17,7 @@ import torch
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.modules import BACKBONES
 
-from recipe_runs import ROOT, recipe_args, run
+from recipe_runs import ONE_RUN, ROOT, recipe_args, run
 
 
 @pytest.mark.slow
@@ -119,25 +119,30 @@ def test_a_frozen_backbone_keeps_the_oracle_and_the_reader_learns(tmp_path):
 
 @pytest.mark.slow
 def test_readme_training_commands_run(tmp_path):
-    """The README's training block, verbatim but on the tiny engine, small and short."""
+    """The README's training block, verbatim but on the tiny engine, small and short: the
+    curriculum, the paper's g, and a flight of the first one's release."""
     readme = (ROOT / "README.md").read_text()
     block = re.search(r"## Training.*?```bash\n(.*?)```", readme, re.S).group(1)
     lines = [line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
-    assert [line.split()[1] for line in lines] == ["recipes/dagger_bc.py"] * 4 + ["recipes/fly.py"]
-    small = recipe_args("X", tmp_path / "traces", "train.epochs=1")[3:]
-    small.remove("out_dir=X")
+    assert [line.split()[1] for line in lines] == ["recipes/dagger_bc.py"] * 2 + ["recipes/fly.py"]
+    small = [a for a in recipe_args("X", tmp_path / "traces", "train.epochs=1")[2:]
+             if a not in ("out_dir=X", ONE_RUN)]
     for line in lines:
-        line = line.replace("engine=smollm2", "engine=tiny").replace("outputs/", f"{tmp_path}/")
+        line = line.replace("outputs/", f"{tmp_path}/")
         extra = small if "dagger_bc" in line else ["n_agents=8", "duration=2", "progress=false",
                                                   f"out_dir={tmp_path}/fly"]
         proc = subprocess.run(["bash", "-c", f"{shlex.quote(sys.executable)} {line[7:]} "
                                + " ".join(shlex.quote(a) for a in extra)],
-                              cwd=ROOT, capture_output=True, text=True, timeout=600)
+                              cwd=ROOT, capture_output=True, text=True, timeout=900)
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
     # the loop stage keeps the z statistics its reader was fitted on in the language stage
-    language, loop = (_weights(tmp_path / f"train/{s}/checkpoints/last.pt")
+    language, loop = (_weights(tmp_path / f"train/compass/{s}/checkpoints/last.pt")
                       for s in ("language", "loop"))
     assert torch.equal(language["reasoner.z_mean"], loop["reasoner.z_mean"])
+    # g's vectors per layer in the release, the paper's g alone in its preset
+    paper = _weights(tmp_path / "train/paper_g/loop/checkpoints/last.pt")
+    deep = sorted(k for k in loop if k not in paper)
+    assert deep and all("goal" in k for k in deep)
 
 
 def _flights(errors: list[float]) -> list[dict]:
