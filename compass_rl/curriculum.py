@@ -25,7 +25,7 @@ from pathlib import Path
 
 import yaml
 
-from compass_rl.errors import ConfigError
+from compass_rl.errors import CompassError, ConfigError
 from compass_rl.io import write_json_atomic
 from compass_rl.log import get_logger
 
@@ -74,7 +74,7 @@ def run_curriculum(*, script: str, out_dir: Path, stages: list[str], overrides: 
 
     Raises:
         ConfigError: a finished stage that was trained with other overrides.
-        RuntimeError: a stage that failed (its exit status; its output is above it).
+        CompassError: a stage that failed (its exit status; its output is above it).
     """
     out_dir = Path(out_dir)
     previous, summaries = init_from, {}
@@ -94,7 +94,7 @@ def run_curriculum(*, script: str, out_dir: Path, stages: list[str], overrides: 
             t0 = time.time()
             done = subprocess.run(cmd)
             if done.returncode != 0:
-                raise RuntimeError(f"stage {name} failed (exit {done.returncode}, after "
+                raise CompassError(f"stage {name} failed (exit {done.returncode}, after "
                                    f"{time.time() - t0:.0f} s): its output is above; rerun the "
                                    "same command to resume it")
         summaries[name] = read_summary(folder)

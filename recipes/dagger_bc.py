@@ -20,6 +20,7 @@ from pathlib import Path
 
 import hydra
 import torch
+from hydra import compose
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
@@ -141,9 +142,17 @@ def train_curriculum(cfg: DictConfig) -> None:
     stages = check_curriculum(cfg.curriculum, script.parent / "config" / "preset")
     hydra_cfg = HydraConfig.get()
     out_dir = Path(cfg.out_dir)
+    overrides = stage_overrides(list(hydra_cfg.overrides.task))
+    for k, name in enumerate(stages):  # refuse a bad setting before the first stage trains
+        start = cfg.init_from if k == 0 else str(out_dir / stages[k - 1] / "checkpoints/last.pt")
+        stage_cfg = compose(config_name=hydra_cfg.job.config_name,
+                            overrides=[f"preset={name}", *overrides, f"out_dir={out_dir / name}",
+                                       *([f"init_from={start}"] if start else [])])
+        OmegaConf.resolve(stage_cfg)
+        check_run_config(stage_cfg, stages=STAGES)
     summaries = run_curriculum(script=str(script), out_dir=out_dir, stages=stages,
-                               overrides=stage_overrides(list(hydra_cfg.overrides.task)),
-                               init_from=cfg.init_from, config_name=hydra_cfg.job.config_name)
+                               overrides=overrides, init_from=cfg.init_from,
+                               config_name=hydra_cfg.job.config_name)
     manifest = export_release(out_dir / stages[-1], out_dir / "release",
                               command=["recipes/dagger_bc.py", *sys.argv[1:]], stages=summaries,
                               code=script.parents[1])

@@ -58,7 +58,7 @@ def test_run_config_refuses_a_bad_reasoner_setting_in_one_line(override, message
     from compass_rl.runs import check_run_config
 
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
-        cfg = compose(config_name="dagger_bc", overrides=[override])
+        cfg = compose(config_name="dagger_bc", overrides=["stage=language", override])
     with pytest.raises(ConfigError, match=re.escape(message)):
         check_run_config(cfg, stages=STAGES)
 

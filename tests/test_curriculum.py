@@ -141,7 +141,9 @@ def test_every_preset_key_says_what_it_does(stage):
 def test_a_bad_curriculum_is_refused_in_one_line(tmp_path):
     for extra, message in ((["curriculum=[oracle,fly]"], "curriculum=['oracle', 'fly'] is invalid"),
                            (["curriculum=[]"], "curriculum=[] is invalid"),
-                           (["preset=loop", "stage=curriculum"], "names one stage")):
+                           (["preset=loop", "stage=curriculum"], "names one stage"),
+                           # a setting only a later stage reads, refused before any stage trains
+                           (["train.reader_kl_weight=-1"], "train.reader_kl_weight=-1 must be")):
         proc = run(curriculum_args(tmp_path / "run", tmp_path / "traces", *extra))
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
         assert not any((tmp_path / "run").rglob("*")), "a refused run wrote into its folder"

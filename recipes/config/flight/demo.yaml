@@ -21,31 +21,45 @@ settle_window: 8
 seed: 0
 # the flight drawn as flight.gif (its name below); null: no GIF
 gif: stop_switch
-# folder of the flights and report.md; a folder holding a report is refused unless overwrite
+# folder of the flights and report.md
 out_dir: outputs/demo
+# replace a demo already in out_dir; false: refuse to fly into it
 overwrite: false
+# progress bars
 progress: true
-# name: {klass, command, switch_to, switch_at, n_agents, duration}; klass as in the corpus
-# (vague: a concept, a zero-shot class never trained on)
+# name: {klass, command, switch_to, switch_at, n_agents, duration, settle_window}; klass as in
+# the corpus (vague: a concept, a zero-shot class never trained on)
 flights:
+  # one test prompt per training class: Plain
   plain: {klass: plain, command: proceed due southwest}
+  # Abbreviation
   abbreviation: {klass: abbreviation, command: advance NE.}
+  # Opposite
   opposite: {klass: opposite, command: advance away from South}
+  # Map
   map: {klass: map, command: make your way toward the top-left corner of the screen}
+  # Clock
   clock: {klass: clock, command: "cruise to 1:30 o'clock"}
+  # Numeric
   numeric: {klass: numeric, command: head 158.5 degrees}
+  # Hold
   hold: {klass: hold, command: hold still}
+  # a concept: zero-shot
   concept: {klass: vague, command: all units toward the sunset}
-  stop_switch: {klass: plain, command: proceed northwestwards, switch_to: all units stop,
-                switch_at: 10}
-  n1024: {klass: clock, command: "steer at twelve o'clock", n_agents: 1024, duration: 10,
-          settle_window: 5}
+  # "stop" mid-flight
+  stop_switch: {klass: plain, command: proceed northwestwards, switch_to: all units stop, switch_at: 10}
+  # the paper's headline flight, 1024 robots
+  n1024: {klass: clock, command: "steer at twelve o'clock", n_agents: 1024, duration: 10, settle_window: 5}
 
 hydra:
+  # shared config groups (env/) shipped with the package
   searchpath:
     - pkg://compass_rl.conf
   run:
+    # the output folder is out_dir; hydra writes no file into it
     dir: ${out_dir}
+  # no .hydra/ from hydra itself
   output_subdir: null
   job:
+    # run in the folder it was started from (paths stay relative to it)
     chdir: false
