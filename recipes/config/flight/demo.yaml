@@ -46,8 +46,8 @@ flights:
   hold: {klass: hold, command: hold still}
   # a concept: zero-shot
   concept: {klass: vague, command: all units toward the sunset}
-  # "stop" mid-flight
-  stop_switch: {klass: plain, command: proceed northwestwards, switch_to: all units stop, switch_at: 10}
+  # "stop" at 15 s, its residual speed over the last 5 s (the paper's stop switch)
+  stop_switch: {klass: plain, command: proceed northwestwards, switch_to: all units stop, switch_at: 15, duration: 25, settle_window: 5}
   # the paper's headline flight, 1024 robots
   n1024: {klass: clock, command: "steer at twelve o'clock", n_agents: 1024, duration: 10, settle_window: 5}
 
