@@ -184,5 +184,5 @@ def copy_release(src: Path, dst: Path) -> None:
         shutil.copy2(Path(src) / name, Path(dst) / name)
 
 
-if __name__ == "__main__":  # python -m compass_rl.release <release folder>: verify it
-    print(verify_release(Path(sys.argv[1])))
+if __name__ == "__main__":  # python -m compass_rl.release <release name or folder>: verify it
+    print(resolve_checkpoint(sys.argv[1]))
