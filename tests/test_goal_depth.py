@@ -21,7 +21,9 @@ from tests.test_reasoner import _feedback, _programs, assert_step_matches
 
 @pytest.fixture(scope="module")
 def tiny():
-    return make_engine(engine_config("tiny"))
+    """The tiny engine in float32 (``auto`` is bf16 on a CPU with bf16 units), as the step's
+    float32 tolerance needs."""
+    return make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
 
 
 def _deep(engine, programs, *, scale=0.0):
