@@ -217,8 +217,9 @@ def test_paper_config_runs_end_to_end_with_a_bounded_prefix_cache(tmp_path):
     programs than the run reads, so programs are encoded on demand and evicted."""
     # float32 on every CPU, so the budget means the same slots everywhere: 56 programs of
     # 285 tokens, 18 of them read per reasoning step, 29 slots
-    args = recipe_args(tmp_path / "run", tmp_path / "traces", "train.epochs=1",
-                       "engine.dtype=float32", "prefix_cache.budget_gb=0.0085")
+    args = [a for a in recipe_args(tmp_path / "run", tmp_path / "traces", "train.epochs=1",
+                                   "engine.dtype=float32", "prefix_cache.budget_gb=0.0085")
+            if a != ONE_RUN]  # the paper config names its own stage
     proc = run([*args[:2], "--config-name", "dagger_bc_paper", *args[2:]])
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
