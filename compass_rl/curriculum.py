@@ -18,6 +18,7 @@ is refused, never overwritten.
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import time
@@ -116,6 +117,5 @@ def check_finished(folder: Path, args: list[str]) -> None:
 
 
 def read_summary(folder: Path) -> dict:
-    import json
-
+    """A finished stage's test-flight summary."""
     return json.loads((folder / "metrics.json").read_text())["summary"]

@@ -45,7 +45,7 @@ def native_bf16(device: str | torch.device = "cpu") -> bool:
     device = torch.device(device)
     if device.type == "cuda":
         return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    return device.type == "cpu" and bool(_cpu_bf16_units())
+    return device.type == "cpu" and bool(cpu_bf16_units())
 
 
 #: The CPU's bf16 matrix units and the torch probes that detect them.
@@ -53,7 +53,7 @@ _CPU_BF16_PROBES = (("amx", "_is_amx_tile_supported"),
                     ("avx512_bf16", "_is_avx512_bf16_supported"))
 
 
-def _cpu_bf16_units() -> list[str]:
+def cpu_bf16_units() -> list[str]:
     """Names of the bf16 matrix units torch detects on this CPU."""
     return [name for name, probe in _CPU_BF16_PROBES
             if getattr(torch.cpu, probe, lambda: False)()]
@@ -127,7 +127,7 @@ def dtype_name(dtype: torch.dtype) -> str:
 
 def cpu_flags() -> str:
     """The CPU's matrix features torch sees (for benchmark headers)."""
-    units = "+".join(_cpu_bf16_units()) or "no bf16 units"
+    units = "+".join(cpu_bf16_units()) or "no bf16 units"
     return f"{torch.backends.cpu.get_cpu_capability()} {units}"
 
 

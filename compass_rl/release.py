@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import platform
-import shutil
 import subprocess
 import sys
 from datetime import datetime, timezone
@@ -31,6 +30,7 @@ import torch
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint, save_checkpoint
 from compass_rl.errors import CheckpointError
 from compass_rl.io import write_json_atomic
+from compass_rl.precision import cpu_bf16_units
 
 FORMAT = "compass_rl.release/1"
 WEIGHTS, MANIFEST, METRICS = "policy.pt", "manifest.json", "metrics.json"
@@ -68,20 +68,21 @@ def engine_identity(engine_cfg: dict) -> dict:
 
 
 def hardware() -> dict:
-    """The CPU (model, family/model, bf16 and AMX units), its cores and the torch build."""
+    """The CPU (model, family/model, the bf16 units torch detects), its cores and the torch
+    build."""
+    units = cpu_bf16_units()
     info = {"machine": platform.machine(), "cores": torch.get_num_threads(),
-            "torch": torch.__version__}
+            "torch": torch.__version__, "avx512_bf16": "avx512_bf16" in units,
+            "amx": "amx" in units,
+            "avx2": torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512")}
     try:
         text = Path("/proc/cpuinfo").read_text()
     except OSError:
         return info
     fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
     fields = {k.strip(): v.strip() for k, v in fields.items()}
-    flags = set(fields.get("flags", "").split())
-    info |= {"cpu": fields.get("model name"), "cpu_family": fields.get("cpu family"),
-             "cpu_model": fields.get("model"), "avx512_bf16": "avx512_bf16" in flags,
-             "amx": "amx_bf16" in flags, "avx2": "avx2" in flags}
-    return info
+    return info | {"cpu": fields.get("model name"), "cpu_family": fields.get("cpu family"),
+                   "cpu_model": fields.get("model")}
 
 
 def git_commit(folder: Path) -> dict:
@@ -140,7 +141,7 @@ def resolve_checkpoint(name_or_path: str | Path) -> Path:
     folder = release_folder(name_or_path)
     if folder is None:
         if "/" not in str(name_or_path) and not Path(name_or_path).exists():
-            shipped = sorted(p.name for p in RELEASES.glob(f"*/{MANIFEST}") for p in [p.parent])
+            shipped = sorted(p.parent.name for p in RELEASES.glob(f"*/{MANIFEST}"))
             raise CheckpointError(f"checkpoint={name_or_path!r} is neither a file nor a release: "
                                   f"name one of {shipped} or give a checkpoint's path")
         return Path(name_or_path)
@@ -175,13 +176,6 @@ def verify_release(folder: Path) -> Path:
                               f"with in {diff}: install the engine its manifest names "
                               f"({engine.get('name')}, `make install`)")
     return weights
-
-
-def copy_release(src: Path, dst: Path) -> None:
-    """Copy a release folder (its three files) to ``dst``, replacing what was there."""
-    dst.mkdir(parents=True, exist_ok=True)
-    for name in (WEIGHTS, MANIFEST, METRICS):
-        shutil.copy2(Path(src) / name, Path(dst) / name)
 
 
 if __name__ == "__main__":  # python -m compass_rl.release <release name or folder>: verify it

@@ -18,10 +18,9 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.config import EnvConfig, dataclass_from_mapping
-from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
-from compass_rl.flight import fly, score_rollout, summarise
+from compass_rl.flight import fly_and_score, summarise
 from compass_rl.io import write_json_atomic, write_text_atomic
 from compass_rl.log import get_logger
 from compass_rl.metrics import Trajectory
@@ -86,12 +85,11 @@ def fly_one(cfg: DictConfig, name: str, spec: dict, schedule, policy, *, seed: i
     env_config = dataclass_from_mapping(EnvConfig, {**OmegaConf.to_container(cfg.env),
                                                     "n_agents": n_agents, "batch_size": 1,
                                                     "seed": seed})
-    env = make_env(config=env_config, schedule=schedule)
-    env.set_seed(seed)
     t0 = time.time()
-    rollout = fly(env, policy, duration=duration, progress=bool(cfg.progress))
-    env.close()
-    summary = summarise(score_rollout(rollout, env_config=env_config, settle_window=settle))
+    rollout, per_fleet = fly_and_score(policy, env_config=env_config, schedule=schedule,
+                                       duration=duration, settle_window=settle,
+                                       progress=bool(cfg.progress))
+    summary = summarise(per_fleet)
     last = schedule.commands[-1]
     stop = last.speed == 0
     right = (summary["mean_speed"] < STOP_SPEED if stop
