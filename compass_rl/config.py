@@ -15,6 +15,10 @@ from compass_rl.corpus import build_corpus
 from compass_rl.headings import CRUISE_SPEED, check_command_text, lookup_command, wrap_heading
 
 
+def _whole(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
 def _check(ok: bool, name: str, value, allowed: str) -> None:
     if not ok:
         raise ValueError(f"{name}={value!r} is invalid: {name} must be {allowed}")
@@ -56,9 +60,9 @@ class EnvConfig:
     device: str = "cpu"
 
     def __post_init__(self):
-        _check(isinstance(self.n_agents, int) and self.n_agents > 0, "n_agents", self.n_agents,
+        _check(_whole(self.n_agents) and self.n_agents > 0, "n_agents", self.n_agents,
                "an integer >= 1")
-        _check(isinstance(self.batch_size, int) and self.batch_size > 0, "batch_size",
+        _check(_whole(self.batch_size) and self.batch_size > 0, "batch_size",
                self.batch_size, "an integer >= 1")
         _check(math.isfinite(self.dt) and self.dt > 0, "dt", self.dt, "a finite number > 0 (s)")
         _check(math.isfinite(self.a_max) and self.a_max > 0, "a_max", self.a_max,

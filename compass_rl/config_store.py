@@ -20,8 +20,10 @@ the same entry in its ``hydra.searchpath``.
 from __future__ import annotations
 
 import dataclasses
+import re
 import types
 import typing
+from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -83,3 +85,17 @@ def register_configs() -> None:
                 node=schema(ExpertConfig, labelled=True))
     for name, config in BACKBONES.items():
         store.store(group=f"{SCHEMAS}/policy", name=name, node=schema(config, labelled=True))
+
+
+def register_stub_schemas(roots) -> None:
+    """Store an empty schema under every name the yamls under ``roots`` ask for, so that a
+    config composes without importing the modules of the real schemas (:mod:`compass_rl.cli`
+    checks keys this way before a recipe imports torch; :func:`register_configs` replaces
+    them)."""
+    store = ConfigStore.instance()
+    entry = re.compile(rf"/{SCHEMAS}/(\w+)@\w+\s*:\s*([\w.-]+)")
+    for root in roots:
+        for path in Path(root).rglob("*.yaml"):
+            for group, name in entry.findall(path.read_text()):
+                if f"{name}.yaml" not in store.repo.get(SCHEMAS, {}).get(group, {}):
+                    store.store(group=f"{SCHEMAS}/{group}", name=name, node={})

@@ -37,6 +37,9 @@ _MOVE_WORDS = ("go", "going", "keep", "continue", "resume", "proceed", "advance"
 # one ("do not move") are read from the corpus, not from their words.
 _NEGATION = re.compile(r"\b(not|no|never|don'?t|doesn'?t|won'?t|can'?t|cannot|nor|neither|"
                        r"avoid|except|instead of|rather than)\b")
+# A number read as a bearing: not a clock position, not a speed, a length, a time or a count.
+_BEARING = re.compile(r"(?<![\w.])(-?\d+(?:\.\d+)?)(?![\w.]|\s*(?:o'?\s?clock|m/s|km/h|mph|"
+                      r"m\b|meters?\b|metres?\b|s\b|sec|seconds?\b|minutes?\b|robots?\b|%))")
 _CLOCK_HOURS = ("twelve", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine",
                 "ten", "eleven")
 
@@ -97,7 +100,7 @@ def _normalise(text: str) -> str:
 
 def _directions(text: str, norm: str) -> dict[str, float]:
     """Every direction named in the command, ``{as written: heading}``: rose words,
-    upper-case abbreviations and clock positions, or else one numeric bearing."""
+    upper-case abbreviations, clock positions and numeric bearings."""
     found = {}
     flip = 180.0 if re.search(r"\b(opposite|reverse of|away from)\b", norm) else 0.0
     for word in re.findall(r"[a-z]+(?:-[a-z]+)*", norm):
@@ -111,10 +114,9 @@ def _directions(text: str, norm: str) -> dict[str, float]:
             _CLOCK_HOURS.index(token) if token in _CLOCK_HOURS else None)
         if hour is not None:
             found[f"{token} o'clock"] = (hour * 30.0 + flip) % 360.0
-    if not found:
-        number = re.search(r"(-?\d+(?:\.\d+)?)", norm)
-        if number and math.isfinite(float(number.group(1))):
-            found[number.group(1)] = wrap_heading(float(number.group(1)))
+    for number in _BEARING.findall(norm):
+        if math.isfinite(float(number)):
+            found.setdefault(number, wrap_heading(float(number)))
     return found
 
 

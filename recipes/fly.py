@@ -7,24 +7,34 @@
     python recipes/fly.py policy=centralized_llm llm.base_url=http://127.0.0.1:8000/v1 llm.model=<id>
 
 The last line of output is one JSON object with the flight's metrics (the median over
-fleets when ``fleets > 1``).
+fleets when ``fleets > 1``); everything else goes to stderr, so ``| tail -1`` (or the
+whole of stdout) is that JSON. The flight is written into a staging folder that replaces
+the files of ``out_dir`` once every file is written: a failed, refused or killed flight
+leaves an earlier one as it was, and a refused one creates no folder.
 """
 
-import json
+if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
+    from compass_rl.cli import preflight
+
+    preflight(__file__, "config/flight", "fly")
+
 from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from compass_rl.cli import emit_result
 from compass_rl.config import EnvConfig, dataclass_from_mapping
 from compass_rl.expert import expert_config_from
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.log import get_logger
-from compass_rl.flight import (FlightSetup, earlier_flight, fly,
-                               make_flight_policy, read_command, score_rollout, summarise)
-from compass_rl.io import write_json_atomic, write_text_atomic
+from compass_rl.flight import (FLIGHT_FILES, FlightSetup, check_flight_settings, earlier_flight,
+                               fly, make_flight_policy, policy_bytes_per_robot, read_command,
+                               score_rollout, summarise)
+from compass_rl.inputs import check_memory, flight_bytes
+from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
 from compass_rl.metrics import Trajectory
 from compass_rl.plots import flight_animation, headline_figure, save_figure
@@ -45,6 +55,7 @@ def main(cfg: DictConfig) -> None:
     if cfg.llm.api_key_env and looks_like_a_key(str(cfg.llm.api_key_env)):  # before recording it
         raise SystemExit("llm.api_key_env looks like an API key, not the name of an environment "
                          "variable (the value is not shown): pass the variable's name")
+    check_flight_settings(cfg)
     out_dir = Path(cfg.out_dir)
     earlier = earlier_flight(out_dir)
     if earlier and not cfg.overwrite:
@@ -54,6 +65,10 @@ def main(cfg: DictConfig) -> None:
     env_config = dataclass_from_mapping(EnvConfig, {
         **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": cfg.fleets,
         "seed": cfg.seed})
+    steps = round(cfg.duration / env_config.dt)
+    what = f"flying {cfg.fleets} fleet(s) of {cfg.n_agents} robots for {cfg.duration:g} s"
+    fix = "give fewer n_agents, fleets or a shorter duration"
+    check_memory(flight_bytes(cfg.n_agents, cfg.fleets, steps), what, fix=fix)
     expert_config = expert_config_from(OmegaConf.to_container(cfg.expert))
     schedule = make_schedule(command=read_command(cfg.command, cfg.command_file),
                              heading=cfg.heading, speed=cfg.speed, switch_to=cfg.switch_to,
@@ -70,6 +85,8 @@ def main(cfg: DictConfig) -> None:
                                      commands=list(schedule.commands),
                                      progress=bool(cfg.progress), engine_dtype=cfg.engine_dtype,
                                      compute_dtype=cfg.compute_dtype)
+        check_memory(flight_bytes(cfg.n_agents, cfg.fleets, steps,
+                                  per_robot=policy_bytes_per_robot(policy)), what, fix=fix)
     else:
         llm_config = (dataclass_from_mapping(LLMControllerConfig, OmegaConf.to_container(cfg.llm))
                       if cfg.policy == "centralized_llm" else None)
@@ -77,37 +94,49 @@ def main(cfg: DictConfig) -> None:
             env_config=env_config, expert_config=expert_config, schedule=schedule,
             llm_config=llm_config))
     name = policy.label if compass else str(cfg.policy)
-    for path in earlier:  # overwrite=true: the new flight replaces every file of the old one
-        path.unlink()
-    # flight and evaluation
-    try:
-        rollout = fly(env, policy, duration=float(cfg.duration), progress=bool(cfg.progress))
-    except LLMUnavailable as err:  # report what was flown so far, then stop cleanly
-        write_llm_records(policy, out_dir)
-        write_json_atomic(out_dir / "metrics.json", {"error": str(err), "llm": policy.report()})
-        env.close()
-        raise SystemExit(f"flight stopped: {err}") from None
-    per_fleet = score_rollout(rollout, env_config=env_config, settle_window=float(cfg.settle_window))
+    # flight and evaluation, into a staging folder that replaces the old flight's files
+    with staged_folder(out_dir, replaces=FLIGHT_FILES) as stage:
+        try:
+            rollout = fly(env, policy, duration=float(cfg.duration), progress=bool(cfg.progress))
+        except LLMUnavailable as err:  # what was flown so far is the result: kept
+            stopped = f"flight stopped: {err}"
+            write_llm_records(policy, stage)
+            write_json_atomic(stage / "metrics.json", {"error": str(err), "llm": policy.report()})
+        else:
+            stopped = None
+            summary = write_flight(cfg, rollout, policy, stage, env_config=env_config,
+                                   name=name, command=command, flown=flown)
+    # shutdown
+    env.close()
+    if stopped:
+        raise SystemExit(stopped)
+    log.info(f"wrote {out_dir / 'metrics.json'} and {out_dir / 'headline.png'}"
+             + (f" and {out_dir / 'flight.gif'}" if cfg.animate else ""))
+    emit_result(summary)
+
+
+def write_flight(cfg: DictConfig, rollout, policy, folder: Path, *, env_config: EnvConfig,
+                 name: str, command, flown: dict) -> dict:
+    """Score the rollout and write ``metrics.json``, ``headline.png`` (and ``flight.gif``)
+    into ``folder``; the summary."""
+    per_fleet = score_rollout(rollout, env_config=env_config,
+                              settle_window=float(cfg.settle_window))
     summary = {"policy": name, "command": command.text, **summarise(per_fleet)}
     extra = {}
     if hasattr(policy, "report"):  # the LLM controller: retries, failures, latency, tokens
         extra["llm"] = policy.report()
         summary |= {f"llm_{k}": v for k, v in extra["llm"].items()}
-        write_llm_records(policy, out_dir)
-    write_json_atomic(out_dir / "metrics.json", {"summary": summary, "per_fleet": per_fleet,
-                                                 "config": flown, **extra})
+        write_llm_records(policy, folder)
+    write_json_atomic(folder / "metrics.json", {"summary": summary, "per_fleet": per_fleet,
+                                                "config": flown, **extra})
     traj = Trajectory.from_rollout(rollout, dt=env_config.dt, fleet=0)
     save_figure(headline_figure(traj, r_c=env_config.r_c,
                                 title=f"{name}: \"{command.text}\", N = {env_config.n_agents}"),
-                out_dir / "headline.png")
+                folder / "headline.png")
     if cfg.animate:
-        flight_animation(traj, out_dir / "flight.gif", r_c=env_config.r_c,
+        flight_animation(traj, folder / "flight.gif", r_c=env_config.r_c,
                          title=f"{name}: \"{command.text}\"")
-    # shutdown
-    env.close()
-    log.info(f"wrote {out_dir / 'metrics.json'} and {out_dir / 'headline.png'}"
-             + (f" and {out_dir / 'flight.gif'}" if cfg.animate else ""))
-    print(json.dumps(summary))
+    return summary
 
 
 def write_llm_records(policy, out_dir: Path) -> None:

@@ -12,6 +12,7 @@ from compass_rl.config import Command, CommandSchedule, EnvConfig
 from compass_rl.envs import LanguageFlockingEnv, make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import clip_norm, local_observation
+from compass_rl.headings import lookup_command
 from tests.conftest import build_env, expert_for
 
 
@@ -201,6 +202,24 @@ def test_ambiguous_or_long_command_needs_a_heading():
     assert make_schedule(command="do not go north", heading=180.0).commands[0].heading == 180.0
     with pytest.raises(ValueError, match="capped at 200"):
         make_schedule(command="x" * 100_000, heading=0.0)  # a heading does not lift the cap
+
+
+@pytest.mark.parametrize("text, why", [
+    ("go 90 then 270", "different directions: 90, 270"),
+    ("go east, bearing 270", "different directions: east, 270"),
+    ("toward three o'clock or 200", "different directions: three o'clock, 200"),
+])
+def test_two_bearings_or_a_bearing_against_a_word_are_refused(text, why):
+    with pytest.raises(ValueError, match=f"is ambiguous \\({why}\\)"):
+        lookup_command(text)
+
+
+@pytest.mark.parametrize("text, heading", [
+    ("go east, bearing 90", 90.0), ("travel 135.5", 135.5), ("head 270 degrees", 270.0),
+    ("go north at 5 m/s", 0.0), ("toward 3 o'clock", 90.0), ("fly -45", 315.0),
+])
+def test_a_bearing_that_agrees_or_a_number_that_is_not_one_is_read(text, heading):
+    assert lookup_command(text) == (heading, 5.0)
 
 
 def test_nan_action_names_the_robots(small_env):

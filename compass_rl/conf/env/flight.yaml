@@ -1,6 +1,7 @@
 # The env the flight recipes fly in (fly.py, live.py, evaluate.py): the physics and the
 # neighbour search.
 # The fleet's size and seed are the recipe's own keys (n_agents, fleets, seed).
+
 # control period [s] (paper: 0.1); live.py's target rate is 1 / dt at x1
 dt: 0.1
 # acceleration limit [m/s^2]; actions are norm-clipped to it

@@ -56,8 +56,9 @@ hydra:
   searchpath:
     - pkg://compass_rl.conf
   run:
-    # the output folder is out_dir; hydra writes no file into it
-    dir: ${out_dir}
+    # hydra's run folder is the current one: the recipe creates out_dir once its result is
+    # written (a refused or failed run creates none)
+    dir: .
   # no .hydra/ from hydra itself
   output_subdir: null
   job:
