@@ -5,9 +5,10 @@ the control rate, a command box, readouts and controls (docs/live.md).
     python recipes/live.py n_agents=256                   # the released COMPASS weights
     python recipes/live.py checkpoint=outputs/train/<run>/loop/checkpoints/last.pt
 
-It prints the page's address to stderr (``live: http://127.0.0.1:8765/``) and serves until
-interrupted; with ``duration=<s>`` it stops after that many wall seconds and prints the
-flight's rates as one JSON object on its last line of output.
+It prints the page's address, with the run's token, to stderr
+(``live: http://127.0.0.1:8765/?token=...``) and serves until interrupted; with
+``duration=<s>`` it stops after that many wall seconds and prints the flight's rates as one
+JSON object on its last line of output.
 """
 
 import json
@@ -26,7 +27,8 @@ from compass_rl.flight import FlightSetup, make_flight_policy, read_command
 from compass_rl.live import LiveSession
 from compass_rl.live.programs import bank_for_checkpoint
 from compass_rl.live.session import RATES
-from compass_rl.live.server import bind, check_host, serve
+from compass_rl.live.server import (bind, check_host, check_origins, check_port, check_token,
+                                     guard_for, serve)
 from compass_rl.precision import keep_freed_memory
 
 
@@ -37,6 +39,11 @@ def main(cfg: DictConfig) -> None:
     # config (interpolations such as expert.local_radius = ${env.r_c} resolved once, here)
     OmegaConf.resolve(cfg)
     warning = check_host(str(cfg.host), bool(cfg.allow_remote))
+    port = check_port(cfg.port)
+    allowed_origins = check_origins(OmegaConf.to_container(cfg.allowed_origins)
+                                    if OmegaConf.is_list(cfg.allowed_origins)
+                                    else cfg.allowed_origins)
+    token = check_token(cfg.token)
     if cfg.duration is not None and not float(cfg.duration) > 0:
         raise SystemExit(f"duration={cfg.duration!r} is invalid: give wall seconds > 0, or "
                          "null to serve until interrupted")
@@ -50,8 +57,10 @@ def main(cfg: DictConfig) -> None:
     command = make_schedule(command=read_command(cfg.command, None),
                             heading=cfg.heading).commands[0]
     schedule = CommandSchedule.constant(command)
-    sock = bind(str(cfg.host), int(cfg.port))  # a taken port stops it before any loading
+    sock = bind(str(cfg.host), port)  # a taken port stops it before any loading
     try:
+        guard = guard_for([str(cfg.host), sock.getsockname()[0]], sock.getsockname()[1],
+                          allowed_origins=allowed_origins, token=token)
         # policy and env
         programs = None
         if cfg.policy == "compass":
@@ -83,7 +92,8 @@ def main(cfg: DictConfig) -> None:
         session.start()
         signal.signal(signal.SIGTERM, _interrupt)  # SIGTERM stops it as Ctrl-C does
         try:
-            serve(session, sock, duration=None if cfg.duration is None else float(cfg.duration))
+            serve(session, sock, guard,
+                  duration=None if cfg.duration is None else float(cfg.duration))
         except KeyboardInterrupt:
             print("live: stopped", file=sys.stderr)
         finally:

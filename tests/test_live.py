@@ -1,17 +1,12 @@
-"""Live flight: the env's per-robot commands, the frame builder, the session's messages,
-programs added to a trained policy in flight, the server's routes and its host check."""
+"""Live flight: the env's per-robot commands, the frame builder, the session's messages and
+programs added to a trained policy in flight (the server: tests/test_live_server.py)."""
 
 import dataclasses
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
-from starlette.testclient import TestClient
 
 from compass_rl import keys
 from compass_rl.config import Command, EnvConfig, ExpertConfig
@@ -23,12 +18,8 @@ from compass_rl.errors import one_line
 from compass_rl.faults import FaultyChannel
 from compass_rl.flight import make_expert
 from compass_rl.live import LiveSession, ProgramBank, TraceSettings, build_frame
-from compass_rl.live.server import check_host, make_app
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import build_policy, load_programs
-
-ROOT = Path(__file__).resolve().parents[1]
-
 
 def expert_session(n=16, command="go east"):
     config = EnvConfig(n_agents=n, batch_size=1)
@@ -115,7 +106,7 @@ def test_commands_go_through_fly_reader_and_refusals_are_its_one_line():
     reply = session.handle({"type": "command", "text": "head for the hills", "heading": 200})
     assert reply["type"] == "info" and targets(session)[0] == [200.0] * 16
     assert session.handle({"type": "command", "text": "x", "heading": "abc"})["message"] \
-        .startswith("heading='abc' is invalid")
+        .startswith('heading="abc" is invalid')
 
 
 def test_a_command_to_selected_robots_leaves_the_others_flying_theirs():
@@ -129,7 +120,9 @@ def test_a_command_to_selected_robots_leaves_the_others_flying_theirs():
     assert frame["heading_error"] is None  # two headings
     session.handle({"type": "command", "text": "head NE"})
     assert [c.text for c in session.commands] == ["head NE"]  # commands nobody flies are dropped
-    for robots, message in (([], "no robots selected"), ([99], "robots must be indices in [0, 16)")):
+    for robots, message in (([], "no robots selected"),
+                            ([99], "robots[0]=99 is invalid: give robot indices, whole numbers "
+                                   "in [0, 16)")):
         assert session.handle({"type": "command", "text": "go east", "robots": robots})[
             "message"].startswith(message)
 
@@ -149,7 +142,7 @@ def test_controls_pause_reset_rate_and_faults_without_mast():
     reply = session.handle({"type": "faults", "loss": 0.1, "delay": 1})
     assert reply["type"] == "error" and "messages of a MAST backbone" in reply["message"]
     assert '"available":false' in session.frame
-    assert session.handle({"type": "jump"})["message"].startswith("unknown message type 'jump'")
+    assert session.handle({"type": "jump"})["message"].startswith('unknown message type "jump"')
     assert session.handle(None)["type"] == "error"
 
 
@@ -289,79 +282,7 @@ def test_a_new_command_is_encoded_off_the_flight_then_flown(tiny, tmp_path):
     assert (channel.config.loss, channel.config.delay_steps) == (0.2, 2)
     session.step()
     assert session.handle({"type": "faults", "loss": 2.0, "delay": 0})["message"] == \
-        "delay_steps=0 must be >= 0 and loss=2.0 in [0, 1]"
+        "loss=2.0 is invalid: give a probability in [0, 1]"
     session.handle({"type": "faults", "loss": 0, "delay": 0})
     assert policy.backbone.channel is None
     session.stop()
-
-
-# ---------------------------------------------------------------- the server
-def test_page_and_websocket(tmp_path):
-    session = expert_session()
-    client = TestClient(make_app(session))
-    page = client.get("/")
-    assert page.status_code == 200 and 'id="command"' in page.text and "<canvas" in page.text
-    assert client.get("/static/live.js").status_code == 200
-    with client.websocket_connect("/ws") as ws:
-        frame = ws.receive_json()
-        assert frame["type"] == "frame" and frame["n"] == 16 and len(frame["pos"]) == 16
-        assert frame["policy"] == "expert" and frame["r_c"] == 4.0
-        ws.send_text('{"type": "command", "text": "do a barrel roll"}')
-        while (reply := ws.receive_json()).get("type") == "frame":
-            pass
-        assert reply["type"] == "error" and reply["reply"]
-        assert reply["message"].startswith("unknown command 'do a barrel roll'")
-        ws.send_text("not json")
-        while (reply := ws.receive_json()).get("type") == "frame":
-            pass
-        assert reply["message"].startswith("unknown message type None")
-
-
-@pytest.mark.parametrize("host", ["127.0.0.1", "localhost", "::1", "127.0.0.2"])
-def test_loopback_hosts_are_served(host):
-    assert check_host(host, allow_remote=False) is None
-
-
-def test_a_non_loopback_host_needs_allow_remote():
-    with pytest.raises(ValueError, match=r"host='0.0.0.0' is not a loopback address: .* pass "
-                                         "allow_remote=true"):
-        check_host("0.0.0.0", allow_remote=False)
-    assert check_host("0.0.0.0", allow_remote=True).startswith("warning: serving on 0.0.0.0")
-
-
-def test_recipe_refuses_a_non_loopback_host_in_one_line():
-    proc = subprocess.run([sys.executable, "recipes/live.py", "host=0.0.0.0", "port=0"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 2
-    lines = proc.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: host='0.0.0.0' is not a loopback")
-
-
-@pytest.mark.parametrize("expert", ["paper", "neighbour"])
-def test_live_config_composes_with_the_expert_group(expert):
-    with initialize_config_dir(config_dir=str(ROOT / "recipes/config/flight"), version_base="1.3"):
-        cfg = compose(config_name="live", overrides=[f"expert={expert}"])
-    assert cfg.expert.name == expert and cfg.n_agents == 256 and cfg.host == "127.0.0.1"
-    if expert == "neighbour":
-        assert cfg.expert.local_radius == cfg.env.r_c
-
-
-def test_wheel_ships_the_page(wheel_names):
-    names = wheel_names
-    for name in ("index.html", "live.js", "live.css"):
-        assert f"compass_rl/live/static/{name}" in names
-    assert "compass_rl/live/session.py" in names
-
-
-def test_the_manual_live_commands_compose():
-    """Every ``python recipes/live.py`` line of the manual names keys live.yaml has (the
-    expert's line is run in a real browser by tests/test_live_browser.py)."""
-    from conftest import manual_text
-
-    lines = [l for l in manual_text().splitlines() if l.startswith("python recipes/live.py")]
-    assert len(lines) >= 2
-    for line in lines:
-        with initialize_config_dir(config_dir=str(ROOT / "recipes/config/flight"),
-                                   version_base="1.3"):
-            cfg = compose(config_name="live", overrides=line.split("#")[0].split()[2:])
-        assert cfg.n_agents == 256 and (cfg.policy == "expert" or cfg.checkpoint)

@@ -35,7 +35,7 @@ class LiveServer:
         deadline = time.time() + 300
         for line in self.proc.stderr:
             self.log.append(line)
-            found = re.fullmatch(r"live: (http://127\.0\.0\.1:\d+/)\n", line)
+            found = re.fullmatch(r"live: (http://127\.0\.0\.1:\d+/\?token=[\w-]+)\n", line)
             if found:
                 self.url = found.group(1)
                 break

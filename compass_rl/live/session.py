@@ -31,6 +31,7 @@ from compass_rl.errors import one_line
 from compass_rl.faults import FaultConfig, FaultyChannel
 from compass_rl.flight import read_command
 from compass_rl.headings import velocity_to_heading
+from compass_rl.live.messages import validate
 from compass_rl.metrics import fragments, heading_error_deg
 from compass_rl.precision import reuse_weight_casts
 
@@ -287,28 +288,22 @@ class LiveSession:
             return {"type": level, "message": text}
 
     def handle(self, message: dict) -> dict:
-        """Act on one message from the page; the reply is ``{"type": "info" | "busy" |
-        "error", "message": ...}`` (a refusal is the same one line ``fly.py`` prints)."""
-        kind = message.get("type") if isinstance(message, dict) else None
+        """Act on one message from the page, once it passes its schema
+        (:func:`~compass_rl.live.messages.validate`); the reply is ``{"type": "info" |
+        "busy" | "error", "message": ...}`` (a refused command is the same one line
+        ``fly.py`` prints)."""
         handlers = {"command": self._command, "pause": self._pause, "reset": self._reset,
                     "rate": self._rate, "faults": self._faults}
-        if kind not in handlers:
-            return self.set_status("error", f"unknown message type {kind!r}: send one of "
-                                            f"{sorted(handlers)}")
         try:
-            return handlers[kind](message)
+            return handlers[validate(message, self.n)["type"]](message)
         except (ValueError, TypeError) as err:
             return self.set_status("error", one_line(err))
         except SystemExit as err:
             return self.set_status("error", one_line(Exception(err.code)))
 
     def _command(self, message: dict) -> dict:
-        heading = message.get("heading")
-        if heading is not None and not isinstance(heading, (int, float)):
-            raise ValueError(f"heading={heading!r} is invalid: give a number of degrees "
-                             "(North 0, East 90, clockwise) or leave it empty")
-        text = read_command(" ".join(str(message.get("text", "")).split()), None)
-        command = make_schedule(command=text, heading=heading).commands[0]
+        text = read_command(" ".join(message.get("text", "").split()), None)
+        command = make_schedule(command=text, heading=message.get("heading")).commands[0]
         robots = self._robots(message.get("robots"))
         who = "the fleet" if len(robots) == self.n else f"{len(robots)} robots"
         with self._lock:
@@ -344,13 +339,10 @@ class LiveSession:
     def _robots(self, robots) -> np.ndarray:
         if robots is None:
             return np.arange(self.n)
-        picked = np.unique(np.asarray(robots, dtype=np.int64).reshape(-1))
+        picked = np.unique(np.asarray(robots, dtype=np.int64).reshape(-1))  # in [0, n)
         if picked.size == 0:
             raise ValueError("no robots selected: drag a box round some robots, or clear the "
                              "selection to command the fleet")
-        if picked.min() < 0 or picked.max() >= self.n:
-            raise ValueError(f"robots must be indices in [0, {self.n}): got {picked.min()} .. "
-                             f"{picked.max()}")
         return picked
 
     def _prompt_index(self, command: Command) -> int:
@@ -411,10 +403,6 @@ class LiveSession:
         if self.fault_reason is not None:
             raise ValueError(self.fault_reason)
         loss, delay = message.get("loss", 0.0), message.get("delay", 0)
-        if not isinstance(delay, int) or isinstance(delay, bool):
-            raise ValueError(f"delay={delay!r} is invalid: give a whole number of control steps")
-        if not isinstance(loss, (int, float)):
-            raise ValueError(f"loss={loss!r} is invalid: give a probability in [0, 1]")
         config = FaultConfig(delay_steps=delay, loss=float(loss), seed=self.seed)
         with self._lock:
             self.policy.backbone.channel = (FaultyChannel(config) if delay or loss else None)

@@ -16,16 +16,33 @@ window.liveState = state;
 let view = { cx: 0, cy: 0, scale: 4, fresh: true };  // world (m, x east, y north) -> screen
 let drag = null;                          // the selection box being drawn, screen px
 let socket = null;
+let retryMs = 1000;                       // the wait before the next reconnection
 
 // ------------------------------------------------------------------ the connection
+// the run's token, from the address live.py printed (?token=...); the websocket asks for it
+const token = new URLSearchParams(location.search).get("token");
+
 function connect() {
+  if (!token) {
+    showMessage("error", "this address has no token: open the address live.py printed " +
+                "(it ends in ?token=...)");
+    return;
+  }
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  socket = new WebSocket(`${proto}://${location.host}/ws`);
-  socket.onopen = () => { state.connected = true; showMessage("info", "connected"); };
+  socket = new WebSocket(`${proto}://${location.host}/ws?token=${encodeURIComponent(token)}`);
+  socket.onopen = () => {
+    state.connected = true;
+    retryMs = 1000;
+    showMessage("info", "connected");
+  };
   socket.onclose = () => {
+    // a socket refused before it opened (a stale token, another address) retries ever
+    // more slowly, up to every 30 s
+    if (!state.connected) retryMs = Math.min(2 * retryMs, 30000);
     state.connected = false;
-    showMessage("error", "disconnected from the server: reconnecting…");
-    setTimeout(connect, 1000);
+    showMessage("error", "disconnected from the server (or refused: see its log): " +
+                "reconnecting…");
+    setTimeout(connect, retryMs);
   };
   socket.onmessage = (event) => {
     const data = JSON.parse(event.data);

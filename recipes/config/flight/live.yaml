@@ -39,6 +39,10 @@ host: 127.0.0.1
 port: 8765
 # serve on a non-loopback host (anyone who can reach it can steer the fleet)
 allow_remote: false
+# origins besides the page's own address that may open it, e.g. [http://myhost.lan:8765]
+allowed_origins: []
+# the websocket's token, in the printed address (?token=...); null: a random one per run
+token: null
 # target rate multiplier at the start (simulated s per wall s, 1/16 .. 16; the page changes it)
 rate: 1.0
 # wall seconds to serve, then stop and print the run's rates as one JSON line; null: until Ctrl-C
