@@ -51,6 +51,26 @@ def save_checkpoint(path: str | Path, state: dict) -> Path:
     return path
 
 
+def flat_config(tree, prefix: str = "") -> dict:
+    """A nested config as ``{"train.lr": 0.001, ...}`` (lists stay values)."""
+    if isinstance(tree, dict):
+        out = {}
+        for k, v in tree.items():
+            out |= flat_config(v, f"{prefix}{k}.")
+        return out
+    return {prefix[:-1]: tree}
+
+
+def fingerprint_changes(theirs: dict, ours: dict, *, shown: int = 6) -> str:
+    """The keys two fingerprints differ in, down to the leaves, as ``key: theirs -> ours``
+    (the first ``shown``, then how many more)."""
+    old, new = flat_config(theirs), flat_config(ours)
+    diff = [f"{k}: {old.get(k)!r} -> {new.get(k)!r}" for k in sorted(set(old) | set(new))
+            if old.get(k) != new.get(k)]
+    more = f" and {len(diff) - shown} more" if len(diff) > shown else ""
+    return ", ".join(diff[:shown]) + more
+
+
 def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,
                     expect: tuple[str, ...] = ("policy",)) -> dict:
     """Load a checkpoint (``weights_only=True``), optionally checking its fingerprint.
@@ -75,12 +95,10 @@ def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,
         raise CheckpointError(f"{path} is a torch file but not a compass_rl checkpoint (no "
                               f"{missing}): pass a checkpoint written by recipes/dagger_bc.py")
     if fingerprint is not None and state.get("fingerprint") != fingerprint:
-        theirs = state.get("fingerprint", {})
-        diff = sorted(k for k in set(theirs) | set(fingerprint)
-                      if theirs.get(k) != fingerprint.get(k))
-        raise CheckpointError(f"checkpoint {path} was written with different {diff}: resume "
-                              "with the same config, or use a new out_dir (nothing was "
-                              "overwritten)")
+        raise CheckpointError(f"checkpoint {path} was written with different settings: "
+                              f"{fingerprint_changes(state.get('fingerprint', {}), fingerprint)}"
+                              "; resume with the same config, or use a new out_dir (nothing "
+                              "was overwritten)")
     return state
 
 

@@ -22,6 +22,7 @@ import re
 import sys
 import textwrap
 from pathlib import Path
+from typing import Callable
 
 from compass_rl.errors import EXIT_REFUSED
 
@@ -34,14 +35,18 @@ _INTERNAL_GROUPS = re.compile(r"^(hydra|compass_schema)(/|$)")
 _RESULT_FD: int | None = None
 
 
-def preflight(script: str, config_path: str, config_name: str) -> None:
-    """Answer ``--help`` and refuse unknown keys before the recipe imports torch, then send
-    everything the run prints to stderr (:func:`emit_result` prints the result).
+def preflight(script: str, config_path: str, config_name: str, *,
+              checks: tuple[Callable, ...] = ()) -> None:
+    """Answer ``--help`` and refuse unknown keys (and what ``checks`` refuse) before the
+    recipe imports torch, then send everything the run prints to stderr
+    (:func:`emit_result` prints the result).
 
     Args:
         script: the recipe's ``__file__``.
         config_path: its hydra ``config_path``, relative to the script.
         config_name: its default ``config_name``.
+        checks: functions of the composed config that raise ``ValueError`` on a setting the
+            recipe refuses (the recipe runs them again; a sweep is checked there only).
     """
     argv = sys.argv[1:]
     config_dir = (Path(script).resolve().parent / config_path)
@@ -51,11 +56,25 @@ def preflight(script: str, config_path: str, config_name: str) -> None:
             if flags & {"--help", "-h"}:
                 print(help_text(Path(script).name, config_dir, name))
                 raise SystemExit(0)
-            check_overrides(config_dir, name, overrides)
+            cfg = check_overrides(config_dir, name, overrides)
+            _run_checks(checks, cfg)
         except ValueError as err:
             print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
             raise SystemExit(EXIT_REFUSED) from None
     _hand_stdout_to_stderr()
+
+
+def _run_checks(checks, cfg) -> None:
+    """``checks`` on ``cfg``: a ``ValueError`` is a refusal; anything else (a value the
+    untyped config holds in a form the recipe converts) is left to the recipe's own run of
+    the same checks."""
+    for check in checks if cfg is not None else ():
+        try:
+            check(cfg)
+        except ValueError:
+            raise
+        except Exception:  # noqa: BLE001 - the recipe checks again and reports it
+            return
 
 
 def emit_result(result: dict) -> None:
@@ -127,8 +146,11 @@ def _groups(roots: list[Path]) -> dict[str, list[str]]:
     return {g: sorted(options) for g, options in groups.items()}
 
 
-def check_overrides(config_dir: Path, config_name: str, overrides: list[str]) -> None:
+def check_overrides(config_dir: Path, config_name: str, overrides: list[str]):
     """Refuse an override of a key the config lacks (with the closest key) or a ``+key``.
+
+    Returns:
+        The config composed with ``overrides`` (None when one is a sweep or malformed).
 
     Raises:
         ValueError: one line naming the override and what to give instead.
@@ -141,7 +163,7 @@ def check_overrides(config_dir: Path, config_name: str, overrides: list[str]) ->
     try:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except HydraException:
-        return  # hydra names a malformed override itself
+        return None  # hydra names a malformed override itself
     cfg, groups = _compose(config_dir, config_name, [])
     choices = [o.input_line for o in parsed if o.key_or_group in groups
                and o.type is OverrideType.CHANGE and not o.is_sweep_override()]
@@ -166,6 +188,9 @@ def check_overrides(config_dir: Path, config_name: str, overrides: list[str]) ->
         if not exists:
             raise ValueError(f"unknown key {key}{_did_you_mean(key, known)} (--help lists "
                              "every key)")
+    if any(o.is_sweep_override() for o in parsed):
+        return None
+    return _compose(config_dir, config_name, overrides)[0]
 
 
 _ABSENT = object()

@@ -17,7 +17,6 @@ from compass_rl import keys
 from compass_rl.config import CommandSchedule, EnvConfig, ExpertConfig
 from compass_rl.errors import ConfigError
 from compass_rl.expert import CentralizedExpert
-from compass_rl.inputs import finite, seed, whole
 from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
 from compass_rl.metrics import Trajectory, flock_metrics
 from compass_rl.precision import reuse_weight_casts
@@ -195,34 +194,6 @@ def read_command(command: str, command_file: str | None) -> str:
     if not text:
         raise ValueError(f"command_file={command_file!r} holds no text: write the command into it")
     return text
-
-
-def check_flight_settings(cfg, *, served: bool = False) -> None:
-    """Refuse a flight recipe's setting before any work: whole counts, finite durations, a
-    settling window within the flight, a seed, a speed and a switch time that can be flown.
-
-    Args:
-        served: the live page's settings (``duration: null`` serves until interrupted).
-
-    Raises:
-        ConfigError: one line naming the key and what to give.
-    """
-    get = cfg.get
-    for key in ("n_agents", "fleets"):
-        if key in cfg:
-            whole(get(key), key)
-    if "seed" in cfg:
-        seed(get("seed"))
-    duration = finite(get("duration"), "duration", above=0, unit="s",
-                      none_ok=served) if "duration" in cfg else None
-    if "settle_window" in cfg:
-        finite(get("settle_window"), "settle_window", above=0, at_most=duration, unit="s")
-    if "speed" in cfg:
-        finite(get("speed"), "speed", at_least=0, unit="m/s", none_ok=True)
-    if "heading" in cfg:
-        finite(get("heading"), "heading", unit="deg", none_ok=True)
-    if get("switch_at") is not None:
-        finite(get("switch_at"), "switch_at", above=0, at_most=duration, unit="s")
 
 
 def policy_bytes_per_robot(policy) -> int:

@@ -97,6 +97,54 @@ def check_memory(need: int, what: str, *, fix: str) -> None:
                           f"{_gib(have)} is available: {fix}")
 
 
+def check_flight_settings(cfg, *, served: bool = False) -> None:
+    """Refuse a flight recipe's setting before any work: whole counts, finite durations, a
+    settling window within the flight, a seed, a speed and a switch time that can be flown.
+
+    Args:
+        served: the live page's settings (``duration: null`` serves until interrupted).
+
+    Raises:
+        ConfigError: one line naming the key and what to give.
+    """
+    get = cfg.get
+    for key in ("n_agents", "fleets"):
+        if key in cfg:
+            whole(get(key), key)
+    if "seed" in cfg:
+        seed(get("seed"))
+    duration = finite(get("duration"), "duration", above=0, unit="s",
+                      none_ok=served) if "duration" in cfg else None
+    if "settle_window" in cfg:
+        finite(get("settle_window"), "settle_window", above=0, unit="s")  # capped at the flight
+    if "speed" in cfg:
+        finite(get("speed"), "speed", at_least=0, unit="m/s", none_ok=True)
+    if "heading" in cfg:
+        finite(get("heading"), "heading", unit="deg", none_ok=True)
+    if get("switch_at") is not None:
+        finite(get("switch_at"), "switch_at", above=0, at_most=duration, unit="s")
+
+
+def check_flight_memory(cfg) -> None:
+    """Refuse a flight recipe's fleets (``n_agents`` x ``fleets`` for ``duration`` s) when
+    their estimate exceeds the memory available (the policy's own share is checked once it
+    is loaded)."""
+    dt = finite(cfg.env.dt, "env.dt", above=0, unit="s")
+    steps = round(cfg.duration / dt) if cfg.get("duration") is not None else 1
+    check_memory(flight_bytes(cfg.n_agents, cfg.get("fleets", 1), steps), flight_what(cfg),
+                 fix=FLIGHT_FIX)
+
+
+def flight_what(cfg) -> str:
+    """The flight a recipe asks for, as a memory refusal names it."""
+    return (f"flying {cfg.get('fleets', 1)} fleet(s) of {cfg.n_agents} robots"
+            + (f" for {cfg.duration:g} s" if cfg.get("duration") is not None else ""))
+
+
+#: What a memory refusal of a flight asks for.
+FLIGHT_FIX = "give fewer n_agents, fleets or a shorter duration"
+
+
 def _gib(n: int) -> str:
     return f"{n / 2 ** 30:.3g} GiB" if n >= 2 ** 27 else f"{n / 2 ** 20:.3g} MiB"
 

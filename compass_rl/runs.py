@@ -6,8 +6,10 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from compass_rl.errors import ConfigError
+from compass_rl.checkpoint import flat_config
+from compass_rl.errors import ConfigError, one_line
 from compass_rl.fold import FOLD_TARGETS
+from compass_rl.inputs import check_memory, finite, flight_bytes, seed
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
 from compass_rl.training import PROMPT_DRAW, check_schedule
@@ -36,12 +38,37 @@ def check_counts(cfg: DictConfig) -> None:
         raise ConfigError(f"env.team_sizes={sizes} must list fleet sizes of at least 1 robot")
 
 
+#: What a training robot holds beside its flight, with an LM: z, f, pi and their gradients
+#: through a slice (an upper bound for LMs up to 2048 wide).
+TRAIN_BYTES_PER_ROBOT = 64 * 2 ** 10
+
+
+def check_training_memory(cfg: DictConfig) -> None:
+    """Refuse team sizes, fleets or an evaluation N whose flights would not fit in memory.
+
+    Raises:
+        ConfigError: the estimate and the memory available, in one line.
+    """
+    steps = round(finite(cfg.env.episode_seconds, "env.episode_seconds", above=0, unit="s")
+                  / cfg.env.dt)
+    per_robot = TRAIN_BYTES_PER_ROBOT if cfg.stage != "oracle" else 0
+    need = sum(flight_bytes(n, cfg.env.fleets, steps, per_robot=per_robot)
+               for n in cfg.env.team_sizes)
+    need += flight_bytes(cfg.eval.n_agents, 1, round(cfg.eval.final_duration / cfg.env.dt),
+                         per_robot=per_robot)
+    check_memory(need, f"training fleets of {list(cfg.env.team_sizes)} robots x "
+                       f"{cfg.env.fleets} and evaluation flights of {cfg.eval.n_agents}",
+                 fix="give smaller env.team_sizes, env.fleets or eval.n_agents")
+
+
 def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
     """Refuse a run config no training could start from (counts, stage, workers, a frozen
     backbone with nothing to take it from)."""
     check_counts(cfg)
     if cfg.stage not in stages:
         raise ConfigError(f"stage={cfg.stage!r} is unknown: choose one of {stages}")
+    seed(cfg.seed)
+    check_training_memory(cfg)
     if cfg.collector.workers < 0:
         raise ConfigError(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
                           "in this process) or the number of collector processes")
@@ -123,6 +150,7 @@ def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:
             raise ConfigError(f"{out_dir} already holds a run: pass resume=true to continue it "
                               "or choose another out_dir (nothing was overwritten)")
         return None
+    check_scalar_logs(out_dir)
     resumed = checkpoints.resume(fingerprint=fingerprint, team_sizes=cfg.env.team_sizes)
     check_resumed_epochs(done=resumed["epoch"], epochs=cfg.train.epochs)
     changed = resume_changes(resumed["config"], OmegaConf.to_container(cfg, resolve=True))
@@ -133,14 +161,20 @@ def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:
     return resumed
 
 
-def flat_config(tree, prefix: str = "") -> dict:
-    """A nested config as ``{"train.lr": 0.001, ...}`` (lists stay values)."""
-    if isinstance(tree, dict):
-        out = {}
-        for k, v in tree.items():
-            out |= flat_config(v, f"{prefix}{k}.")
-        return out
-    return {prefix[:-1]: tree}
+def check_scalar_logs(out_dir: Path) -> None:
+    """Refuse to resume a run whose CSV scalar logs (``logs/scalars/*/*.csv``, appended to
+    by the resumed run and read for its curves) are not text.
+
+    Raises:
+        ConfigError: the file, before any training.
+    """
+    for path in sorted((out_dir / "logs" / "scalars").glob("*/*.csv")):
+        try:
+            path.read_text()
+        except (UnicodeDecodeError, OSError) as err:
+            raise ConfigError(f"{path} is not a readable log ({one_line(err)[:80]}): delete or "
+                              "repair it and resume again (the checkpoints hold the run; only "
+                              "that curve's history is lost)") from None
 
 
 def resume_changes(saved: dict, now: dict) -> list[str]:

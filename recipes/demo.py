@@ -7,8 +7,16 @@
 One flight per training class, a concept (zero-shot), a stop switch mid-flight and one
 fleet of 1024 robots (demo.yaml). Each flight writes ``<out_dir>/<name>/metrics.json`` and
 ``headline.png``; ``gif`` names the flight drawn as ``flight.gif``; ``report.md`` holds the
-table printed at the end, with the release's own test-flight figures under it.
+table logged at the end (stderr), with the release's own test-flight figures under it;
+stdout is one JSON line: the report's path and every flight's row.
 """
+
+if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
+    from compass_rl.cli import preflight
+
+    from compass_rl.inputs import check_flight_settings
+
+    preflight(__file__, "config/flight", "demo", checks=(check_flight_settings,))
 
 import json
 import time
@@ -17,11 +25,13 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from compass_rl.cli import emit_result
 from compass_rl.config import EnvConfig, dataclass_from_mapping
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.flight import fly_and_score, summarise
-from compass_rl.io import write_json_atomic, write_text_atomic
+from compass_rl.inputs import check_flight_settings
+from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.log import get_logger
 from compass_rl.metrics import Trajectory
 from compass_rl.plots import flight_animation, headline_figure, save_figure
@@ -43,6 +53,7 @@ def main(cfg: DictConfig) -> None:
     keep_freed_memory()
     OmegaConf.resolve(cfg)
     t_start = time.time()
+    check_flight_settings(cfg)
     out_dir = Path(cfg.out_dir)
     if (out_dir / "report.md").exists() and not cfg.overwrite:
         raise SystemExit(f"out_dir={str(out_dir)!r} holds a demo report: give another out_dir, "
@@ -64,16 +75,16 @@ def main(cfg: DictConfig) -> None:
     checkpoint = resolve_checkpoint(cfg.checkpoint)
     commands = [c for s in schedules.values() for c in s.commands]
     policy = load_trained_policy(checkpoint, commands=commands, progress=bool(cfg.progress))
-    rows = []
-    for i, (name, spec) in enumerate(flights.items()):
-        rows.append(fly_one(cfg, name, spec, schedules[name], policy, seed=cfg.seed + i,
-                            out_dir=out_dir / name))
-    report = report_table(rows, checkpoint=checkpoint, wall_s=time.time() - t_start,
-                          release=release_folder(cfg.checkpoint))
-    write_text_atomic(out_dir / "report.md", report)
-    write_json_atomic(out_dir / "metrics.json", {"flights": rows,
-                                                 "wall_s": time.time() - t_start})
-    print(report)
+    with staged_folder(out_dir, replaces=("report.md", "metrics.json", *flights)) as stage:
+        rows = [fly_one(cfg, name, spec, schedules[name], policy, seed=cfg.seed + i,
+                        out_dir=stage / name) for i, (name, spec) in enumerate(flights.items())]
+        report = report_table(rows, checkpoint=checkpoint, wall_s=time.time() - t_start,
+                              release=release_folder(cfg.checkpoint))
+        write_text_atomic(stage / "report.md", report)
+        write_json_atomic(stage / "metrics.json", {"flights": rows,
+                                                   "wall_s": time.time() - t_start})
+    log.info(report)
+    emit_result({"report": str(out_dir / "report.md"), "flights": rows})
 
 
 def fly_one(cfg: DictConfig, name: str, spec: dict, schedule, policy, *, seed: int,

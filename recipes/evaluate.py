@@ -8,10 +8,16 @@ Every policy flies from the same seeded initial conditions. Each experiment writ
 with the paper's published numbers beside ours. The last line of output is one JSON
 object: the sections written and the report's path. An experiment that produced no data
 (every centralised-LLM flight failed) is written into the report, then the run exits with
-an error naming it.
+an error naming it. Everything else goes to stderr. The experiments write into a staging
+folder whose entries replace those of ``out_dir`` once the report is written: a failed or
+killed evaluation leaves an earlier one as it was.
 """
 
-import json
+if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
+    from compass_rl.cli import preflight
+
+    preflight(__file__, "config/evaluate", "evaluate")
+
 import time
 from pathlib import Path
 
@@ -20,6 +26,8 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
+from compass_rl.cli import emit_result
+from compass_rl.inputs import seed
 from compass_rl.release import resolve_checkpoint
 from compass_rl.expert import expert_config_from
 from compass_rl.errors import one_line_errors
@@ -27,7 +35,7 @@ from compass_rl.log import get_logger
 from compass_rl.evaluation import EvalContext, no_data_message
 from compass_rl.experiments import EXPERIMENTS
 from compass_rl.config import dataclass_from_mapping
-from compass_rl.io import write_text_atomic
+from compass_rl.io import staged_folder, write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig
 from compass_rl.precision import keep_freed_memory
 
@@ -41,6 +49,7 @@ def main(cfg: DictConfig) -> None:
     keep_freed_memory()
     # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
     OmegaConf.resolve(cfg)
+    seed(cfg.seed)
     names = list(EXPERIMENTS) if cfg.experiment == "all" else [str(cfg.experiment)]
     unknown = [n for n in names if n not in EXPERIMENTS]
     if unknown:
@@ -78,8 +87,22 @@ def main(cfg: DictConfig) -> None:
                           OmegaConf.to_container(cfg.expert)),
                       settings={}, seed=int(cfg.seed), hardware=str(cfg.hardware),
                       progress=bool(cfg.progress))
+    with staged_folder(out_dir, replaces=("report.md", *names)) as stage:
+        ctx.out_dir = stage
+        sections, timings = run_experiments(ctx, cfg, names)
+        write_report(cfg, stage, sections, timings,
+                     engine=next(iter(engines.values()), None))
+    report = out_dir / "report.md"
+    log.info(f"wrote {report}")
+    missing = no_data_message(sections)
+    if missing:
+        raise SystemExit(f"{missing}: see {report}")
+    emit_result({"sections": [s.name for s in sections], "report": str(report),
+                 "wall_s": timings})
 
-    # experiments
+
+def run_experiments(ctx: EvalContext, cfg: DictConfig, names: list[str]) -> tuple[list, dict]:
+    """Every experiment of ``names`` in ``ctx``: its report section and its wall time."""
     sections, timings = [], {}
     for name in names:
         t0 = time.time()
@@ -87,25 +110,23 @@ def main(cfg: DictConfig) -> None:
         ctx.settings = OmegaConf.to_container(cfg.scale[name])
         sections.append(EXPERIMENTS[name](ctx))
         timings[name] = time.time() - t0
+    return sections, timings
 
-    # report
-    engine = next(iter(engines.values()), None)
+
+def write_report(cfg: DictConfig, folder: Path, sections: list, timings: dict, *,
+                 engine: str | None) -> None:
+    """``report.md`` (every section, the paper's numbers beside ours) and one
+    ``<name>/<name>.md`` per section, into ``folder``."""
     header = (f"# COMPASS evaluation report\n\nCheckpoint `{cfg.checkpoint}` (engine "
-              f"`{engine}`); scale `{HydraConfig.get().runtime.choices['scale']}`; seed {cfg.seed}; hardware: "
-              f"{cfg.hardware}. Each section gives its N and trials; the paper's numbers are "
-              "quoted beside ours, and where ours are worse, they are worse.\n")
+              f"`{engine}`); scale `{HydraConfig.get().runtime.choices['scale']}`; seed "
+              f"{cfg.seed}; hardware: {cfg.hardware}. Each section gives its N and trials; the "
+              "paper's numbers are quoted beside ours, and where ours are worse, they are "
+              "worse.\n")
     body = "\n".join(f"## {s.title}\n\n{s.body}\n\n_Wall time: {timings[s.name]:.0f} s._\n"
                      for s in sections)
-    report = out_dir / "report.md"
-    write_text_atomic(report, header + "\n" + body)
+    write_text_atomic(folder / "report.md", header + "\n" + body)
     for s in sections:
-        write_text_atomic(out_dir / s.name / f"{s.name}.md", f"## {s.title}\n\n{s.body}")
-    log.info(f"wrote {report}")
-    missing = no_data_message(sections)
-    if missing:
-        raise SystemExit(f"{missing}: see {report}")
-    print(json.dumps({"sections": [s.name for s in sections], "report": str(report),
-                      "wall_s": timings}))
+        write_text_atomic(folder / s.name / f"{s.name}.md", f"## {s.title}\n\n{s.body}")
 
 
 if __name__ == "__main__":

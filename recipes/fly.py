@@ -16,7 +16,9 @@ leaves an earlier one as it was, and a refused one creates no folder.
 if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
     from compass_rl.cli import preflight
 
-    preflight(__file__, "config/flight", "fly")
+    from compass_rl.inputs import check_flight_memory, check_flight_settings
+
+    preflight(__file__, "config/flight", "fly", checks=(check_flight_settings, check_flight_memory))
 
 from pathlib import Path
 
@@ -30,10 +32,10 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.log import get_logger
-from compass_rl.flight import (FLIGHT_FILES, FlightSetup, check_flight_settings, earlier_flight,
-                               fly, make_flight_policy, policy_bytes_per_robot, read_command,
-                               score_rollout, summarise)
-from compass_rl.inputs import check_memory, flight_bytes
+from compass_rl.flight import (FLIGHT_FILES, FlightSetup, earlier_flight, fly, make_flight_policy,
+                               policy_bytes_per_robot, read_command, score_rollout, summarise)
+from compass_rl.inputs import (FLIGHT_FIX, check_flight_memory, check_flight_settings,
+                               check_memory, flight_bytes, flight_what)
 from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
 from compass_rl.metrics import Trajectory
@@ -65,10 +67,7 @@ def main(cfg: DictConfig) -> None:
     env_config = dataclass_from_mapping(EnvConfig, {
         **OmegaConf.to_container(cfg.env), "n_agents": cfg.n_agents, "batch_size": cfg.fleets,
         "seed": cfg.seed})
-    steps = round(cfg.duration / env_config.dt)
-    what = f"flying {cfg.fleets} fleet(s) of {cfg.n_agents} robots for {cfg.duration:g} s"
-    fix = "give fewer n_agents, fleets or a shorter duration"
-    check_memory(flight_bytes(cfg.n_agents, cfg.fleets, steps), what, fix=fix)
+    check_flight_memory(cfg)
     expert_config = expert_config_from(OmegaConf.to_container(cfg.expert))
     schedule = make_schedule(command=read_command(cfg.command, cfg.command_file),
                              heading=cfg.heading, speed=cfg.speed, switch_to=cfg.switch_to,
@@ -85,8 +84,9 @@ def main(cfg: DictConfig) -> None:
                                      commands=list(schedule.commands),
                                      progress=bool(cfg.progress), engine_dtype=cfg.engine_dtype,
                                      compute_dtype=cfg.compute_dtype)
-        check_memory(flight_bytes(cfg.n_agents, cfg.fleets, steps,
-                                  per_robot=policy_bytes_per_robot(policy)), what, fix=fix)
+        check_memory(flight_bytes(cfg.n_agents, cfg.fleets, round(cfg.duration / env_config.dt),
+                                  per_robot=policy_bytes_per_robot(policy)), flight_what(cfg),
+                     fix=FLIGHT_FIX)
     else:
         llm_config = (dataclass_from_mapping(LLMControllerConfig, OmegaConf.to_container(cfg.llm))
                       if cfg.policy == "centralized_llm" else None)

@@ -4,14 +4,19 @@
     python -m compass_rl.traces list outputs/traces/smollm2
 
 The last line of output is one JSON object with the counts (prompts, reused, sampled,
-corrupt) and the store's folder.
+corrupt) and the store's folder, the only line on stdout.
 """
 
-import json
+if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
+    from compass_rl.cli import preflight
+
+    preflight(__file__, "config", "generate_traces")
+
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from compass_rl.cli import emit_result
 from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.errors import one_line_errors
 from compass_rl.config import dataclass_from_mapping
@@ -39,7 +44,7 @@ def main(cfg: DictConfig) -> None:
                             seed=int(cfg.seed), rose=int(cfg.rose),
                             batch_size=int(cfg.batch_size), mix_prompts=bool(cfg.mix_prompts),
                             progress=bool(cfg.progress))
-    print(json.dumps({**stats, "traces_dir": str(store.root), "engine": engine_config.name}))
+    emit_result({**stats, "traces_dir": str(store.root), "engine": engine_config.name})
 
 
 if __name__ == "__main__":

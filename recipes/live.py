@@ -8,22 +8,32 @@ the control rate, a command box, readouts and controls (docs/live.md).
 It prints the page's address, with the run's token, to stderr
 (``live: http://127.0.0.1:8765/?token=...``) and serves until interrupted; with
 ``duration=<s>`` it stops after that many wall seconds and prints the flight's rates as one
-JSON object on its last line of output.
+JSON object, the only line on stdout (everything else goes to stderr).
 """
 
-import json
+if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
+    from functools import partial
+
+    from compass_rl.cli import preflight
+    from compass_rl.inputs import check_flight_settings
+
+    preflight(__file__, "config/flight", "live",
+              checks=(partial(check_flight_settings, served=True),))
+
 import signal
 import sys
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from compass_rl.cli import emit_result
 from compass_rl.config import CommandSchedule, EnvConfig, dataclass_from_mapping
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.expert import expert_config_from
 from compass_rl.flight import FlightSetup, make_flight_policy, read_command
+from compass_rl.inputs import FLIGHT_FIX, check_flight_settings, check_memory, flight_bytes
 from compass_rl.live import LiveSession
 from compass_rl.live.programs import bank_for_checkpoint
 from compass_rl.live.session import RATES
@@ -44,9 +54,9 @@ def main(cfg: DictConfig) -> None:
                                     if OmegaConf.is_list(cfg.allowed_origins)
                                     else cfg.allowed_origins)
     token = check_token(cfg.token)
-    if cfg.duration is not None and not float(cfg.duration) > 0:
-        raise SystemExit(f"duration={cfg.duration!r} is invalid: give wall seconds > 0, or "
-                         "null to serve until interrupted")
+    check_flight_settings(cfg, served=True)
+    check_memory(flight_bytes(cfg.n_agents, 1, 1), f"flying {cfg.n_agents} robots live",
+                 fix=FLIGHT_FIX)
     if not (isinstance(cfg.rate, (int, float)) and float(cfg.rate) > 0):
         raise SystemExit(f"rate={cfg.rate!r} is invalid: give a multiplier > 0 "
                          f"({RATES[0]:g} to {RATES[1]:g}; the page changes it)")
@@ -102,7 +112,7 @@ def main(cfg: DictConfig) -> None:
     finally:
         sock.close()
     if cfg.duration is not None:
-        print(json.dumps(session.summary()))
+        emit_result(session.summary())
 
 
 def _interrupt(signum, frame):

@@ -84,7 +84,7 @@ def test_bad_runs_fail_clearly_and_overwrite_nothing(tmp_path):
     assert again.returncode != 0 and "resume=true" in again.stderr
     other = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle",
                             "train.epochs=2", "resume=true", "policy=gnn"))
-    assert other.returncode != 0 and "different ['policy']" in other.stderr
+    assert other.returncode != 0 and "policy.name: 'mast' -> 'gnn'" in other.stderr
     assert ckpt.stat().st_mtime_ns == stamp
     unknown = run(recipe_args(tmp_path / "x", tmp_path / "traces", "policy=transformer"))
     assert unknown.returncode != 0 and "mast" in unknown.stderr and "gnn" in unknown.stderr
