@@ -29,6 +29,7 @@ from compass_rl.fold import fold_reader_from, fold_widths
 from compass_rl.log import get_logger
 from compass_rl.plots import read_scalars, save_figure, training_curves
 from compass_rl.modules.policy import CompassPolicy
+from compass_rl.run_log import close_logger, log_run_end
 from compass_rl.runs import flat_config, plan_resumed_schedule
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.traces import SamplingConfig, TraceStore
@@ -282,7 +283,9 @@ def shutdown_collectors(collectors: dict) -> None:
 
 
 class ScalarLog:
-    """A run's scalars: to its torchrl logger (None: none), and kept for the curves figure."""
+    """A run's scalars: to its torchrl logger (None: none), and kept for the curves figure.
+    At the end it hands the logger the run's figures and test metrics
+    (:meth:`log_final`) and ends the logger's run (:meth:`close`)."""
 
     def __init__(self, logger):
         self.logger, self.history = logger, {}
@@ -301,3 +304,14 @@ class ScalarLog:
         save_figure(training_curves(read_scalars(scalars) if scalars.is_dir() else self.history,
                                     title=title), path)
         return path
+
+    def log_final(self, *, media: dict[str, Path], metrics: dict,
+                  checkpoint: Path | None = None) -> None:
+        """Hand the logger the run's figures and GIF (``media``: ``{name: file}``), its test
+        ``metrics`` and (wandb) its final ``checkpoint`` as a model artifact
+        (:mod:`compass_rl.run_log`)."""
+        log_run_end(self.logger, media=media, metrics=metrics, checkpoint=checkpoint)
+
+    def close(self) -> None:
+        """End the logger's run (wandb: ``finish``)."""
+        close_logger(self.logger)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -89,13 +91,19 @@ def headline_figure(traj: Trajectory, *, r_c: float = 4.0, title: str = "",
 
 
 def flight_animation(traj: Trajectory, path: str | Path, *, r_c: float = 4.0, title: str = "",
-                     fps: int = 10, every: int = 2) -> Path:
-    """A GIF of the flight (matplotlib's Pillow writer, no new dependency): the fleet and its
-    communication graph, robots coloured by speed, the centre-of-mass path so far, and the
-    commanded heading as an arrow. One frame per ``every`` states, ``fps`` frames per second;
-    written atomically.
+                     fps: int = 10, every: int = 2, progress: bool = True) -> Path:
+    """A GIF of the flight: the fleet and its communication graph, robots coloured by speed,
+    the centre-of-mass path so far, and the commanded heading as an arrow. One frame per
+    ``every`` states, ``fps`` frames per second; written atomically.
+
+    The figure is laid out and drawn once; each frame redraws only what moves (graph,
+    robots, path, arrow, title) over that background, and every pixel takes its nearest
+    colour of one 256-colour palette fitted to the first and the last frame (no dithering),
+    so consecutive frames differ only where the fleet moved. ``progress``: a tqdm bar over
+    the frames (stderr).
     """
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    from PIL import Image
+    from tqdm.auto import tqdm
 
     path = Path(path)
     frames = list(range(0, traj.pos.shape[0], max(1, every)))
@@ -103,45 +111,111 @@ def flight_animation(traj: Trajectory, path: str | Path, *, r_c: float = 4.0, ti
     com = traj.pos.mean(axis=1)
     lo, hi = traj.pos.reshape(-1, 2).min(0) - 2, traj.pos.reshape(-1, 2).max(0) + 2
     fig, ax = plt.subplots(figsize=(6, 6), constrained_layout=True)
-    ax.set_xlim(lo[0], hi[0])
-    ax.set_ylim(lo[1], hi[1])
-    ax.set_aspect("equal")
-    ax.set_xlabel("x, east [m]")
-    ax.set_ylabel("y, north [m]")
-    edges = ax.add_collection(LineCollection([], colors="0.7", linewidths=0.3))
-    size = max(2.0, 40.0 / np.sqrt(traj.pos.shape[1]))
-    dots = ax.scatter(traj.pos[0, :, 0], traj.pos[0, :, 1], s=size, c=speed[0], cmap="viridis",
-                      vmin=0.0, vmax=max(float(speed.max()), 1e-6), zorder=3)
-    fig.colorbar(dots, ax=ax, shrink=0.7, label="speed [m/s]")
-    (trail,) = ax.plot([], [], color="red", linewidth=1.2, zorder=4)
-    label = ax.set_title(title)
-    arrow = [None]
+    try:
+        ax.set_xlim(lo[0], hi[0])
+        ax.set_ylim(lo[1], hi[1])
+        ax.set_aspect("equal")
+        ax.set_xlabel("x, east [m]")
+        ax.set_ylabel("y, north [m]")
+        # the graph as one line broken by NaNs: one path to draw, not one per edge
+        (edges,) = ax.plot([], [], color="0.7", linewidth=0.3, solid_capstyle="butt", zorder=1)
+        size = max(2.0, 40.0 / np.sqrt(traj.pos.shape[1]))
+        dots = ax.scatter(traj.pos[0, :, 0], traj.pos[0, :, 1], s=size, c=speed[0],
+                          cmap="viridis", vmin=0.0, vmax=max(float(speed.max()), 1e-6), zorder=3)
+        fig.colorbar(dots, ax=ax, shrink=0.7, label="speed [m/s]")
+        (trail,) = ax.plot([], [], color="red", linewidth=1.2, zorder=4)
+        label = ax.set_title(title)
+        arrow = ax.annotate("", xy=(0.0, 0.0), xytext=(0.0, 0.0), zorder=5,
+                            arrowprops={"arrowstyle": "->", "color": "tab:green"})
+        moving = (edges, dots, trail, arrow, label)  # in drawing order
 
-    def draw(k):
-        edges.set_segments(_graph_segments(traj.pos[k], r_c))
-        dots.set_offsets(traj.pos[k])
-        dots.set_array(speed[k])
-        trail.set_data(com[: k + 1, 0], com[: k + 1, 1])
-        if arrow[0] is not None:
-            arrow[0].remove()
-            arrow[0] = None
-        heading, target = traj.target_heading[k], traj.target_speed[k]
-        if np.isfinite(heading) and target > 0:
-            h = np.radians(heading)
-            arrow[0] = ax.annotate("", xy=(com[k, 0] + 6 * np.sin(h), com[k, 1] + 6 * np.cos(h)),
-                                   xytext=(com[k, 0], com[k, 1]), zorder=5,
-                                   arrowprops={"arrowstyle": "->", "color": "tab:green"})
-        label.set_text(f"{title}  t = {k * traj.dt:.1f} s  commanded "
-                       f"{_heading_text(heading)}, {target:.1f} m/s")
-        return dots, edges, trail
+        def update(k):
+            segments = _graph_segments(traj.pos[k], r_c)
+            broken = np.concatenate([segments, np.full((len(segments), 1, 2), np.nan)], axis=1)
+            edges.set_data(broken[..., 0].ravel(), broken[..., 1].ravel())
+            dots.set_offsets(traj.pos[k])
+            dots.set_array(speed[k])
+            trail.set_data(com[: k + 1, 0], com[: k + 1, 1])
+            heading, target = traj.target_heading[k], traj.target_speed[k]
+            shown = bool(np.isfinite(heading) and target > 0)
+            arrow.set_visible(shown)
+            if shown:
+                h = np.radians(heading)
+                arrow.xy = (com[k, 0] + 6 * np.sin(h), com[k, 1] + 6 * np.cos(h))
+                arrow.set_position((com[k, 0], com[k, 1]))
+            label.set_text(f"{title}  t = {k * traj.dt:.1f} s  commanded "
+                           f"{_heading_text(heading)}, {target:.1f} m/s")
 
-    anim = FuncAnimation(fig, draw, frames=frames, blit=False)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-    anim.save(tmp, writer=PillowWriter(fps=fps))
-    tmp.replace(path)
-    plt.close(fig)
+        # lay the figure out once (for the first frame's title), then keep that layout
+        update(frames[0])
+        fig.canvas.draw()
+        fig.set_layout_engine("none")
+        for artist in moving:
+            artist.set_animated(True)
+        fig.canvas.draw()
+        background = fig.canvas.copy_from_bbox(fig.bbox)
+
+        def render(k) -> np.ndarray:
+            """Frame ``k`` as ``[H, W]`` packed colours (uint32 0xBBGGRR), a new array."""
+            update(k)
+            fig.canvas.restore_region(background)
+            for artist in moving:
+                if artist.get_visible():
+                    ax.draw_artist(artist)
+            rgba = np.asarray(fig.canvas.buffer_rgba())
+            return rgba.view("<u4")[..., 0] & 0xFFFFFF
+
+        # one palette for every frame, fitted to the first and the last frame
+        sample = np.concatenate([render(frames[0]), render(frames[-1])])
+        palette = _Palette(Image.fromarray(_unpack(sample)).quantize(
+            colors=256, method=Image.Quantize.MEDIANCUT).getpalette())
+        height, width = sample.shape[0] // 2, sample.shape[1]
+
+        def gif_frames():
+            for k in tqdm(frames, desc="animating", unit="frame", disable=not progress):
+                image = Image.frombytes("P", (width, height), palette.indices(render(k)).tobytes())
+                image.putpalette(palette.rgb)
+                yield image
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        os.close(fd)
+        try:
+            images = gif_frames()  # rendered while Pillow writes them
+            next(images).save(tmp, format="GIF", save_all=True, append_images=images,
+                              duration=int(1000 / fps), loop=0, optimize=False)
+            os.replace(tmp, path)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
+    finally:
+        plt.close(fig)
     return path
+
+
+def _unpack(packed: np.ndarray) -> np.ndarray:
+    """Packed colours (uint32 0xBBGGRR) as ``[..., 3]`` uint8 RGB."""
+    return np.stack([packed & 255, (packed >> 8) & 255, (packed >> 16) & 255],
+                    axis=-1).astype(np.uint8)
+
+
+class _Palette:
+    """A fixed GIF palette and the exact nearest-colour index of every colour met (a lookup
+    table over all 2**24 colours, filled as frames bring new ones)."""
+
+    def __init__(self, rgb: list[int]):
+        self.rgb = list(rgb)
+        self._tree = cKDTree(np.asarray(self.rgb, dtype=float).reshape(-1, 3))
+        self._index = np.zeros(1 << 24, dtype=np.uint8)
+        self._known = np.zeros(1 << 24, dtype=bool)
+
+    def indices(self, packed: np.ndarray) -> np.ndarray:
+        """The palette index of every packed colour (uint32 0xBBGGRR), uint8 of its shape."""
+        new = packed[~self._known[packed]]
+        if new.size:
+            new = np.unique(new)
+            self._index[new] = self._tree.query(_unpack(new).astype(float))[1]
+            self._known[new] = True
+        return self._index[packed]
 
 
 def _heading_text(heading) -> str:

@@ -44,6 +44,7 @@ from compass_rl.log import get_logger
 from compass_rl.modules.policy import STAGES
 from compass_rl.precision import dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.release import export_release
+from compass_rl.run_log import draw_test_flight
 from compass_rl.runs import check_run_config, claim_run_folder, open_run, run_fingerprint
 from compass_rl.evaluation import evaluate, held_out_flights
 from compass_rl.training import balance_classes, run_prompts
@@ -122,7 +123,16 @@ def main(cfg: DictConfig) -> None:
     if dist.is_main:
         summary = final_evaluation(cfg, policy, test_prompts, eval_config, out_dir=out_dir,
                                    t_start=t_start, progress=progress)
-        scalars.save_curves(out_dir, title=f"{out_dir.name}: {cfg.stage}, {cfg.policy.name}")
+        media = {"training_curves": scalars.save_curves(
+            out_dir, title=f"{out_dir.name}: {cfg.stage}, {cfg.policy.name}")}
+        if cfg.logger.test_flight and test_prompts:  # the first test prompt, flown again alone
+            media |= draw_test_flight(
+                policy, test_prompts[0], eval_config, duration=cfg.eval.final_duration,
+                settle_window=cfg.eval.settle_window, out_dir=out_dir, progress=progress,
+                title=f"{cfg.stage}, {cfg.policy.name}: \"{test_prompts[0].text}\", "
+                      f"N = {eval_config.n_agents}")
+        scalars.log_final(media=media, metrics=summary,
+                          checkpoint=checkpoints.last if cfg.logger.checkpoint_artifact else None)
 
     # shutdown
     for env in envs.values():
@@ -130,6 +140,7 @@ def main(cfg: DictConfig) -> None:
     report_replicas(dist, policy)  # DDP keeps the replicas equal: each rank says what it holds
     barrier(dist)
     shutdown(dist)
+    scalars.close()
     if dist.is_main:
         log.info(f"wrote {checkpoints.last} and {out_dir / 'metrics.json'}")
         print(json.dumps(summary))

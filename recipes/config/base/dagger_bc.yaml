@@ -250,10 +250,20 @@ checkpoint:
   every: 5
 
 logger:
-  # csv | wandb (offline unless WANDB_MODE says otherwise) | none
+  # where the run's scalars, final figures and test metrics go: csv (out_dir/logs: scalars/,
+  # media/ with the figures and GIF, summary.json with the test metrics) | wandb (a run under
+  # out_dir/wandb, offline unless WANDB_MODE says otherwise: the scalars, the figures and GIF
+  # under final/, the test metrics in its summary under test/) | none
   backend: csv
   # wandb project
   project: compass_rl
+  # at the end, fly the first test prompt once more on its own and draw it: test_flight.png
+  # (the headline figure) and test_flight.gif in out_dir, both handed to the logger beside
+  # training_curves.png; false: only training_curves.png
+  test_flight: true
+  # wandb: also keep the final checkpoint (checkpoints/last.pt) in the run as a model artifact
+  # (an offline run uploads it with wandb sync)
+  checkpoint_artifact: false
 
 hydra:
   run:
