@@ -8,11 +8,15 @@
 
 ``stage=curriculum`` (the default) runs the stage presets of ``curriculum`` in order, each
 into ``out_dir/<stage>`` (compass_rl.curriculum), and writes the last stage's release into
-``out_dir/release`` (compass_rl.release). The last line of output is one JSON object with
-the final test metrics.
+``out_dir/release`` (compass_rl.release). Stdout is one JSON line, the final test metrics;
+logs and progress go to stderr.
 """
 
-import json
+if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
+    from compass_rl.cli import preflight
+
+    preflight(__file__, "config", "dagger_bc")
+
 import shutil
 import sys
 import time
@@ -22,6 +26,7 @@ import hydra
 import torch
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
@@ -30,6 +35,7 @@ from compass_rl.builders import (ScalarLog, input_mlp_widths, logger_run_id, mak
                                  make_training_policy, resume_training, shutdown_collectors,
                                  warm_start)
 from compass_rl.checkpoint import RunCheckpoints, TrainingState
+from compass_rl.cli import emit_result
 from compass_rl.config import dataclass_from_mapping
 from compass_rl.curriculum import check_curriculum, run_curriculum, stage_overrides
 from compass_rl.dagger import BetaConfig, BetaSchedule
@@ -38,6 +44,7 @@ from compass_rl.engines import resolve_device
 from compass_rl.errors import one_line_errors
 from compass_rl.expert import expert_config_from
 from compass_rl.flight import make_expert
+from compass_rl.inputs import rounded
 from compass_rl.io import write_json_atomic
 from compass_rl.keys import OBSERVATION
 from compass_rl.log import get_logger
@@ -67,7 +74,9 @@ def main(cfg: DictConfig) -> None:
         get_logger("compass_rl").setLevel("WARNING")
     progress = cfg.progress and dist.is_main
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
-    out_dir = Path(HydraConfig.get().runtime.output_dir)  # out_dir, or out_dir/<job> under -m
+    hydra_cfg = HydraConfig.get()  # -m: each job in out_dir/<job number>
+    out_dir = Path(hydra_cfg.runtime.output_dir if hydra_cfg.mode == RunMode.MULTIRUN
+                   else cfg.out_dir)
     cfg.out_dir = str(out_dir)
     if cfg.init_from and not cfg.policy.encoder_hidden:
         cfg.policy.encoder_hidden = input_mlp_widths(cfg)
@@ -143,7 +152,7 @@ def main(cfg: DictConfig) -> None:
     scalars.close()
     if dist.is_main:
         log.info(f"wrote {checkpoints.last} and {out_dir / 'metrics.json'}")
-        print(json.dumps(summary))
+        emit_result(summary)
 
 
 def train_curriculum(cfg: DictConfig) -> None:
@@ -169,7 +178,7 @@ def train_curriculum(cfg: DictConfig) -> None:
                               code=script.parents[1])
     log.info(f"wrote {out_dir / 'release'} (stages: {', '.join(stages)}; "
              f"{manifest['wall_s']['total']} s)")
-    print(json.dumps(manifest["metrics"]))
+    emit_result(manifest["metrics"])
 
 
 def train_epochs(cfg: DictConfig, state: TrainingState, *, scalars: ScalarLog,
@@ -201,7 +210,7 @@ def train_epochs(cfg: DictConfig, state: TrainingState, *, scalars: ScalarLog,
             scalars({f"eval/{k}": v for k, v in val.items() if isinstance(v, (int, float))}
                     | {"eval/beta_lowered": float(lowered)}, step)
             log.info(f"epoch {epoch + 1}: loss {loss:.3f}, val heading error "
-                     f"{val['heading_error_deg']}, fragments {val['fragments']}, "
+                     f"{rounded(val['heading_error_deg'], 3)}, fragments {val['fragments']}, "
                      f"beta {beta.beta:.2f}")
         if (epoch + 1) % cfg.checkpoint.every == 0 or epoch + 1 == cfg.train.epochs:
             state.save(epoch + 1, **record)

@@ -116,7 +116,8 @@ def fly_one(cfg: DictConfig, name: str, spec: dict, schedule, policy, *, seed: i
     title = f"{policy.label}: \"{row['command']}\", N = {n_agents}"
     save_figure(headline_figure(traj, r_c=env_config.r_c, title=title), out_dir / "headline.png")
     if cfg.gif == name:
-        flight_animation(traj, out_dir / "flight.gif", r_c=env_config.r_c, title=name, every=5)
+        flight_animation(traj, out_dir / "flight.gif", r_c=env_config.r_c, title=name, every=5,
+                         progress=bool(cfg.progress))
     log.info(f"{name}: {row['command']!r}, N = {n_agents}: "
              + (f"{row['mean_speed']:.2f} m/s" if stop else f"{row['heading_error_deg']:.1f}° off")
              + f", {row['fragments']} fragment(s) ({row['flight_s']} s)")

@@ -135,7 +135,7 @@ def write_flight(cfg: DictConfig, rollout, policy, folder: Path, *, env_config: 
                 folder / "headline.png")
     if cfg.animate:
         flight_animation(traj, folder / "flight.gif", r_c=env_config.r_c,
-                         title=f"{name}: \"{command.text}\"")
+                         title=f"{name}: \"{command.text}\"", progress=bool(cfg.progress))
     return summary
 
 

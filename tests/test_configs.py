@@ -209,7 +209,7 @@ def test_a_run_drawn_another_way_does_not_resume(tmp_path):
     older = {k: v for k, v in fingerprint.items() if k != "prompt_draw"}
     path = save_checkpoint(tmp_path / "last.pt", {"fingerprint": older, "epoch": 1,
                                                   "policy": {}, "config": {}})
-    with pytest.raises(CheckpointError, match=r"different \['prompt_draw'\]"):
+    with pytest.raises(CheckpointError, match=r"different settings: prompt_draw: None -> 'rose"):
         load_checkpoint(path, fingerprint=fingerprint)
     assert load_checkpoint(path, fingerprint=older)["epoch"] == 1
 

@@ -103,7 +103,7 @@ def test_a_staging_folder_a_killed_run_left_is_removed(tmp_path):
     ("expert=nope", "expert=nope is unknown: choose expert= one of neighbour, paper"),
     ("env.r_cc=3", "unknown key env.r_cc: did you mean env.r_c?"),
 ])
-def test_a_bad_setting_is_one_line_and_the_earlier_flight_is_kept(tmp_path, override, message):
+def test_a_bad_setting_is_one_line_and_the_flight_before_is_kept(tmp_path, override, message):
     out = tmp_path / "flight"
     out.mkdir()
     (out / "metrics.json").write_text("the earlier flight")
@@ -156,7 +156,7 @@ def test_help_lists_each_key_with_its_comment_and_hides_internal_groups():
     assert "  train.epochs=" in train and "  engine=gemma3-270m" in train
 
 
-def test_a_flight_killed_while_it_writes_leaves_the_earlier_one_intact(tmp_path):
+def test_a_flight_killed_while_it_writes_leaves_the_one_before_intact(tmp_path):
     out = tmp_path / "flight"
     assert _fly(out).returncode == 0
     before = {p.name: p.read_bytes() for p in out.iterdir()}

@@ -267,9 +267,9 @@ logger:
 
 hydra:
   run:
-    # the run folder is out_dir; hydra writes no file into it (output_subdir: null, job
-    # logging to stdout only), the recipe records its config in .hydra/ once the run is accepted
-    dir: ${out_dir}
+    # hydra's run folder is the current one: the recipe creates out_dir once the run is
+    # accepted and records its config in out_dir/.hydra/ (a refused command creates none)
+    dir: .
   sweep:
     # -m: the jobs' parent folder
     dir: ${out_dir}
