@@ -18,8 +18,12 @@ import shutil
 import tempfile
 from pathlib import Path
 
+from compass_rl.dagger import command_for
+from compass_rl.flight import fly_and_score
 from compass_rl.io import write_json_atomic
 from compass_rl.log import get_logger
+from compass_rl.metrics import Trajectory
+from compass_rl.plots import flight_animation, headline_figure, save_figure
 
 log = get_logger(__name__)
 
@@ -33,11 +37,6 @@ def draw_test_flight(policy, prompt, env_config, *, duration: float, settle_wind
     conditions and draw it: ``test_flight.png`` (the headline figure) and
     ``test_flight.gif`` in ``out_dir``. Returns ``{"test_flight": png,
     "test_flight_animation": gif}``."""
-    from compass_rl.dagger import command_for
-    from compass_rl.flight import fly_and_score
-    from compass_rl.metrics import Trajectory
-    from compass_rl.plots import flight_animation, headline_figure, save_figure
-
     config = dataclasses.replace(env_config, batch_size=1)
     rollout, _ = fly_and_score(policy, env_config=config, schedule=[command_for(prompt)],
                                duration=duration, settle_window=settle_window,

@@ -158,7 +158,7 @@ def _tiny_run(tmp_path, backend: str, *extra):
     args = [a for a in recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle",
                                    "train.epochs=1", *extra)
             if a != "logger.backend=csv"] + [f"logger.backend={backend}"]
-    env = {**os.environ, "WANDB_MODE": "offline", "WANDB_SILENT": "true",
+    env = {**os.environ, "WANDB_MODE": "offline",  # wandb's own lines too go to stderr
            "WANDB_DATA_DIR": str(tmp_path / "wandb-data"),
            "WANDB_CACHE_DIR": str(tmp_path / "wandb-cache"),
            "WANDB_CONFIG_DIR": str(tmp_path / "wandb-config")}
@@ -167,7 +167,9 @@ def _tiny_run(tmp_path, backend: str, *extra):
     out = tmp_path / "run"
     for name in ("training_curves.png", "test_flight.png", "test_flight.gif"):
         assert (out / name).stat().st_size > 1000, name
-    return out, json.loads((out / "metrics.json").read_text())["summary"]
+    summary = json.loads((out / "metrics.json").read_text())["summary"]
+    assert proc.stdout.count("\n") == 1 and json.loads(proc.stdout) == summary  # stdout: the result
+    return out, summary
 
 
 @pytest.mark.slow
