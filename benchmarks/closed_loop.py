@@ -35,7 +35,7 @@ from compass_rl.flight import fly
 from compass_rl.modules import unique_programs
 from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, profiled, skipped_dtypes_note)
-from compass_rl.training import build_policy
+from compass_rl.policies import build_policy
 
 
 def timed(fn, totals: dict, name: str):

@@ -33,8 +33,8 @@ from compass_rl.checkpoint import load_checkpoint
 from compass_rl.evaluation import MISREAD_DEG, held_out_flights
 from compass_rl.fold import FOLD_TARGETS, distil_reader, programs_z
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
-from compass_rl.training import (FIT_SCHEDULES, balance_classes, load_trained_policy,
-                                 run_prompts)
+from compass_rl.training import FIT_SCHEDULES, balance_classes, run_prompts
+from compass_rl.policies import load_trained_policy
 
 
 def per_prompt(est: torch.Tensor, owner: torch.Tensor, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -40,7 +40,7 @@ import time
 import torch
 
 from compass_rl.engines import engine_config, make_engine
-from compass_rl.modules import prefix_attention
+from compass_rl import prefix_attention
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
 from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, skipped_dtypes_note)

@@ -22,7 +22,8 @@ from compass_rl.dagger import command_for
 from compass_rl.metrics import heading_error_deg
 from compass_rl.precision import EMULATED_BF16_SLOWDOWN, cpu_flags, keep_freed_memory, native_bf16
 from compass_rl.evaluation import evaluate, held_out_flights
-from compass_rl.training import load_checkpoint, load_trained_policy
+from compass_rl.checkpoint import load_checkpoint
+from compass_rl.policies import load_trained_policy
 
 
 def fly_in(path: str, dtype: str, *, limit: int | None) -> tuple[list[dict], float]:

@@ -56,8 +56,8 @@ from compass_rl.evaluation import MISREAD_DEG, seeded_pick
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.precision import cpu_flags, dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import (build_policy, calibrate_reasoner, cue_texts, draw_prompts,
-                                 load_programs, pretrain_reader, reader_fit_loss)
+from compass_rl.training import calibrate_reasoner, draw_prompts, pretrain_reader, reader_fit_loss
+from compass_rl.policies import build_policy, cue_texts, load_programs
 from language_probe import BASE_CONFIG  # the recipe's settings (a sibling script)
 
 

@@ -33,7 +33,8 @@ from compass_rl.flight import make_expert
 from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, profiled, skipped_dtypes_note)
 from compass_rl.tbptt import TBPTTTrainer
-from compass_rl.training import balance_classes, build_policy, draw_prompts, load_programs
+from compass_rl.training import balance_classes, draw_prompts
+from compass_rl.policies import build_policy, load_programs
 from compass_rl.traces import SamplingConfig, TraceStore
 
 #: stage -> (slice length in control steps, slices per update): the demo's batches.

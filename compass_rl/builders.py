@@ -10,58 +10,30 @@ from __future__ import annotations
 import functools
 import os
 from pathlib import Path
-from typing import Mapping
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from compass_rl.checkpoint import TrainingState, load_checkpoint
-from compass_rl.config import EnvConfig, dataclass_from_mapping
+from compass_rl.checkpoint import TrainingState, flat_config, load_checkpoint
+from compass_rl.config import EnvConfig
 from compass_rl.dagger import (DAggerCollector, MultiProcessDAggerCollector, fleet_commands,
                                make_buffer)
 from compass_rl.distributed import wrap_ddp
-from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
-from compass_rl.errors import CheckpointError
 from compass_rl.fold import fold_reader_from, fold_widths
 from compass_rl.log import get_logger
 from compass_rl.plots import read_scalars, save_figure, training_curves
 from compass_rl.modules.policy import CompassPolicy
 from compass_rl.run_log import close_logger, log_run_end
-from compass_rl.runs import flat_config, plan_resumed_schedule
+from compass_rl.policies import make_policy
+from compass_rl.runs import plan_resumed_schedule
 from compass_rl.tbptt import TBPTTTrainer
-from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import (build_policy, calibrate_reasoner, init_weights_from,
-                                 load_programs, pretrain_reader, reader_fit_summary,
-                                 reader_fit_warning)
+from compass_rl.training import (calibrate_reasoner, init_weights_from, pretrain_reader,
+                                 reader_fit_summary, reader_fit_warning)
 
 log = get_logger(__name__)
-
-
-def policy_kwargs(cfg: Mapping) -> dict:
-    """The :func:`~compass_rl.training.build_policy` arguments a run config names: stage,
-    backbone, context, reader, ψ, control period, wrapper and compute dtype. Training and
-    flying a checkpoint both build their policy from this one mapping.
-
-    Raises:
-        CheckpointError: the config lacks a key (a checkpoint of another version).
-    """
-    try:
-        policy, train, env = dict(cfg["policy"]), cfg["train"], cfg["env"]
-        name = policy.pop("name")
-        return dict(stage=cfg["stage"], policy_name=name, policy_settings=policy,
-                    context=cfg["context"], feedback_hidden=train["feedback_hidden"],
-                    reader_hidden=train["reader_hidden"], reader_anchors=train["reader_anchors"],
-                    feedback_rest=train["feedback_rest"], reason_every=env["reason_every"],
-                    goal_tokens=train.get("goal_tokens", 1), goal_init=train.get("goal_init", ""),
-                    deep_goal=train.get("deep_goal", False),
-                    dt=env["dt"], seed=cfg["seed"], compute_dtype=cfg["compute_dtype"],
-                    rose=cfg["traces"]["rose"], cue=cfg["traces"]["cue"])
-    except KeyError as err:
-        raise CheckpointError(f"the run config lacks {err}: it was written by another version "
-                              "of compass_rl; retrain it with this one") from None
 
 
 def input_mlp_widths(cfg: DictConfig) -> list[int]:
@@ -87,28 +59,10 @@ def make_team_envs(cfg: DictConfig, device) -> dict:
 
 def make_training_policy(cfg: DictConfig, *, obs_dim: int, prompts: list,
                          progress: bool = False) -> CompassPolicy:
-    """The run's policy; past the oracle stage with its engine and the programs (thinking
-    traces, sampled where the store lacks them) of every prompt it trains, validates or
-    tests on."""
-    engine = programs = rows = None
-    if cfg.stage != "oracle":
-        engine = make_engine(dataclass_from_mapping(EngineConfig,
-                                                    OmegaConf.to_container(cfg.engine)))
-        store = TraceStore(cfg.traces.dir, engine=engine.identity)
-        sampling = dataclass_from_mapping(SamplingConfig,
-                                          OmegaConf.to_container(cfg.traces.sampling))
-        programs, rows, stats = load_programs(
-            engine, store, prompts, k=cfg.traces.k, sampling=sampling, seed=cfg.traces.seed,
-            rose=cfg.traces.rose, cue=cfg.traces.cue,
-            mix_prompts=bool(cfg.traces.get("mix_prompts", False)), progress=progress)
-        log.info(f"traces: {stats}; {len(programs)} programs")
-    policy = build_policy(**policy_kwargs(OmegaConf.to_container(cfg)), obs_dim=obs_dim,
-                          engine=engine, programs=programs, rows=rows,
-                          prompt_texts={p.index: p.text for p in prompts},
-                          prefix_cache_gb=cfg.prefix_cache.budget_gb, progress=progress)
-    if policy.reasoner is not None:
-        log.info(policy.reasoner.cache.plan.describe())
-    return policy
+    """The run's policy (:func:`~compass_rl.policies.make_policy`); past the oracle stage with
+    its engine and the programs of every prompt it trains, validates or tests on."""
+    return make_policy(OmegaConf.to_container(cfg), obs_dim=obs_dim, prompts=prompts,
+                       prefix_cache_gb=cfg.prefix_cache.budget_gb, progress=progress)
 
 
 def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,

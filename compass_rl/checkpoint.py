@@ -27,6 +27,7 @@ from torchrl.checkpoint import GlobalRNGState
 
 from compass_rl.errors import CheckpointError, one_line
 from compass_rl.log import get_logger
+from compass_rl.distributed import barrier
 
 log = get_logger(__name__)
 
@@ -287,8 +288,6 @@ class TrainingState:
     def save(self, epoch: int, **record) -> None:
         """Checkpoint after ``epoch`` epochs; ``record`` (fingerprint, config, ...) goes into
         ``last.pt`` beside the state."""
-        from compass_rl.distributed import barrier
-
         name = f"buffer-{epoch:05d}"
         folder = self.checkpoints.buffer_folder(name)
         for n, b in self.buffers.items():

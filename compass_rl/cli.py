@@ -29,8 +29,12 @@ from compass_rl.errors import EXIT_REFUSED
 #: Hydra options that take a value (``--config-name fly`` or ``--config-name=fly``).
 _VALUED = {"--config-name", "-cn", "--config-path", "-cp", "--config-dir", "-cd", "--cfg", "-c",
            "--package", "-p", "--experimental-rerun", "--info", "-i"}
+#: The config group the typed schemas are stored under (:mod:`compass_rl.config_store`).
+SCHEMAS = "compass_schema"
 #: Config groups of hydra and of the schemas: never a user's choice, never listed.
-_INTERNAL_GROUPS = re.compile(r"^(hydra|compass_schema)(/|$)")
+_INTERNAL_GROUPS = re.compile(rf"^(hydra|{SCHEMAS})(/|$)")
+#: The config groups every recipe shares (``pkg://compass_rl.conf``).
+CONF = Path(__file__).resolve().parent / "conf"
 #: The real stdout once :func:`preflight` has handed fd 1 to stderr (None: not handed).
 _RESULT_FD: int | None = None
 
@@ -124,10 +128,8 @@ def _compose(config_dir: Path, config_name: str, overrides: list[str]):
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from compass_rl import config_store
-
-    conf = Path(config_store.__file__).parent / "conf"
-    config_store.register_stub_schemas([config_dir, conf])
+    conf = CONF
+    register_stub_schemas([config_dir, conf])
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
         cfg = compose(config_name=config_name, return_hydra_config=True,
@@ -150,7 +152,8 @@ def check_overrides(config_dir: Path, config_name: str, overrides: list[str]):
     """Refuse an override of a key the config lacks (with the closest key) or a ``+key``.
 
     Returns:
-        The config composed with ``overrides`` (None when one is a sweep or malformed).
+        The config composed with ``overrides`` (None when one is a sweep or malformed, or
+        adds config folders with ``hydra.searchpath``: those runs are checked by hydra).
 
     Raises:
         ValueError: one line naming the override and what to give instead.
@@ -164,6 +167,8 @@ def check_overrides(config_dir: Path, config_name: str, overrides: list[str]):
         parsed = OverridesParser.create().parse_overrides(overrides)
     except HydraException:
         return None  # hydra names a malformed override itself
+    if any(o.key_or_group.startswith("hydra.searchpath") for o in parsed):
+        return None  # config groups of the user's own: hydra and the recipe check them
     cfg, groups = _compose(config_dir, config_name, [])
     choices = [o.input_line for o in parsed if o.key_or_group in groups
                and o.type is OverrideType.CHANGE and not o.is_sweep_override()]
@@ -259,9 +264,7 @@ def _flat(tree, prefix: str = ""):
 def _comments(config_dir: Path, config_name: str, choices: dict) -> dict[str, str]:
     """``{dotted key: its yaml comment}`` from the primary yaml, the configs it includes and
     the chosen group options; ``@group``: the comment of the group's defaults entry."""
-    from compass_rl import config_store
-
-    roots = [config_dir, Path(config_store.__file__).parent / "conf"]
+    roots = [config_dir, CONF]
     found: dict[str, str] = {}
     files = [(config_dir / f"{config_name}.yaml", "")]
     files += [(root / f"{g}/{c}.yaml", g.replace("/", ".")) for g, c in choices.items()
@@ -309,3 +312,18 @@ def _yaml_comments(text: str) -> dict[str, str]:
                 out.setdefault(".".join(k for _, k in stack), " ".join(pending))
         pending = []
     return out
+
+
+def register_stub_schemas(roots) -> None:
+    """Store an empty schema under every name the yamls under ``roots`` ask for, so that a
+    config composes without importing the modules of the real schemas (hydra's ConfigStore;
+    :func:`compass_rl.config_store.register_configs` replaces them with the typed ones)."""
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    entry = re.compile(rf"/{SCHEMAS}/(\w+)@\w+\s*:\s*([\w.-]+)")
+    for root in roots:
+        for path in Path(root).rglob("*.yaml"):
+            for group, name in entry.findall(path.read_text()):
+                if f"{name}.yaml" not in store.repo.get(SCHEMAS, {}).get(group, {}):
+                    store.store(group=f"{SCHEMAS}/{group}", name=name, node={})

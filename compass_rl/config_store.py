@@ -20,16 +20,17 @@ the same entry in its ``hydra.searchpath``.
 from __future__ import annotations
 
 import dataclasses
-import re
 import types
 import typing
-from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
 
-#: The group the schemas are stored under.
-SCHEMAS = "compass_schema"
+from compass_rl.cli import SCHEMAS
+from compass_rl.config import ExpertConfig
+from compass_rl.engines import EngineConfig
+from compass_rl.modules.registry import BACKBONES
+
 #: The primitive types OmegaConf checks.
 _PRIMITIVES = (int, float, bool, str)
 
@@ -75,10 +76,6 @@ def schema(cls: type, *, labelled: bool = False) -> type:
 
 def register_configs() -> None:
     """Store the group schemas in hydra's ConfigStore (idempotent)."""
-    from compass_rl.config import ExpertConfig
-    from compass_rl.engines import EngineConfig
-    from compass_rl.modules.registry import BACKBONES
-
     store = ConfigStore.instance()
     store.store(group=f"{SCHEMAS}/engine", name="engine", node=schema(EngineConfig))
     store.store(group=f"{SCHEMAS}/expert", name="expert",
@@ -86,16 +83,3 @@ def register_configs() -> None:
     for name, config in BACKBONES.items():
         store.store(group=f"{SCHEMAS}/policy", name=name, node=schema(config, labelled=True))
 
-
-def register_stub_schemas(roots) -> None:
-    """Store an empty schema under every name the yamls under ``roots`` ask for, so that a
-    config composes without importing the modules of the real schemas (:mod:`compass_rl.cli`
-    checks keys this way before a recipe imports torch; :func:`register_configs` replaces
-    them)."""
-    store = ConfigStore.instance()
-    entry = re.compile(rf"/{SCHEMAS}/(\w+)@\w+\s*:\s*([\w.-]+)")
-    for root in roots:
-        for path in Path(root).rglob("*.yaml"):
-            for group, name in entry.findall(path.read_text()):
-                if f"{name}.yaml" not in store.repo.get(SCHEMAS, {}).get(group, {}):
-                    store.store(group=f"{SCHEMAS}/{group}", name=name, node={})

@@ -32,6 +32,7 @@ from compass_rl.config import Command, CommandSchedule, EnvConfig
 from compass_rl.corpus import Prompt
 from compass_rl.modules.policy import REC_FEEDBACK, REC_Z, CompassPolicy
 from compass_rl.precision import reuse_weight_casts
+from compass_rl.envs import make_env
 
 TRAJ_ID = "traj_id"
 
@@ -261,8 +262,6 @@ def make_pool_env(*, config: EnvConfig, commands: list[CommandSchedule]):
     """A training env whose fleets draw one of ``commands`` (a training prompt's schedule) at
     every reset and truncate after ``config.max_steps`` (what a collector worker runs;
     picklable through ``partial``)."""
-    from compass_rl.envs import make_env
-
     env = make_env(config=config, schedule=commands[0])
     env.set_command_pool(commands)
     return env

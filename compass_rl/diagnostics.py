@@ -19,6 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 from compass_rl import keys
 from compass_rl.envs.dynamics import local_observation
 from compass_rl.headings import heading_to_velocity
+from compass_rl.modules.policy import REC_PI
 
 
 def cruising_lattice(*, spacing: float, side: int, heading: float, speed: float, r_c: float,
@@ -120,7 +121,6 @@ def feedback_sensitivity(policy, env, *, duration: float = 10.0, eps: float = 0.
     """
     from torchrl.envs.utils import step_mdp
 
-    from compass_rl.modules.policy import REC_PI
 
     if policy.stage != "loop":
         raise ValueError(f"feedback_sensitivity probes a loop-stage policy, not {policy.stage!r}")

@@ -16,6 +16,8 @@ from dataclasses import dataclass
 import torch
 import torch.distributed as dist
 
+from compass_rl.log import get_logger
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -66,15 +68,6 @@ def barrier(info: DistInfo) -> None:
         dist.barrier()
 
 
-def all_agree(info: DistInfo, flag: bool) -> bool:
-    """True on every rank iff ``flag`` is true on every rank."""
-    if not info.distributed:
-        return flag
-    t = torch.tensor([1 if flag else 0])
-    dist.all_reduce(t, op=dist.ReduceOp.MIN)
-    return bool(t.item())
-
-
 def wrap_ddp(module: torch.nn.Module, info: DistInfo) -> torch.nn.Module:
     """``module`` in DDP when distributed (unused parameters allowed: ψ learns only in the
     loop stage), else ``module`` itself."""
@@ -95,8 +88,6 @@ def report_replicas(info: DistInfo, module: torch.nn.Module) -> None:
     """Each rank says the sum of its trainable weights (DDP keeps the replicas equal; a
     differing sum is a bug). No-op when not distributed."""
     if info.distributed:
-        from compass_rl.log import get_logger
-
         total = sum(float(p.double().sum()) for p in module.parameters() if p.requires_grad)
         get_logger(__name__).warning(f"rank {info.rank}/{info.world_size}: parameter sum "
                                      f"{total:.12e}")

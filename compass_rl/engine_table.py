@@ -35,6 +35,8 @@ from compass_rl.evaluation import (EvalContext, Section, fly_policy, markdown_ta
 from compass_rl.io import write_json_atomic
 from compass_rl.plots import plt, save_figure
 from compass_rl.precision import dtype_name
+from compass_rl.modules.reasoner import _left_pad
+from compass_rl.engines import engine_config, make_engine
 
 CARDINALS = (0.0, 90.0, 180.0, 270.0)
 #: The training recipe the per-engine runs use (a source checkout's ``recipes/``).
@@ -53,8 +55,6 @@ def layer_states(engine, prompts, *, suffix: list[int] | None = None,
                  batch: int = 16) -> torch.Tensor:
     """``[L + 1, P, d]`` hidden state of every layer at each wrapped prompt's last token
     (after the token ids ``suffix``, e.g. the recipe's cue, when given)."""
-    from compass_rl.modules.reasoner import _left_pad
-
     out = []
     for start in range(0, len(prompts), batch):
         ids = [engine.prompt_ids(p.text) + list(suffix or [])
@@ -75,8 +75,6 @@ def option_scores(engine, texts: list[str], options: list[str], *,
     """``[P, K]`` log-probability the engine gives each option as its reply to each wrapped
     command (after the token ids of ``prefix``, e.g. "Answer:"): the engine's own answer
     to the wrapper's question, summed over the option's tokens."""
-    from compass_rl.modules.reasoner import _left_pad
-
     lead = " " if prefix else ""
     after = engine.tokenizer(prefix, add_special_tokens=False)["input_ids"] if prefix else []
     replies = [engine.tokenizer(lead + o, add_special_tokens=False)["input_ids"] for o in options]
@@ -245,8 +243,6 @@ def fly_engine(ctx: EvalContext, checkpoint: Path, prompts: list) -> dict:
 
 def engines(ctx: EvalContext) -> Section:
     """COMPASS-MLP per engine at N = 1 (the paper's engine table) and the linear probe."""
-    from compass_rl.engines import engine_config, make_engine
-
     s = ctx.settings
     out = ctx.folder("engines")
     corpus = build_corpus(0)

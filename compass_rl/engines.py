@@ -35,7 +35,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from compass_rl import lm_kernels
 from compass_rl.corpus import wrap_prompt
+from compass_rl.prefix_attention import ATTENTION_NAME  # registers the attention
 from compass_rl.precision import (DTYPE_CHOICES, KERNEL_CHOICES, resolve_dtype,
                                   resolve_kernels)
 
@@ -66,7 +68,7 @@ class EngineConfig:
         device: torch device string, or ``auto`` (``cuda`` when available, else ``cpu``).
         kernels: ``auto``, ``compiled`` or ``eager``: whether large latent steps run the LM's
             RMSNorms and gated MLPs through ``torch.compile``
-            (:mod:`compass_rl.modules.lm_kernels`); ``auto`` compiles on the CPU.
+            (:mod:`compass_rl.lm_kernels`); ``auto`` compiles on the CPU.
         max_context: the longest program (tokens) the engine accepts; ``None`` uses the
             model's ``max_position_embeddings``.
         local_files_only: never contact the hub (``pretrained`` only).
@@ -157,9 +159,6 @@ class Engine:
     """
 
     def __init__(self, *, config: EngineConfig, model: nn.Module, tokenizer):
-        from compass_rl.modules import lm_kernels
-        from compass_rl.modules.prefix_attention import ATTENTION_NAME  # registers it
-
         self.config = config
         model.eval().requires_grad_(False)
         # SDPA everywhere, plus the grouped loop-token attention of the cached reasoning step

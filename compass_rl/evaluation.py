@@ -22,12 +22,14 @@ import torch
 
 from compass_rl.confidence import flight_intervals
 from compass_rl.config import Command, CommandSchedule, EnvConfig, ExpertConfig
-from compass_rl.corpus import Prompt
+from compass_rl.corpus import build_corpus, Prompt
 from compass_rl.dagger import command_for
 from compass_rl.flight import (POLICY_BUILDERS, FlightSetup, fly_and_score, make_flight_policy,
                                summarise)
 from compass_rl.io import write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig
+from compass_rl.training import draw_prompts
+from compass_rl.policies import load_trained_policy
 
 #: The paper's published numbers, cited per experiment (``report.md`` prints them beside ours).
 PAPER_REFERENCE: dict[str, list[tuple[str, str]]] = {
@@ -179,8 +181,6 @@ class EvalContext:
                 engine_dtype: str | None = None):
         """A trained policy (cached per checkpoint, commands, wrapper and engine dtype;
         ``engine_dtype`` None: the checkpoint's)."""
-        from compass_rl.training import load_trained_policy
-
         key = (path, tuple(c.text for c in commands), rose, engine_dtype)
         if key not in self._cache:
             self._cache.clear()  # one LM in memory at a time
@@ -329,9 +329,6 @@ def held_out_flights(cfg, device: str = "cpu") -> tuple[list[Prompt], EnvConfig]
     ``device``), from its config (the hydra config, or the resolved one a checkpoint
     stores): the flights its final evaluation scored, seeded by ``eval.seed`` (None: the
     run's seed), so that runs of other seeds can fly one seed's flights."""
-    from compass_rl.corpus import build_corpus
-    from compass_rl.training import draw_prompts
-
     seed = cfg["eval"].get("seed")
     seed = cfg["seed"] if seed is None else seed
     prompts = draw_prompts(build_corpus(cfg["data"]["corpus_seed"]),

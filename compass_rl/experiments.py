@@ -24,6 +24,9 @@ from compass_rl.metrics import Trajectory, nn_cv_series
 from compass_rl.plots import plt, save_figure
 from compass_rl.precision import dtype_name
 from compass_rl.training import balanced_pick
+from compass_rl.checkpoint import load_checkpoint, RUN_KEYS
+from compass_rl.diagnostics import command_spread, feedback_sensitivity
+from compass_rl.envs import make_env
 
 DIRECTION_COLOURS = {0.0: "tab:blue", 90.0: "tab:orange", 180.0: "tab:green", 270.0: "tab:red"}
 
@@ -136,8 +139,6 @@ def generalization(ctx: EvalContext) -> Section:
 
 
 def _trained_classes(ctx: EvalContext) -> list[str]:
-    from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
-
     return list(load_checkpoint(ctx.require_checkpoint(), expect=RUN_KEYS)["config"]["data"]["classes"])
 
 
@@ -359,9 +360,6 @@ def centralized_llm(ctx: EvalContext) -> Section:
 def feedback(ctx: EvalContext) -> Section:
     """What the loop moves: per test prompt of each moving class, how far f = rest + ψ(π)
     moves z from z(rest), how far z moves per unit change of π, and the action change."""
-    from compass_rl.diagnostics import command_spread, feedback_sensitivity
-    from compass_rl.envs import make_env
-
     s = ctx.settings
     out = ctx.folder("feedback")
     corpus = build_corpus(0)

@@ -13,6 +13,8 @@ from compass_rl.evaluation import (Comparison, EvalContext, Section, available_b
 from compass_rl.llm_controller import LLMUnavailable
 from compass_rl.metrics import Trajectory
 from compass_rl.plots import plt, save_figure
+from compass_rl.faults import FaultConfig, FaultyChannel
+from compass_rl.modules import MASTPolicy
 
 
 # ----------------------------------------------------------------------------- scalability
@@ -112,13 +114,10 @@ def _scalability_figure(flown: list[str], med, last: dict, *, sizes, dt: float):
 def delays(ctx: EvalContext) -> Section:
     """Robustness to communication faults (beyond the paper): every message from another
     robot delayed by k control steps, or lost with probability p (:mod:`compass_rl.faults`)."""
-    from compass_rl.faults import FaultConfig, FaultyChannel
-
     s = ctx.settings
     out = ctx.folder("delays")
     schedule = make_schedule(command="go east")
     policy = ctx.trained(ctx.require_checkpoint(), list(schedule.commands))
-    from compass_rl.modules import MASTPolicy
 
     if not isinstance(policy.backbone, MASTPolicy):
         return Section("delays", "Communication faults",

@@ -20,6 +20,7 @@ from compass_rl.expert import CentralizedExpert
 from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
 from compass_rl.metrics import Trajectory, flock_metrics
 from compass_rl.precision import reuse_weight_casts
+from compass_rl.envs import make_env
 
 
 def make_expert(*, config: ExpertConfig, env_config: EnvConfig, relabel: bool = False
@@ -128,8 +129,6 @@ def fly_and_score(policy, *, env_config: EnvConfig, schedule, duration: float,
     Returns:
         ``(rollout, per-fleet metrics)``.
     """
-    from compass_rl.envs import make_env
-
     env = make_env(config=env_config, schedule=schedule)
     env.set_seed(env_config.seed)
     try:

@@ -19,8 +19,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from compass_rl.checkpoint import load_checkpoint
 from compass_rl.modules.policy import ORACLE_DIM, CommandReader
-from compass_rl.training import fit_schedule
+from compass_rl.training import balance_classes, fit_schedule
 
 
 #: the stop gate (``train.fold_gate``): GELU(a y) / a is ReLU(y) to within 0.17 / a at gain a;
@@ -233,9 +234,6 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
     Returns:
         The distillation loss per step.
     """
-    from compass_rl.checkpoint import load_checkpoint
-    from compass_rl.training import balance_classes
-
     source = load_checkpoint(path, expect=("policy", "fingerprint"))
     state, context = source["policy"], source.get("fingerprint", {}).get("context")
     if policy.context_mode != "latent" or context != "command" or "reader.net.2.weight" not in state:

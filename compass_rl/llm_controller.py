@@ -37,6 +37,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from compass_rl import keys
 from compass_rl.config import CommandSchedule
+from compass_rl.plots import plt
 
 #: The paper's three prompt variants.
 PROMPTS = ("baseline", "no_uniform", "image")
@@ -248,8 +249,6 @@ def state_text(pos: np.ndarray, vel: np.ndarray, *, decimals: int) -> str:
 
 def fleet_png(pos: np.ndarray, vel: np.ndarray) -> bytes:
     """A top-down picture of the fleet (robots and velocity arrows) as PNG bytes."""
-    from compass_rl.plots import plt
-
     fig, ax = plt.subplots(figsize=(4, 4), dpi=80)
     ax.quiver(pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1], angles="xy", width=0.004)
     ax.scatter(pos[:, 0], pos[:, 1], s=6, c="k")

@@ -31,6 +31,8 @@ from compass_rl.checkpoint import RUN_KEYS, load_checkpoint, save_checkpoint
 from compass_rl.errors import CheckpointError
 from compass_rl.io import write_json_atomic
 from compass_rl.precision import cpu_bf16_units
+from compass_rl.config import dataclass_from_mapping
+from compass_rl.engines import EngineConfig, gguf_path
 
 FORMAT = "compass_rl.release/1"
 WEIGHTS, MANIFEST, METRICS = "policy.pt", "manifest.json", "metrics.json"
@@ -50,8 +52,6 @@ def engine_file(engine_cfg: dict) -> Path | None:
     """The weights file an embedded GGUF engine loads (None for other kinds)."""
     if engine_cfg.get("kind") != "gguf":
         return None
-    from compass_rl.config import dataclass_from_mapping
-    from compass_rl.engines import EngineConfig, gguf_path
 
     return gguf_path(dataclass_from_mapping(EngineConfig, engine_cfg))
 

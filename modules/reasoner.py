@@ -6,7 +6,7 @@ shared by every robot that reads it). At every reasoning step only the loop toke
 input embeddings: f and g (the paper), or f, ``goal_tokens - 1`` further learned tokens and g
 (a variant with more learned positions between the program and the state that is read);
 their attention reads the stored tensors, which are never modified
-(:mod:`compass_rl.modules.prefix_attention`). Because of causal masking no language token
+(:mod:`compass_rl.prefix_attention`). Because of causal masking no language token
 attends to a loop token, so the cached step equals a full forward of the whole program.
 With f held at rest, f's keys and values depend on the program alone; they are kept beside
 it and only the goal tokens run (:meth:`LMReasoner.step_at_rest`).
@@ -24,8 +24,9 @@ from transformers import DynamicCache
 
 from compass_rl.engines import Engine
 from compass_rl.keys import FEEDBACK, PROGRAM_INDEX, Z
-from compass_rl.modules import goal_depth, lm_kernels
-from compass_rl.modules.prefix_attention import PrefixGroups
+from compass_rl import lm_kernels
+from compass_rl.modules import goal_depth
+from compass_rl.prefix_attention import PrefixGroups
 from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
 
 #: f and g: the paper's loop tokens (``goal_tokens=1``).
@@ -206,7 +207,7 @@ class LMReasoner(TensorDictModuleBase):
 
         Only the loop tokens run through the first ℓ layers; their queries meet the stored
         keys and values of each robot's program in grouped attention
-        (:class:`~compass_rl.modules.prefix_attention.PrefixGroups`): robots that read one
+        (:class:`~compass_rl.prefix_attention.PrefixGroups`): robots that read one
         program share its stored row, which is never copied per robot.
 
         Args:

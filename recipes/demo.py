@@ -37,7 +37,7 @@ from compass_rl.metrics import Trajectory
 from compass_rl.plots import flight_animation, headline_figure, save_figure
 from compass_rl.precision import keep_freed_memory
 from compass_rl.release import MANIFEST, release_folder, resolve_checkpoint
-from compass_rl.training import load_trained_policy
+from compass_rl.policies import load_trained_policy
 
 log = get_logger("compass_rl.demo")
 #: A flight is read right when its heading is within this many degrees (moving) or its

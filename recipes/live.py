@@ -39,7 +39,9 @@ from compass_rl.live.programs import bank_for_checkpoint
 from compass_rl.live.session import RATES
 from compass_rl.live.server import (bind, check_host, check_origins, check_port, check_token,
                                      guard_for, serve)
+from compass_rl.policies import load_trained_policy
 from compass_rl.precision import keep_freed_memory
+from compass_rl.release import resolve_checkpoint
 
 
 @hydra.main(version_base="1.3", config_path="config/flight", config_name="live")
@@ -74,9 +76,6 @@ def main(cfg: DictConfig) -> None:
         # policy and env
         programs = None
         if cfg.policy == "compass":
-            from compass_rl.release import resolve_checkpoint
-            from compass_rl.training import load_trained_policy
-
             checkpoint = resolve_checkpoint(cfg.checkpoint)
             policy = load_trained_policy(checkpoint, commands=[command],
                                          progress=bool(cfg.progress),

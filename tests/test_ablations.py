@@ -16,7 +16,8 @@ from compass_rl.corpus import build_corpus
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules import LanguageOnlyConfig, NeighbourText, backbone_config, make_backbone
 from compass_rl.tbptt import SliceLoss
-from compass_rl.training import build_policy, draw_prompts
+from compass_rl.training import draw_prompts
+from compass_rl.policies import build_policy
 
 
 @pytest.fixture(scope="module")

@@ -250,7 +250,7 @@ def test_a_checkpoints_config_rebuilds_its_goal_tokens():
     paper's single g for a config written before the key existed."""
     from omegaconf import OmegaConf
 
-    from compass_rl.builders import policy_kwargs
+    from compass_rl.policies import policy_kwargs
 
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
         cfg = compose(config_name="dagger_bc", overrides=["train.goal_tokens=3"])

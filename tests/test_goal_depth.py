@@ -11,7 +11,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from compass_rl.builders import policy_kwargs
+from compass_rl.policies import policy_kwargs
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.runs import run_fingerprint

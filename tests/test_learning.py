@@ -25,7 +25,8 @@ from compass_rl.flight import make_expert
 from compass_rl.headings import heading_error, velocity_to_heading
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.evaluation import evaluate
-from compass_rl.training import build_policy, calibrate_reasoner
+from compass_rl.training import calibrate_reasoner
+from compass_rl.policies import build_policy
 
 #: The BC loss of the last 10 of UPDATES updates is at most this fraction of the first 5's
 #: (the floor is the expert's answer to the random initial velocities: ~0.55 after 150).

@@ -19,7 +19,7 @@ from compass_rl.faults import FaultyChannel
 from compass_rl.flight import make_expert
 from compass_rl.live import LiveSession, ProgramBank, TraceSettings, build_frame
 from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import build_policy, load_programs
+from compass_rl.policies import build_policy, load_programs
 
 def expert_session(n=16, command="go east"):
     config = EnvConfig(n_agents=n, batch_size=1)

@@ -11,7 +11,7 @@ from compass_rl.engines import EngineConfig, engine_config, make_engine
 from compass_rl.modules import backbone_config, make_backbone
 from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.precision import DTYPE_CHOICES, native_bf16, resolve_dtype
-from compass_rl.training import build_policy
+from compass_rl.policies import build_policy
 
 
 def test_auto_is_bf16_exactly_where_the_hardware_has_it(monkeypatch):

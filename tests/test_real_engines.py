@@ -135,7 +135,7 @@ def test_compiled_bf16_step_is_as_close_to_float32_as_the_eager_one(name):
     both in bf16, each against the eager float32 step. Measured at 1024 robots: cosine to
     float32 median 0.99979 (compiled) / 0.99976 (eager) on SmolLM2, 0.99981 / 0.99981 on
     Gemma 3 270M."""
-    from compass_rl.modules import lm_kernels
+    from compass_rl import lm_kernels
 
     states = {}
     for dtype, kernels in (("float32", "eager"), ("bfloat16", "eager"),

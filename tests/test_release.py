@@ -17,7 +17,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import fly_and_score
 from compass_rl.release import MANIFEST, METRICS, RELEASES, WEIGHTS, sha256, verify_release
 from compass_rl.runs import resume_changes
-from compass_rl.training import load_trained_policy
+from compass_rl.policies import load_trained_policy
 from recipe_runs import ROOT
 
 RELEASE = RELEASES / "compass"

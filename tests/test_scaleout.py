@@ -17,7 +17,8 @@ from compass_rl.dagger import MultiProcessDAggerCollector, command_for, make_buf
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.flight import make_expert
-from compass_rl.training import build_policy, draw_prompts
+from compass_rl.training import draw_prompts
+from compass_rl.policies import build_policy
 
 
 @pytest.fixture(scope="module")

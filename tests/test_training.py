@@ -23,10 +23,10 @@ from compass_rl.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import save_checkpoint
 from compass_rl.errors import ConfigError
 from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import (balance_classes, build_policy, calibrate_reasoner, cue_texts,
-                                 draw_prompts, init_weights_from, load_programs,
-                                 FIT_WINDOW, FIT_SCHEDULES, pretrain_reader,
+from compass_rl.training import (balance_classes, calibrate_reasoner, draw_prompts,
+                                 init_weights_from, FIT_WINDOW, FIT_SCHEDULES, pretrain_reader,
                                  reader_fit_loss, reader_fit_warning)
+from compass_rl.policies import build_policy, cue_texts, load_programs
 
 from recipe_runs import ROOT, SMALL, small_settings
 

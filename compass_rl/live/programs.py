@@ -5,7 +5,7 @@ prompt ‖ thinking trace ‖ cue) from its :class:`~compass_rl.modules.policy.P
 point into the reasoner's :class:`~compass_rl.modules.prefix_cache.ProgramCache`.
 :class:`ProgramBank` adds the programs of a command the policy was not loaded with: it
 reads or samples the command's traces from the run's trace store
-(:func:`compass_rl.training.load_programs`, as ``load_trained_policy`` does), encodes only
+(:func:`compass_rl.policies.load_programs`, as ``load_trained_policy`` does), encodes only
 the new programs (the stored keys and values of the others are copied over), and gives back
 a new cache and table, which :meth:`ProgramBank.install` swaps in between two control steps.
 Free text that is not in the corpus gets an index of its own past the corpus's last one, so
@@ -17,10 +17,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from compass_rl.config import Command
-from compass_rl.corpus import Corpus, Prompt
+from compass_rl.corpus import build_corpus, Corpus, Prompt
 from compass_rl.modules.prefix_cache import ProgramCache
 from compass_rl.modules.policy import ProgramTable
 from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.checkpoint import load_checkpoint, RUN_KEYS
+from compass_rl.policies import load_programs
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -115,8 +117,6 @@ class ProgramBank:
     def prepare(self, command: Command, *, progress: bool = False) -> Prepared:
         """Read or sample the traces of ``command`` and encode its new programs (seconds on a
         CPU; the policy keeps flying meanwhile: nothing it reads is changed here)."""
-        from compass_rl.training import load_programs
-
         index = self.index_of(command)
         rows = self.policy.programs.rows()
         cache = self.policy.reasoner.cache
@@ -158,9 +158,6 @@ def bank_for_checkpoint(policy, path, command: Command) -> ProgramBank | None:
         ValueError: the language-only ablation (it writes its programs from the state at
             every step, for the commands it was loaded with only).
     """
-    from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
-    from compass_rl.corpus import build_corpus
-
     if policy.stage == "oracle":
         return None
     if policy.describer is not None:

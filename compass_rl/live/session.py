@@ -34,6 +34,7 @@ from compass_rl.headings import velocity_to_heading
 from compass_rl.live.messages import validate
 from compass_rl.metrics import fragments, heading_error_deg
 from compass_rl.precision import reuse_weight_casts
+from compass_rl.modules.mast import MASTPolicy
 
 #: The range of the rate multiplier (simulated seconds per wall second asked for).
 RATES = (1 / 16, 16.0)
@@ -99,8 +100,6 @@ def build_frame(pos: np.ndarray, vel: np.ndarray, *, robot_command: np.ndarray,
 def fault_support(policy, n_agents: int) -> str | None:
     """Why the MAST message faults cannot act on ``policy`` at ``n_agents`` robots (None:
     they can)."""
-    from compass_rl.modules.mast import MASTPolicy
-
     backbone = getattr(policy, "backbone", None)
     if backbone is None:
         return ("message faults act on the messages of a MAST backbone; this policy sends "
