@@ -29,6 +29,9 @@ from compass_rl.errors import EXIT_REFUSED
 #: Hydra options that take a value (``--config-name fly`` or ``--config-name=fly``).
 _VALUED = {"--config-name", "-cn", "--config-path", "-cp", "--config-dir", "-cd", "--cfg", "-c",
            "--package", "-p", "--experimental-rerun", "--info", "-i"}
+#: Hydra options whose printout is the run's output (the config, hydra's help, completion).
+_PRINTS = {"--cfg", "-c", "--info", "-i", "--hydra-help", "--shell-completion", "-sc",
+           "--version", "--resolve"}
 #: The config group the typed schemas are stored under (:mod:`compass_rl.config_store`).
 SCHEMAS = "compass_schema"
 #: Config groups of hydra and of the schemas: never a user's choice, never listed.
@@ -65,7 +68,8 @@ def preflight(script: str, config_path: str, config_name: str, *,
         except ValueError as err:
             print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
             raise SystemExit(EXIT_REFUSED) from None
-    _hand_stdout_to_stderr()
+    if not flags & _PRINTS:
+        _hand_stdout_to_stderr()
 
 
 def _run_checks(checks, cfg) -> None:
@@ -79,6 +83,16 @@ def _run_checks(checks, cfg) -> None:
             raise
         except Exception:  # noqa: BLE001 - the recipe checks again and reports it
             return
+
+
+def run_folder(out_dir: str) -> Path:
+    """A recipe's output folder: ``out_dir``, or under ``-m`` each job's own folder
+    (``hydra.sweep.dir/<job number>``)."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    hydra_cfg = HydraConfig.get()
+    return Path(hydra_cfg.runtime.output_dir if hydra_cfg.mode == RunMode.MULTIRUN else out_dir)
 
 
 def emit_result(result: dict) -> None:

@@ -26,7 +26,6 @@ import hydra
 import torch
 from hydra import compose
 from hydra.core.hydra_config import HydraConfig
-from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
@@ -35,7 +34,7 @@ from compass_rl.builders import (ScalarLog, input_mlp_widths, logger_run_id, mak
                                  make_training_policy, resume_training, shutdown_collectors,
                                  warm_start)
 from compass_rl.checkpoint import RunCheckpoints, TrainingState
-from compass_rl.cli import emit_result
+from compass_rl.cli import emit_result, run_folder
 from compass_rl.config import dataclass_from_mapping
 from compass_rl.curriculum import check_curriculum, run_curriculum, stage_overrides
 from compass_rl.dagger import BetaConfig, BetaSchedule
@@ -74,9 +73,7 @@ def main(cfg: DictConfig) -> None:
         get_logger("compass_rl").setLevel("WARNING")
     progress = cfg.progress and dist.is_main
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
-    hydra_cfg = HydraConfig.get()  # -m: each job in out_dir/<job number>
-    out_dir = Path(hydra_cfg.runtime.output_dir if hydra_cfg.mode == RunMode.MULTIRUN
-                   else cfg.out_dir)
+    out_dir = run_folder(cfg.out_dir)  # -m: each job in out_dir/<job number>
     cfg.out_dir = str(out_dir)
     if cfg.init_from and not cfg.policy.encoder_hidden:
         cfg.policy.encoder_hidden = input_mlp_widths(cfg)

@@ -25,7 +25,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from compass_rl.cli import emit_result
+from compass_rl.cli import emit_result, run_folder
 from compass_rl.config import EnvConfig, dataclass_from_mapping
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
@@ -54,7 +54,7 @@ def main(cfg: DictConfig) -> None:
     OmegaConf.resolve(cfg)
     t_start = time.time()
     check_flight_settings(cfg)
-    out_dir = Path(cfg.out_dir)
+    out_dir = run_folder(cfg.out_dir)  # -m: each job in out_dir/<job number>
     if (out_dir / "report.md").exists() and not cfg.overwrite:
         raise SystemExit(f"out_dir={str(out_dir)!r} holds a demo report: give another out_dir, "
                          "or overwrite=true to replace it")

@@ -26,7 +26,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
-from compass_rl.cli import emit_result
+from compass_rl.cli import emit_result, run_folder
 from compass_rl.inputs import seed
 from compass_rl.release import resolve_checkpoint
 from compass_rl.expert import expert_config_from
@@ -78,7 +78,7 @@ def main(cfg: DictConfig) -> None:
         settings = {k: v for k, v in OmegaConf.to_container(cfg.llm).items()
                     if k not in ("enabled", "max_agents")}
         llm = dataclass_from_mapping(LLMControllerConfig, settings)
-    out_dir = Path(cfg.out_dir)
+    out_dir = run_folder(cfg.out_dir)  # -m: each job in out_dir/<job number>
     ctx = EvalContext(out_dir=out_dir, checkpoint=cfg.checkpoint,
                       baselines=dict(OmegaConf.to_container(cfg.baselines)), llm_config=llm,
                       llm_max_agents=int(cfg.llm.max_agents),

@@ -25,7 +25,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from compass_rl.cli import emit_result
+from compass_rl.cli import emit_result, run_folder
 from compass_rl.config import EnvConfig, dataclass_from_mapping
 from compass_rl.expert import expert_config_from
 from compass_rl.envs import make_env
@@ -58,7 +58,7 @@ def main(cfg: DictConfig) -> None:
         raise SystemExit("llm.api_key_env looks like an API key, not the name of an environment "
                          "variable (the value is not shown): pass the variable's name")
     check_flight_settings(cfg)
-    out_dir = Path(cfg.out_dir)
+    out_dir = run_folder(cfg.out_dir)  # -m: each job in out_dir/<job number>
     earlier = earlier_flight(out_dir)
     if earlier and not cfg.overwrite:
         raise SystemExit(f"out_dir={str(out_dir)!r} holds an earlier flight "

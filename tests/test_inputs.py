@@ -190,3 +190,17 @@ def test_a_resume_over_a_corrupt_log_is_refused_naming_the_file(tmp_path):
     log.write_bytes(b"1,0.001\n\xff\xd8\x00garbage")
     with pytest.raises(ConfigError, match=f"{log} is not a readable log .*delete or repair it"):
         check_scalar_logs(tmp_path)
+
+
+def test_a_sweep_flies_each_job_into_its_own_folder_and_prints_each_result(tmp_path):
+    proc = _recipe("recipes/fly.py", "-m", "policy=expert", "n_agents=8,16", "duration=1",
+                   "settle_window=1", "progress=false", f"out_dir={tmp_path}")
+    assert proc.returncode == 0, proc.stderr
+    assert [json.loads(line)["n_agents"] for line in proc.stdout.splitlines()] == [8, 16]
+    for job in ("0", "1"):
+        assert (tmp_path / job / "metrics.json").is_file()
+
+
+def test_hydras_own_printouts_stay_on_stdout():
+    proc = _recipe("recipes/fly.py", "--cfg", "job")
+    assert proc.returncode == 0 and "n_agents: 64" in proc.stdout
