@@ -100,8 +100,10 @@ def test_make_demo_flies_the_release_end_to_end(tmp_path):
                           capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = (tmp_path / "report.md").read_text()
-    assert report in proc.stdout and "The release's own test flights (102 flights" in report
+    assert report.strip() in proc.stderr and "The release's own test flights (102 flights" in report
     rows = json.loads((tmp_path / "metrics.json").read_text())["flights"]
+    result = json.loads(proc.stdout.splitlines()[-1])  # make's echo of the command, then it
+    assert result == {"report": str(tmp_path / "report.md"), "flights": rows}
     assert {r["klass"] for r in rows} >= {*CLASSES, "vague"} and len(rows) == 10
     for r in rows:
         assert (tmp_path / r["flight"] / "headline.png").stat().st_size > 10_000
