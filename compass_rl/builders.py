@@ -18,7 +18,7 @@ from compass_rl.checkpoint import TrainingState, flat_config, load_checkpoint
 from compass_rl.config import EnvConfig
 from compass_rl.dagger import (DAggerCollector, MultiProcessDAggerCollector, fleet_commands,
                                make_buffer)
-from compass_rl.distributed import wrap_ddp
+from compass_rl.distributed import rank_seed, wrap_ddp
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
@@ -148,7 +148,7 @@ def make_collectors(cfg: DictConfig, *, envs: dict, policy, expert, buffers: dic
         return {n: DAggerCollector(env=envs[n], buffer=buffers[n], **common) for n in envs}
     return {n: MultiProcessDAggerCollector(
         config=envs[n].config, workers=cfg.collector.workers, buffer=buffers[n],
-        seed=cfg.seed + 1_000_003 * rank + 10_007 * epoch0 + 101 * n, **common) for n in envs}
+        seed=rank_seed(cfg.seed, rank) + 10_007 * epoch0 + 101 * n, **common) for n in envs}
 
 
 def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) -> TBPTTTrainer:

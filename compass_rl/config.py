@@ -24,6 +24,10 @@ def _check(ok: bool, name: str, value, allowed: str) -> None:
         raise ValueError(f"{name}={value!r} is invalid: {name} must be {allowed}")
 
 
+#: The paper's communication radius r_c [m]: the env's, the backbones' and the metrics' default.
+COMM_RADIUS = 4.0
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Physical and communication parameters of the language-flocking env.
@@ -50,7 +54,7 @@ class EnvConfig:
     batch_size: int = 1
     dt: float = 0.1
     a_max: float = 5.0
-    r_c: float = 4.0
+    r_c: float = COMM_RADIUS
     density: float = 0.25
     init_speed: float = 5.0
     max_steps: int | None = None

@@ -17,6 +17,7 @@ from tensordict import TensorDict
 from tensordict.nn import TensorDictModuleBase
 
 from compass_rl import keys
+from compass_rl.config import COMM_RADIUS
 from compass_rl.envs.dynamics import local_observation
 from compass_rl.headings import heading_to_velocity
 from compass_rl.modules.policy import REC_PI
@@ -61,7 +62,7 @@ def cruising_lattice(*, spacing: float, side: int, heading: float, speed: float,
 @torch.no_grad()
 def crowding_response(policy: TensorDictModuleBase, expert: TensorDictModuleBase, *,
                       spacings=(1.0, 2.0, 3.0), side: int = 8, heading: float = 90.0,
-                      speed: float = 5.0, r_c: float = 4.0, seed: int = 0) -> list[dict]:
+                      speed: float = 5.0, r_c: float = COMM_RADIUS, seed: int = 0) -> list[dict]:
     """The policy's and the expert's accelerations on cruising lattices.
 
     Args:

@@ -68,6 +68,15 @@ def barrier(info: DistInfo) -> None:
         dist.barrier()
 
 
+#: Seed offset between ranks: each rank draws its own data from one run seed.
+RANK_SEED_STRIDE = 1_000_003
+
+
+def rank_seed(seed: int, rank: int) -> int:
+    """The seed of rank ``rank``'s draws in a run seeded ``seed``."""
+    return seed + RANK_SEED_STRIDE * rank
+
+
 def wrap_ddp(module: torch.nn.Module, info: DistInfo) -> torch.nn.Module:
     """``module`` in DDP when distributed (unused parameters allowed: ψ learns only in the
     loop stage), else ``module`` itself."""

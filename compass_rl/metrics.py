@@ -15,6 +15,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from compass_rl import keys
+from compass_rl.config import COMM_RADIUS
 
 
 @dataclass(frozen=True)
@@ -114,7 +115,7 @@ def nn_cv_series(traj: Trajectory) -> np.ndarray:
     return np.array([nn_cv(p) for p in traj.pos])
 
 
-def flock_metrics(traj: Trajectory, *, r_c: float = 4.0, settle_window: float = 15.0) -> dict:
+def flock_metrics(traj: Trajectory, *, r_c: float = COMM_RADIUS, settle_window: float = 15.0) -> dict:
     """Scalar metrics of one flight over its settled window (the last ``settle_window`` s).
 
     Returns:

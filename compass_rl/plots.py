@@ -14,6 +14,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
+from compass_rl.config import COMM_RADIUS  # noqa: E402
 from compass_rl.metrics import Trajectory, nn_cv_series  # noqa: E402
 
 
@@ -24,7 +25,7 @@ def _graph_segments(pos: np.ndarray, r_c: float) -> np.ndarray:
     return pos[pairs]
 
 
-def headline_figure(traj: Trajectory, *, r_c: float = 4.0, title: str = "",
+def headline_figure(traj: Trajectory, *, r_c: float = COMM_RADIUS, title: str = "",
                     snapshots: tuple[float, ...] | None = None):
     """The fleet at three times with its communication graph and the centre-of-mass path
     (red), every robot's speed over time, and the NN-distance CV over time.
@@ -90,7 +91,7 @@ def headline_figure(traj: Trajectory, *, r_c: float = 4.0, title: str = "",
     return fig
 
 
-def flight_animation(traj: Trajectory, path: str | Path, *, r_c: float = 4.0, title: str = "",
+def flight_animation(traj: Trajectory, path: str | Path, *, r_c: float = COMM_RADIUS, title: str = "",
                      fps: int = 10, every: int = 2, progress: bool = True) -> Path:
     """A GIF of the flight: the fleet and its communication graph, robots coloured by speed,
     the centre-of-mass path so far, and the commanded heading as an arrow. One frame per

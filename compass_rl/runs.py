@@ -122,7 +122,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
             "freeze_backbone": cfg.train.freeze_backbone,
             "compute_dtype": cfg.compute_dtype, "world_size": world_size,
             "prompt_draw": PROMPT_DRAW,
-            # only when set, so that a run made without the key still resumes
+            # keys at their default are left out, so a fingerprint names only what was set
             **({"prompts_by_class": part(by_class)} if by_class else {}),
             **({"phrasings_per_fleet": phrasings} if phrasings != 1 else {}),
             # a separate backbone or goal rate adds an optimizer group: a resume must keep it

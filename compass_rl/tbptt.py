@@ -98,8 +98,8 @@ class SliceLoss(nn.Module):
 
     def _feed_forward(self, slices: TensorDictBase) -> torch.Tensor:
         """The loss of a stage without recurrence (oracle, language): every step of the
-        ``[S, L]`` slices through the backbone at once (the same value as stepping through
-        them, measured 1.75x faster for 4 slices of 20 steps at N = 64 on 2 CPU cores)."""
+        ``[S, L]`` slices through the backbone at once, the same value as stepping through
+        them (tests/test_training.py) in one call."""
         p = self.policy
         if p.stage == "oracle":
             _, loss = self._bc_error(slices, p.context(slices, None))

@@ -251,9 +251,8 @@ def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
     The backbone's input layer reads ``[context ‖ observation]``; when only the context's
     width changed (oracle → language), its observation columns and bias are still copied and
     the new context columns start at zero, so the backbone first flies as it learnt to with
-    an all-zero command and the new context (z) gains influence as it learns. Random
-    576-wide context columns drowned the observation and broke the flock apart (measured:
-    32-60 fragments at N = 64 after 10 epochs). When the checkpoint's backbone read the
+    an all-zero command and the new context (z) gains influence as it learns (random
+    context columns would drown the observation). When the checkpoint's backbone read the
     command from a linear :class:`CommandReader` (``reader_hidden=0``) and this policy's
     backbone reads z (``context=latent``), the reader is folded into the z columns
     (``W_c W_r``, bias ``b + W_c b_r``): the paper's wiring then starts as the flown policy.

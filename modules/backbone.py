@@ -23,6 +23,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from compass_rl.config import COMM_RADIUS
 from compass_rl.graph import CellBlocks, neighbor_candidates
 from compass_rl.keys import ACTION, CONTEXT, OBSERVATION, PI, POSITION
 from compass_rl.precision import autocast
@@ -53,7 +54,7 @@ class BackboneConfig:
 
     hidden: int = 256
     layers: int = 4
-    r_c: float = 4.0
+    r_c: float = COMM_RADIUS
     max_neighbors: int = 32
     neighbor_mode: str = "auto"
     sparse_from: int = 512

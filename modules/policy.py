@@ -118,8 +118,8 @@ def _rank_within_prompt(prompt: torch.Tensor) -> torch.Tensor:
 
 class CommandReader(nn.Module):
     """z ``[*, d_LM]`` -> the commanded velocity ``[*, 3]`` in the oracle's features
-    ``[v̂ / 5, ŝ / 5]``: the auxiliary head of the language stage (an MLP, since a linear
-    read-out of LM states gave 11-13° median error, measured).
+    ``[v̂ / 5, ŝ / 5]``: the auxiliary head of the language stage, an MLP (docs/ablations.md
+    measures the linear read-out).
 
     With ``hidden = 0`` it is one linear map z -> command: a backbone reading it can be
     folded into a backbone reading z itself (:func:`compass_rl.training.init_weights_from`).

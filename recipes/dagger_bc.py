@@ -38,7 +38,8 @@ from compass_rl.cli import emit_result, run_folder
 from compass_rl.config import dataclass_from_mapping
 from compass_rl.curriculum import check_curriculum, run_curriculum, stage_overrides
 from compass_rl.dagger import BetaConfig, BetaSchedule
-from compass_rl.distributed import barrier, init_distributed, report_replicas, shutdown
+from compass_rl.distributed import (barrier, init_distributed, rank_seed, report_replicas,
+                                    shutdown)
 from compass_rl.engines import resolve_device
 from compass_rl.errors import one_line_errors
 from compass_rl.expert import expert_config_from
@@ -111,7 +112,7 @@ def main(cfg: DictConfig) -> None:
     # loss and optimiser
     trainer = make_trainer(cfg, policy, distributed=dist)
     beta = BetaSchedule(dataclass_from_mapping(BetaConfig, OmegaConf.to_container(cfg.dagger)))
-    gen = torch.Generator().manual_seed(cfg.seed + 1_000_003 * dist.rank)  # each rank its data
+    gen = torch.Generator().manual_seed(rank_seed(cfg.seed, dist.rank))  # each rank its data
     state = TrainingState(checkpoints=checkpoints, policy=policy, trainer=trainer, beta=beta,
                           generator=gen, collectors=collectors, buffers=buffers,
                           distributed=dist)

@@ -153,6 +153,8 @@ def _manual_commands() -> list[tuple[str, str, list[str]]]:
 
     found = []
     for page in MANUAL:
+        if page.name == "extending.md":  # its commands use the groups it adds (test_extending)
+            continue
         for block in re.findall(r"```(?:bash|sh)\n(.*?)```", page.read_text(), re.S):
             for line in block.replace("\\\n", " ").splitlines():
                 line = line.split("  #")[0].strip()

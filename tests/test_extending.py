@@ -4,6 +4,7 @@ backbone tests."""
 
 import inspect
 import re
+import shlex
 from pathlib import Path
 
 import pytest
@@ -116,6 +117,32 @@ def test_the_new_expert_flies_and_composes(registries, tmp_path):
     cfg = _compose_training(tmp_path, "expert=gentle")
     config = expert_config_from(OmegaConf.to_container(cfg.expert, resolve=True))
     assert config == EXPERTS["gentle"]
+
+
+def test_every_command_of_the_page_composes_with_its_groups(registries, tmp_path):
+    for section in ("Add a backbone", "Add an engine", "Add an expert"):
+        if section != "Add an engine":  # the engine's block builds the LM: the slow test
+            _run_python(section, {})
+        _write_yamls(section, tmp_path)
+    register_configs()
+    commands = [shlex.split(line, comments=True)[1:] for lang, code in sum(_sections().values(), [])
+                if lang == "bash" for line in code.splitlines() if line.startswith("python ")]
+    assert len(commands) == 5
+    for script, *args in commands:
+        source = (ROOT / script).read_text()
+        folder = re.search(r'config_path="([^"]+)"', source).group(1)
+        name = re.search(r'config_name="([^"]+)"', source).group(1)
+        overrides = [a for a in args if "=" in a]
+        GlobalHydra.instance().clear()
+        with initialize_config_dir(config_dir=str((ROOT / script).parent / folder),
+                                   version_base="1.3"):
+            # the training recipe's own groups (policy/, engine/) only where it reads them
+            roots = ["recipes", "conf"] if folder == "config" else ["conf"]
+            search = [f"file://{tmp_path / r}" for r in roots] + ["pkg://compass_rl.conf"]
+            cfg = compose(config_name=name, overrides=[
+                *overrides, f"hydra.searchpath=[{','.join(search)}]"])
+        GlobalHydra.instance().clear()
+        assert cfg is not None, " ".join([script, *args])
 
 
 @pytest.mark.slow

@@ -192,9 +192,8 @@ train:
   reader_lr: 1.0e-3
   # its schedule over the steps: constant (reader_lr throughout) | cosine (annealed to 0)
   reader_schedule: constant
-  # warn when that pretraining ends above this loss (mean of its last 50 steps): a fit that
-  # has not converged misreads most commands (measured fits reading 20-28 % of the test
-  # prompts wrong end at 0.01-0.08, one misreading 74 % at 0.12); 0: never warn
+  # warn when that pretraining ends above this loss (mean of its last 50 steps), the level
+  # above which a fit misreads most commands (docs/training.md); 0: never warn
   reader_warn_loss: 0.1
   # start a context=latent run from the reader variant (init_from a context=command run): its
   # anchor reader is distilled into an MLP and folded, with the oracle's input MLP, into this
