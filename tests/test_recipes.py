@@ -366,8 +366,9 @@ def test_number_line_head_reads_a_bearing_carried_as_a_number_and_not_noise():
 
 
 def test_readme_python_blocks_run(tmp_path):
-    """Every ```python block of the README and of docs/ runs as written."""
-    readme = manual_text()
+    """Every ```python block of the README and of docs/ runs as written, each on its own
+    (docs/extending.md's build on each other: tests/test_extending.py runs them in order)."""
+    readme = "\n".join(p.read_text() for p in MANUAL if p.name != "extending.md")
     blocks = re.findall(r"```python\n(.*?)```", readme, re.S)
     assert len(blocks) >= 2
     for block in blocks:
