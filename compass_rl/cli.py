@@ -24,7 +24,7 @@ import textwrap
 from pathlib import Path
 from typing import Callable
 
-from compass_rl.errors import EXIT_REFUSED
+from compass_rl.errors import EXIT_REFUSED, one_line
 
 #: Hydra options that take a value (``--config-name fly`` or ``--config-name=fly``).
 _VALUED = {"--config-name", "-cn", "--config-path", "-cp", "--config-dir", "-cd", "--cfg", "-c",
@@ -66,7 +66,7 @@ def preflight(script: str, config_path: str, config_name: str, *,
             cfg = check_overrides(config_dir, name, overrides)
             _run_checks(checks, cfg)
         except ValueError as err:
-            print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
+            print(f"error: {one_line(err)}", file=sys.stderr)
             raise SystemExit(EXIT_REFUSED) from None
     if not flags & _PRINTS:
         _hand_stdout_to_stderr()

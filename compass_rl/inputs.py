@@ -125,24 +125,23 @@ def check_flight_settings(cfg, *, served: bool = False) -> None:
         finite(get("switch_at"), "switch_at", above=0, at_most=duration, unit="s")
 
 
-def check_flight_memory(cfg) -> None:
+def check_flight_memory(cfg, *, per_robot: int = 0, stored: bool = True) -> None:
     """Refuse a flight recipe's fleets (``n_agents`` x ``fleets`` for ``duration`` s) when
-    their estimate exceeds the memory available (the policy's own share is checked once it
-    is loaded)."""
+    their estimate exceeds the memory available.
+
+    Args:
+        per_robot: what the policy holds per robot, once it is loaded
+            (:func:`compass_rl.flight.policy_bytes_per_robot`).
+        stored: the flight keeps its rollout (``live.py`` keeps one step).
+    """
     dt = finite(cfg.env.dt, "env.dt", above=0, unit="s")
-    steps = round(cfg.duration / dt) if cfg.get("duration") is not None else 1
-    check_memory(flight_bytes(cfg.n_agents, cfg.get("fleets", 1), steps), flight_what(cfg),
-                 fix=FLIGHT_FIX)
-
-
-def flight_what(cfg) -> str:
-    """The flight a recipe asks for, as a memory refusal names it."""
-    return (f"flying {cfg.get('fleets', 1)} fleet(s) of {cfg.n_agents} robots"
-            + (f" for {cfg.duration:g} s" if cfg.get("duration") is not None else ""))
-
-
-#: What a memory refusal of a flight asks for.
-FLIGHT_FIX = "give fewer n_agents, fleets or a shorter duration"
+    stored = stored and cfg.get("duration") is not None
+    steps = round(cfg.duration / dt) if stored else 1
+    fleets = cfg.get("fleets", 1)
+    check_memory(flight_bytes(cfg.n_agents, fleets, steps, per_robot=per_robot),
+                 f"flying {fleets} fleet(s) of {cfg.n_agents} robots"
+                 + (f" for {cfg.duration:g} s" if stored else ""),
+                 fix="give fewer n_agents, fleets or a shorter duration")
 
 
 def _gib(n: int) -> str:
@@ -150,12 +149,8 @@ def _gib(n: int) -> str:
 
 
 def rounded(value, digits: int = 4):
-    """``value`` for a log line: floats to ``digits`` significant digits, containers
-    element-wise, anything else as it is."""
+    """``value`` for a log line: a float to ``digits`` significant digits, anything else
+    (None, a count) as it is."""
     if isinstance(value, float) and math.isfinite(value):
         return float(f"{value:.{digits}g}")
-    if isinstance(value, dict):
-        return {k: rounded(v, digits) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(rounded(v, digits) for v in value)
     return value

@@ -13,7 +13,6 @@ stdout is one JSON line: the report's path and every flight's row.
 
 if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
     from compass_rl.cli import preflight
-
     from compass_rl.inputs import check_flight_settings
 
     preflight(__file__, "config/flight", "demo", checks=(check_flight_settings,))

@@ -15,7 +15,6 @@ leaves an earlier one as it was, and a refused one creates no folder.
 
 if __name__ == "__main__":  # --help and misspelt keys are answered before torch is imported
     from compass_rl.cli import preflight
-
     from compass_rl.inputs import check_flight_memory, check_flight_settings
 
     preflight(__file__, "config/flight", "fly", checks=(check_flight_settings, check_flight_memory))
@@ -34,8 +33,7 @@ from compass_rl.errors import one_line_errors
 from compass_rl.log import get_logger
 from compass_rl.flight import (FLIGHT_FILES, FlightSetup, earlier_flight, fly, make_flight_policy,
                                policy_bytes_per_robot, read_command, score_rollout, summarise)
-from compass_rl.inputs import (FLIGHT_FIX, check_flight_memory, check_flight_settings,
-                               check_memory, flight_bytes, flight_what)
+from compass_rl.inputs import check_flight_memory, check_flight_settings
 from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
 from compass_rl.metrics import Trajectory
@@ -84,9 +82,7 @@ def main(cfg: DictConfig) -> None:
                                      commands=list(schedule.commands),
                                      progress=bool(cfg.progress), engine_dtype=cfg.engine_dtype,
                                      compute_dtype=cfg.compute_dtype)
-        check_memory(flight_bytes(cfg.n_agents, cfg.fleets, round(cfg.duration / env_config.dt),
-                                  per_robot=policy_bytes_per_robot(policy)), flight_what(cfg),
-                     fix=FLIGHT_FIX)
+        check_flight_memory(cfg, per_robot=policy_bytes_per_robot(policy))
     else:
         llm_config = (dataclass_from_mapping(LLMControllerConfig, OmegaConf.to_container(cfg.llm))
                       if cfg.policy == "centralized_llm" else None)

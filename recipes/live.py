@@ -33,7 +33,7 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.expert import expert_config_from
 from compass_rl.flight import FlightSetup, make_flight_policy, read_command
-from compass_rl.inputs import FLIGHT_FIX, check_flight_settings, check_memory, flight_bytes
+from compass_rl.inputs import check_flight_memory, check_flight_settings
 from compass_rl.live import LiveSession
 from compass_rl.live.programs import bank_for_checkpoint
 from compass_rl.live.session import RATES
@@ -57,8 +57,7 @@ def main(cfg: DictConfig) -> None:
                                     else cfg.allowed_origins)
     token = check_token(cfg.token)
     check_flight_settings(cfg, served=True)
-    check_memory(flight_bytes(cfg.n_agents, 1, 1), f"flying {cfg.n_agents} robots live",
-                 fix=FLIGHT_FIX)
+    check_flight_memory(cfg, stored=False)
     if not (isinstance(cfg.rate, (int, float)) and float(cfg.rate) > 0):
         raise SystemExit(f"rate={cfg.rate!r} is invalid: give a multiplier > 0 "
                          f"({RATES[0]:g} to {RATES[1]:g}; the page changes it)")

@@ -69,10 +69,16 @@ def check_host(host: str, allow_remote: bool) -> str | None:
 
 
 def _is_loopback(host: str) -> bool:
+    address = _address(host)
+    return address is not None and address.is_loopback
+
+
+def _address(host: str):
+    """``host`` as an IP address, None for a name."""
     try:
-        return ipaddress.ip_address(host).is_loopback
+        return ipaddress.ip_address(host)
     except ValueError:
-        return False
+        return None
 
 
 def check_port(port) -> int:
@@ -184,7 +190,9 @@ def guard_for(names, port: int, *, allowed_origins=(), token=None) -> Guard:
     for name in names:
         name = name.strip("[]")
         hosts.append(_netloc(name, port))
-        if name == "localhost" or _is_loopback(name) or _is_unspecified(name):
+        address = _address(name)
+        if name == "localhost" or (address is not None and (address.is_loopback
+                                                             or address.is_unspecified)):
             hosts += [_netloc(other, port) for other in LOOPBACK_NAMES]
     own = {f"http://{host}" for host in hosts}
     hosts += [origin.split("://", 1)[1] for origin in extra]
@@ -239,13 +247,6 @@ def _read_origin(value: str) -> str | None:
         return None
     netloc = _read_netloc(netloc.removesuffix("/"), 443 if scheme.lower() == "https" else 80)
     return None if netloc is None else f"{scheme.lower()}://{netloc}"
-
-
-def _is_unspecified(host: str) -> bool:
-    try:
-        return ipaddress.ip_address(host).is_unspecified
-    except ValueError:
-        return False
 
 
 def _shown(value) -> str:
