@@ -114,7 +114,7 @@ def test_language_only_recomputes_z_at_every_reasoning_step_with_gradient(tiny, 
     calls = []
     original = policy.describer.programs
     policy.describer.programs = lambda *a: calls.append(1) or original(*a)
-    loss_module(batch).backward()
+    loss_module(batch)["loss_bc"].backward()
     assert len(calls) == 2  # t = 0 and t = 1 s
     assert policy.reasoner.goal.grad.abs().sum() > 0
 
@@ -149,11 +149,12 @@ def test_replayed_z_gives_the_loss_of_the_re_encoded_text(tiny, prompts, tmp_pat
     torch.manual_seed(0)
     batch = _collected_slices(policy, prompts, tmp_path).sample()
     assert batch.get(keys.Z).shape[-1] == tiny.hidden_size
-    encoded = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)(batch)
+    encoded = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)(batch)["loss_bc"]
     calls = []
     original = policy.describer.programs
     policy.describer.programs = lambda *a: calls.append(1) or original(*a)
-    replayed = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, replay_z=True)(batch)
+    replayed = SliceLoss(policy=policy, slice_steps=20, a_max=5.0,
+                         replay_z=True)(batch)["loss_bc"]
     assert calls == [] and torch.allclose(replayed, encoded, rtol=1e-4)
     with pytest.raises(ValueError, match="replay_z reads stored z in the language stage"):
         SliceLoss(policy=policy, slice_steps=20, a_max=5.0, replay_z=True, aux_weight=1.0)

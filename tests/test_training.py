@@ -2,16 +2,21 @@
 small backbones)."""
 
 import dataclasses
+import functools
 from collections import Counter
 
 import pytest
 import torch
+import torch.distributed as dist
+from torch.nn.parallel import DistributedDataParallel
+from torchrl.objectives import LossModule
 
 from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector, command_for,
                                fleet_commands, make_buffer)
+from compass_rl.distributed import DistInfo, wrap_ddp
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
@@ -221,7 +226,7 @@ def test_feed_forward_stages_score_every_step_at_once_as_stepping_would(tiny, pr
                                         step.get(keys.POSITION))
             target = clip_norm(step.get(keys.EXPERT_ACTION), 5.0)
             stepped = stepped + (policy.backbone.act(pi) - target).square().sum(-1).mean() / 20
-        loss = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)(batch)
+        loss = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)(batch)["loss_bc"]
         assert torch.allclose(loss, stepped, rtol=1e-5), policy.stage
         loss.backward()
         assert all(q.grad is not None for q in policy.backbone.parameters())
@@ -389,28 +394,91 @@ def test_command_context_reuses_an_oracle_backbone_whole(tiny, prompts, tmp_path
 def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
     policy = loop_policy(tiny, prompts, name="mlp")
     buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0, steps=20)
-    plain = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)
-    plain(buffer[:]).backward()
+    plain = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)(buffer[:])
+    assert list(plain.keys()) == ["loss_bc"] and plain.batch_size == ()
+    plain["loss_bc"].backward()
     assert all(p.grad is None for p in policy.reader.parameters())  # latent context: unused
     policy.zero_grad()
-    aux = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0)
-    aux(buffer[:]).backward()
-    assert aux.last_aux > 0 and all(p.grad.abs().sum() > 0 for p in policy.reader.parameters())
+    aux = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0)(buffer[:])
+    assert set(aux.keys()) == {"loss_bc", "loss_aux"}
+    assert torch.equal(aux["loss_bc"], plain["loss_bc"])
+    (aux["loss_bc"] + aux["loss_aux"]).backward()
+    assert aux["loss_aux"] > 0 and all(p.grad.abs().sum() > 0 for p in policy.reader.parameters())
     assert policy.reasoner.goal.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="anchor reader"):
         SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0, reader_kl_weight=1.0)
     policy.reader = CommandReader(embedding_dim=policy.reasoner.embedding_dim, hidden=16,
                                   anchors=8)
-    squared = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0)
-    squared(buffer[:])
+    squared = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0)(buffer[:])
     with_kl = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=1.0,
-                        reader_kl_weight=1.0)
-    with_kl(buffer[:])
-    assert with_kl.last_aux > squared.last_aux > 0  # the anchor term adds to the squared error
+                        reader_kl_weight=1.0)(buffer[:])
+    # the anchor term adds to the squared error
+    assert with_kl["loss_aux"] > squared["loss_aux"] > 0
+    doubled = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=2.0)(buffer[:])
+    assert torch.allclose(doubled["loss_aux"], 2 * squared["loss_aux"])  # weighted
     oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
     with pytest.raises(ValueError, match="CommandReader"):
         SliceLoss(policy=CompassPolicy(backbone=oracle.backbone, stage="oracle"), slice_steps=2,
                   a_max=5.0, aux_weight=1.0)
+
+
+def test_the_slice_loss_reads_the_keys_set_keys_names(tiny, prompts, tmp_path):
+    """SliceLoss is a torchrl LossModule: set_keys moves where it reads the batch, and the
+    pipeline still gets every entry at the policy's own keys."""
+    policy = loop_policy(tiny, prompts, name="mlp")
+    buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0, steps=20)
+    batch = buffer[:]
+    loss = SliceLoss(policy=policy, slice_steps=20, a_max=5.0)
+    assert isinstance(loss, LossModule) and loss.out_keys == ["loss_bc"]
+    reference = loss(batch)["loss_bc"]
+    moved = {"expert_action": (keys.AGENTS, "label"), "observation": (keys.AGENTS, "obs"),
+             "feedback": (keys.AGENTS, "stored_f")}
+    renamed = batch.clone()
+    for name, key in moved.items():
+        renamed.rename_key_(getattr(loss.default_keys(), name), key)
+    with pytest.raises(KeyError):
+        loss(renamed)
+    loss.set_keys(**moved)
+    assert set(moved.values()) <= set(loss.in_keys)
+    assert torch.equal(loss(renamed)["loss_bc"], reference)
+    assert (keys.AGENTS, "obs") in renamed.keys(include_nested=True)  # the batch is kept
+    loss.set_keys(observation=None)
+    assert loss.tensor_keys.observation == keys.OBSERVATION
+    with pytest.raises(ValueError, match="not an accepted tensordict key"):
+        loss.set_keys(velocity=keys.VELOCITY)
+
+
+def test_the_trainer_sums_the_loss_entries_and_steps_alike_inside_ddp(tiny, prompts, tmp_path):
+    """TBPTTTrainer.step minimises loss_bc + loss_aux and logs both; wrapped in DDP (here
+    over a one-process gloo group: DDP's reducer runs the same) the step is the same."""
+    policy, twin = loop_policy(tiny, prompts, name="mlp"), loop_policy(tiny, prompts, name="mlp")
+    twin.load_state_dict(policy.state_dict())
+    buffer, _, _ = collect(policy, prompts, tmp_path, beta=1.0, steps=20)
+    batch = buffer[:]
+
+    def trainer(p, wrap=None):
+        return TBPTTTrainer(policy=p, optimizer=torch.optim.SGD(p.parameters(), lr=0.1),
+                            scheduler=None, slice_steps=20, a_max=5.0, aux_weight=1.0,
+                            wrap=wrap)
+
+    plain = trainer(policy).step(batch.clone())
+    assert set(plain) == {"loss", "loss_bc", "loss_aux", "grad_norm", "lr"}
+    assert plain["loss"] == pytest.approx(plain["loss_bc"] + plain["loss_aux"])
+    assert plain["loss_aux"] > 0
+    off = TBPTTTrainer(policy=policy, optimizer=torch.optim.SGD(policy.parameters(), lr=0.0),
+                       scheduler=None, slice_steps=20, a_max=5.0).step(batch.clone())
+    assert off["loss_aux"] is None and off["loss"] == off["loss_bc"]
+    dist.init_process_group("gloo", init_method=(tmp_path / "store").as_uri(), rank=0,
+                            world_size=1)
+    try:  # wrap_ddp wraps whenever the info says distributed
+        ddp = trainer(twin, functools.partial(wrap_ddp, info=DistInfo(rank=0, world_size=2)))
+        assert isinstance(ddp.model, DistributedDataParallel)
+        wrapped = ddp.step(batch.clone())
+    finally:
+        dist.destroy_process_group()
+    assert wrapped == pytest.approx(plain)
+    for name, q in twin.named_parameters():
+        assert torch.allclose(q, dict(policy.named_parameters())[name], atol=1e-6), name
 
 
 @pytest.mark.parametrize("schedule, goal_tokens", [(s, 1) for s in FIT_SCHEDULES]
