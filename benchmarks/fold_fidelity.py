@@ -1,18 +1,15 @@
 """How faithfully the fold carries the reader variant's reading into the paper's wiring.
 
     python benchmarks/fold_fidelity.py outputs/demo/reader/checkpoints/last.pt
-    python benchmarks/fold_fidelity.py <ckpt> --settings 3000:constant:0 10000:cosine:0.5
+    python benchmarks/fold_fidelity.py <ckpt> --steps 3000 10000
 
-The language stage (``train.fold_reader=true``) starts the paper's wiring from a reader
-variant (``context=command``) checkpoint: its anchor reader R is distilled into an MLP
-student S on the training programs' z (and noisy copies, ``train.fold_noise``), and S is
-folded exactly into the backbone's input MLP (``compass_rl.fold``). Whatever S reads
-differently from R, the paper's wiring flies differently from the reader variant before
-its first update. This benchmark distils S once per ``--settings`` entry
-(``steps:schedule:mix[:target]``, the fold's ``train.fold_steps``, ``train.fold_schedule``,
-``train.fold_mix`` and ``train.fold_target``, default ``command``; the noise is the
-checkpoint's ``train.fold_noise``) from
-the checkpoint's reader, on its run's training programs, and reads the run's test prompts
+The language stage starts the paper's wiring (``model.context=latent``) from a reader
+variant (``model.context=command``) checkpoint: its anchor reader R is distilled into an MLP
+student S on blends of the training programs' z with noise (``compass_rl.fold``), and S is
+folded exactly into the backbone's input MLP. Whatever S reads differently from R, the
+paper's wiring flies differently from the reader variant before its first update. This
+benchmark distils S once per ``--steps`` entry (``pretrain.fold_steps``) from the
+checkpoint's reader, on its run's training programs, and reads the run's test prompts
 (never trained on) with R and with S, f at rest. Cells: the median and largest heading gap
 between S's and R's estimates over the moving test prompts, how many S reads more than 2°
 from R, the test prompts S misreads (> 10° from the commanded heading) against R's, and
@@ -31,9 +28,9 @@ from omegaconf import OmegaConf
 
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.evaluation import MISREAD_DEG, held_out_flights
-from compass_rl.fold import FOLD_TARGETS, distil_reader, programs_z
+from compass_rl.fold import FOLD_MIX, FOLD_NOISE, STUDENT_HIDDEN, distil_reader, programs_z
 from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
-from compass_rl.training import FIT_SCHEDULES, balance_classes, run_prompts
+from compass_rl.training import balance_classes, run_prompts
 from compass_rl.policies import load_trained_policy
 
 
@@ -61,28 +58,16 @@ def row(name: str, test, reader_read, student_read, seconds: float) -> tuple[str
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("checkpoint", help="a context=command (reader variant) checkpoint")
-    parser.add_argument("--settings", nargs="+", default=["3000:constant:0", "10000:cosine:0.5"],
-                        help="steps:schedule:mix[:target] per distillation (the first is the "
-                             "baseline)")
+    parser.add_argument("checkpoint", help="a model.context=command (reader variant) checkpoint")
+    parser.add_argument("--steps", nargs="+", type=int, default=[3000, 10000],
+                        help="distillation steps per student (the first is the baseline)")
     parser.add_argument("--threads", type=int, default=2)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    settings = []
-    for entry in args.settings:
-        steps, schedule, mix, target = (entry.split(":") + ["", "", "command"])[:4]
-        try:
-            settings.append((int(steps), schedule, float(mix), target))
-        except ValueError:
-            schedule = None
-        if schedule not in FIT_SCHEDULES or target not in FOLD_TARGETS:
-            raise SystemExit(f"--settings {entry!r}: write steps:schedule:mix[:target], schedule "
-                             f"one of {list(FIT_SCHEDULES)}, target one of {list(FOLD_TARGETS)}, "
-                             "e.g. 10000:cosine:1:weights")
 
     state = load_checkpoint(args.checkpoint, expect=("config", "fingerprint"))
     if state["fingerprint"].get("context") != "command":
-        raise SystemExit(f"{args.checkpoint} is not a context=command run: the fold starts "
+        raise SystemExit(f"{args.checkpoint} is not a model.context=command run: the fold starts "
                          "from the reader variant's checkpoint")
     cfg = OmegaConf.create(state["config"])
     train, _ = run_prompts(cfg)
@@ -93,30 +78,22 @@ def main(argv=None) -> None:
     reader = policy.reader.float().cpu()
     with torch.no_grad():
         reader_read = per_prompt(reader(z_test.float().cpu()), owner, len(test))
-    t = cfg.train
     print(f"{args.checkpoint}: {len(z_train)} training programs (classes balanced), "
-          f"{len(test)} test prompts; student width {t.fold_hidden}, noise {t.fold_noise}")
-    print("| fold steps : schedule : mix : target | median gap S-R | largest | > 2° from R | "
+          f"{len(test)} test prompts; student width {STUDENT_HIDDEN}, noise {FOLD_NOISE}, "
+          f"blends {FOLD_MIX}")
+    print("| fold steps | median gap S-R | largest | > 2° from R | "
           "S misreads | Hold, fastest: R / S | distillation |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     gaps = []
-    for steps, schedule, mix, target in settings:
+    for steps in args.steps:
         t0 = time.perf_counter()
-        student, losses = distil_reader(reader, z_train.float().cpu(),
-                                        student_hidden=t.fold_hidden, steps=steps,
-                                        noise=t.fold_noise, mix=mix, seed=cfg.seed,
-                                        schedule=schedule, target=target)
+        student, losses = distil_reader(reader, z_train.float().cpu(), steps=steps, seed=cfg.seed)
         seconds = time.perf_counter() - t0
         with torch.no_grad():
             student_read = per_prompt(student(z_test.float().cpu()), owner, len(test))
-        name = f"{steps} : {schedule} : {mix:g} : {target} (loss {losses[-1]:.5f})"
-        cell, gap = row(name, test, reader_read, student_read, seconds)
+        cell, gap = row(f"{steps} (loss {losses[-1]:.5f})", test, reader_read, student_read,
+                        seconds)
         print(cell, flush=True)
         gaps.append(gap)
-    first, last = ("_".join(f"{v:g}" if isinstance(v, float) else str(v) for v in s)
-                   for s in (settings[0], settings[-1]))
-    print(f"fold_gap_median_{last}_vs_{first}={gaps[-1] / max(gaps[0], 1e-9):.3f}")
-
-
-if __name__ == "__main__":
-    main()
+    print(f"fold_gap_median_{args.steps[-1]}_vs_{args.steps[0]}="
+          f"{gaps[-1] / max(gaps[0], 1e-9):.3f}")

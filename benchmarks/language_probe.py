@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from hydra import compose, initialize_config_dir
 
 from compass_rl.corpus import ROSE8, ROSE8_HEADINGS, build_corpus
 from compass_rl.engine_table import (bearing_head_error, layer_states, number_line_error,
@@ -42,8 +42,15 @@ from compass_rl.metrics import heading_error_deg
 from compass_rl.precision import cpu_flags
 from compass_rl.training import draw_prompts
 
-#: The recipe's settings, where the cue is defined.
-BASE_CONFIG = Path(__file__).resolve().parents[1] / "recipes" / "config" / "base" / "dagger_bc.yaml"
+#: The training recipe's config folder.
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "recipes" / "config"
+
+
+def recipe_config(overrides=("preset=reader",)):
+    """The training recipe's composed config (default: its reader stage, whose programs and
+    reader the probes read)."""
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base="1.3"):
+        return compose(config_name="dagger_bc", overrides=list(overrides))
 
 
 def per_class_table(train_x, train, test_x, test, *, layer: int, ridge: float) -> None:
@@ -121,7 +128,7 @@ def main(argv=None) -> None:
                         help='score the engine\'s own answer after PREFIX (e.g. "Answer:") '
                              "instead of fitting the probe")
     args = parser.parse_args(argv)
-    recipe = OmegaConf.load(BASE_CONFIG)
+    recipe = recipe_config()
     cue = recipe.traces.cue if args.cue is None else args.cue
     per_class = recipe.data.prompts_per_class if args.per_class is None else args.per_class
     engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=args.dtype))

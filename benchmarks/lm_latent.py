@@ -22,11 +22,16 @@ With f held at rest (the language stage, the reader's pretraining) the step keep
 and values beside each program and runs g alone (``LMReasoner.step_at_rest``); its rows
 time that against the two-token step on the same f, and the very last line is
 ``latent_update_at_rest_train_speedup_vs_two_token=<ratio>`` (forward + backward to g, in
-the last dtype). ``--goal-tokens m`` (m > 1) also times the update with m learned goal tokens
-(``train.goal_tokens``: m + 1 loop tokens) and ends with
+the last dtype). ``int8`` (the default's last column) has no backward: its training rows read
+n/a. Beside each dtype's no-grad update: z's cosine and largest error against the baseline
+dtype, and the update's achieved fraction of this CPU's matmul rate in that dtype at the
+step's own linear-layer shapes (measured in the same process, ``precision.matmul_seconds``;
+int8: int8 by int8 into int32 without the activations' quantisation), also printed as
+``latent_update_<dtype>_matmul_fraction=<f>``. ``--goal-tokens m`` (m > 1) also times the update with m learned goal tokens
+(``model.goal.tokens``: m + 1 loop tokens) and ends with
 ``latent_update_goal_tokens_<m>_cost_vs_1=<ratio>`` (its time over the paper's two-token
 update's, no grad, one program per robot, in the last dtype). ``--deep-goal`` times the
-update with g's learned vector per layer (``train.deep_goal``) and ends with
+update with g's learned vector per layer (``model.goal.deep``) and ends with
 ``latent_update_deep_goal_cost_vs_paper=<ratio>`` (the same, its time over the paper's;
 ``..._train_cost_vs_paper``: forward + backward).
 """
@@ -42,8 +47,9 @@ import torch
 from compass_rl.engines import engine_config, make_engine
 from compass_rl import prefix_attention
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
-from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
-                                   keep_freed_memory, skipped_dtypes_note)
+from compass_rl.precision import (INT8, LM_BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
+                                   keep_freed_memory, linear_shapes, matmul_seconds,
+                                   skipped_dtypes_note)
 
 
 def _best_of(fn, repeats: int) -> float:
@@ -57,8 +63,9 @@ def _best_of(fn, repeats: int) -> float:
 
 def measure(args, dtype: str) -> dict:
     """Timings and memory of the latent update with the LM in ``dtype``."""
+    trains = dtype != INT8  # int8 has no backward: its training rows are n/a
     engine = make_engine(dataclasses.replace(engine_config(args.engine), ell=args.ell,
-                                             dtype=dtype))
+                                             dtype=dtype), gradients=trains)
     reasoner = LMReasoner(engine=engine)
     prompt = engine.prompt_ids("go east")
     if len(prompt) >= args.prefix:
@@ -82,7 +89,8 @@ def measure(args, dtype: str) -> dict:
     with torch.no_grad():
         out["full"] = _best_of(lambda: reasoner.full_forward(f, own), max(1, args.repeats - 1))
         out["step"] = _best_of(lambda: reasoner.step(f, index), args.repeats)
-        out["err"] = float((reasoner.step(f, index) - reasoner.full_forward(f, own)).abs().max())
+        out["z"] = reasoner.step(f, index)
+        out["err"] = float((out["z"] - reasoner.full_forward(f, own)).abs().max())
         shared_index = torch.arange(args.robots) % args.shared
         reasoner.set_programs(own[: args.shared])
         out["shared_step"] = _best_of(lambda: reasoner.step(f, shared_index), args.repeats)
@@ -92,12 +100,15 @@ def measure(args, dtype: str) -> dict:
         finally:
             prefix_attention.MAX_PADDING = limit
         reasoner.set_programs(own)
-    f_grad = f.clone().requires_grad_(True)
+    shapes = linear_shapes(engine.decoder().layers[: engine.ell], args.robots * reasoner.loop_tokens)
+    out["matmul"] = matmul_seconds(shapes, engine.precision, repeats=args.repeats)
+    f_grad = f.clone().requires_grad_(trains)
+    nan = float("nan")
 
     def train_step():
         reasoner.step(f_grad, index).square().mean().backward()
 
-    out["train"] = _best_of(train_step, args.repeats)
+    out["train"] = _best_of(train_step, args.repeats) if trains else nan
     rest = f[0]
     with torch.no_grad():
         reasoner.cache.forget_rest()
@@ -107,9 +118,11 @@ def measure(args, dtype: str) -> dict:
         out["rest_err"] = float((reasoner.step_at_rest(rest, index)
                                  - reasoner.step(rest.expand_as(f), index)).abs().max())
     out["rest_train_pair"] = _best_of(
-        lambda: reasoner.step(rest.expand_as(f), index).square().mean().backward(), args.repeats)
+        lambda: reasoner.step(rest.expand_as(f), index).square().mean().backward(),
+        args.repeats) if trains else nan
     out["rest_train"] = _best_of(
-        lambda: reasoner.step_at_rest(rest, index).square().mean().backward(), args.repeats)
+        lambda: reasoner.step_at_rest(rest, index).square().mean().backward(),
+        args.repeats) if trains else nan
     shared, shared_rows = unique_programs([p for p in programs(args.shared)
                                            for _ in range(args.robots // args.shared)])
     out["dedup_bytes"] = reasoner.encode(shared).nbytes
@@ -120,7 +133,8 @@ def measure(args, dtype: str) -> dict:
         with torch.no_grad():
             out["goal_step"] = _best_of(lambda: wide.step(f, index), args.repeats)
         out["goal_train"] = _best_of(
-            lambda: wide.step(f_grad, index).square().mean().backward(), args.repeats)
+            lambda: wide.step(f_grad, index).square().mean().backward(),
+            args.repeats) if trains else nan
     if args.deep_goal:
         deep = LMReasoner(engine=engine, deep_goal=True)
         deep.set_programs(own)
@@ -128,7 +142,8 @@ def measure(args, dtype: str) -> dict:
             deep.goal_layers.normal_().mul_(0.1)
             out["deep_step"] = _best_of(lambda: deep.step(f, index), args.repeats)
         out["deep_train"] = _best_of(
-            lambda: deep.step(f_grad, index).square().mean().backward(), args.repeats)
+            lambda: deep.step(f_grad, index).square().mean().backward(),
+            args.repeats) if trains else nan
     return out
 
 
@@ -140,8 +155,8 @@ def main(argv=None) -> None:
     parser.add_argument("--prefix", type=int, default=200, help="tokens of P ‖ T")
     parser.add_argument("--shared", type=int, default=8, help="distinct programs when shared")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--dtypes", default=benchmark_dtypes(),
-                        help=BENCHMARK_DTYPES_HELP)
+    parser.add_argument("--dtypes", default=benchmark_dtypes(int8=True),
+                        help=LM_BENCHMARK_DTYPES_HELP)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--goal-tokens", type=int, default=1,
                         help="also time the update with this many goal tokens (1: only the paper's)")
@@ -164,14 +179,26 @@ def main(argv=None) -> None:
     print("| measure | " + " | ".join(dtypes) + " | ratio |\n|---|" + "---|" * (len(dtypes) + 1))
 
     def row(label, key, fmt, unit, faster=True):
-        cells = [fmt(runs[d][key]) + unit for d in dtypes]
+        cells = ["n/a" if runs[d][key] != runs[d][key] else fmt(runs[d][key]) + unit
+                 for d in dtypes]
         ratio = base[key] / runs[dtypes[-1]][key] if runs[dtypes[-1]][key] else float("nan")
         word = "faster" if faster else "smaller"
-        print(f"| {label} | " + " | ".join(cells) + f" | {ratio:.1f}× {word} |")
+        verdict = "-" if ratio != ratio else f"{ratio:.1f}× {word}"
+        print(f"| {label} | " + " | ".join(cells) + f" | {verdict} |")
 
     ms = lambda t: f"{t * 1e3:.1f}"  # noqa: E731
+    fraction = {d: runs[d]["matmul"] / runs[d]["step"] for d in dtypes}
     row("full forward [P‖T‖f‖g]", "full", ms, " ms")
     row("cached 2-token update, no grad, one program per robot", "step", ms, " ms")
+    print("| the same: achieved fraction of this CPU's matmul rate at its linear shapes | "
+          + " | ".join(f"{fraction[d]:.0%} ({runs[d]['matmul'] * 1e3:.1f} ms of matmuls)"
+                       for d in dtypes) + " | - |")
+    ref_z = base["z"]
+    print(f"| the same: z's cosine to {dtypes[0]} (min over robots) / largest error "
+          "(of the largest entry) | " + " | ".join(
+              f"{torch.nn.functional.cosine_similarity(runs[d]['z'], ref_z, dim=-1).min():.4f}"
+              f" / {(runs[d]['z'] - ref_z).abs().max() / ref_z.abs().max():.1%}"
+              for d in dtypes) + " | - |")
     row(f"cached 2-token update, no grad, {args.shared} programs shared, grouped", "shared_step",
         ms, " ms")
     row("the same, each robot gathering its program's keys (no grouping)", "gathered_step", ms,
@@ -205,21 +232,24 @@ def main(argv=None) -> None:
     print("| max abs difference at rest: f kept vs 2-token | "
           + " | ".join(f"{runs[d]['rest_err']:.2e}" for d in dtypes) + " | - |")
     print("| f at rest, training: f kept vs 2-token | " + " | ".join(
-        f"{runs[d]['rest_train_pair'] / runs[d]['rest_train']:.2f}× faster" for d in dtypes)
-          + " | - |")
+        "n/a" if d == INT8 else f"{runs[d]['rest_train_pair'] / runs[d]['rest_train']:.2f}× faster"
+        for d in dtypes) + " | - |")
     last = runs[dtypes[-1]]
     print(f"latent_update_speedup_vs_full_forward={last['full'] / last['step']:.1f}")
-    if len(dtypes) > 1:
-        ratio = base["step"] / last["step"]
-        print(f"latent_update_{dtypes[-1]}_speedup_vs_{dtypes[0]}={ratio:.2f}")
+    for d in dtypes[1:]:
+        print(f"latent_update_{d}_speedup_vs_{dtypes[0]}={base['step'] / runs[d]['step']:.2f}")
+    for d in dtypes:
+        print(f"latent_update_{d}_matmul_fraction={fraction[d]:.2f}")
     if m > 1:
         print(f"latent_update_goal_tokens_{m}_cost_vs_1={last['goal_step'] / last['step']:.2f}")
     if args.deep_goal:
         print(f"latent_update_deep_goal_cost_vs_paper={last['deep_step'] / last['step']:.2f}")
         print(f"latent_update_deep_goal_train_cost_vs_paper="
               f"{last['deep_train'] / last['train']:.2f}")
-    print(f"latent_update_at_rest_train_speedup_vs_two_token="
-          f"{last['rest_train_pair'] / last['rest_train']:.2f}")
+    trained = [d for d in dtypes if runs[d]["rest_train"] == runs[d]["rest_train"]]
+    if trained:  # the last dtype with a backward
+        print(f"latent_update_at_rest_train_speedup_vs_two_token="
+              f"{runs[trained[-1]]['rest_train_pair'] / runs[trained[-1]]['rest_train']:.2f}")
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
     python benchmarks/reader_probe.py --engine gemma3-270m --steps 600
     python benchmarks/reader_probe.py --vary numeric --per-class 192 960 --steps 600
-    python benchmarks/reader_probe.py --per-class 192 960 --set train.reader_hidden=1024
+    python benchmarks/reader_probe.py --per-class 192 960 --set model.reader.hidden=1024
     python benchmarks/reader_probe.py --per-class 192 --steps 3000 --curve 250
     python benchmarks/reader_probe.py --cues "The fleet should fly" "The fleet should fly|So"
     python benchmarks/reader_probe.py --per-class 192 --fit-seeds 0 1 2
@@ -47,7 +47,7 @@ import time
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from compass_rl.corpus import CLASS_SPECS, build_corpus
 from compass_rl.engines import engine_config, make_engine
@@ -57,8 +57,10 @@ from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.precision import cpu_flags, dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import calibrate_reasoner, draw_prompts, pretrain_reader, reader_fit_loss
-from compass_rl.policies import build_policy, cue_texts, load_programs
-from language_probe import BASE_CONFIG  # the recipe's settings (a sibling script)
+from compass_rl.policies import PolicySpec, build_policy, cue_texts, load_programs
+from language_probe import recipe_config  # the recipe's settings (a sibling script)
+from compass_rl.config import FeedbackConfig, GoalConfig, ModelConfig, ReaderConfig
+from compass_rl.modules.registry import backbone_config
 
 
 @torch.no_grad()
@@ -119,15 +121,26 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
     programs, rows, _ = load_programs(engine, store, train + test + extra, k=1, sampling=sampling,
                                       seed=recipe.traces.seed, rose=recipe.traces.rose,
                                       cue=cues, mix_prompts=True, progress=True)
-    t = recipe.train
+    m = recipe.model
     torch.manual_seed(fit_seed)
-    policy = build_policy(stage="language", policy_name="mast", policy_settings={},
-                          obs_dim=OBS_DIM, engine=engine, programs=programs, rows=rows,
-                          context="command", reader_hidden=t.reader_hidden,
-                          reader_anchors=t.reader_anchors, feedback_rest=t.feedback_rest,
-                          goal_tokens=t.goal_tokens, goal_init=t.goal_init, seed=fit_seed,
-                          deep_goal=t.get("deep_goal", False),
-                          prefix_cache_gb=args.cache_gb)
+    policy = build_policy(
+        PolicySpec(
+            stage="language",
+            backbone=backbone_config("mast"),
+            model=ModelConfig(
+                context="command",
+                goal=GoalConfig(**m.goal),
+                feedback=FeedbackConfig(**m.feedback),
+                reader=ReaderConfig(**m.reader),
+            ),
+            seed=fit_seed,
+        ),
+        obs_dim=OBS_DIM,
+        engine=engine,
+        programs=programs,
+        rows=rows,
+        prefix_cache_gb=args.cache_gb,
+    )
     calibrate_reasoner(policy, train)  # z statistics from the training programs, as the recipe
     fitted = seeded_pick([p for p in train if p.klass == args.vary], len(extra), recipe.seed)
     split = {name: [p for p in extra if p.heldout_template == held]
@@ -160,9 +173,9 @@ def probe(engine, recipe, train, test, extra, args, scratch, cues, fit_seed: int
                 print(variant_line(r), flush=True)
 
     t0 = time.perf_counter()
-    losses = pretrain_reader(policy, train, steps=args.steps, lr=t.reader_lr,
-                             weight_decay=t.weight_decay, schedule=t.reader_schedule,
-                             kl_weight=t.reader_kl_weight,
+    losses = pretrain_reader(policy, train, steps=args.steps, lr=recipe.pretrain.lr,
+                             weight_decay=recipe.train.weight_decay,
+                             kl_weight=recipe.loss.reader_kl_weight,
                              seed=fit_seed, progress=True, on_step=curve_point)
     seconds = time.perf_counter() - t0
     return {**read_all(), "templates": by_template(), "misread": misread(policy, test),
@@ -255,9 +268,9 @@ def with_overrides(recipe, items: list[str]):
     for item in items:
         key, sep, value = item.partition("=")
         old = OmegaConf.select(recipe, key, default=KeyError)
-        if not sep or old is KeyError or isinstance(old, (dict, list, type(recipe))):
-            raise SystemExit(f"--set {item}: give KEY=VALUE with KEY a setting of "
-                             "recipes/config/base/dagger_bc.yaml (e.g. train.reader_hidden=1024)")
+        if not sep or old is KeyError or isinstance(old, (dict, list, DictConfig, ListConfig)):
+            raise SystemExit(f"--set {item}: give KEY=VALUE with KEY a setting of the training "
+                             "recipe's config (e.g. model.reader.hidden=1024)")
         try:
             new = value if old is None or isinstance(old, str) else (
                 value.lower() in ("1", "true") if isinstance(old, bool) else type(old)(value))
@@ -273,11 +286,10 @@ def print_header(args, recipe, engine, n_test: int, baseline: int) -> None:
     print(f"engine {args.engine} ({dtype_name(engine.dtype)}, ell = {engine.ell}), "
           f"{args.steps} pretraining steps of 64 programs, {n_test} test prompts, "
           f"{torch.get_num_threads()} threads, "
-          f"CPU {cpu_flags()}; reader hidden {recipe.train.reader_hidden}, anchors "
-          f"{recipe.train.reader_anchors}, goal tokens {recipe.train.goal_tokens}"
-          f"{f' (g from {recipe.train.goal_init!r})' if recipe.train.goal_init else ''}, lr "
-          f"{recipe.train.reader_lr} "
-          f"({recipe.train.reader_schedule})"
+          f"CPU {cpu_flags()}; reader hidden {recipe.model.reader.hidden}, anchors "
+          f"{recipe.model.reader.anchors}, goal tokens {recipe.model.goal.tokens}"
+          f"{f' (g from {recipe.model.goal.init!r})' if recipe.model.goal.init else ''}, lr "
+          f"{recipe.pretrain.lr} (constant)"
           f"{' (' + ' '.join(args.set) + ')' if args.set else ''}; baseline: {baseline} "
           f"{args.vary} prompts")
     print(f"| {args.vary} prompts | " + " | ".join(recipe.data.classes)
@@ -353,13 +365,13 @@ def main(argv=None) -> None:
                              "weights, the batch order), the prompt draws unchanged "
                              "(default: the recipe's seed)")
     parser.add_argument("--set", nargs="+", default=[], metavar="KEY=VALUE",
-                        help="recipe overrides, e.g. train.reader_hidden=1024")
+                        help="recipe overrides, e.g. model.reader.hidden=1024")
     args = parser.parse_args(argv)
     keep_freed_memory()
-    recipe = with_overrides(OmegaConf.load(BASE_CONFIG), args.set)
+    recipe = with_overrides(recipe_config(), args.set)
     base = recipe.data.prompts_per_class
     sizes = args.per_class or [base, 5 * base]
-    args.steps = recipe.train.reader_pretrain_steps if args.steps is None else args.steps
+    args.steps = recipe.pretrain.steps if args.steps is None else args.steps
     if args.steps < 1 or min(sizes) < 1 or args.test_per_class < 1 or args.curve < 0:
         raise SystemExit("--steps, --per-class and --test-per-class must be >= 1, --curve >= 0")
     if args.fit_seeds and len(set(args.fit_seeds)) < len(args.fit_seeds):

@@ -21,7 +21,7 @@ import time
 
 import torch
 
-from compass_rl.config import EnvConfig
+from compass_rl.config import EnvConfig, FeedbackConfig, ModelConfig, ReaderConfig
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import DAggerCollector, make_buffer
 from compass_rl.engines import engine_config, make_engine
@@ -34,8 +34,9 @@ from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_f
                                    keep_freed_memory, profiled, skipped_dtypes_note)
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.training import balance_classes, draw_prompts
-from compass_rl.policies import build_policy, load_programs
+from compass_rl.policies import PolicySpec, build_policy, load_programs
 from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.modules.registry import backbone_config
 
 #: stage -> (slice length in control steps, slices per update): the demo's batches.
 BATCHES = {"oracle": (1, 80), "language": (20, 4), "loop": (20, 2)}
@@ -49,9 +50,20 @@ def updates_per_second(stage: str, dtype: str, args, prompts, scratch) -> float:
         programs, rows, _ = load_programs(engine, store, prompts, k=1,
                                           sampling=SamplingConfig(max_new_tokens=0), seed=0,
                                           cue="The fleet should fly")
-    policy = build_policy(stage=stage, policy_name="mast", policy_settings={}, obs_dim=OBS_DIM,
-                          engine=engine, programs=programs, rows=rows, context="command",
-                          reader_anchors=8, feedback_rest=".", compute_dtype=dtype)
+    policy = build_policy(
+        PolicySpec(
+            stage=stage,
+            backbone=backbone_config("mast"),
+            model=ModelConfig(
+                context="command", feedback=FeedbackConfig(rest="."), reader=ReaderConfig(anchors=8)
+            ),
+            compute_dtype=dtype,
+        ),
+        obs_dim=OBS_DIM,
+        engine=engine,
+        programs=programs,
+        rows=rows,
+    )
     slice_steps, slices = BATCHES[stage]
     env = make_env(config=EnvConfig(n_agents=args.robots, batch_size=4),
                    schedule=make_schedule(command="go east"))

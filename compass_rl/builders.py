@@ -16,13 +16,12 @@ from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import TrainingState, flat_config, load_checkpoint
 from compass_rl.config import EnvConfig
-from compass_rl.dagger import (DAggerCollector, MultiProcessDAggerCollector, fleet_commands,
-                               make_buffer)
+from compass_rl.dagger import DAggerCollector, MultiProcessDAggerCollector, make_buffer
 from compass_rl.distributed import rank_seed, wrap_ddp
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
-from compass_rl.fold import fold_reader_from, fold_widths
+from compass_rl.fold import fold_reader_from, fold_widths, folds_reader
 from compass_rl.log import get_logger
 from compass_rl.plots import read_scalars, save_figure, training_curves
 from compass_rl.modules.policy import CompassPolicy
@@ -36,15 +35,19 @@ from compass_rl.training import (calibrate_reasoner, init_weights_from, pretrain
 log = get_logger(__name__)
 
 
+def source_config(cfg: DictConfig) -> dict | None:
+    """The run config of ``init_from``'s checkpoint (None: no ``init_from``)."""
+    return load_checkpoint(cfg.init_from, expect=("config",))["config"] if cfg.init_from else None
+
+
 def input_mlp_widths(cfg: DictConfig) -> list[int]:
-    """``policy.encoder_hidden`` of a run that starts from ``init_from``: the checkpoint's own,
-    or the widths that hold the folded reader (``train.fold_reader``)."""
-    if cfg.train.fold_reader:
-        return list(fold_widths(reader_hidden=cfg.train.reader_hidden, obs_dim=OBS_DIM,
-                                student_hidden=cfg.train.fold_hidden, hidden=cfg.policy.hidden,
-                                gate=cfg.train.fold_gate))
-    source = load_checkpoint(cfg.init_from, expect=("config",))["config"]["policy"]
-    return list(source.get("encoder_hidden", []))
+    """``backbone.encoder_hidden`` of a run that starts from ``init_from``: the checkpoint's
+    own, or the widths that hold the folded reader (:func:`~compass_rl.fold.folds_reader`)."""
+    source = source_config(cfg)
+    if folds_reader(cfg.stage, cfg.model.context, source):
+        return list(fold_widths(reader_hidden=cfg.model.reader.hidden, obs_dim=OBS_DIM,
+                                hidden=cfg.backbone.hidden))
+    return list(source["backbone"].get("encoder_hidden", []))
 
 
 def make_team_envs(cfg: DictConfig, device) -> dict:
@@ -62,56 +65,55 @@ def make_training_policy(cfg: DictConfig, *, obs_dim: int, prompts: list,
     """The run's policy (:func:`~compass_rl.policies.make_policy`); past the oracle stage with
     its engine and the programs of every prompt it trains, validates or tests on."""
     return make_policy(OmegaConf.to_container(cfg), obs_dim=obs_dim, prompts=prompts,
-                       prefix_cache_gb=cfg.prefix_cache.budget_gb, progress=progress)
+                       progress=progress)
+
+
+def frozen_backbone(cfg: DictConfig) -> bool:
+    """Whether the run keeps its backbone as ``init_from`` left it (``train.backbone_lr=0``)."""
+    return cfg.train.backbone_lr == 0
 
 
 def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
                resumed: bool = False, progress: bool = False) -> None:
     """Start a new run from ``init_from``: take its weights and fold its reader
-    (``train.fold_reader``); a fresh reasoner is calibrated and its reader pretrained (a
-    taken one keeps the statistics its reader was fitted on). A resumed run only freezes
-    its backbone (``train.freeze_backbone``) again: its weights come from its checkpoint.
-    ``train.replay_z`` keeps g (and the other goal tokens) at their start."""
-    if cfg.train.get("replay_z", False):  # the stored z were read with this g: it stays
+    (:func:`~compass_rl.fold.folds_reader`); a fresh reasoner is calibrated and its reader
+    pretrained (a taken one keeps the statistics its reader was fitted on). A resumed run
+    only freezes its backbone (``train.backbone_lr=0``) again: its weights come from its
+    checkpoint. ``loss.replay_z`` keeps g (and the other goal tokens) at their start."""
+    if cfg.loss.replay_z:  # the stored z were read with this g: it stays
         policy.reasoner.requires_grad_(False)
     if resumed:
-        if cfg.train.freeze_backbone:
+        if frozen_backbone(cfg):
             policy.backbone.requires_grad_(False)
         return
-    skipped, source = [], None
+    skipped, fingerprint, source = [], None, source_config(cfg)
     if cfg.init_from:
         skipped = init_weights_from(policy, cfg.init_from)
-        source = load_checkpoint(cfg.init_from, expect=("fingerprint",))["fingerprint"]
+        fingerprint = load_checkpoint(cfg.init_from, expect=("fingerprint",))["fingerprint"]
         log.info(f"initialised from {cfg.init_from}; not taken: {skipped}")
-    if cfg.train.fold_reader:  # the paper's wiring from the reader variant
-        if not cfg.init_from:
-            raise SystemExit("train.fold_reader=true needs init_from=<a context=command run's "
-                             "checkpoint>")
+    if folds_reader(cfg.stage, cfg.model.context, source):  # the paper's wiring from the reader
         losses = fold_reader_from(policy, cfg.init_from, train_prompts,
-                                  student_hidden=cfg.train.fold_hidden, steps=cfg.train.fold_steps,
-                                  noise=cfg.train.fold_noise, mix=cfg.train.fold_mix,
-                                  seed=cfg.seed, schedule=cfg.train.fold_schedule,
-                                  target=cfg.train.fold_target, gate=cfg.train.fold_gate)
+                                  steps=cfg.pretrain.fold_steps, seed=cfg.seed)
         log.info(f"reader folded into the input MLP: distillation loss {losses[0]:.4f} -> "
                  f"{losses[-1]:.4f}")
-    if cfg.train.freeze_backbone:  # only g, the reader (and psi) learn; BC still flows through
+    if frozen_backbone(cfg):  # only g, the reader (and psi) learn; BC still flows through
         # an oracle backbone takes the command: z can enter it only through the reader
-        if source is not None and (source["context"] or "command") != cfg.context:
-            raise SystemExit(f"train.freeze_backbone=true needs a backbone trained for "
-                             f"context={cfg.context}, and {cfg.init_from} does not hold one: "
-                             "use context=command or freeze_backbone=false")
+        if fingerprint is not None and (fingerprint["context"] or "command") != cfg.model.context:
+            raise SystemExit(f"train.backbone_lr=0 needs a backbone trained for "
+                             f"model.context={cfg.model.context}, and {cfg.init_from} does not "
+                             "hold one: use model.context=command or a backbone_lr above 0")
         policy.backbone.requires_grad_(False)
-    if cfg.stage == "loop" and source is not None and source["stage"] == "language":
+    if cfg.stage == "loop" and fingerprint is not None and fingerprint["stage"] == "language":
         policy.feedback.start_silent()  # continue the language stage exactly: f = 0 at first
     if cfg.stage != "oracle" and (not cfg.init_from or "reasoner.z_mean" in skipped):
         calibrate_reasoner(policy, train_prompts, progress=progress)
-        losses = pretrain_reader(policy, train_prompts, steps=cfg.train.reader_pretrain_steps,
-                                 lr=cfg.train.reader_lr, weight_decay=cfg.train.weight_decay,
-                                 schedule=cfg.train.reader_schedule, seed=cfg.seed,
-                                 kl_weight=cfg.train.reader_kl_weight, progress=progress)
+        losses = pretrain_reader(policy, train_prompts, steps=cfg.pretrain.steps,
+                                 lr=cfg.pretrain.lr, weight_decay=cfg.train.weight_decay,
+                                 seed=cfg.seed, kl_weight=cfg.loss.reader_kl_weight,
+                                 progress=progress)
         if losses:
             log.info(f"reader pretrained: {reader_fit_summary(losses)}")
-            warning = reader_fit_warning(losses, cfg.train.get("reader_warn_loss", 0.0))
+            warning = reader_fit_warning(losses)
             if warning:
                 log.warning(warning)
 
@@ -139,11 +141,9 @@ def make_collectors(cfg: DictConfig, *, envs: dict, policy, expert, buffers: dic
     """One DAgger collector per team size: in this process (``collector.workers=0``) or in
     torchrl MultiSyncCollector workers, whose seeds move on with the rank and the epoch."""
     steps = int(round(cfg.env.episode_seconds / cfg.env.dt))
-    commands = fleet_commands(prompts, phrasings=int(cfg.data.get("phrasings_per_fleet", 1)),
-                              seed=cfg.seed)
-    common = dict(learner=policy, expert=expert, prompts=prompts, commands=commands,
+    common = dict(learner=policy, expert=expert, prompts=prompts,
                   episode_steps=steps, store_feedback=cfg.stage == "loop",
-                  store_z=bool(cfg.train.get("replay_z", False)))
+                  store_z=cfg.loss.replay_z)
     if cfg.collector.workers == 0:
         return {n: DAggerCollector(env=envs[n], buffer=buffers[n], **common) for n in envs}
     return {n: MultiProcessDAggerCollector(
@@ -159,9 +159,9 @@ def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) ->
     own = []  # (parameters, learning rate) of each part apart from train.lr
     if policy.feedback is not None:
         own.append((list(policy.feedback.parameters()), cfg.train.feedback_lr))
-    if cfg.train.get("backbone_lr") is not None:
+    if cfg.train.backbone_lr is not None:
         own.append((list(policy.backbone.parameters()), cfg.train.backbone_lr))
-    if cfg.train.get("goal_lr") is not None and policy.reasoner is not None:
+    if cfg.train.goal_lr is not None and policy.reasoner is not None:
         own.append((list(policy.reasoner.parameters()), cfg.train.goal_lr))
     apart = {id(q) for params, _ in own for q in params}
     groups = [{"params": [q for q in policy.parameters() if q.requires_grad and id(q) not in apart]}]
@@ -175,9 +175,9 @@ def make_trainer(cfg: DictConfig, policy: CompassPolicy, *, distributed=None) ->
     return TBPTTTrainer(policy=policy, optimizer=optimizer, scheduler=scheduler,
                         slice_steps=slice_shape(cfg)[0], a_max=cfg.env.a_max,
                         grad_clip=cfg.train.grad_clip,
-                        aux_weight=0.0 if cfg.stage == "oracle" else cfg.train.aux_weight,
-                        replay_z=bool(cfg.train.get("replay_z", False)),
-                        reader_kl_weight=cfg.train.reader_kl_weight, wrap=wrap)
+                        aux_weight=0.0 if cfg.stage == "oracle" else cfg.loss.aux_weight,
+                        replay_z=cfg.loss.replay_z,
+                        reader_kl_weight=cfg.loss.reader_kl_weight, wrap=wrap)
 
 
 def make_logger(backend: str, *, out_dir: Path, project: str, run_id: str | None = None):

@@ -72,6 +72,60 @@ def fingerprint_changes(theirs: dict, ours: dict, *, shown: int = 6) -> str:
     return ", ".join(diff[:shown]) + more
 
 
+#: Where a run config written before the ``model`` and ``backbone`` groups keeps each setting
+#: now: ``(section, key) -> dotted path`` (None: the setting is gone).
+_MOVED = {("train", "feedback_hidden"): "model.feedback.hidden",
+          ("train", "feedback_rest"): "model.feedback.rest",
+          ("train", "goal_tokens"): "model.goal.tokens", ("train", "goal_init"): "model.goal.init",
+          ("train", "deep_goal"): "model.goal.deep",
+          ("train", "reader_hidden"): "model.reader.hidden",
+          ("train", "reader_anchors"): "model.reader.anchors",
+          ("train", "aux_weight"): "loss.aux_weight",
+          ("train", "reader_kl_weight"): "loss.reader_kl_weight",
+          ("train", "replay_z"): "loss.replay_z",
+          ("train", "reader_pretrain_steps"): "pretrain.steps", ("train", "reader_lr"): "pretrain.lr",
+          ("train", "fold_steps"): "pretrain.fold_steps",
+          **{("train", k): None for k in ("reader_schedule", "reader_warn_loss", "fold_reader",
+                                          "fold_hidden", "fold_schedule", "fold_noise",
+                                          "fold_mix", "fold_target", "fold_gate",
+                                          "freeze_backbone")},
+          ("data", "prompts_by_class"): None, ("data", "phrasings_per_fleet"): None,
+          ("traces", "mix_prompts"): None, ("dagger", "minimum"): None,
+          ("prefix_cache", "budget_gb"): "traces.cache_gb"}
+
+
+_ABSENT = object()
+
+
+def upgrade_config(config: dict) -> dict:
+    """A checkpoint's run config in today's layout: a config with a ``policy`` section (the
+    backbone) and the model's settings under ``train`` gets ``backbone``, ``model``,
+    ``loss`` and ``pretrain`` (:data:`_MOVED`; ``train.freeze_backbone=true`` becomes
+    ``train.backbone_lr=0``); today's configs are returned as they are."""
+    if "backbone" in config or "policy" not in config:
+        return config
+    old = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
+    new = {k: v for k, v in old.items() if k not in ("policy", "context", "prefix_cache",
+                                                      "distributed")}
+    new["backbone"] = old["policy"]
+    new["model"] = {"context": old.get("context", "latent")}
+    for section in ("train", "data", "traces", "dagger"):
+        new[section] = dict(old.get(section, {}))
+    if new["train"].get("freeze_backbone"):
+        new["train"]["backbone_lr"] = 0.0
+    for (section, key), where in _MOVED.items():
+        value = (old.get(section) or {}).get(key, _ABSENT)
+        new.get(section, {}).pop(key, None)
+        if where is None or value is _ABSENT:
+            continue
+        *parents, leaf = where.split(".")
+        node = new
+        for name in parents:
+            node = node.setdefault(name, {})
+        node[leaf] = value
+    return new
+
+
 def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,
                     expect: tuple[str, ...] = ("policy",)) -> dict:
     """Load a checkpoint (``weights_only=True``), optionally checking its fingerprint.
@@ -95,6 +149,8 @@ def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,
     if missing:
         raise CheckpointError(f"{path} is a torch file but not a compass_rl checkpoint (no "
                               f"{missing}): pass a checkpoint written by recipes/dagger_bc.py")
+    if isinstance(state.get("config"), dict):
+        state["config"] = upgrade_config(state["config"])
     if fingerprint is not None and state.get("fingerprint") != fingerprint:
         raise CheckpointError(f"checkpoint {path} was written with different settings: "
                               f"{fingerprint_changes(state.get('fingerprint', {}), fingerprint)}"

@@ -297,6 +297,9 @@ def _comments(config_dir: Path, config_name: str, choices: dict) -> dict[str, st
             files.append((path.parent / f"{entry}.yaml" if not entry.startswith("/")
                           else config_dir / f"{entry[1:]}.yaml", prefix))
             files += [(root / f"{entry}.yaml", prefix) for root in roots]
+        for entry in re.findall(r"^\s*-\s*(\w+)\s*$", text, re.M):  # a sibling of the group
+            if entry != "_self_":
+                files.append((path.parent / f"{entry}.yaml", prefix))
         for key, comment in _yaml_comments(text).items():
             full = key if key.startswith("@") or not prefix else f"{prefix}.{key}"
             found.setdefault(full, comment)

@@ -253,3 +253,100 @@ def dataclass_from_mapping(cls, mapping) -> object:
     if unknown:
         raise ValueError(f"unknown {cls.__name__} keys {unknown}: allowed are {sorted(names)}")
     return cls(**dict(mapping))
+
+
+#: How z enters the backbone: ``latent`` (the paper: z into the backbone's input MLP) |
+#: ``command`` (the reader variant: z → the reader's estimate of the commanded velocity).
+CONTEXTS = ("latent", "command")
+
+
+@dataclass(frozen=True)
+class GoalConfig:
+    """The learned goal token g, at which z is read.
+
+    Attributes:
+        tokens: learned tokens after f in every reasoning step; z is read at the last, g
+            (1: the paper's single goal token; m > 1 adds m - 1 learned positions).
+        init: text whose last token's embedding g starts at (``""``: a random direction at
+            the scale of the LM's tokens, drawn from the run's seed).
+        deep: g also learns one vector per LM layer after the first, added to its residual
+            stream before that layer in units of that state's root-mean-square (deep prompt
+            tuning; the LM stays frozen). False: the paper's g, at the input only.
+    """
+
+    tokens: int = 1
+    init: str = ""
+    deep: bool = False
+
+    def __post_init__(self):
+        _check(_whole(self.tokens) and self.tokens >= 1, "model.goal.tokens", self.tokens,
+               "a whole number >= 1")
+
+
+@dataclass(frozen=True)
+class FeedbackConfig:
+    """The feedback adapter ψ: f = rest + ψ(π).
+
+    Attributes:
+        hidden: width of ψ's hidden layer.
+        rest: text whose last token's embedding f rests at (``""``: f rests at 0, the
+            paper's ψ; f = 0 is a singular point of the LM's RMSNorm).
+    """
+
+    hidden: int = 256
+    rest: str = "."
+
+    def __post_init__(self):
+        _check(_whole(self.hidden) and self.hidden >= 1, "model.feedback.hidden", self.hidden,
+               "a whole number >= 1")
+
+
+@dataclass(frozen=True)
+class ReaderConfig:
+    """The command reader: z → the commanded velocity (the auxiliary head, and the reader
+    variant's context).
+
+    Attributes:
+        hidden: width of its hidden layer (0: a linear reader).
+        anchors: 0 (regress the command) | K (a softmax mix of K headings 360/K apart and
+            stop; 16 resolves Clock's 30° steps).
+    """
+
+    hidden: int = 256
+    anchors: int = 16
+
+    def __post_init__(self):
+        _check(_whole(self.hidden) and self.hidden >= 0, "model.reader.hidden", self.hidden,
+               "a whole number >= 0 (0: a linear reader)")
+        _check(_whole(self.anchors) and self.anchors >= 0, "model.reader.anchors",
+               self.anchors, "a whole number >= 0")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """The COMPASS policy around its backbone: how z is read and enters the backbone, and
+    how the backbone's tokens come back as f (``model=`` group, recipes/config/model/).
+
+    Attributes:
+        context: how z enters the backbone, one of :data:`CONTEXTS`.
+        goal: the goal token g (:class:`GoalConfig`).
+        feedback: ψ (:class:`FeedbackConfig`).
+        reader: the command reader (:class:`ReaderConfig`).
+    """
+
+    context: str = "latent"
+    goal: GoalConfig = field(default_factory=GoalConfig)
+    feedback: FeedbackConfig = field(default_factory=FeedbackConfig)
+    reader: ReaderConfig = field(default_factory=ReaderConfig)
+
+    def __post_init__(self):
+        _check(self.context in CONTEXTS, "model.context", self.context,
+               f"one of {list(CONTEXTS)}")
+
+    @classmethod
+    def from_mapping(cls, mapping) -> "ModelConfig":
+        """From a run config's ``model`` node (unknown keys refused)."""
+        parts = {"goal": GoalConfig, "feedback": FeedbackConfig, "reader": ReaderConfig}
+        values = dict(mapping)
+        nested = {k: dataclass_from_mapping(parts[k], values.pop(k)) for k in parts if k in values}
+        return dataclass_from_mapping(cls, {**values, **nested})

@@ -2,16 +2,17 @@
 from the dataclasses that read them, so that a misspelt key or a value of the wrong type
 is refused when the config is composed, before any model is built.
 
-====== ============================================= ==========================================
-group  its yamls' first defaults entry               built from
-====== ============================================= ==========================================
-engine ``/compass_schema/engine@_here_: engine``     :class:`~compass_rl.engines.EngineConfig`
-policy ``/compass_schema/policy@_here_: <backbone>`` the backbone's config in ``BACKBONES``
-expert ``/compass_schema/expert@_here_: expert``     :class:`~compass_rl.config.ExpertConfig`
-====== ============================================= ==========================================
+======== ============================================== ========================================
+group    its yamls' first defaults entry                built from
+======== ============================================== ========================================
+engine   ``/compass_schema/engine@_here_: engine``      :class:`~compass_rl.engines.EngineConfig`
+backbone ``/compass_schema/backbone@_here_: <name>``    the backbone's config in ``BACKBONES``
+model    ``/compass_schema/model@_here_: model``        :class:`~compass_rl.config.ModelConfig`
+expert   ``/compass_schema/expert@_here_: expert``      :class:`~compass_rl.config.ExpertConfig`
+======== ============================================== ========================================
 
 The schemas live under their own group, ``compass_schema``, so a recipe whose own keys share
-a group's name (``fly.py policy=expert``) is not given that group. Hydra imports
+a group's name is not given that group. Hydra imports
 ``compass_rl.conf`` when it reads the recipes' search path (``pkg://compass_rl.conf``), and
 that import calls :func:`register_configs`; a config of one's own that uses the groups puts
 the same entry in its ``hydra.searchpath``.
@@ -20,6 +21,7 @@ the same entry in its ``hydra.searchpath``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import types
 import typing
 from typing import Any, Optional
@@ -27,7 +29,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 
 from compass_rl.cli import SCHEMAS
-from compass_rl.config import ExpertConfig
+from compass_rl.config import ExpertConfig, ModelConfig
 from compass_rl.engines import EngineConfig
 from compass_rl.modules.registry import BACKBONES
 
@@ -40,6 +42,8 @@ def _checkable(tp) -> Any:
     (tuples become lists); anything else is ``Any`` (the dataclass checks it when built)."""
     if tp in _PRIMITIVES:
         return tp
+    if dataclasses.is_dataclass(tp):
+        return schema(tp)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
         rest = [a for a in args if a is not type(None)]
@@ -52,6 +56,7 @@ def _checkable(tp) -> Any:
     return Any
 
 
+@functools.cache
 def schema(cls: type, *, labelled: bool = False) -> type:
     """A mutable dataclass with the init fields of dataclass ``cls`` (their defaults, types
     OmegaConf can check); ``labelled`` adds the group entry's ``name`` label."""
@@ -64,6 +69,8 @@ def schema(cls: type, *, labelled: bool = False) -> type:
             value = f.default
             default = (dataclasses.field(default_factory=lambda v=value: list(v))
                        if isinstance(value, (list, tuple)) else dataclasses.field(default=value))
+        elif dataclasses.is_dataclass(hints[f.name]):
+            default = dataclasses.field(default_factory=schema(hints[f.name]))
         elif f.default_factory is not dataclasses.MISSING:
             default = dataclasses.field(default_factory=f.default_factory)
         else:
@@ -80,6 +87,7 @@ def register_configs() -> None:
     store.store(group=f"{SCHEMAS}/engine", name="engine", node=schema(EngineConfig))
     store.store(group=f"{SCHEMAS}/expert", name="expert",
                 node=schema(ExpertConfig, labelled=True))
+    store.store(group=f"{SCHEMAS}/model", name="model", node=schema(ModelConfig))
     for name, config in BACKBONES.items():
-        store.store(group=f"{SCHEMAS}/policy", name=name, node=schema(config, labelled=True))
+        store.store(group=f"{SCHEMAS}/backbone", name=name, node=schema(config, labelled=True))
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import zlib
 from dataclasses import dataclass
 
 import torch
@@ -44,21 +43,19 @@ class BetaConfig:
     Attributes:
         start: β of the first round (1: the expert flies).
         decay: factor applied after a validation the learner passes.
-        minimum: β never goes below this.
         keep_up_heading_deg: median settled heading error the learner must reach alone.
         keep_up_fragments: fragments it may have at most (median over validation flights).
     """
 
     start: float = 1.0
     decay: float = 0.5
-    minimum: float = 0.0
     keep_up_heading_deg: float = 10.0
     keep_up_fragments: int = 16
 
     def __post_init__(self):
-        if not (0 <= self.minimum <= self.start <= 1 and 0 < self.decay <= 1):
-            raise ValueError(f"beta: need 0 <= minimum <= start <= 1 and 0 < decay <= 1, got "
-                             f"start={self.start}, decay={self.decay}, minimum={self.minimum}")
+        if not (0 <= self.start <= 1 and 0 < self.decay <= 1):
+            raise ValueError(f"dagger: need 0 <= start <= 1 and 0 < decay <= 1, got "
+                             f"start={self.start}, decay={self.decay}")
 
 
 class BetaSchedule:
@@ -75,7 +72,7 @@ class BetaSchedule:
               and validation["heading_error_deg"] <= c.keep_up_heading_deg
               and validation["fragments"] <= c.keep_up_fragments)
         if ok:
-            self.beta = max(c.minimum, self.beta * c.decay)
+            self.beta = self.beta * c.decay
         return ok
 
     def state_dict(self) -> dict:
@@ -106,36 +103,6 @@ def command_for(prompt: Prompt, partners: tuple[Prompt, ...] = ()) -> CommandSch
     index = prompt.index if not partners else tuple(p.index for p in (prompt, *partners))
     return CommandSchedule.constant(Command(text=prompt.text, heading=prompt.heading,
                                             speed=prompt.speed, prompt_index=index))
-
-
-def fleet_commands(prompts: list[Prompt], *, phrasings: int = 1,
-                   seed: int = 0) -> list[CommandSchedule]:
-    """One schedule per prompt of ``prompts`` (in order): the prompt alone (``phrasings=1``),
-    or the prompt and ``phrasings - 1`` other prompts of ``prompts`` with the same command
-    (heading and speed), drawn per prompt by ``(seed, prompt index)``, so that a fleet's
-    robots read several phrasings of one command as the diversity experiment flies them. A
-    command with fewer phrasings in ``prompts`` gives what it has (a Numeric bearing often
-    only itself)."""
-    if phrasings < 1:
-        raise ValueError(f"data.phrasings_per_fleet={phrasings} is invalid: use >= 1 "
-                         "(1: every robot of a fleet reads the fleet's prompt)")
-    unique = list({p.index: p for p in prompts}.values())
-    by_command: dict[tuple, list[Prompt]] = {}
-    for p in unique:
-        by_command.setdefault(_command_key(p), []).append(p)
-    groups: dict[int, tuple[Prompt, ...]] = {}
-    for p in unique:
-        others = [q for q in by_command[_command_key(p)] if q.index != p.index]
-        gen = torch.Generator().manual_seed(zlib.crc32(f"{seed}:{p.index}".encode()))
-        order = torch.randperm(len(others), generator=gen).tolist()[:phrasings - 1]
-        groups[p.index] = tuple(others[j] for j in order)
-    return [command_for(p, groups[p.index]) for p in prompts]
-
-
-def _command_key(prompt: Prompt) -> tuple:
-    """What two prompts share when they command the same: heading (to 1e-3°) and speed."""
-    heading = None if prompt.heading is None else round(float(prompt.heading), 3)
-    return heading, float(prompt.speed)
 
 
 class DAggerMixture(TensorDictModuleBase):
@@ -210,12 +177,12 @@ class DAggerCollector:
         buffer: where fleet-steps go (see :func:`make_buffer`).
         prompts: the training prompts; each fleet draws one per round.
         commands: the schedule each prompt is flown with, in the order of ``prompts``
-            (:func:`fleet_commands`; default: each prompt alone).
+            (default: each prompt alone).
         episode_steps: control steps per episode (paper: 10 s = 100).
         store_feedback: also store the feedback token of every step (the loop stage's TBPTT
             restarts from it at a slice start), in the LM's dtype.
         store_z: also store every robot's z of every step, in the LM's dtype (what
-            ``train.replay_z`` trains on).
+            ``loss.replay_z`` trains on).
     """
 
     def __init__(self, *, env, learner: CompassPolicy, expert, buffer, prompts: list[Prompt],
@@ -273,7 +240,7 @@ def _check_commands(prompts: list[Prompt],
         return [command_for(p) for p in prompts]
     if len(commands) != len(prompts):
         raise ValueError(f"{len(commands)} commands for {len(prompts)} prompts: give one "
-                         "schedule per prompt (fleet_commands)")
+                         "schedule per prompt")
     return list(commands)
 
 

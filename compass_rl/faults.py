@@ -60,7 +60,7 @@ class FaultyChannel:
         """The backbone's layers over tokens ``h`` ``[B, N, d]`` through the faulty channel."""
         if not isinstance(backbone, MASTPolicy):
             raise TypeError(f"communication faults are modelled for MAST, not "
-                            f"{type(backbone).__name__}: use policy=mast")
+                            f"{type(backbone).__name__}: use backbone=mast")
         if hood.sparse:
             raise ValueError("communication faults run the dense neighbour path: fly fewer "
                              "robots than policy.sparse_from or set policy.neighbor_mode=dense")

@@ -1,6 +1,6 @@
 """Start the paper's wiring from the reader variant: the reader folded into ``MLP([z ‖ x])``.
 
-The reader variant (``context=command``) flies ``E([R(z) ‖ x])``: the command reader R (an
+The reader variant (``model.context=command``) flies ``E([R(z) ‖ x])``: the command reader R (an
 MLP and a softmax over rose anchors) and the oracle backbone's input MLP E. The paper's
 wiring flies ``h⁰ = MLP([z ‖ x])``. A softmax is no MLP layer, so R is first distilled into
 an MLP student S (two GELU layers; its first layer starts as R's), fitted to R's outputs on
@@ -21,10 +21,14 @@ from torch import nn
 
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.modules.policy import ORACLE_DIM, CommandReader
-from compass_rl.training import balance_classes, fit_schedule
+from compass_rl.training import balance_classes
 
+#: the student's second hidden width, its distillation steps (batches of 512), the largest
+#: noise std added to the standardised z, and the share of each batch drawn as a blend of
+#: two programs' z (docs/ablations.md: the fold's rows)
+STUDENT_HIDDEN, FOLD_STEPS, FOLD_NOISE, FOLD_MIX = 512, 10000, 1.0, 1.0
 
-#: the stop gate (``train.fold_gate``): GELU(a y) / a is ReLU(y) to within 0.17 / a at gain a;
+#: the stop gate: GELU(a y) / a is ReLU(y) to within 0.17 / a at gain a;
 #: the speed share below which it shrinks the heading part, its shrink at share 0, and the
 #: share below which the speed part is 0
 GATE_GAIN, GATE_SHARE, GATE_SHRINK, GATE_FLOOR = 50.0, 0.7, 0.2, 0.1
@@ -32,11 +36,11 @@ GATE_GAIN, GATE_SHARE, GATE_SHRINK, GATE_FLOOR = 50.0, 0.7, 0.2, 0.1
 GATE_UNITS = 6
 
 
-def fold_widths(*, reader_hidden: int, student_hidden: int, obs_dim: int, hidden: int,
-                gate: bool = False) -> tuple[int, ...]:
-    """The ``encoder_hidden`` a backbone needs to hold the folded reader (and its stop gate)."""
-    gated = (GATE_UNITS + 2 * obs_dim,) * 2 if gate else ()
-    return (reader_hidden + 2 * obs_dim, student_hidden + 2 * obs_dim, *gated, hidden)
+def fold_widths(*, reader_hidden: int, obs_dim: int, hidden: int,
+                student_hidden: int = STUDENT_HIDDEN) -> tuple[int, ...]:
+    """The ``encoder_hidden`` a backbone needs to hold the folded reader and its stop gate."""
+    gate = GATE_UNITS + 2 * obs_dim
+    return (reader_hidden + 2 * obs_dim, student_hidden + 2 * obs_dim, gate, gate, hidden)
 
 
 def stop_gate(command: torch.Tensor) -> torch.Tensor:
@@ -66,65 +70,43 @@ def distil_batch(z: torch.Tensor, *, batch: int, noise: float, mix: float,
     return base + scale * torch.randn(batch, z.shape[-1], generator=gen)
 
 
-#: what the fold's student is fitted to (``train.fold_target``)
-FOLD_TARGETS = ("command", "weights")
-
-
-def distil_reader(reader: CommandReader, z: torch.Tensor, *, student_hidden: int, steps: int,
-                  noise: float, mix: float = 0.0, lr: float = 1e-3, batch: int = 512,
-                  seed: int = 0, schedule: str = "constant", target: str = "command"
-                  ) -> tuple[nn.Sequential, list[float]]:
-    """An MLP ``z -> command`` fitted to ``reader`` on states drawn from ``z`` ``[M, d]``
-    (:func:`distil_batch`: a share ``mix`` of blends of two, then noise of a std up to
-    ``noise``; z is standardised, so 1 is one standard deviation of the programs' spread),
-    at ``lr`` throughout (``schedule="constant"``) or cosine-annealed to 0 over the steps
-    (``"cosine"``).
-
-    ``target="command"`` fits the student's 3 outputs to the reader's command (squared
-    error). ``target="weights"`` fits K + 1 outputs to the reader's anchor weights (the
-    softmax of its scores; squared error), and the student's last layer is then mapped
-    through the anchor table, so it returns the command all the same: the weighted mean of
-    its fitted weights.
+def distil_reader(reader: CommandReader, z: torch.Tensor, *, steps: int = FOLD_STEPS,
+                  student_hidden: int = STUDENT_HIDDEN, lr: float = 1e-3, batch: int = 512,
+                  seed: int = 0) -> tuple[nn.Sequential, list[float]]:
+    """An MLP ``z -> command`` fitted to ``reader``'s command (squared error) on states drawn
+    from ``z`` ``[M, d]`` (:func:`distil_batch`: a share :data:`FOLD_MIX` of blends of two,
+    then noise of a std up to :data:`FOLD_NOISE`; z is standardised, so 1 is one standard
+    deviation of the programs' spread), at ``lr`` cosine-annealed to 0 over the steps.
 
     Returns:
         The student ``Linear-GELU-Linear-GELU-Linear`` (``d -> r -> s -> 3``) and its loss
         per step.
     """
-    if target not in FOLD_TARGETS:
-        raise ValueError(f"train.fold_target={target!r} is unknown: choose one of {FOLD_TARGETS}")
     if reader.anchors == 0 or len(reader.net) != 3:
-        raise ValueError("distil_reader folds an anchor reader (train.reader_anchors > 0 with a "
+        raise ValueError("distil_reader folds an anchor reader (model.reader.anchors > 0 with a "
                          "hidden layer); a linear reader folds directly")
     first = reader.net[0]
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         student = nn.Sequential(nn.Linear(first.in_features, first.out_features), nn.GELU(),
                                 nn.Linear(first.out_features, student_hidden), nn.GELU(),
-                                nn.Linear(student_hidden, ORACLE_DIM if target == "command"
-                                          else reader.anchors + 1))
+                                nn.Linear(student_hidden, ORACLE_DIM))
     student[0].load_state_dict(first.state_dict())
     opt = torch.optim.AdamW(student.parameters(), lr=lr, weight_decay=1e-4)
-    anneal = fit_schedule(opt, schedule, steps, key="train.fold_schedule")
+    anneal = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(1, steps))
     gen = torch.Generator().manual_seed(seed)
     z = z.detach().float()
     losses = []
     for _ in range(steps):
-        noisy = distil_batch(z, batch=batch, noise=noise, mix=mix, gen=gen)
+        noisy = distil_batch(z, batch=batch, noise=FOLD_NOISE, mix=FOLD_MIX, gen=gen)
         with torch.no_grad():
-            want = reader(noisy) if target == "command" else reader.scores(noisy).softmax(-1)
+            want = reader(noisy)
         loss = (student(noisy) - want).square().sum(-1).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if anneal is not None:
-            anneal.step()
+        anneal.step()
         losses.append(loss.item())
-    if target == "weights":  # weights -> their mean anchor, one linear map
-        last, table = student[4], reader.table.to(student[4].weight)
-        student[4] = nn.Linear(student_hidden, ORACLE_DIM)
-        with torch.no_grad():
-            student[4].weight.copy_(table.T @ last.weight)
-            student[4].bias.copy_(table.T @ last.bias)
     return student, losses
 
 
@@ -156,12 +138,9 @@ def _write_gate(g1: nn.Linear, g2: nn.Linear, s3: nn.Linear, s: int, o: int) -> 
 @torch.no_grad()
 def fold_into_encoder(encoder: nn.Sequential, *, student: nn.Sequential,
                       oracle_first: dict[str, torch.Tensor],
-                      oracle_second: dict[str, torch.Tensor], obs_dim: int,
-                      gate: bool = False) -> None:
-    """Write ``E([S(z) ‖ x])`` into ``encoder``, an MLP of widths
-    ``[d + obs, r + 2 obs, s + 2 obs, h, h]`` (:func:`fold_widths`); with ``gate``,
-    ``E([stop_gate(S(z)) ‖ x])`` into one of widths
-    ``[d + obs, r + 2 obs, s + 2 obs, 6 + 2 obs, 6 + 2 obs, h, h]``.
+                      oracle_second: dict[str, torch.Tensor], obs_dim: int) -> None:
+    """Write ``E([stop_gate(S(z)) ‖ x])`` into ``encoder``, an MLP of widths
+    ``[d + obs, r + 2 obs, s + 2 obs, 6 + 2 obs, 6 + 2 obs, h, h]`` (:func:`fold_widths`).
 
     Args:
         encoder: the backbone's input MLP (``Linear, GELU`` layers and a last ``Linear``).
@@ -169,19 +148,18 @@ def fold_into_encoder(encoder: nn.Sequential, *, student: nn.Sequential,
         oracle_first: ``weight`` ``[h, 3 + obs]`` and ``bias`` of E's first layer.
         oracle_second: ``weight`` ``[h, h]`` and ``bias`` of E's second layer.
         obs_dim: width of x.
-        gate: put :func:`stop_gate` between S and E.
     """
     linears = [m for m in encoder if isinstance(m, nn.Linear)]
     s1, s2, s3 = (m for m in student if isinstance(m, nn.Linear))
     r, s, o = s1.out_features, s2.out_features, obs_dim
     widths = fold_widths(reader_hidden=r, student_hidden=s, obs_dim=o,
-                         hidden=oracle_first["weight"].shape[0], gate=gate)
+                         hidden=oracle_first["weight"].shape[0])
     want = [s1.in_features + o, *widths, oracle_second["weight"].shape[0]]
     have = ([linears[0].in_features, *(m.out_features for m in linears)]
             if len(linears) == len(want) - 1 else [])
     if have != want:
         raise ValueError(f"the backbone's input MLP has widths {have or 'of another depth'}; "
-                         f"the folded reader needs {want}: set policy.encoder_hidden="
+                         f"the folded reader needs {want}: set backbone.encoder_hidden="
                          f"{want[1:-1]}")
     eye = torch.eye(o)
     for layer in linears:
@@ -194,20 +172,14 @@ def fold_into_encoder(encoder: nn.Sequential, *, student: nn.Sequential,
     l1.weight[:s, :r], l1.bias[:s] = s2.weight, s2.bias  # S's second layer
     _passthrough(l1, s, r, o)
     w_c, w_x = oracle_first["weight"][:, :ORACLE_DIM], oracle_first["weight"][:, ORACLE_DIM:]
-    if gate:
-        g1, g2, l2, l3 = rest
-        _write_gate(g1, g2, s3, s, o)
-        a, k = GATE_GAIN, GATE_UNITS  # E's first layer on [v', s'], each (G(.) - G(-.)) / a
-        l2.weight[:, 0:2], l2.weight[:, 2:4] = w_c[:, :2] / a, -w_c[:, :2] / a
-        speed = w_c[:, 2] / (a * (1 - GATE_FLOOR))
-        l2.weight[:, 4], l2.weight[:, 5] = speed, -speed
-        l2.bias.copy_(oracle_first["bias"])
-        col = k
-    else:
-        l2, l3 = rest
-        l2.weight[:, :s] = w_c @ s3.weight  # E's first layer on [S(z) ‖ x]
-        l2.bias.copy_(oracle_first["bias"] + w_c @ s3.bias)
-        col = s
+    g1, g2, l2, l3 = rest
+    _write_gate(g1, g2, s3, s, o)
+    a, k = GATE_GAIN, GATE_UNITS  # E's first layer on [v', s'], each (G(.) - G(-.)) / a
+    l2.weight[:, 0:2], l2.weight[:, 2:4] = w_c[:, :2] / a, -w_c[:, :2] / a
+    speed = w_c[:, 2] / (a * (1 - GATE_FLOOR))
+    l2.weight[:, 4], l2.weight[:, 5] = speed, -speed
+    l2.bias.copy_(oracle_first["bias"])
+    col = k
     l2.weight[:, col:col + o], l2.weight[:, col + o:] = w_x, -w_x
     l3.weight.copy_(oracle_second["weight"])
     l3.bias.copy_(oracle_second["bias"])
@@ -223,9 +195,17 @@ def programs_z(policy, prompts) -> tuple[torch.Tensor, torch.Tensor]:
     return torch.cat([policy.z_at_rest(r) for r in rows.split(64)]), owner
 
 
-def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, noise: float,
-                     mix: float = 0.0, seed: int = 0, schedule: str = "constant",
-                     target: str = "command", gate: bool = False) -> list[float]:
+def folds_reader(stage: str, context: str, source_config: dict | None) -> bool:
+    """Whether a run of ``stage`` reading ``context`` folds the reader of the checkpoint it
+    starts from (run config ``source_config``; None: no checkpoint): a ``latent`` run past
+    the oracle from a ``command`` one."""
+    return (stage != "oracle" and context == "latent" and source_config is not None
+            and source_config["stage"] != "oracle"
+            and source_config["model"]["context"] == "command")
+
+
+def fold_reader_from(policy, path, prompts, *, steps: int = FOLD_STEPS, seed: int = 0,
+                     student_hidden: int = STUDENT_HIDDEN) -> list[float]:
     """Fold the reader of the reader-variant checkpoint ``path`` into ``policy``'s input MLP
     (``policy`` reads z, its reasoner already holds the checkpoint's g and z statistics).
 
@@ -237,9 +217,9 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
     source = load_checkpoint(path, expect=("policy", "fingerprint"))
     state, context = source["policy"], source.get("fingerprint", {}).get("context")
     if policy.context_mode != "latent" or context != "command" or "reader.net.2.weight" not in state:
-        raise ValueError(f"train.fold_reader=true folds the anchor reader of a context=command "
-                         f"checkpoint into a context=latent run; {path} holds context={context} "
-                         f"and this run reads context={policy.context_mode}")
+        raise ValueError(f"the fold takes the anchor reader of a model.context=command "
+                         f"checkpoint into a model.context=latent run; {path} holds "
+                         f"context={context} and this run reads context={policy.context_mode}")
     width, anchors = state["reader.net.0.weight"].shape[0], state["reader.net.2.weight"].shape[0] - 1
     reader = CommandReader(embedding_dim=policy.reasoner.embedding_dim, hidden=width,
                            anchors=anchors)
@@ -247,12 +227,11 @@ def fold_reader_from(policy, path, prompts, *, student_hidden: int, steps: int, 
                             if k.startswith("reader.")})
     reader.to(policy.reasoner.engine.device)
     z, _ = programs_z(policy, balance_classes(prompts))  # every class as often
-    student, losses = distil_reader(reader.cpu(), z.cpu(), student_hidden=student_hidden,
-                                    steps=steps, noise=noise, mix=mix, seed=seed,
-                                    schedule=schedule, target=target)
+    student, losses = distil_reader(reader.cpu(), z.cpu(), steps=steps, seed=seed,
+                                    student_hidden=student_hidden)
     encoder = policy.backbone.encoder
     first = {k: state[f"backbone.encoder.0.{k}"] for k in ("weight", "bias")}
     second = {k: state[f"backbone.encoder.2.{k}"] for k in ("weight", "bias")}
     fold_into_encoder(encoder, student=student.to(first["weight"].device), oracle_first=first,
-                      oracle_second=second, obs_dim=policy.backbone.obs_dim, gate=gate)
+                      oracle_second=second, obs_dim=policy.backbone.obs_dim)
     return losses

@@ -3,17 +3,20 @@ flying a checkpoint and for the released weights.
 
 :func:`make_policy` goes engine → trace store → programs (P ‖ T ‖ cue of every prompt the
 policy reads, sampled where the store lacks them) → :func:`build_policy` (backbone, reasoner,
-ψ, reader); :func:`load_trained_policy` builds the policy its checkpoint's config names and
-loads its weights. :func:`policy_kwargs` reads the policy's settings from a run config.
+ψ, reader) from a :class:`PolicySpec`, the policy's part of a run config;
+:func:`load_trained_policy` builds the policy its checkpoint's config names and loads its
+weights.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
-from compass_rl.config import dataclass_from_mapping
+from compass_rl.config import ModelConfig, dataclass_from_mapping
 from compass_rl.corpus import Prompt, build_corpus
 from compass_rl.engines import EngineConfig, make_engine
 from compass_rl.envs.dynamics import OBS_DIM
@@ -21,9 +24,9 @@ from compass_rl.errors import CheckpointError, ConfigError
 from compass_rl.log import get_logger
 from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner, NeighbourText,
                                 make_backbone, unique_programs)
-from compass_rl.modules.policy import (CONTEXTS, ORACLE_DIM, STAGES, CommandReader,
+from compass_rl.modules.policy import (ORACLE_DIM, STAGES, CommandReader,
                                        CompassPolicy, ProgramTable)
-from compass_rl.modules.registry import backbone_config
+from compass_rl.modules.registry import backbone_config, backbone_name
 from compass_rl.precision import resolve_dtype
 from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, programs_for
 
@@ -84,111 +87,111 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
     return programs, rows, stats
 
 
-def build_policy(*, stage: str, policy_name: str, policy_settings: dict, obs_dim: int,
-                 engine=None, programs=None, rows=None, feedback_hidden: int = 256,
-                 context: str = "latent", reader_hidden: int = 256, reader_anchors: int = 0,
-                 reason_every: int = 10, dt: float = 0.1, seed: int = 0,
-                 prompt_texts: dict[int, str] | None = None, rose: int = 8,
-                 cue: str | list[str] = "",
-                 feedback_rest: str = "", goal_tokens: int = 1, goal_init: str = "",
-                 deep_goal: bool = False,
-                 compute_dtype: str = "float32",
-                 prefix_cache_gb: float | None = None, progress: bool = False) -> CompassPolicy:
-    """A CompassPolicy for ``stage`` with backbone ``policy_name`` (sizes from the specs);
-    ``context`` says how z enters the backbone (see :class:`CompassPolicy`).
+@dataclass(frozen=True)
+class PolicySpec:
+    """What a run config says about its policy: the stage, the backbone's config (one of
+    ``BACKBONES``), the COMPASS model around it (:class:`~compass_rl.config.ModelConfig`),
+    the control and reasoning periods, the programs' wrapper and cue, and the compute dtype
+    (``auto``, ``float32``, ``bfloat16``) of the backbone, the reader and ψ."""
 
-    ``policy_name="language_only"`` (the ablation) also needs ``prompt_texts`` ({corpus
-    index: command text}), the wrapper ``rose`` and the ``cue``: its programs are written
-    at every reasoning step from the robots' states. ``feedback_rest`` is the text whose
-    last token's embedding is ψ's rest token (``""``: f rests at 0, the paper's ψ).
-    ``goal_tokens`` learned tokens follow f in each reasoning step (:class:`LMReasoner`);
-    g starts at the embedding of ``goal_init``'s last token (``""``: a random direction);
-    ``deep_goal`` also learns a vector of g's per layer (:mod:`~compass_rl.modules.goal_depth`).
-    ``compute_dtype`` (``auto``, ``float32``, ``bfloat16``) is the autocast dtype of the
-    backbone, the reader and ψ (:meth:`CompassPolicy.set_compute_dtype`).
-    ``prefix_cache_gb`` bounds the stored programs' keys and values (None: every program is
-    encoded up front; see :class:`~compass_rl.modules.prefix_cache.ProgramCache`).
+    stage: str
+    backbone: Any
+    model: ModelConfig = field(default_factory=ModelConfig)
+    reason_every: int = 10
+    dt: float = 0.1
+    seed: int = 0
+    rose: int = 8
+    cue: Any = ""
+    compute_dtype: str = "float32"
+
+    @classmethod
+    def from_config(cls, cfg: Mapping) -> "PolicySpec":
+        """The spec a run config (resolved, or a checkpoint's) names.
+
+        Raises:
+            CheckpointError: the config lacks a key (a checkpoint of another version).
+        """
+        try:
+            settings = dict(cfg["backbone"])
+            return cls(stage=cfg["stage"], backbone=backbone_config(settings.pop("name"), settings),
+                       model=ModelConfig.from_mapping(cfg["model"]),
+                       reason_every=cfg["env"]["reason_every"], dt=cfg["env"]["dt"],
+                       seed=cfg["seed"], rose=cfg["traces"]["rose"], cue=cfg["traces"]["cue"],
+                       compute_dtype=cfg["compute_dtype"])
+        except KeyError as err:
+            raise CheckpointError(f"the run config lacks {err}: it was written by another "
+                                  "version of compass_rl; retrain it with this one") from None
+
+
+def build_policy(spec: PolicySpec, *, obs_dim: int, engine=None, programs=None, rows=None,
+                 prompt_texts: dict[int, str] | None = None,
+                 prefix_cache_gb: float | None = None, progress: bool = False) -> CompassPolicy:
+    """The CompassPolicy ``spec`` describes (sizes from the specs): past the oracle stage
+    with ``engine`` and its ``programs`` (``rows``: {corpus index: program rows}).
+
+    ``backbone=language_only`` (the ablation) also needs ``prompt_texts`` ({corpus index:
+    command text}): its programs are written at every reasoning step from the robots'
+    states. ``prefix_cache_gb`` bounds the stored programs' keys and values (None: every
+    program is encoded up front; see :class:`~compass_rl.modules.prefix_cache.ProgramCache`).
     """
+    stage, config, model = spec.stage, spec.backbone, spec.model
+    name = backbone_name(config)
     if stage not in STAGES:
         raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
-    config = backbone_config(policy_name, policy_settings)
     if stage not in config.stages:
-        raise ValueError(f"policy={policy_name} trains only in stage {' or '.join(config.stages)}"
-                         f", not stage={stage}")
-    if stage != "oracle" and context in CONTEXTS and context not in config.contexts:
-        raise ValueError(f"policy={policy_name} takes context {' or '.join(config.contexts)}: "
-                         f"pass context={config.contexts[0]}")
+        raise ValueError(f"backbone={name} trains only in stage "
+                         f"{' or '.join(config.stages)}, not stage={stage}")
+    if stage != "oracle" and model.context not in config.contexts:
+        raise ValueError(f"backbone={name} takes context {' or '.join(config.contexts)}: "
+                         f"pass model.context={config.contexts[0]}")
     language_only = isinstance(config, LanguageOnlyConfig)
     if language_only and not prompt_texts:
-        raise ValueError("policy=language_only needs prompt_texts (the command of every prompt)")
+        raise ValueError("backbone=language_only needs prompt_texts (the command of every prompt)")
+    label = f"{stage}-{name}"  # how flights and reports name it
     if stage == "oracle":
         backbone = make_backbone(config, context_dim=ORACLE_DIM, obs_dim=obs_dim)
-        policy = CompassPolicy(backbone=backbone, stage=stage, reason_every=reason_every, dt=dt)
-        policy.label = f"{stage}-{policy_name}"
-        return policy.set_compute_dtype(resolve_dtype(compute_dtype))
+        policy = CompassPolicy(backbone=backbone, stage=stage, reason_every=spec.reason_every,
+                               dt=spec.dt)
+        policy.label = label
+        return policy.set_compute_dtype(resolve_dtype(spec.compute_dtype))
     if engine is None or programs is None or rows is None:
         raise ValueError(f"stage={stage!r} needs an engine and its programs")
-    if context not in CONTEXTS:
-        raise ValueError(f"context={context!r} is unknown: choose one of {CONTEXTS}")
-    width = ORACLE_DIM if context == "command" else engine.hidden_size
+    width = ORACLE_DIM if model.context == "command" else engine.hidden_size
     backbone = make_backbone(config, context_dim=width, obs_dim=obs_dim)
-    reasoner = LMReasoner(engine=engine, seed=seed, goal_tokens=goal_tokens,
-                          goal_init=engine.token_embedding(goal_init) if goal_init else None,
-                          deep_goal=deep_goal)
+    goal, feedback = model.goal, model.feedback
+    reasoner = LMReasoner(engine=engine, seed=spec.seed, goal_tokens=goal.tokens,
+                          goal_init=engine.token_embedding(goal.init) if goal.init else None,
+                          deep_goal=goal.deep)
     if prefix_cache_gb is not None and not prefix_cache_gb > 0:
-        raise ValueError(f"prefix_cache.budget_gb={prefix_cache_gb} is invalid: give a positive "
+        raise ValueError(f"traces.cache_gb={prefix_cache_gb} is invalid: give a positive "
                          "size in GB, or null to store every program")
     reasoner.set_programs(programs, budget_bytes=None if prefix_cache_gb is None
                           else int(prefix_cache_gb * 1e9), progress=progress)
     psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
-                          token_norm=engine.embedding_norm(), hidden=feedback_hidden, seed=seed,
-                          rest=engine.token_embedding(feedback_rest) if feedback_rest else None)
-    reader = CommandReader(embedding_dim=engine.hidden_size, hidden=reader_hidden,
-                           anchors=reader_anchors, seed=seed)
+                          token_norm=engine.embedding_norm(), hidden=feedback.hidden,
+                          seed=spec.seed,
+                          rest=engine.token_embedding(feedback.rest) if feedback.rest else None)
+    reader = CommandReader(embedding_dim=engine.hidden_size, hidden=model.reader.hidden,
+                           anchors=model.reader.anchors, seed=spec.seed)
     describer = None
     if language_only:
-        cue_ids = cue_token_ids(engine, cue)
+        cue_ids = cue_token_ids(engine, spec.cue)
         if len(cue_ids) > 1:
-            raise ConfigError(f"policy=language_only writes one program per robot: give "
+            raise ConfigError(f"backbone=language_only writes one program per robot: give "
                               f"traces.cue one text, not {len(cue_ids)}")
-        describer = NeighbourText(engine=engine, prompts=prompt_texts, config=config, rose=rose,
-                                  cue_ids=cue_ids[0])
+        describer = NeighbourText(engine=engine, prompts=prompt_texts, config=config,
+                                  rose=spec.rose, cue_ids=cue_ids[0])
     policy = CompassPolicy(backbone=backbone, stage=stage, reasoner=reasoner, feedback=psi,
-                           programs=ProgramTable(rows), reader=reader, context=context,
-                           reason_every=reason_every, dt=dt, describer=describer)
-    policy.label = f"{stage}-{policy_name}"  # how flights and reports name it
+                           programs=ProgramTable(rows), reader=reader, context=model.context,
+                           reason_every=spec.reason_every, dt=spec.dt, describer=describer)
+    policy.label = label
     policy.to(engine.device)  # backbone, reader and psi beside the LM
-    return policy.set_compute_dtype(resolve_dtype(compute_dtype, engine.device))
-
-
-def policy_kwargs(cfg: Mapping) -> dict:
-    """The :func:`build_policy` arguments a run config names: stage,
-    backbone, context, reader, ψ, control period, wrapper and compute dtype. Training and
-    flying a checkpoint both build their policy from this one mapping.
-
-    Raises:
-        CheckpointError: the config lacks a key (a checkpoint of another version).
-    """
-    try:
-        policy, train, env = dict(cfg["policy"]), cfg["train"], cfg["env"]
-        name = policy.pop("name")
-        return dict(stage=cfg["stage"], policy_name=name, policy_settings=policy,
-                    context=cfg["context"], feedback_hidden=train["feedback_hidden"],
-                    reader_hidden=train["reader_hidden"], reader_anchors=train["reader_anchors"],
-                    feedback_rest=train["feedback_rest"], reason_every=env["reason_every"],
-                    goal_tokens=train.get("goal_tokens", 1), goal_init=train.get("goal_init", ""),
-                    deep_goal=train.get("deep_goal", False),
-                    dt=env["dt"], seed=cfg["seed"], compute_dtype=cfg["compute_dtype"],
-                    rose=cfg["traces"]["rose"], cue=cfg["traces"]["cue"])
-    except KeyError as err:
-        raise CheckpointError(f"the run config lacks {err}: it was written by another version "
-                              "of compass_rl; retrain it with this one") from None
+    return policy.set_compute_dtype(resolve_dtype(spec.compute_dtype, engine.device))
 
 
 def make_policy(cfg: Mapping, *, obs_dim: int, prompts: list[Prompt],
                 engine_dtype: str | None = None, compute_dtype: str | None = None,
-                rose: int | None = None, prefix_cache_gb: float | None = None,
-                progress: bool = False) -> CompassPolicy:
+                rose: int | None = None, progress: bool = False) -> CompassPolicy:
     """The COMPASS policy of run config ``cfg`` (a plain mapping: a resolved run config or a
     checkpoint's), past the oracle stage with its engine and the programs of ``prompts``.
 
@@ -198,13 +201,12 @@ def make_policy(cfg: Mapping, *, obs_dim: int, prompts: list[Prompt],
         engine_dtype: the LM's precision instead of the config's (None: the config's).
         compute_dtype: the backbone's, reader's and ψ's autocast dtype instead of the config's.
         rose: the multiple-choice wrapper instead of the config's (16: the 16-point rose).
-        prefix_cache_gb: bound on the stored programs' keys and values (None: all stored).
     """
-    kwargs = policy_kwargs(cfg)
+    spec = PolicySpec.from_config(cfg)
     if compute_dtype:
-        kwargs["compute_dtype"] = compute_dtype
-    if cfg["stage"] == "oracle":
-        return build_policy(**kwargs, obs_dim=obs_dim)
+        spec = replace(spec, compute_dtype=compute_dtype)
+    if spec.stage == "oracle":
+        return build_policy(spec, obs_dim=obs_dim)
     engine = make_engine(dataclass_from_mapping(
         EngineConfig, {**cfg["engine"], **({"dtype": engine_dtype} if engine_dtype else {})}))
     traces = {**cfg["traces"], **({"rose": rose} if rose else {})}
@@ -212,13 +214,12 @@ def make_policy(cfg: Mapping, *, obs_dim: int, prompts: list[Prompt],
     programs, rows, stats = load_programs(
         engine, store, prompts, k=traces["k"],
         sampling=dataclass_from_mapping(SamplingConfig, traces["sampling"]), seed=traces["seed"],
-        rose=traces["rose"], cue=traces["cue"], mix_prompts=bool(traces.get("mix_prompts", False)),
-        progress=progress)
+        rose=traces["rose"], cue=traces["cue"], progress=progress)
     log.info(f"traces: {stats}; {len(programs)} programs")
-    policy = build_policy(**{**kwargs, "rose": traces["rose"]}, obs_dim=obs_dim, engine=engine,
+    policy = build_policy(replace(spec, rose=traces["rose"]), obs_dim=obs_dim, engine=engine,
                           programs=programs, rows=rows,
                           prompt_texts={p.index: p.text for p in prompts},
-                          prefix_cache_gb=prefix_cache_gb, progress=progress)
+                          prefix_cache_gb=traces.get("cache_gb"), progress=progress)
     log.info(policy.reasoner.cache.plan.describe())
     return policy
 

@@ -8,23 +8,25 @@ from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import flat_config
 from compass_rl.errors import ConfigError, one_line
-from compass_rl.fold import FOLD_TARGETS
+from compass_rl.config import ModelConfig
 from compass_rl.inputs import check_memory, finite, flight_bytes, seed
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
-from compass_rl.training import PROMPT_DRAW, check_schedule
+from compass_rl.training import PROMPT_DRAW
 
 log = get_logger(__name__)
 
-#: Settings a resumed run may change (``out_dir``: a moved run folder). They steer no
-#: training step, but ``train.epochs``, which re-plans the schedule
+#: Settings a resumed run may change (``out_dir``: a moved run folder; ``traces.cache_gb``:
+#: the programs' cache bound). They steer no training step, but ``train.epochs``, which
+#: re-plans the schedule
 #: (:func:`plan_resumed_schedule`).
-RESUME_MAY_CHANGE = ("resume", "progress", "out_dir", "train.epochs", "logger.")
+RESUME_MAY_CHANGE = ("resume", "progress", "out_dir", "train.epochs", "logger.",
+                     "traces.cache_gb")
 
 #: Counts of a training run that must be at least 1.
 COUNTS = ("train.epochs", "train.updates_per_epoch", "checkpoint.every", "eval.every",
           "env.fleets", "env.reason_every", "buffer.capacity", "buffer.batch_slices",
-          "buffer.slice_reasoning_steps", "eval.n_agents", "traces.k", "train.goal_tokens")
+          "buffer.slice_reasoning_steps", "eval.n_agents", "traces.k")
 
 
 def check_counts(cfg: DictConfig) -> None:
@@ -72,37 +74,33 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
     if cfg.collector.workers < 0:
         raise ConfigError(f"collector.workers={cfg.collector.workers} is invalid: use 0 (collect "
                           "in this process) or the number of collector processes")
-    check_schedule(cfg.train.reader_schedule)
-    check_schedule(cfg.train.fold_schedule, "train.fold_schedule")
-    mix = cfg.train.fold_mix
-    if isinstance(mix, bool) or not isinstance(mix, (int, float)) or not 0 <= mix <= 1:
-        raise ConfigError(f"train.fold_mix={mix} must be a share between 0 and 1 (0: no blends)")
-    if cfg.train.fold_target not in FOLD_TARGETS:
-        raise ConfigError(f"train.fold_target={cfg.train.fold_target!r} is unknown: choose one of "
-                          f"{list(FOLD_TARGETS)}")
+    try:
+        model = ModelConfig.from_mapping(cfg.model)
+    except ValueError as err:
+        raise ConfigError(str(err)) from None
     eval_seed = cfg.eval.get("seed")
     if eval_seed is not None and (isinstance(eval_seed, bool) or not isinstance(eval_seed, int)
                                   or eval_seed < 0):
         raise ConfigError(f"eval.seed={eval_seed} must be a whole number of at least 0, or null "
                           "(the run's seed)")
-    kl = cfg.train.reader_kl_weight
+    kl = cfg.loss.reader_kl_weight
     if isinstance(kl, bool) or not isinstance(kl, (int, float)) or kl < 0 or (
-            kl > 0 and cfg.train.reader_anchors == 0):
-        raise ConfigError(f"train.reader_kl_weight={kl} must be a number >= 0, and 0 with "
-                          f"train.reader_anchors=0 (got {cfg.train.reader_anchors})")
-    for key in ("train.lr", "train.feedback_lr", "train.backbone_lr", "train.goal_lr"):
+            kl > 0 and model.reader.anchors == 0):
+        raise ConfigError(f"loss.reader_kl_weight={kl} must be a number >= 0, and 0 with "
+                          f"model.reader.anchors=0 (got {model.reader.anchors})")
+    for key in ("train.lr", "train.feedback_lr", "train.backbone_lr", "train.goal_lr",
+                "pretrain.lr"):
         value = OmegaConf.select(cfg, key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
                                   or value < 0):
             raise ConfigError(f"{key}={value} must be a learning rate of at least 0")
-    if cfg.train.get("replay_z", False) and (cfg.policy.name != "language_only"
-                                             or cfg.train.aux_weight != 0):
-        raise ConfigError("train.replay_z=true trains the language-only ablation on the z its "
-                          "collector stored: use it with policy=language_only and "
-                          f"train.aux_weight=0 (got policy={cfg.policy.name}, "
-                          f"aux_weight={cfg.train.aux_weight})")
-    if cfg.train.freeze_backbone and (cfg.stage == "oracle" or not (cfg.init_from or cfg.resume)):
-        raise ConfigError("train.freeze_backbone=true keeps a trained backbone: use it with "
+    if cfg.loss.replay_z and (cfg.backbone.name != "language_only" or cfg.loss.aux_weight != 0):
+        raise ConfigError("loss.replay_z=true trains the language-only ablation on the z its "
+                          "collector stored: use it with backbone=language_only and "
+                          f"loss.aux_weight=0 (got backbone={cfg.backbone.name}, "
+                          f"aux_weight={cfg.loss.aux_weight})")
+    if cfg.train.backbone_lr == 0 and (cfg.stage == "oracle" or not (cfg.init_from or cfg.resume)):
+        raise ConfigError("train.backbone_lr=0 keeps a trained backbone: use it with "
                           "stage=language or loop and init_from=<an earlier stage's checkpoint>")
 
 
@@ -111,27 +109,24 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     shape the data, the policy and its weights."""
     lm = cfg.stage != "oracle"
     part = OmegaConf.to_container
-    by_class = cfg.data.get("prompts_by_class")
-    phrasings = int(cfg.data.get("phrasings_per_fleet", 1))
-    return {"stage": cfg.stage, "policy": part(cfg.policy), "expert": part(cfg.expert),
+    traces = {k: v for k, v in part(cfg.traces).items() if k != "cache_gb"}
+    return {"stage": cfg.stage, "policy": part(cfg.backbone), "expert": part(cfg.expert),
             "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
-            "engine": part(cfg.engine) if lm else None, "traces": part(cfg.traces) if lm else None,
-            "context": cfg.context if lm else None,
-            "feedback_rest": cfg.train.feedback_rest if lm else None,
-            "freeze_backbone": cfg.train.freeze_backbone,
+            "engine": part(cfg.engine) if lm else None, "traces": traces if lm else None,
+            "context": cfg.model.context if lm else None,
+            "feedback_rest": cfg.model.feedback.rest if lm else None,
+            "freeze_backbone": cfg.train.backbone_lr == 0,
             "compute_dtype": cfg.compute_dtype, "world_size": world_size,
             "prompt_draw": PROMPT_DRAW,
             # keys at their default are left out, so a fingerprint names only what was set
-            **({"prompts_by_class": part(by_class)} if by_class else {}),
-            **({"phrasings_per_fleet": phrasings} if phrasings != 1 else {}),
             # a separate backbone or goal rate adds an optimizer group: a resume must keep it
-            **({"backbone_lr": True} if cfg.train.get("backbone_lr") is not None else {}),
-            **({"goal_lr": True} if lm and cfg.train.get("goal_lr") is not None else {}),
+            **({"backbone_lr": True} if cfg.train.backbone_lr is not None else {}),
+            **({"goal_lr": True} if lm and cfg.train.goal_lr is not None else {}),
             # g frozen and the buffer holding z: a resume must keep both
-            **({"replay_z": True} if cfg.train.get("replay_z", False) else {}),
+            **({"replay_z": True} if cfg.loss.replay_z else {}),
             # g's layer vectors are weights of their own
-            **({"deep_goal": True} if lm and cfg.train.get("deep_goal", False) else {})}
+            **({"deep_goal": True} if lm and cfg.model.goal.deep else {})}
 
 
 def open_run(cfg: DictConfig, checkpoints, *, fingerprint: dict) -> dict | None:

@@ -4,7 +4,7 @@ schedules, warm starts from another checkpoint, and the seeded prompt draws."""
 from __future__ import annotations
 
 import zlib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -58,44 +58,20 @@ def balance_classes(prompts: list[Prompt]) -> list[Prompt]:
     return [group[i % len(group)] for group in by_class.values() for i in range(most)]
 
 
-#: how a fit's learning rate moves over its steps (the reader pretraining, the fold's
-#: distillation): constant, or cosine-annealed to 0
-FIT_SCHEDULES = ("constant", "cosine")
-
-
-def check_schedule(schedule: str, key: str = "train.reader_schedule") -> None:
-    """Refuse a schedule (config ``key``) that is not one of :data:`FIT_SCHEDULES`."""
-    if schedule not in FIT_SCHEDULES:
-        raise ConfigError(f"{key}={schedule!r} is unknown: choose one of {list(FIT_SCHEDULES)}")
-
-
-def fit_schedule(opt: torch.optim.Optimizer, schedule: str, steps: int,
-                 key: str = "train.reader_schedule"
-                 ) -> torch.optim.lr_scheduler.LRScheduler | None:
-    """The learning-rate schedule of a fit of ``steps`` steps (None: constant); ``key``
-    names the setting in the error a wrong ``schedule`` raises."""
-    check_schedule(schedule, key)
-    if schedule == "cosine":
-        return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
-    return None
-
-
 def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int, lr: float,
                     weight_decay: float = 1e-4, batch: int = 64, seed: int = 0,
-                    schedule: str = "constant", kl_weight: float = 0.0, progress: bool = False,
+                    kl_weight: float = 0.0, progress: bool = False,
                     on_step: Callable[[int], None] | None = None) -> list[float]:
     """Fit the goal token g and the :class:`CommandReader` to regress each training prompt's
     commanded velocity from z at f = rest, before any flight (the auxiliary task alone: no
     rollout, one LM step per sampled program). Each step draws ``batch`` programs, classes
-    balanced (:func:`balance_classes`), at ``lr`` throughout (``schedule="constant"``) or
-    cosine-annealed to 0 over the steps (``"cosine"``); the loss is the reader's
+    balanced (:func:`balance_classes`), at ``lr`` throughout; the loss is the reader's
     :meth:`~compass_rl.modules.policy.CommandReader.error` (``kl_weight``: its anchor term);
     ``on_step(k)`` runs after the k-th (1-based).
 
     Returns:
         The loss of every step.
     """
-    check_schedule(schedule)
     if steps <= 0:
         return []
     rows, targets = [], []
@@ -107,7 +83,6 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
     rows_t, target = torch.tensor(rows), torch.stack(targets)
     params = [*policy.reasoner.parameters(), *policy.reader.parameters()]
     opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    anneal = fit_schedule(opt, schedule, steps)
     gen = torch.Generator().manual_seed(seed)
     batch = min(batch, len(rows))
     losses = []
@@ -118,8 +93,6 @@ def pretrain_reader(policy: CompassPolicy, prompts: list[Prompt], *, steps: int,
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        if anneal is not None:
-            anneal.step()
         losses.append(loss.item())
         if on_step is not None:
             on_step(len(losses))
@@ -143,16 +116,17 @@ def reader_fit_summary(losses: list[float]) -> str:
             f"{min(len(losses), FIT_WINDOW)} steps)")
 
 
-def reader_fit_warning(losses: list[float], limit: float) -> str | None:
-    """A one-line warning when a reader fit ends above ``limit`` (``train.reader_warn_loss``;
-    0 or less: never), else None."""
-    if not losses or limit <= 0 or reader_fit_loss(losses) <= limit:
+#: The final reader-fit loss above which a fit misreads most commands (docs/training.md).
+READER_WARN_LOSS = 0.1
+
+
+def reader_fit_warning(losses: list[float], limit: float = READER_WARN_LOSS) -> str | None:
+    """A one-line warning when a reader fit ends above ``limit``, else None."""
+    if not losses or reader_fit_loss(losses) <= limit:
         return None
-    return (f"reader pretraining ended at {reader_fit_summary(losses)}, above "
-            f"train.reader_warn_loss={limit:g}: "
+    return (f"reader pretraining ended at {reader_fit_summary(losses)}, above {limit:g}: "
             "g and the reader have not fitted their programs and will misread many commands; "
-            "rerun with another seed, a train.goal_init token or more "
-            "train.reader_pretrain_steps")
+            "rerun with another seed, a model.goal.init token or more pretrain.steps")
 
 
 #: The prompt draw a run's fingerprint names: a run drawn another way does not resume.
@@ -199,22 +173,16 @@ def _round_robin(queues: list[list[int]]) -> list[int]:
 
 
 def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | None,
-                 seed: int, sizes: dict[str, int | None] | None = None) -> list[Prompt]:
+                 seed: int) -> list[Prompt]:
     """A seeded draw of ``per_class`` prompts of each class from ``split`` (None: all),
-    balanced over the rose (:func:`balanced_pick`) and seeded per class (:func:`class_seed`);
-    ``sizes`` overrides the count for the classes it names."""
-    sizes = dict(sizes or {})
-    unknown = sorted(set(sizes) - set(classes))
-    if unknown:
-        raise ConfigError(f"data.prompts_by_class names {unknown}, which are not in "
-                          f"data.classes={classes}: name classes the run trains on")
+    balanced over the rose (:func:`balanced_pick`) and seeded per class (:func:`class_seed`)."""
     out = []
     for klass in classes:
         pool = corpus.select(split=split, klass=klass)
         if not pool:
             raise ValueError(f"class {klass!r} has no {split} prompts: vague and secondary are "
                              "test-only; train on the seven training classes")
-        n = sizes.get(klass, per_class)
+        n = per_class
         if n is not None and (not isinstance(n, int) or n < 1):
             raise ConfigError(f"{klass} would draw {n!r} prompts: a per-class count is a whole "
                               "number of at least 1, or null for all of them")
@@ -225,21 +193,12 @@ def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | Non
 
 
 def run_prompts(cfg) -> tuple[list[Prompt], list[Prompt]]:
-    """A run's training and validation prompts: ``data.prompts_per_class`` (or the class's
-    entry in ``data.prompts_by_class``) and ``data.val_prompts_per_class`` of each class in
-    ``data.classes``, seeded by ``seed``."""
+    """A run's training and validation prompts: ``data.prompts_per_class`` and
+    ``data.val_prompts_per_class`` of each class in ``data.classes``, seeded by ``seed``."""
     corpus = build_corpus(cfg.data.corpus_seed)
     classes = list(cfg.data.classes)
-    by_class = cfg.data.get("prompts_by_class") or {}
-    if not isinstance(by_class, Mapping):
-        raise ConfigError(f"data.prompts_by_class={by_class} must map classes to counts, "
-                          "e.g. data.prompts_by_class={numeric:960}")
-    phrasings = cfg.data.get("phrasings_per_fleet", 1)
-    if not isinstance(phrasings, int) or isinstance(phrasings, bool) or phrasings < 1:
-        raise ConfigError(f"data.phrasings_per_fleet={phrasings!r} is invalid: use a whole "
-                          "number >= 1 (1: every robot of a fleet reads the fleet's prompt)")
     return (draw_prompts(corpus, classes=classes, split="train",
-                         per_class=cfg.data.prompts_per_class, seed=cfg.seed, sizes=by_class),
+                         per_class=cfg.data.prompts_per_class, seed=cfg.seed),
             draw_prompts(corpus, classes=classes, split="val",
                          per_class=cfg.data.val_prompts_per_class, seed=cfg.seed))
 
@@ -254,7 +213,7 @@ def init_weights_from(policy: CompassPolicy, path: str | Path) -> list[str]:
     an all-zero command and the new context (z) gains influence as it learns (random
     context columns would drown the observation). When the checkpoint's backbone read the
     command from a linear :class:`CommandReader` (``reader_hidden=0``) and this policy's
-    backbone reads z (``context=latent``), the reader is folded into the z columns
+    backbone reads z (``model.context=latent``), the reader is folded into the z columns
     (``W_c W_r``, bias ``b + W_c b_r``): the paper's wiring then starts as the flown policy.
     """
     state = load_checkpoint(path)["policy"]

@@ -1,4 +1,4 @@
-"""The paper's two ablations of COMPASS, as registered backbones (``policy=<name>``).
+"""The paper's two ablations of COMPASS, as registered backbones (``backbone=<name>``).
 
 * ``nocomm``: COMPASS without communication, MAST with ``r_c = 0``: every robot attends
   only to itself, and its observation's neighbour statistics are those of a robot
@@ -30,8 +30,8 @@ class NoCommConfig(MastConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.r_c != 0:
-            raise ValueError(f"policy=nocomm has r_c = 0 by definition, got r_c={self.r_c}: use "
-                             "policy=mast for a radius > 0")
+            raise ValueError(f"backbone=nocomm has r_c = 0 by definition, got r_c={self.r_c}: use "
+                             "backbone=mast for a radius > 0")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -53,7 +53,7 @@ class LanguageOnlyConfig(MlpConfig):
     def __post_init__(self):
         super().__post_init__()
         if self.r_c != 0:
-            raise ValueError(f"policy=language_only communicates through text only: r_c must "
+            raise ValueError(f"backbone=language_only communicates through text only: r_c must "
                              f"be 0, got {self.r_c} (set text_radius instead)")
         if not self.text_radius > 0 or self.text_neighbors < 0 or self.decimals < 0:
             raise ValueError(f"text_radius={self.text_radius} must be > 0 and text_neighbors="

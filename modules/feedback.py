@@ -60,7 +60,7 @@ class FeedbackAdapter(TensorDictModuleBase):
         self.out_keys = [out_key]
         #: dtype of the matmuls (autocast; weights stay float32).
         self.compute_dtype = torch.float32
-        # Not persistent: it is rebuilt from the config (train.feedback_rest).
+        # Not persistent: it is rebuilt from the config (model.feedback.rest).
         self.register_buffer("rest", torch.zeros(embedding_dim) if rest is None
                              else rest.detach().float().clone(), persistent=False)
         with torch.random.fork_rng():

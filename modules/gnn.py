@@ -59,7 +59,7 @@ class GNNLayer(nn.Module):
 
 
 class GNNPolicy(Backbone):
-    """Message-passing GNN backbone (``policy=gnn``)."""
+    """Message-passing GNN backbone (``backbone=gnn``)."""
 
     def _build_layers(self):
         return [GNNLayer(hidden=self.config.hidden) for _ in range(self.config.layers)]

@@ -1,7 +1,7 @@
 """Deep goal token: g carries a learned vector into every layer of the frozen LM.
 
 The paper learns g at the LM's input only; what g gathers from the program at each layer is
-then set by the frozen weights. With ``train.deep_goal=true`` the reasoner also learns one
+then set by the frozen weights. With ``model.goal.deep=true`` the reasoner also learns one
 vector per layer after the first, added to g's residual stream just before that layer
 (deep prompt tuning: Liu et al. 2022, *P-Tuning v2*, whose small models gain most from it).
 A vector is in units of g's own root-mean-square at that layer: the residual stream's scale

@@ -41,7 +41,7 @@ class MLPBlock(nn.Module):
 
 
 class MLPPolicy(Backbone):
-    """Per-robot MLP backbone (``policy=mlp``): no communication."""
+    """Per-robot MLP backbone (``backbone=mlp``): no communication."""
 
     communicates = False
 

@@ -23,6 +23,7 @@ from tensordict.nn import TensorDictModuleBase, TensorDictSequential
 from torch import nn
 
 from compass_rl import keys
+from compass_rl.config import CONTEXTS
 from compass_rl.headings import CRUISE_SPEED, heading_to_velocity, velocity_to_heading
 from compass_rl.modules.ablations import NeighbourText
 from compass_rl.modules.backbone import Backbone
@@ -31,8 +32,6 @@ from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.precision import autocast
 
 STAGES = ("oracle", "language", "loop")
-#: How z enters the backbone (see :class:`CompassPolicy`).
-CONTEXTS = ("latent", "command")
 #: Recurrent state carried between control steps.
 REC_Z = (keys.RECURRENT, "z")
 REC_FEEDBACK = (keys.RECURRENT, "feedback")

@@ -156,7 +156,7 @@ class ProgramCache:
         if budget_bytes is None and self.plan.all_bytes > room:
             raise ValueError(f"storing every program needs {self.plan.all_bytes / 1e9:.1f} GB, "
                              f"more than the {room / 1e9:.1f} GB of {probe.mask.device}: set "
-                             "prefix_cache.budget_gb to bound it")
+                             "traces.cache_gb to bound it")
         if slots < 1:
             raise ValueError(f"the prefix cache budget ({budget_bytes / 1e9:.3f} GB) holds no "
                              f"program: one needs {self.plan.held_bytes / 1e9:.3f} GB; raise the "
@@ -238,7 +238,7 @@ class ProgramCache:
         if len(wanted) > len(self._free) + len(self._slot_of):
             raise ValueError(f"one reasoning step reads {len(wanted)} distinct programs but the "
                              f"prefix cache budget holds {self.plan.slots}: raise the budget "
-                             "(prefix_cache.budget_gb) or fly fewer programs at once")
+                             "(traces.cache_gb) or fly fewer programs at once")
         keep = set(wanted)
         missing = [p for p in wanted if p not in self._slot_of]
         for p in wanted:

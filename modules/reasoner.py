@@ -95,7 +95,7 @@ class LMReasoner(TensorDictModuleBase):
             raise ValueError(f"goal_tokens={goal_tokens!r} is invalid: give a whole number >= 1 "
                              "(1: the paper's single goal token)")
         if not isinstance(deep_goal, bool):
-            raise ValueError(f"deep_goal={deep_goal!r} is invalid: set train.deep_goal to true or "
+            raise ValueError(f"deep_goal={deep_goal!r} is invalid: set model.goal.deep to true or "
                              "false")
         if deep_goal and engine.ell < 2:
             raise ValueError(f"deep_goal=true needs an extraction depth of at least 2 layers, "

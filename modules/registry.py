@@ -1,4 +1,4 @@
-"""The backbone registry: ``policy=<name>`` in every recipe."""
+"""The backbone registry: ``backbone=<name>`` in every recipe."""
 
 from __future__ import annotations
 
@@ -8,12 +8,19 @@ from compass_rl.modules.gnn import GnnConfig
 from compass_rl.modules.mlp import MlpConfig
 from compass_rl.modules.mast import MastConfig
 
-#: Backbone name -> config dataclass (a yaml per entry in recipes/config/policy/).
+#: Backbone name -> config dataclass (a yaml per entry in recipes/config/backbone/).
 BACKBONES: dict[str, type[BackboneConfig]] = {
     "mast": MastConfig, "gnn": GnnConfig, "mlp": MlpConfig,
     # the paper's ablations (compass_rl.modules.ablations)
     "nocomm": NoCommConfig, "language_only": LanguageOnlyConfig,
 }
+
+
+def backbone_name(config: BackboneConfig) -> str:
+    """The registry name of ``config``'s backbone (its dataclass's entry in ``BACKBONES``;
+    an unregistered one: its class name)."""
+    return next((name for name, cls in BACKBONES.items() if type(config) is cls),
+                type(config).__name__)
 
 
 def backbone_config(name: str, settings: dict | None = None) -> BackboneConfig:

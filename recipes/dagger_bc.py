@@ -63,21 +63,21 @@ log = get_logger("compass_rl.dagger_bc")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     keep_freed_memory()
-    # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
+    # config (interpolations such as backbone.r_c = ${env.r_c} resolved once, here)
     OmegaConf.resolve(cfg)
     if cfg.stage == "curriculum":
         return train_curriculum(cfg)
     t_start = time.time()
     check_run_config(cfg, stages=STAGES)
-    dist = init_distributed(cfg.distributed.backend)  # rank 0 of 1 without torchrun
+    dist = init_distributed()  # rank 0 of 1 without torchrun
     if not dist.is_main:  # one rank speaks
         get_logger("compass_rl").setLevel("WARNING")
     progress = cfg.progress and dist.is_main
     torch.manual_seed(cfg.seed)  # the same initial weights on every rank
     out_dir = run_folder(cfg.out_dir)  # -m: each job in out_dir/<job number>
     cfg.out_dir = str(out_dir)
-    if cfg.init_from and not cfg.policy.encoder_hidden:
-        cfg.policy.encoder_hidden = input_mlp_widths(cfg)
+    if cfg.init_from and not cfg.backbone.encoder_hidden:
+        cfg.backbone.encoder_hidden = input_mlp_widths(cfg)
     train_prompts, val_prompts = run_prompts(cfg)
     # the env flies on the LM's device (the oracle stage has no LM)
     device = "cpu" if cfg.stage == "oracle" else resolve_device(cfg.engine.device)
@@ -131,12 +131,12 @@ def main(cfg: DictConfig) -> None:
         summary = final_evaluation(cfg, policy, test_prompts, eval_config, out_dir=out_dir,
                                    t_start=t_start, progress=progress)
         media = {"training_curves": scalars.save_curves(
-            out_dir, title=f"{out_dir.name}: {cfg.stage}, {cfg.policy.name}")}
+            out_dir, title=f"{out_dir.name}: {cfg.stage}, {cfg.backbone.name}")}
         if cfg.logger.test_flight and test_prompts:  # the first test prompt, flown again alone
             media |= draw_test_flight(
                 policy, test_prompts[0], eval_config, duration=cfg.eval.final_duration,
                 settle_window=cfg.eval.settle_window, out_dir=out_dir, progress=progress,
-                title=f"{cfg.stage}, {cfg.policy.name}: \"{test_prompts[0].text}\", "
+                title=f"{cfg.stage}, {cfg.backbone.name}: \"{test_prompts[0].text}\", "
                       f"N = {eval_config.n_agents}")
         scalars.log_final(media=media, metrics=summary,
                           checkpoint=checkpoints.last if cfg.logger.checkpoint_artifact else None)
@@ -220,7 +220,7 @@ def final_evaluation(cfg: DictConfig, policy, test_prompts: list, eval_config, *
     final = evaluate(policy, test_prompts, env_config=eval_config,
                      duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
                      progress=progress)
-    summary = {"stage": cfg.stage, "policy": cfg.policy.name,
+    summary = {"stage": cfg.stage, "policy": cfg.backbone.name,
                "engine": None if cfg.stage == "oracle" else cfg.engine.name,
                **final["summary"], "wall_s": time.time() - t_start, "peak_rss_gb": peak_rss_gb(),
                "engine_dtype": policy.reasoner and dtype_name(policy.reasoner.engine.dtype),
@@ -234,12 +234,12 @@ def epoch_scalars(losses: list[dict], collected: list[dict], *, beta: float, t_c
                   t_update: float) -> dict:
     """An epoch's training scalars: mean loss (and auxiliary loss), beta, the learning rate,
     the learner's share of the executed actions, and the time spent collecting and updating."""
-    aux = [m["aux_loss"] for m in losses if m["aux_loss"] is not None]
+    aux = [m["loss_aux"] for m in losses if m["loss_aux"] is not None]
     return ({"train/loss": sum(m["loss"] for m in losses) / len(losses), "train/beta": beta,
              "train/lr": losses[-1]["lr"],
              "train/learner_share": sum(c["learner_share"] for c in collected) / len(collected),
              "time/collect_s": t_collect, "time/update_s": t_update}
-            | ({"train/aux_loss": sum(aux) / len(aux)} if aux else {}))
+            | ({"train/loss_aux": sum(aux) / len(aux)} if aux else {}))
 
 
 if __name__ == "__main__":

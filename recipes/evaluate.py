@@ -47,7 +47,7 @@ log = get_logger("compass_rl.evaluate")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     keep_freed_memory()
-    # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
+    # config (interpolations such as backbone.r_c = ${env.r_c} resolved once, here)
     OmegaConf.resolve(cfg)
     seed(cfg.seed)
     names = list(EXPERIMENTS) if cfg.experiment == "all" else [str(cfg.experiment)]

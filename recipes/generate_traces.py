@@ -28,7 +28,7 @@ from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, selec
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     keep_freed_memory()
-    # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
+    # config (interpolations such as backbone.r_c = ${env.r_c} resolved once, here)
     OmegaConf.resolve(cfg)
     engine_config = dataclass_from_mapping(EngineConfig, OmegaConf.to_container(cfg.engine))
     sampling = dataclass_from_mapping(SamplingConfig, OmegaConf.to_container(cfg.sampling))

@@ -21,10 +21,10 @@ def recipe_args(out_dir, traces_dir, *extra):
     return [sys.executable, "recipes/dagger_bc.py", "engine=tiny", ONE_RUN, f"out_dir={out_dir}",
             f"traces.dir={traces_dir}", "train.updates_per_epoch=3", "eval.every=1",
             "eval.duration=2", "eval.final_duration=2", "eval.n_agents=16", "env.fleets=2",
-            "env.team_sizes=[8,16]", "env.episode_seconds=3", "policy.hidden=32",
-            "policy.layers=2", "data.prompts_per_class=2", "data.val_prompts_per_class=1",
+            "env.team_sizes=[8,16]", "env.episode_seconds=3", "backbone.hidden=32",
+            "backbone.layers=2", "data.prompts_per_class=2", "data.val_prompts_per_class=1",
             "data.test_prompts_per_class=1", "traces.k=2", "traces.sampling.max_new_tokens=8",
-            "buffer.batch_slices=2", "train.reader_pretrain_steps=5", "train.fold_steps=100",
+            "buffer.batch_slices=2", "pretrain.steps=5", "pretrain.fold_steps=100",
             "progress=false",
             "logger.backend=csv", *extra]
 

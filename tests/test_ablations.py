@@ -17,7 +17,8 @@ from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules import LanguageOnlyConfig, NeighbourText, backbone_config, make_backbone
 from compass_rl.tbptt import SliceLoss
 from compass_rl.training import draw_prompts
-from compass_rl.policies import build_policy
+from compass_rl.policies import PolicySpec, build_policy
+from compass_rl.config import FeedbackConfig, ModelConfig, ReaderConfig
 
 
 @pytest.fixture(scope="module")
@@ -75,9 +76,20 @@ def test_nocomm_sees_only_itself():
 def language_only_policy(tiny, prompts):
     programs = [tiny.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
-    return build_policy(stage="language", policy_name="language_only", policy_settings=SMALL,
-                        obs_dim=5, engine=tiny, programs=programs, rows=rows,
-                        prompt_texts={p.index: p.text for p in prompts}, context="latent")
+    return build_policy(
+        PolicySpec(
+            stage="language",
+            backbone=backbone_config("language_only", SMALL),
+            model=ModelConfig(
+                context="latent", feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)
+            ),
+        ),
+        obs_dim=5,
+        engine=tiny,
+        programs=programs,
+        rows=rows,
+        prompt_texts={p.index: p.text for p in prompts},
+    )
 
 
 def state(prompts, pos, vel, t=0.0):
@@ -181,10 +193,27 @@ def test_language_only_learns_from_replayed_z(tiny, prompts, tmp_path):
 
 def test_language_only_rejects_other_stages_and_contexts(tiny, prompts):
     with pytest.raises(ValueError, match="trains only in stage language"):
-        build_policy(stage="loop", policy_name="language_only", policy_settings=SMALL, obs_dim=5)
-    with pytest.raises(ValueError, match="pass context=latent"):
-        build_policy(stage="language", policy_name="language_only", policy_settings=SMALL,
-                     obs_dim=5, context="command")
+        build_policy(
+            PolicySpec(
+                stage="loop",
+                backbone=backbone_config("language_only", SMALL),
+                model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+            ),
+            obs_dim=5,
+        )
+    with pytest.raises(ValueError, match="pass model.context=latent"):
+        build_policy(
+            PolicySpec(
+                stage="language",
+                backbone=backbone_config("language_only", SMALL),
+                model=ModelConfig(
+                    context="command",
+                    feedback=FeedbackConfig(rest=""),
+                    reader=ReaderConfig(anchors=0),
+                ),
+            ),
+            obs_dim=5,
+        )
     with pytest.raises(ValueError, match="r_c must be 0"):
         backbone_config("language_only", {"r_c": 4.0})
 

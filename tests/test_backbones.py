@@ -15,7 +15,7 @@ from compass_rl.modules import (BACKBONES, DecentralizedExecutor, FeedbackAdapte
 from compass_rl.modules.mast import Rotary2D
 
 ROOT = Path(__file__).resolve().parents[1]
-POLICY_YAMLS = ROOT / "recipes" / "config" / "policy"
+BACKBONE_YAMLS = ROOT / "recipes" / "config" / "backbone"
 CTX, OBS = 12, 5
 
 
@@ -196,18 +196,18 @@ def test_feedback_adapter_reads_the_same_pi():
     assert out["agents", "feedback"].shape == (1, 10, CTX)
 
 
-@pytest.mark.parametrize("path", sorted(POLICY_YAMLS.glob("*.yaml")), ids=lambda p: p.stem)
-def test_policy_yaml_builds_the_registered_defaults(path):
-    with initialize_config_dir(config_dir=str(POLICY_YAMLS.parent), version_base="1.3"):
-        cfg = compose(config_name="dagger_bc", overrides=[f"policy={path.stem}"])
-    mapping = OmegaConf.to_container(cfg.policy, resolve=True)
+@pytest.mark.parametrize("path", sorted(BACKBONE_YAMLS.glob("*.yaml")), ids=lambda p: p.stem)
+def test_backbone_yaml_builds_the_registered_defaults(path):
+    with initialize_config_dir(config_dir=str(BACKBONE_YAMLS.parent), version_base="1.3"):
+        cfg = compose(config_name="dagger_bc", overrides=[f"backbone={path.stem}"])
+    mapping = OmegaConf.to_container(cfg.backbone, resolve=True)
     name = mapping.pop("name")
     assert name == path.stem and name in BACKBONES
     assert backbone_config(name, mapping) == BACKBONES[name]()
 
 
 def test_every_registered_backbone_has_a_yaml():
-    assert {p.stem for p in POLICY_YAMLS.glob("*.yaml")} == set(BACKBONES)
+    assert {p.stem for p in BACKBONE_YAMLS.glob("*.yaml")} == set(BACKBONES)
 
 
 @pytest.mark.parametrize("settings, message", [

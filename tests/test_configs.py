@@ -34,24 +34,23 @@ def test_paper_scale_config_composes():
     assert (cfg.engine.name, cfg.engine.ell, cfg.traces.k, cfg.traces.sampling.max_new_tokens,
             cfg.train.epochs, cfg.train.lr, cfg.stage) == ("qwen3-1.7b", 27, 64, 160, 200, 1e-4,
                                                            "loop")
-    assert list(cfg.env.team_sizes) == [32, 64] and cfg.policy.name == "mast"
+    assert list(cfg.env.team_sizes) == [32, 64] and cfg.backbone.name == "mast"
     assert cfg.expert.name == "paper"
     assert len(cfg.data.classes) == 7 and cfg.data.prompts_per_class is None
 
 
 @pytest.mark.parametrize("override, message", [
-    ("train.goal_tokens=0", "train.goal_tokens=0 must be a whole number of at least 1"),
-    ("train.reader_schedule=linear", "train.reader_schedule='linear'"),
-    ("train.fold_schedule=step", "train.fold_schedule='step' is unknown"),
-    ("train.fold_mix=1.5", "train.fold_mix=1.5 must be a share between 0 and 1"),
-    ("train.fold_target=scores", "train.fold_target='scores' is unknown"),
+    ("model.goal.tokens=0", "model.goal.tokens=0 is invalid: model.goal.tokens must be a whole"),
+    ("model.context=sideways", "model.context='sideways' is invalid"),
+    ("model.reader.anchors=-1", "model.reader.anchors=-1 is invalid"),
+    ("pretrain.lr=-1", "pretrain.lr=-1 must be a learning rate of at least 0"),
     ("eval.seed=-1", "eval.seed=-1 must be a whole number of at least 0, or null"),
-    ("train.reader_kl_weight=-1", "train.reader_kl_weight=-1 must be a number >= 0"),
+    ("loss.reader_kl_weight=-1", "loss.reader_kl_weight=-1 must be a number >= 0"),
     ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.goal_lr=-1e-4", "train.goal_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.lr=fast", "train.lr=fast must be a learning rate"),
-    ("train.replay_z=true", "use it with policy=language_only and train.aux_weight=0 (got "
-                            "policy=mast")])
+    ("loss.replay_z=true", "use it with backbone=language_only and loss.aux_weight=0 (got "
+                            "backbone=mast")])
 def test_run_config_refuses_a_bad_reasoner_setting_in_one_line(override, message):
     from compass_rl.errors import ConfigError
     from compass_rl.modules.policy import STAGES
@@ -66,7 +65,9 @@ def test_run_config_refuses_a_bad_reasoner_setting_in_one_line(override, message
 @pytest.mark.parametrize("group, choices", [("engine", {"tiny", "smollm2", "gemma3-270m",
                                                          "qwen3-0.6b", "qwen3-1.7b", "qwen3-4b",
                                                          "hf"}),
-                                            ("policy", set(BACKBONES)),
+                                            ("backbone", set(BACKBONES)),
+                                            ("model", {"compass", "paper"}),
+                                            ("traces", {"cue", "paper"}),
                                             ("expert", set(EXPERTS))])
 def test_config_groups_offer_the_registered_choices(group, choices):
     folder = SHARED / group if (SHARED / group).is_dir() else CONFIG / group
@@ -74,7 +75,7 @@ def test_config_groups_offer_the_registered_choices(group, choices):
     for choice in choices:
         with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
             cfg = compose(config_name="dagger_bc", overrides=[f"{group}={choice}"])
-        assert cfg[group].name == choice
+        assert cfg[group].get("name", choice) == choice  # model, traces: no label
 
 
 @pytest.mark.parametrize("name", sorted(EXPERTS))
@@ -96,13 +97,17 @@ def test_every_recipe_takes_the_expert_group(config_dir, name, expert):
 
 
 def test_the_communication_radius_has_one_source():
-    """policy.r_c and the neighbour expert's radius follow env.r_c."""
+    """r_c's value is written in one yaml (the env's physics, shared by training and the
+    flight recipes); backbone.r_c and the neighbour expert's radius follow env.r_c."""
+    written = [p for root in (CONFIG, SHARED) for p in root.rglob("*.yaml")
+               if re.search(r"^\s*r_c:\s*[1-9]", p.read_text(), re.M)]  # 0: the ablations'
+    assert [p.name for p in written] == ["physics.yaml"]
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
-        for policy in ("mast", "gnn", "mlp"):
-            cfg = compose(config_name="dagger_bc", overrides=[f"policy={policy}", "env.r_c=6"])
-            assert cfg.policy.r_c == 6 and cfg.expert.local_radius == 6
-        cfg = compose(config_name="dagger_bc", overrides=["policy=nocomm", "env.r_c=6"])
-        assert cfg.policy.r_c == 0  # the ablation's radius is its own
+        for backbone in ("mast", "gnn", "mlp"):
+            cfg = compose(config_name="dagger_bc", overrides=[f"backbone={backbone}", "env.r_c=6"])
+            assert cfg.backbone.r_c == 6 and cfg.expert.local_radius == 6
+        cfg = compose(config_name="dagger_bc", overrides=["backbone=nocomm", "env.r_c=6"])
+        assert cfg.backbone.r_c == 0  # the ablation's radius is its own
 
 
 @pytest.mark.parametrize("preset", ["tiny", "paper"])
@@ -117,7 +122,7 @@ def test_scale_presets_override_the_cpu_sizes(preset):
 
 
 @pytest.mark.parametrize("override, key", [
-    ("policy.heads=eight", "heads"),            # a string where the schema holds an int
+    ("backbone.heads=eight", "heads"),            # a string where the schema holds an int
     ("engine.num_layers=2.5", "num_layers"),
     ("expert.k_align=strong", "k_align"),
 ])
@@ -129,8 +134,8 @@ def test_structured_configs_refuse_a_wrong_type_when_composed(override, key):
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
         with pytest.raises(ConfigCompositionException, match=key):
             compose(config_name="dagger_bc", overrides=[override])
-        cfg = compose(config_name="dagger_bc", overrides=["policy.heads=4"])
-    assert cfg.policy.heads == 4
+        cfg = compose(config_name="dagger_bc", overrides=["backbone.heads=4"])
+    assert cfg.backbone.heads == 4
 
 
 def test_a_group_yaml_with_a_misspelt_key_is_refused(tmp_path):
@@ -138,7 +143,7 @@ def test_a_group_yaml_with_a_misspelt_key_is_refused(tmp_path):
 
     config = tmp_path / "config"
     shutil.copytree(CONFIG, config)
-    mast = config / "policy" / "mast.yaml"
+    mast = config / "backbone" / "mast.yaml"
     mast.write_text(mast.read_text().replace("heads: 8", "haeds: 8"))
     with initialize_config_dir(config_dir=str(config), version_base="1.3"):
         with pytest.raises(Exception, match="Key 'haeds' not in 'MastConfigSchema'"):
@@ -186,21 +191,30 @@ def compose_recipe(*overrides):
         return compose(config_name="dagger_bc", overrides=list(overrides))
 
 
-def test_prompts_by_class_sets_one_class_draw_and_leaves_the_rest():
-    from compass_rl.runs import run_fingerprint
-    from compass_rl.training import run_prompts
+def test_the_base_config_is_short_and_train_holds_only_training_settings():
+    """``base/dagger_bc.yaml`` sets at most 50 settings, 10 of them under ``train``; the
+    model, backbone, engine, programs, physics and expert come from their groups."""
+    import yaml
 
-    small = ["data.prompts_per_class=3", "data.classes=[plain,numeric,hold]"]
-    plain_cfg = compose_recipe(*small)
-    more_cfg = compose_recipe(*small, "data.prompts_by_class={numeric:9}")
-    (plain, plain_val), (more, more_val) = run_prompts(plain_cfg), run_prompts(more_cfg)
-    count = lambda ps, k: sum(p.klass == k for p in ps)  # noqa: E731
-    assert [count(more, k) for k in ("plain", "numeric", "hold")] == [3, 9, 3]
-    assert [p for p in more if p.klass != "numeric"] == [p for p in plain if p.klass != "numeric"]
-    assert more_val == plain_val
-    # a run that does not set it keeps the fingerprint it had without the key
-    assert "prompts_by_class" not in run_fingerprint(plain_cfg, world_size=1)
-    assert run_fingerprint(more_cfg, world_size=1)["prompts_by_class"] == {"numeric": 9}
+    def leaves(node):
+        return sum(leaves(v) if isinstance(v, dict) and v else 1 for v in node.values())
+
+    base = yaml.safe_load((CONFIG / "base" / "dagger_bc.yaml").read_text())
+    settings = {k: v for k, v in base.items() if k not in ("defaults", "hydra")}
+    assert leaves(settings) <= 50 and leaves(settings["train"]) <= 10
+    assert set(settings["train"]) == {"epochs", "updates_per_epoch", "lr", "backbone_lr",
+                                      "goal_lr", "feedback_lr", "weight_decay", "grad_clip"}
+
+
+@pytest.mark.parametrize("key", ["train.fold_gate=false", "train.reader_schedule=cosine",
+                                 "data.prompts_by_class={numeric:960}", "train.deep_goal=true",
+                                 "context=command", "policy=gnn"])
+def test_a_setting_that_moved_or_went_is_refused_by_name(key):
+    """Keys of the removed variants and the model's old places are unknown to the config."""
+    from hydra.errors import ConfigCompositionException
+
+    with pytest.raises(ConfigCompositionException):
+        compose_recipe(key)
 
 
 def test_a_run_drawn_another_way_does_not_resume(tmp_path):
@@ -216,50 +230,19 @@ def test_a_run_drawn_another_way_does_not_resume(tmp_path):
     assert load_checkpoint(path, fingerprint=older)["epoch"] == 1
 
 
-@pytest.mark.parametrize("value,message", [("{vague:5}", "not in data.classes"),
-                                           ("{numeric:0}", "at least 1"),
-                                           ("{numeric:many}", "whole number"),
-                                           ("7", "must map classes to counts")])
-def test_prompts_by_class_refuses_a_bad_entry_in_one_line(value, message):
-    from compass_rl.errors import ConfigError
-    from compass_rl.training import run_prompts
-
-    with pytest.raises(ConfigError, match=message) as err:
-        run_prompts(compose_recipe(f"data.prompts_by_class={value}"))
-    assert "\n" not in str(err.value)
-
-
-@pytest.mark.parametrize("value", ["0", "-2", "many", "1.5"])
-def test_phrasings_per_fleet_refuses_a_bad_count_in_one_line(value):
-    from compass_rl.errors import ConfigError
-    from compass_rl.training import run_prompts
-
-    with pytest.raises(ConfigError, match="phrasings_per_fleet") as err:
-        run_prompts(compose_recipe(f"data.phrasings_per_fleet={value}"))
-    assert "\n" not in str(err.value)
-
-
-def test_phrasings_per_fleet_enters_the_fingerprint_only_when_set():
-    from compass_rl.runs import run_fingerprint
-
-    assert "phrasings_per_fleet" not in run_fingerprint(compose_recipe(), world_size=1)
-    mixed = run_fingerprint(compose_recipe("data.phrasings_per_fleet=4"), world_size=1)
-    assert mixed["phrasings_per_fleet"] == 4
-
-
 def test_a_checkpoints_config_rebuilds_its_goal_tokens():
     """Flying a checkpoint builds its policy from the run's config: its goal tokens, and the
-    paper's single g for a config written before the key existed."""
+    paper's single g for a config without the key."""
     from omegaconf import OmegaConf
 
-    from compass_rl.policies import policy_kwargs
+    from compass_rl.policies import PolicySpec
 
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
-        cfg = compose(config_name="dagger_bc", overrides=["train.goal_tokens=3"])
+        cfg = compose(config_name="dagger_bc", overrides=["model.goal.tokens=3"])
     saved = OmegaConf.to_container(cfg, resolve=True)
-    assert policy_kwargs(saved)["goal_tokens"] == 3
-    del saved["train"]["goal_tokens"]
-    assert policy_kwargs(saved)["goal_tokens"] == 1
+    assert PolicySpec.from_config(saved).model.goal.tokens == 3
+    del saved["model"]["goal"]["tokens"]
+    assert PolicySpec.from_config(saved).model.goal.tokens == 1
 
 
 def test_eval_seed_lets_runs_of_other_seeds_fly_one_seeds_test_flights():

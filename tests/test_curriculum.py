@@ -117,11 +117,11 @@ def test_no_argument_is_the_curriculum_of_the_released_configuration():
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         cfg = compose(config_name="dagger_bc")
         assert cfg.stage == "curriculum" and list(cfg.curriculum) == STAGES
-        assert cfg.engine.name == "gemma3-270m" and cfg.policy.name == "mast"
+        assert cfg.engine.name == "gemma3-270m" and cfg.backbone.name == "mast"
         loop = compose(config_name="dagger_bc", overrides=["preset=loop"])
-        assert loop.stage == "loop" and loop.context == "latent" and loop.train.deep_goal
+        assert loop.stage == "loop" and loop.model.context == "latent" and loop.model.goal.deep
         paper = compose(config_name="dagger_bc_paper_g", overrides=["preset=loop"])
-        assert paper.stage == "loop" and not paper.train.deep_goal
+        assert paper.stage == "loop" and not paper.model.goal.deep
         swapped = compose(config_name="dagger_bc", overrides=["preset=reader", "engine=smollm2",
                                                               "train.epochs=3"])
         assert swapped.engine.name == "smollm2" and swapped.train.epochs == 3
@@ -143,7 +143,7 @@ def test_a_bad_curriculum_is_refused_in_one_line(tmp_path):
                            (["curriculum=[]"], "curriculum=[] is invalid"),
                            (["preset=loop", "stage=curriculum"], "names one stage"),
                            # a setting only a later stage reads, refused before any stage trains
-                           (["train.reader_kl_weight=-1"], "train.reader_kl_weight=-1 must be")):
+                           (["loss.reader_kl_weight=-1"], "loss.reader_kl_weight=-1 must be")):
         proc = run(curriculum_args(tmp_path / "run", tmp_path / "traces", *extra))
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
         assert not any((tmp_path / "run").rglob("*")), "a refused run wrote into its folder"

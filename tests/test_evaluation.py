@@ -27,7 +27,7 @@ def tiny_runs(tmp_path_factory):
     base = tmp_path_factory.mktemp("runs")
     out = {}
     for name, policy in (("compass", "mast"), ("nocomm", "nocomm")):
-        proc = run(recipe_args(base / name, base / "traces", f"policy={policy}",
+        proc = run(recipe_args(base / name, base / "traces", f"backbone={policy}",
                                "stage=language", "train.epochs=1"))
         assert proc.returncode == 0, proc.stderr[-3000:]
         out[name] = base / name / "checkpoints" / "last.pt"

@@ -102,12 +102,12 @@ def test_the_new_backbone_passes_the_shared_backbone_tests(registries, tmp_path)
             checked += 1
     assert checked >= 7
     (yaml,) = _write_yamls("Add a backbone", tmp_path)
-    cfg = _compose_training(tmp_path, "policy=meanfield", "policy.hidden=64")
-    settings = {k: v for k, v in OmegaConf.to_container(cfg.policy, resolve=True).items()
+    cfg = _compose_training(tmp_path, "backbone=meanfield", "backbone.hidden=64")
+    settings = {k: v for k, v in OmegaConf.to_container(cfg.backbone, resolve=True).items()
                 if k != "name"}
     assert backbone_config("meanfield", settings).hidden == 64
     with pytest.raises(Exception, match="heads"):  # the typed schema refuses a MAST key
-        _compose_training(tmp_path, "policy=meanfield", "policy.heads=2")
+        _compose_training(tmp_path, "backbone=meanfield", "backbone.heads=2")
     assert yaml.name == "meanfield.yaml"
 
 

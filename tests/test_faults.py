@@ -63,7 +63,7 @@ def test_faults_need_mast_and_valid_settings():
     gnn = make_backbone(backbone_config("gnn", {"hidden": 32, "layers": 2}), context_dim=3,
                         obs_dim=5)
     gnn.channel = FaultyChannel(FaultConfig(loss=0.1))
-    with pytest.raises(TypeError, match="use policy=mast"):
+    with pytest.raises(TypeError, match="use backbone=mast"):
         gnn.tokens(*chain())
     with pytest.raises(ValueError, match="loss=2"):
         FaultConfig(loss=2)

@@ -1,4 +1,4 @@
-"""The deep goal token (``train.deep_goal``): g's learned vector per LM layer.
+"""The deep goal token (``model.goal.deep``): g's learned vector per LM layer.
 
 It starts as the paper's g, the cached step still equals the full program, the programs'
 stored keys and values are untouched, and the layer vectors alone fit z to a target.
@@ -11,7 +11,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from compass_rl.policies import policy_kwargs
+from compass_rl.policies import PolicySpec
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.runs import run_fingerprint
@@ -86,7 +86,7 @@ def test_the_layer_vectors_alone_fit_z_to_a_target(tiny):
 
 
 def test_deep_goal_refuses_a_non_boolean_and_a_one_layer_read(tiny):
-    with pytest.raises(ValueError, match="set train.deep_goal to true or false"):
+    with pytest.raises(ValueError, match="set model.goal.deep to true or false"):
         LMReasoner(engine=tiny, deep_goal="yes")
     shallow = make_engine(dataclasses.replace(engine_config("tiny"), ell=1))
     with pytest.raises(ValueError, match="at least 2 layers"):
@@ -95,12 +95,11 @@ def test_deep_goal_refuses_a_non_boolean_and_a_one_layer_read(tiny):
 
 def test_a_deep_goal_run_names_it_in_its_fingerprint_and_checkpoint_config():
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
-        paper = compose(config_name="dagger_bc", overrides=["stage=language"])
-        deep = compose(config_name="dagger_bc", overrides=["stage=language",
-                                                            "train.deep_goal=true"])
+        paper = compose(config_name="dagger_bc", overrides=["stage=language", "model=paper"])
+        deep = compose(config_name="dagger_bc", overrides=["stage=language"])
     assert "deep_goal" not in run_fingerprint(paper, world_size=1)  # old runs still resume
     assert run_fingerprint(deep, world_size=1)["deep_goal"] is True
     saved = OmegaConf.to_container(deep, resolve=True)
-    assert policy_kwargs(saved)["deep_goal"] is True
-    del saved["train"]["deep_goal"]
-    assert policy_kwargs(saved)["deep_goal"] is False
+    assert PolicySpec.from_config(saved).model.goal.deep is True
+    del saved["model"]["goal"]["deep"]
+    assert PolicySpec.from_config(saved).model.goal.deep is False

@@ -15,7 +15,7 @@ import math
 import pytest
 import torch
 
-from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.config import EnvConfig, ExpertConfig, FeedbackConfig, ModelConfig, ReaderConfig
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import DAggerCollector, command_for, make_buffer
 from compass_rl.engines import engine_config, make_engine
@@ -26,7 +26,9 @@ from compass_rl.headings import heading_error, velocity_to_heading
 from compass_rl.tbptt import TBPTTTrainer
 from compass_rl.evaluation import evaluate
 from compass_rl.training import calibrate_reasoner
-from compass_rl.policies import build_policy
+from compass_rl.policies import PolicySpec, build_policy
+from compass_rl.modules.registry import backbone_config
+from dataclasses import replace
 
 #: The BC loss of the last 10 of UPDATES updates is at most this fraction of the first 5's
 #: (the floor is the expert's answer to the random initial velocities: ~0.55 after 150).
@@ -47,10 +49,23 @@ def task():
 def _policy(engine, prompts, stage):
     programs = [engine.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
-    policy = build_policy(stage=stage, policy_name="mast", obs_dim=5, engine=engine,
-                          policy_settings={"hidden": 32, "layers": 2, "heads": 2},
-                          programs=programs, rows=rows, context="latent", feedback_hidden=16,
-                          feedback_rest=".", compute_dtype="float32", seed=1)
+    policy = build_policy(
+        PolicySpec(
+            stage=stage,
+            backbone=backbone_config("mast", {"hidden": 32, "layers": 2, "heads": 2}),
+            model=ModelConfig(
+                context="latent",
+                feedback=FeedbackConfig(hidden=16, rest="."),
+                reader=ReaderConfig(anchors=0),
+            ),
+            compute_dtype="float32",
+            seed=1,
+        ),
+        obs_dim=5,
+        engine=engine,
+        programs=programs,
+        rows=rows,
+    )
     calibrate_reasoner(policy)
     return policy
 
@@ -104,14 +119,19 @@ def test_a_linear_reader_folds_into_the_paper_wiring_exactly(task, tmp_path):
     engine, prompts = task
     programs = [engine.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
-    common = dict(stage="language", policy_name="mast", obs_dim=5, engine=engine,
-                  policy_settings={"hidden": 32, "layers": 2, "heads": 2}, programs=programs,
-                  rows=rows, reader_hidden=0, compute_dtype="float32")
-    command = build_policy(context="command", **common)
+    spec = PolicySpec(stage="language", compute_dtype="float32",
+                      backbone=backbone_config("mast", {"hidden": 32, "layers": 2, "heads": 2}))
+    runtime = dict(obs_dim=5, engine=engine, programs=programs, rows=rows)
+
+    def model(context):
+        return ModelConfig(context=context, feedback=FeedbackConfig(rest=""),
+                           reader=ReaderConfig(hidden=0, anchors=0))
+
+    command = build_policy(replace(spec, model=model("command")), **runtime)
     with torch.no_grad():
         for q in command.reader.parameters():
             q.normal_()
-    latent = build_policy(context="latent", **common, seed=3)
+    latent = build_policy(replace(spec, model=model("latent"), seed=3), **runtime)
     save_checkpoint(tmp_path / "command.pt", {"policy": command.state_dict()})
     skipped = init_weights_from(latent, tmp_path / "command.pt")
     assert not [k for k in skipped if k.startswith(("backbone.", "reasoner."))]
@@ -129,7 +149,8 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     """The reader variant's E([R(z) ‖ x]) becomes one MLP on [z ‖ x]: exactly E([S(z) ‖ x])
     for the distilled student S, and S fits R."""
     from compass_rl import keys
-    from compass_rl.fold import distil_reader, fold_into_encoder, fold_reader_from, fold_widths
+    from compass_rl.fold import (distil_reader, fold_into_encoder, fold_reader_from, fold_widths,
+                                 stop_gate)
     from compass_rl.modules.backbone import mlp
     from compass_rl.checkpoint import save_checkpoint
     from compass_rl.training import init_weights_from
@@ -138,17 +159,21 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     programs = [engine.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
     small = {"hidden": 32, "layers": 2, "heads": 2}
-    common = dict(stage="language", policy_name="mast", obs_dim=5, engine=engine,
-                  programs=programs, rows=rows, reader_hidden=16, reader_anchors=8,
-                  compute_dtype="float32")
-    command = build_policy(context="command", policy_settings=small, **common)
+    runtime = dict(obs_dim=5, engine=engine, programs=programs, rows=rows)
+
+    def spec(context, settings):
+        return PolicySpec(stage="language", compute_dtype="float32",
+                          backbone=backbone_config("mast", settings),
+                          model=ModelConfig(context=context, feedback=FeedbackConfig(rest=""),
+                                            reader=ReaderConfig(hidden=16, anchors=8)))
+
+    command = build_policy(spec("command", small), **runtime)
     calibrate_reasoner(command)
     widths = fold_widths(reader_hidden=16, student_hidden=24, obs_dim=5, hidden=32)
-    latent = build_policy(context="latent", policy_settings={**small, "encoder_hidden": widths},
-                          **common)
-    # the fold itself is exact for any student
+    latent = build_policy(spec("latent", {**small, "encoder_hidden": widths}), **runtime)
+    # the fold itself (stop gate included) is exact for any student
     student = distil_reader(command.reader, torch.randn(8, engine.hidden_size),
-                            student_hidden=24, steps=0, noise=1.0)[0]
+                            student_hidden=24, steps=0)[0]
     enc = command.backbone.encoder
     first, second = enc[0].state_dict(), enc[2].state_dict()
     fold_into_encoder(latent.backbone.encoder, student=student, oracle_first=first,
@@ -156,8 +181,9 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     z, x = torch.randn(10, engine.hidden_size) * 2, torch.randn(10, 5) * 6
     with torch.no_grad():
         torch.testing.assert_close(latent.backbone.encoder(torch.cat([z, x], -1)),
-                                   enc(torch.cat([student(z), x], -1)), atol=1e-5, rtol=1e-5)
-    with pytest.raises(ValueError, match=r"set policy.encoder_hidden=\[26, 34, 32\]"):
+                                   enc(torch.cat([stop_gate(student(z)), x], -1)),
+                                   atol=1e-4, rtol=1e-4)
+    with pytest.raises(ValueError, match=r"set backbone.encoder_hidden=\[26, 34, 16, 16, 32\]"):
         fold_into_encoder(mlp([engine.hidden_size + 5, 32, 32]), student=student,
                           oracle_first=first, oracle_second=second, obs_dim=5)
     # from a checkpoint: the folded policy flies as the reader variant does
@@ -165,7 +191,7 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
                                              "fingerprint": {"context": "command"}})
     init_weights_from(latent, tmp_path / "command.pt")
     losses = fold_reader_from(latent, tmp_path / "command.pt", prompts, student_hidden=24,
-                              steps=300, noise=1.0)
+                              steps=300)
     assert losses[-1] < 0.2 * losses[0]
     env = make_env(config=EnvConfig(n_agents=8, batch_size=2, seed=0),
                    schedule=[command_for(p) for p in prompts])
@@ -176,7 +202,7 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
 
 
 def test_the_stop_gate_passes_cruise_commands_and_folds_exactly():
-    """``train.fold_gate``: commands at cruise speed pass the gate unchanged, ones read near
+    """The fold's stop gate: commands at cruise speed pass the gate unchanged, ones read near
     stop leave it as stop, and ``E([stop_gate(S(z)) ‖ x])`` is written exactly as one MLP."""
     from compass_rl.fold import distil_reader, fold_into_encoder, fold_widths, stop_gate
     from compass_rl.modules.backbone import mlp
@@ -189,55 +215,27 @@ def test_the_stop_gate_passes_cruise_commands_and_folds_exactly():
     assert stop_gate(near_stop).abs().max() < 1e-3
     torch.manual_seed(0)
     reader = CommandReader(embedding_dim=12, hidden=16, anchors=8, seed=0)
-    student = distil_reader(reader, torch.randn(8, 12), student_hidden=24, steps=0, noise=1.0)[0]
+    student = distil_reader(reader, torch.randn(8, 12), student_hidden=24, steps=0)[0]
     oracle = mlp([3 + 5, 32, 32])
     first, second = oracle[0].state_dict(), oracle[2].state_dict()
-    widths = fold_widths(reader_hidden=16, student_hidden=24, obs_dim=5, hidden=32, gate=True)
+    widths = fold_widths(reader_hidden=16, student_hidden=24, obs_dim=5, hidden=32)
     assert widths == (26, 34, 16, 16, 32)
     encoder = mlp([12 + 5, *widths, 32])
     fold_into_encoder(encoder, student=student, oracle_first=first, oracle_second=second,
-                      obs_dim=5, gate=True)
+                      obs_dim=5)
     z, x = torch.randn(10, 12) * 2, torch.randn(10, 5) * 6
     with torch.no_grad():
         torch.testing.assert_close(encoder(torch.cat([z, x], -1)),
                                    oracle(torch.cat([stop_gate(student(z)), x], -1)),
                                    atol=1e-4, rtol=1e-4)
-    with pytest.raises(ValueError, match=r"set policy.encoder_hidden=\[26, 34, 16, 16, 32\]"):
+    with pytest.raises(ValueError, match=r"set backbone.encoder_hidden=\[26, 34, 16, 16, 32\]"):
         fold_into_encoder(mlp([12 + 5, 26, 34, 32, 32]), student=student, oracle_first=first,
-                          oracle_second=second, obs_dim=5, gate=True)
-
-
-def test_the_fold_fits_the_readers_anchor_weights_and_returns_its_command():
-    """``train.fold_target=weights``: the student fits the reader's K + 1 anchor weights, and
-    the student it returns reads the command (3 outputs, its last layer mapped through the
-    anchor table) as close to the reader as a student fitted to the command itself."""
-    from compass_rl.fold import distil_reader
-    from compass_rl.modules.policy import CommandReader
-
-    torch.manual_seed(0)
-    reader = CommandReader(embedding_dim=16, hidden=16, anchors=8, seed=0)
-    with torch.no_grad():
-        reader.net[2].weight.mul_(8.0)
-    z = torch.randn(12, 16) * 2
-    gaps = {}
-    for target in ("command", "weights"):
-        student, losses = distil_reader(reader, z, student_hidden=32, steps=600, noise=0.0,
-                                        schedule="cosine", target=target)
-        assert losses[-1] < 0.05 * losses[0], (target, losses[0], losses[-1])
-        assert student[-1].out_features == 3
-        with torch.no_grad():
-            gaps[target] = (student(z) - reader(z)).square().sum(-1).mean().item()
-    with torch.no_grad():
-        untrained = (reader(z) - reader(z).mean(0)).square().sum(-1).mean().item()
-    assert gaps["weights"] < 0.05 * untrained and gaps["weights"] < 4 * gaps["command"], gaps
-    with pytest.raises(ValueError, match="train.fold_target='logits' is unknown"):
-        distil_reader(reader, z, student_hidden=8, steps=1, noise=0.0, target="logits")
+                          oracle_second=second, obs_dim=5)
 
 
 def test_distilling_on_blends_follows_the_reader_between_programs():
-    """The fold's student fitted on blends of two programs' z (``train.fold_mix=1``) reads
-    unseen states between programs as the reader does, at most half as far from it as a
-    student fitted around the programs alone (same steps, noise and seed)."""
+    """The fold's student, fitted on blends of two programs' z, reads unseen states between
+    programs at under a third of its starting distance from the reader."""
     from compass_rl.fold import distil_batch, distil_reader
     from compass_rl.modules.policy import CommandReader
 
@@ -249,13 +247,12 @@ def test_distilling_on_blends_follows_the_reader_between_programs():
     gen = torch.Generator().manual_seed(1)
     between = distil_batch(z, batch=2048, noise=0.0, mix=1.0, gen=gen)
     gaps = {}
-    for mix in (0.0, 1.0):
-        student, losses = distil_reader(reader, z, student_hidden=32, steps=600, noise=0.3,
-                                        mix=mix, schedule="cosine")
-        assert losses[-1] < 0.5 * losses[0]
+    for steps in (0, 600):
+        student, losses = distil_reader(reader, z, student_hidden=32, steps=steps)
         with torch.no_grad():
-            gaps[mix] = (student(between) - reader(between)).square().sum(-1).mean().item()
-    assert gaps[1.0] < 0.5 * gaps[0.0], gaps
+            gaps[steps] = (student(between) - reader(between)).square().sum(-1).mean().item()
+    assert losses[-1] < 0.5 * losses[0]
+    assert gaps[600] < gaps[0] / 3, gaps
     same = distil_batch(z, batch=4, noise=0.0, mix=0.0, gen=torch.Generator().manual_seed(2))
     assert all(any(torch.equal(s, row) for row in z) for s in same)  # mix=0: programs only
 

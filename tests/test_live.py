@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from compass_rl import keys
-from compass_rl.config import Command, EnvConfig, ExpertConfig
+from compass_rl.config import Command, EnvConfig, ExpertConfig, FeedbackConfig, ModelConfig, ReaderConfig
 from compass_rl.corpus import build_corpus
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
@@ -19,7 +19,8 @@ from compass_rl.faults import FaultyChannel
 from compass_rl.flight import make_expert
 from compass_rl.live import LiveSession, ProgramBank, TraceSettings, build_frame
 from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.policies import build_policy, load_programs
+from compass_rl.policies import PolicySpec, build_policy, load_programs
+from compass_rl.modules.registry import backbone_config
 
 def expert_session(n=16, command="go east"):
     config = EnvConfig(n_agents=n, batch_size=1)
@@ -214,9 +215,19 @@ def tiny():
 def tiny_policy(tiny, store, traces, prompts):
     programs, rows, _ = load_programs(tiny, store, prompts, k=traces.k, sampling=traces.sampling,
                                       seed=traces.seed, rose=traces.rose, cue=traces.cue)
-    return build_policy(stage="loop", policy_name="mast", obs_dim=5, engine=tiny,
-                        programs=programs, rows=rows, feedback_hidden=16,
-                        policy_settings={"hidden": 32, "layers": 2, "heads": 2}).eval()
+    return build_policy(
+        PolicySpec(
+            stage="loop",
+            backbone=backbone_config("mast", {"hidden": 32, "layers": 2, "heads": 2}),
+            model=ModelConfig(
+                feedback=FeedbackConfig(hidden=16, rest=""), reader=ReaderConfig(anchors=0)
+            ),
+        ),
+        obs_dim=5,
+        engine=tiny,
+        programs=programs,
+        rows=rows,
+    ).eval()
 
 
 def test_program_bank_adds_free_text_and_corpus_prompts_in_flight(tiny, tmp_path):

@@ -11,7 +11,8 @@ from compass_rl.engines import EngineConfig, engine_config, make_engine
 from compass_rl.modules import backbone_config, make_backbone
 from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.precision import DTYPE_CHOICES, native_bf16, resolve_dtype
-from compass_rl.policies import build_policy
+from compass_rl.policies import PolicySpec, build_policy
+from compass_rl.config import FeedbackConfig, ModelConfig, ReaderConfig
 
 
 def test_auto_is_bf16_exactly_where_the_hardware_has_it(monkeypatch):
@@ -128,17 +129,34 @@ def test_autocast_backbones_match_fp32_and_learn_as_well(name):
 
 def test_policy_sets_one_compute_dtype_on_every_learned_part():
     engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
-    policy = build_policy(stage="loop", policy_name="mast",
-                          policy_settings={"hidden": 32, "layers": 1, "heads": 2}, obs_dim=5,
-                          engine=engine, programs=[engine.prompt_ids("go east")], rows={-1: [0]},
-                          context="command", reader_anchors=8, compute_dtype="bfloat16")
+    policy = build_policy(
+        PolicySpec(
+            stage="loop",
+            backbone=backbone_config("mast", {"hidden": 32, "layers": 1, "heads": 2}),
+            model=ModelConfig(
+                context="command", feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=8)
+            ),
+            compute_dtype="bfloat16",
+        ),
+        obs_dim=5,
+        engine=engine,
+        programs=[engine.prompt_ids("go east")],
+        rows={-1: [0]},
+    )
     assert {policy.backbone.compute_dtype, policy.reader.compute_dtype,
             policy.feedback.compute_dtype} == {torch.bfloat16}
     f = policy.feedback.adapt(torch.randn(3, 32))
     assert f.dtype == torch.float32 and policy.reader(torch.randn(3, 64)).dtype == torch.float32
     with pytest.raises(ValueError, match="choose one of"):
-        build_policy(stage="oracle", policy_name="mlp", policy_settings={}, obs_dim=5,
-                     compute_dtype="half")
+        build_policy(
+            PolicySpec(
+                stage="oracle",
+                backbone=backbone_config("mlp"),
+                model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+                compute_dtype="half",
+            ),
+            obs_dim=5,
+        )
 
 
 def test_cpu_flags_name_the_capability():

@@ -67,7 +67,7 @@ def test_a_step_reading_more_programs_than_slots_is_refused(tiny):
 
 def test_storing_every_program_beyond_the_device_memory_is_refused(tiny, monkeypatch):
     monkeypatch.setattr(prefix_cache, "device_memory", lambda device: 1000)
-    with pytest.raises(ValueError, match="set prefix_cache.budget_gb"):
+    with pytest.raises(ValueError, match="set traces.cache_gb"):
         LMReasoner(engine=tiny).set_programs(_programs(tiny, 4))
 
 

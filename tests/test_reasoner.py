@@ -19,6 +19,9 @@ from compass_rl.keys import FEEDBACK, PI, PROGRAM_INDEX, Z
 from compass_rl.modules.feedback import FeedbackAdapter
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
 from compass_rl.precision import BF16_STEP_COSINE, BF16_STEP_REL
+from compass_rl.config import FeedbackConfig, GoalConfig, ModelConfig, ReaderConfig
+from compass_rl.modules.registry import backbone_config
+from compass_rl.policies import PolicySpec
 
 
 def tiny_engine(dtype="float32", **changes):
@@ -259,9 +262,21 @@ def test_goal_init_starts_g_at_a_token_and_refuses_another_shape(tiny):
     with pytest.raises(ValueError, match=r"give one token's embedding, shape \(64,\)"):
         LMReasoner(engine=tiny, goal_init=token[:10])
     programs = _programs(tiny, 2)
-    policy = build_policy(stage="language", policy_name="mast", obs_dim=6, engine=tiny,
-                          programs=programs, rows={0: [0], 1: [1]}, goal_init=" toward",
-                          policy_settings={"hidden": 32, "layers": 1})
+    policy = build_policy(
+        PolicySpec(
+            stage="language",
+            backbone=backbone_config("mast", {"hidden": 32, "layers": 1}),
+            model=ModelConfig(
+                goal=GoalConfig(init=" toward"),
+                feedback=FeedbackConfig(rest=""),
+                reader=ReaderConfig(anchors=0),
+            ),
+        ),
+        obs_dim=6,
+        engine=tiny,
+        programs=programs,
+        rows={0: [0], 1: [1]},
+    )
     assert torch.equal(policy.reasoner.goal.detach(), token)
 
 

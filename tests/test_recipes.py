@@ -249,7 +249,7 @@ def test_language_probe_benchmark_runs_on_tiny():
 def test_reader_probe_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--per-class", "4", "8",
                  "--steps", "3", "--curve", "2", "--test-per-class", "2",
-                 "--set", "train.reader_hidden=24"])
+                 "--set", "model.reader.hidden=24"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"reader_probe_misread_numeric_8_vs_4=(\d+\.\d\d|nan)", lines[-1])
@@ -270,7 +270,7 @@ def test_reader_probe_benchmark_runs_on_tiny():
 
 def test_reader_probe_lists_the_misread_prompts():
     proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--per-class", "4",
-                 "--steps", "2", "--test-per-class", "2", "--set", "train.reader_hidden=24",
+                 "--steps", "2", "--test-per-class", "2", "--set", "model.reader.hidden=24",
                  "--list-misread"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
@@ -286,7 +286,7 @@ def test_reader_probe_fit_seeds_rerun_the_fit_on_the_same_prompts():
     """A run per fit seed; the recipe's seed reproduces the single run, another seed fits
     the same prompts from other weights, and the spread line gives each seed's share."""
     args = ["benchmarks/reader_probe.py", "--engine", "tiny", "--per-class", "4", "--steps", "3",
-            "--test-per-class", "2", "--set", "train.reader_hidden=24"]
+            "--test-per-class", "2", "--set", "model.reader.hidden=24"]
     single, seeds = _run(args), _run(args + ["--fit-seeds", "0", "5"])
     assert single.returncode == 0 and seeds.returncode == 0, seeds.stderr[-2000:]
 
@@ -314,7 +314,7 @@ def test_reader_probe_fit_seeds_rerun_the_fit_on_the_same_prompts():
     assert refused.stderr.strip().splitlines()[-1] == "--fit-seeds 1 1: give each seed once"
 
 
-@pytest.mark.parametrize("item", ["train.reader_hiden=24", "train.reader_hidden=wide", "train"])
+@pytest.mark.parametrize("item", ["train.reader_hiden=24", "model.reader.hidden=wide", "train"])
 def test_reader_probe_refuses_a_bad_override_in_one_line(item):
     proc = _run(["benchmarks/reader_probe.py", "--engine", "tiny", "--set", item])
     last = proc.stderr.strip().splitlines()[-1]

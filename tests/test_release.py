@@ -11,7 +11,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from compass_rl.checkpoint import load_checkpoint
+from compass_rl.checkpoint import load_checkpoint, upgrade_config
 from compass_rl.config import EnvConfig
 from compass_rl.envs.builders import make_schedule
 from compass_rl.flight import fly_and_score
@@ -56,9 +56,9 @@ def test_the_release_is_what_the_recipe_trains_with_no_argument():
         cfg = compose(config_name="dagger_bc", overrides=["preset=loop", *overrides])
     now = OmegaConf.to_container(cfg, resolve=True)
     now.pop("hydra", None)
-    changed = [c for c in resume_changes(m["config"], now)
+    changed = [c for c in resume_changes(upgrade_config(m["config"]), now)
                if c.split(":")[0].split(".")[0] not in BOOKKEEPING
-               and not c.startswith("policy.encoder_hidden")]
+               and not c.startswith("backbone.encoder_hidden")]
     assert changed == []
 
 

@@ -11,14 +11,15 @@ from conftest import manual_text
 from recipe_runs import ONE_RUN, recipe_args, run
 
 from compass_rl import keys
-from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.config import EnvConfig, ExpertConfig, FeedbackConfig, ModelConfig, ReaderConfig
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import MultiProcessDAggerCollector, command_for, make_buffer
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.flight import make_expert
 from compass_rl.training import draw_prompts
-from compass_rl.policies import build_policy
+from compass_rl.policies import PolicySpec, build_policy
+from compass_rl.modules.registry import backbone_config
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +49,19 @@ def test_two_worker_collector_fills_whole_relabelled_episodes(prompts, tmp_path)
     tiny = make_engine(engine_config("tiny"))
     programs = [tiny.prompt_ids(p.text) + [65 + k] for p in prompts for k in range(2)]
     rows = {p.index: [2 * i, 2 * i + 1] for i, p in enumerate(prompts)}
-    policy = build_policy(stage="loop", policy_name="mlp", policy_settings={"hidden": 32, "layers": 2},
-                          obs_dim=5, engine=tiny, programs=programs, rows=rows, feedback_hidden=16)
+    policy = build_policy(
+        PolicySpec(
+            stage="loop",
+            backbone=backbone_config("mlp", {"hidden": 32, "layers": 2}),
+            model=ModelConfig(
+                feedback=FeedbackConfig(hidden=16, rest=""), reader=ReaderConfig(anchors=0)
+            ),
+        ),
+        obs_dim=5,
+        engine=tiny,
+        programs=programs,
+        rows=rows,
+    )
     config = EnvConfig(n_agents=8, batch_size=2, seed=0)
     expert = make_expert(config=ExpertConfig(), env_config=config, relabel=True)
     buffer = make_buffer(capacity=1000, slice_steps=10, batch_slices=2, scratch_dir=tmp_path)
@@ -107,7 +119,7 @@ def test_readme_scale_out_commands_run(tmp_path):
 @pytest.mark.slow
 def test_recipe_under_torchrun_ddp_with_two_gloo_processes(tmp_path):
     torchrun = Path(sys.executable).with_name("torchrun")
-    args = recipe_args(tmp_path / "run", tmp_path / "traces", "stage=loop", "policy=mlp",
+    args = recipe_args(tmp_path / "run", tmp_path / "traces", "stage=loop", "backbone=mlp",
                        "train.epochs=2", "distributed.backend=gloo")
     proc = run([str(torchrun), "--standalone", "--nproc_per_node=2", *args[1:]])
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -120,7 +132,7 @@ def test_recipe_under_torchrun_ddp_with_two_gloo_processes(tmp_path):
     assert sorted(p.name for p in next(ckpt_dir.glob("buffer-*")).iterdir()) == ["rank0", "rank1"]
     # resume under torchrun picks every rank's own buffers and RNG state back up
     more = run([str(torchrun), "--standalone", "--nproc_per_node=2", *recipe_args(
-        tmp_path / "run", tmp_path / "traces", "stage=loop", "policy=mlp", "train.epochs=3",
+        tmp_path / "run", tmp_path / "traces", "stage=loop", "backbone=mlp", "train.epochs=3",
         "distributed.backend=gloo", "resume=true")[1:]])
     assert more.returncode == 0, more.stderr[-4000:]
     assert "resumed" in more.stderr

@@ -12,10 +12,10 @@ from torch.nn.parallel import DistributedDataParallel
 from torchrl.objectives import LossModule
 
 from compass_rl import keys
-from compass_rl.config import EnvConfig, ExpertConfig
+from compass_rl.config import EnvConfig, ExpertConfig, FeedbackConfig, GoalConfig, ModelConfig, ReaderConfig
 from compass_rl.corpus import build_corpus
 from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector, command_for,
-                               fleet_commands, make_buffer)
+                               make_buffer)
 from compass_rl.distributed import DistInfo, wrap_ddp
 from compass_rl.engines import engine_config, make_engine
 from compass_rl.envs import make_env
@@ -29,9 +29,9 @@ from compass_rl.checkpoint import save_checkpoint
 from compass_rl.errors import ConfigError
 from compass_rl.traces import SamplingConfig, TraceStore
 from compass_rl.training import (balance_classes, calibrate_reasoner, draw_prompts,
-                                 init_weights_from, FIT_WINDOW, FIT_SCHEDULES, pretrain_reader,
+                                 init_weights_from, FIT_WINDOW, pretrain_reader,
                                  reader_fit_loss, reader_fit_warning)
-from compass_rl.policies import build_policy, cue_texts, load_programs
+from compass_rl.policies import PolicySpec, build_policy, cue_texts, load_programs
 
 from recipe_runs import ROOT, SMALL, small_settings
 
@@ -80,8 +80,19 @@ def test_draws_spread_over_the_rose_and_templates_and_differ_by_class():
 def loop_policy(tiny, prompts, name="mast"):
     programs = [tiny.prompt_ids(p.text) + [65 + k] for p in prompts for k in range(2)]
     rows = {p.index: [2 * i, 2 * i + 1] for i, p in enumerate(prompts)}
-    return build_policy(stage="loop", policy_name=name, policy_settings=small_settings(name),
-                        obs_dim=5, engine=tiny, programs=programs, rows=rows, feedback_hidden=16)
+    return build_policy(
+        PolicySpec(
+            stage="loop",
+            backbone=backbone_config(name, small_settings(name)),
+            model=ModelConfig(
+                feedback=FeedbackConfig(hidden=16, rest=""), reader=ReaderConfig(anchors=0)
+            ),
+        ),
+        obs_dim=5,
+        engine=tiny,
+        programs=programs,
+        rows=rows,
+    )
 
 
 def collect(policy, prompts, tmp_path, *, beta, steps=20, n=8):
@@ -111,35 +122,23 @@ def test_dagger_relabels_the_states_the_learner_visited(tiny, prompts, tmp_path)
     assert set(stored[keys.PROMPT_INDEX].unique().tolist()) <= {p.index for p in prompts}
 
 
-def test_mixed_fleets_read_several_phrasings_of_one_command(tiny, tmp_path):
+def test_a_fleet_commanded_with_partner_prompts_reads_several_phrasings(tiny, tmp_path):
     corpus = build_corpus(0)
     pool = draw_prompts(corpus, classes=["plain", "clock", "numeric", "hold"], split="train",
                         per_class=24, seed=0)
-    commands = fleet_commands(pool, phrasings=4, seed=0)
     by_index = {p.index: p for p in pool}
-    sizes = Counter()
-    for p, schedule in zip(pool, commands):
-        index = schedule.commands[0].prompt_index
-        group = [by_index[i] for i in index] if isinstance(index, tuple) else [p]
-        assert group[0] == p and len({q.index for q in group}) == len(group) <= 4
-        assert all((q.heading, q.speed) == (p.heading, p.speed) for q in group)
-        sizes[p.klass, len(group)] += 1
-    # a rose point has phrasings in several classes; a bearing in digits seldom has a twin
-    assert sizes["plain", 4] == sizes["clock", 4] == 24 and sizes["hold", 4] == 13
-    assert sizes["numeric", 1] > 12
-    assert fleet_commands(pool, phrasings=4, seed=0) == commands
-    assert fleet_commands(pool, phrasings=4, seed=1) != commands
-    assert fleet_commands(pool) == [command_for(p) for p in pool]
-    with pytest.raises(ValueError, match="phrasings_per_fleet"):
-        fleet_commands(pool, phrasings=0)
+    moving = [p for p in pool if p.klass == "plain"][:2]
+    partners = {p.index: tuple(q for q in pool if q.index != p.index and (q.heading, q.speed)
+                               == (p.heading, p.speed))[:3] for p in moving}
+    commands = [command_for(p, partners[p.index]) for p in moving]
+    assert all(len(partners[p.index]) == 3 for p in moving)
     # a collected round: robot i of a fleet reads phrasing i mod 4, labelled with one command
     policy = loop_policy(tiny, pool)
     env = make_env(config=EnvConfig(n_agents=8, batch_size=2), schedule=make_schedule(command="go east"))
     expert = make_expert(config=ExpertConfig(), env_config=env.config, relabel=True)
     buffer = make_buffer(capacity=200, slice_steps=5, batch_slices=2, scratch_dir=tmp_path)
-    moving = [p for p, c in zip(pool, commands) if p.klass == "plain"][:2]
     collector = DAggerCollector(env=env, learner=policy, expert=expert, buffer=buffer,
-                                prompts=moving, commands=fleet_commands(moving + pool, phrasings=4)[:2],
+                                prompts=moving, commands=commands,
                                 episode_steps=5, store_feedback=True)
     collector.collect(beta=0.5, generator=torch.Generator().manual_seed(0))
     stored = buffer[:]
@@ -173,9 +172,19 @@ def test_a_list_of_cues_gives_neighbouring_robots_different_cues(tiny, tmp_path)
         with pytest.raises(ConfigError, match="traces.cue"):
             cue_texts(bad)
     with pytest.raises(ConfigError, match="one text"):
-        build_policy(stage="language", policy_name="language_only", obs_dim=5, engine=tiny,
-                     programs=programs, rows=rows, policy_settings={}, cue=cues,
-                     prompt_texts={east.index: east.text})
+        build_policy(
+            PolicySpec(
+                stage="language",
+                backbone=backbone_config("language_only"),
+                model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+                cue=cues,
+            ),
+            obs_dim=5,
+            engine=tiny,
+            programs=programs,
+            rows=rows,
+            prompt_texts={east.index: east.text},
+        )
 
 
 def test_tbptt_gradients_cross_reasoning_steps_and_stop_at_the_slice_start(tiny, prompts,
@@ -204,11 +213,29 @@ def test_feed_forward_stages_score_every_step_at_once_as_stepping_would(tiny, pr
                                                                         tmp_path):
     programs = [tiny.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
-    language = build_policy(stage="language", policy_name="mast",
-                            policy_settings=small_settings("mast"), obs_dim=5, engine=tiny,
-                            programs=programs, rows=rows, context="command", reader_hidden=16)
-    oracle = build_policy(stage="oracle", policy_name="mast",
-                          policy_settings=small_settings("mast"), obs_dim=5)
+    language = build_policy(
+        PolicySpec(
+            stage="language",
+            backbone=backbone_config("mast", small_settings("mast")),
+            model=ModelConfig(
+                context="command",
+                feedback=FeedbackConfig(rest=""),
+                reader=ReaderConfig(hidden=16, anchors=0),
+            ),
+        ),
+        obs_dim=5,
+        engine=tiny,
+        programs=programs,
+        rows=rows,
+    )
+    oracle = build_policy(
+        PolicySpec(
+            stage="oracle",
+            backbone=backbone_config("mast", small_settings("mast")),
+            model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+        ),
+        obs_dim=5,
+    )
     for policy in (language, oracle):
         buffer, _, _ = collect(policy, prompts, tmp_path / policy.stage, beta=0.5, steps=20)
         batch = buffer[:]  # two 20-step episodes
@@ -285,11 +312,13 @@ def test_the_policy_is_its_pipeline_and_a_swapped_part_flies(tiny, prompts):
 
 
 def recipe_config(*overrides: str):
-    """The recipe's composed config with ``overrides``."""
+    """The recipe's composed config with ``overrides``, for the small policies built here
+    (``model.reader.anchors=0``: no anchor term)."""
     from hydra import compose, initialize_config_dir
 
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        return compose(config_name="dagger_bc", overrides=list(overrides))
+        return compose(config_name="dagger_bc",
+                       overrides=["loss.reader_kl_weight=0", *overrides])
 
 
 @pytest.mark.parametrize(("backbone_lr", "goal_lr"), [(None, None), (1e-5, None), (None, 0.0)])
@@ -344,8 +373,8 @@ def test_beta_drops_only_when_the_learner_keeps_up():
     assert not beta.update({"heading_error_deg": 25.0, "fragments": 1}) and beta.beta == 1.0
     assert not beta.update({"heading_error_deg": 3.0, "fragments": 4}) and beta.beta == 1.0
     assert beta.update({"heading_error_deg": 3.0, "fragments": 1}) and beta.beta == 0.5
-    with pytest.raises(ValueError, match="beta"):
-        BetaConfig(start=0.2, minimum=0.5)
+    with pytest.raises(ValueError, match="start"):
+        BetaConfig(start=1.5)
 
 
 def test_program_table_cycles_each_prompts_rows_and_names_missing_prompts():
@@ -364,10 +393,31 @@ def test_program_table_cycles_each_prompts_rows_and_names_missing_prompts():
 
 def test_policy_checks_its_stage_and_context():
     with pytest.raises(ValueError, match="stage='planning' is unknown"):
-        build_policy(stage="planning", policy_name="mast", policy_settings={}, obs_dim=5)
+        build_policy(
+            PolicySpec(
+                stage="planning",
+                backbone=backbone_config("mast"),
+                model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+            ),
+            obs_dim=5,
+        )
     with pytest.raises(ValueError, match="needs an engine"):
-        build_policy(stage="loop", policy_name="mast", policy_settings={}, obs_dim=5)
-    oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
+        build_policy(
+            PolicySpec(
+                stage="loop",
+                backbone=backbone_config("mast"),
+                model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+            ),
+            obs_dim=5,
+        )
+    oracle = build_policy(
+        PolicySpec(
+            stage="oracle",
+            backbone=backbone_config("mlp", SMALL),
+            model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+        ),
+        obs_dim=5,
+    )
     with pytest.raises(ValueError, match="context_dim=3"):
         CompassPolicy(backbone=loop_backbone_of_width(64), stage="oracle")
     assert oracle.label == "oracle-mlp"
@@ -376,19 +426,51 @@ def test_policy_checks_its_stage_and_context():
 def test_command_context_reuses_an_oracle_backbone_whole(tiny, prompts, tmp_path):
     programs = [tiny.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
-    policy = build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
-                          engine=tiny, programs=programs, rows=rows, context="command",
-                          reader_hidden=16)
+    policy = build_policy(
+        PolicySpec(
+            stage="language",
+            backbone=backbone_config("mlp", SMALL),
+            model=ModelConfig(
+                context="command",
+                feedback=FeedbackConfig(rest=""),
+                reader=ReaderConfig(hidden=16, anchors=0),
+            ),
+        ),
+        obs_dim=5,
+        engine=tiny,
+        programs=programs,
+        rows=rows,
+    )
     assert policy.backbone.context_dim == 3
-    oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
+    oracle = build_policy(
+        PolicySpec(
+            stage="oracle",
+            backbone=backbone_config("mlp", SMALL),
+            model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+        ),
+        obs_dim=5,
+    )
     save_checkpoint(tmp_path / "oracle.pt", {"policy": oracle.state_dict()})
     skipped = init_weights_from(policy, tmp_path / "oracle.pt")
     assert not [k for k in skipped if k.startswith("backbone.")]
     assert all(torch.equal(v, policy.backbone.state_dict()[k])
                for k, v in oracle.backbone.state_dict().items())
-    with pytest.raises(ValueError, match="context='nowhere' is unknown"):
-        build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
-                     engine=tiny, programs=programs, rows=rows, context="nowhere")
+    with pytest.raises(ValueError, match="model.context='nowhere' is invalid"):
+        build_policy(
+            PolicySpec(
+                stage="language",
+                backbone=backbone_config("mlp", SMALL),
+                model=ModelConfig(
+                    context="nowhere",
+                    feedback=FeedbackConfig(rest=""),
+                    reader=ReaderConfig(anchors=0),
+                ),
+            ),
+            obs_dim=5,
+            engine=tiny,
+            programs=programs,
+            rows=rows,
+        )
 
 
 def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
@@ -416,7 +498,14 @@ def test_auxiliary_loss_trains_the_reader_and_g(tiny, prompts, tmp_path):
     assert with_kl["loss_aux"] > squared["loss_aux"] > 0
     doubled = SliceLoss(policy=policy, slice_steps=20, a_max=5.0, aux_weight=2.0)(buffer[:])
     assert torch.allclose(doubled["loss_aux"], 2 * squared["loss_aux"])  # weighted
-    oracle = build_policy(stage="oracle", policy_name="mlp", policy_settings=SMALL, obs_dim=5)
+    oracle = build_policy(
+        PolicySpec(
+            stage="oracle",
+            backbone=backbone_config("mlp", SMALL),
+            model=ModelConfig(feedback=FeedbackConfig(rest=""), reader=ReaderConfig(anchors=0)),
+        ),
+        obs_dim=5,
+    )
     with pytest.raises(ValueError, match="CommandReader"):
         SliceLoss(policy=CompassPolicy(backbone=oracle.backbone, stage="oracle"), slice_steps=2,
                   a_max=5.0, aux_weight=1.0)
@@ -481,21 +570,32 @@ def test_the_trainer_sums_the_loss_entries_and_steps_alike_inside_ddp(tiny, prom
         assert torch.allclose(q, dict(policy.named_parameters())[name], atol=1e-6), name
 
 
-@pytest.mark.parametrize("schedule, goal_tokens", [(s, 1) for s in FIT_SCHEDULES]
-                         + [("constant", 3)])
-def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts, schedule,
+@pytest.mark.parametrize("goal_tokens", [1, 3])
+def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, prompts,
                                                                        goal_tokens):
     balanced = balance_classes(prompts[:3])  # 2 plain + 1 hold -> 2 of each
     assert sorted(p.klass for p in balanced) == ["hold", "hold", "plain", "plain"]
     programs = [tiny.prompt_ids(p.text) for p in prompts]
     rows = {p.index: [i] for i, p in enumerate(prompts)}
-    policy = build_policy(stage="language", policy_name="mlp", policy_settings=SMALL, obs_dim=5,
-                          engine=tiny, programs=programs, rows=rows, context="command",
-                          goal_tokens=goal_tokens)
+    policy = build_policy(
+        PolicySpec(
+            stage="language",
+            backbone=backbone_config("mlp", SMALL),
+            model=ModelConfig(
+                context="command",
+                goal=GoalConfig(tokens=goal_tokens),
+                feedback=FeedbackConfig(rest=""),
+                reader=ReaderConfig(anchors=0),
+            ),
+        ),
+        obs_dim=5,
+        engine=tiny,
+        programs=programs,
+        rows=rows,
+    )
     before = [q.detach().clone() for q in policy.reasoner.parameters()]
     seen = []
-    losses = pretrain_reader(policy, prompts, steps=100, lr=3e-3, batch=4, schedule=schedule,
-                             on_step=seen.append)
+    losses = pretrain_reader(policy, prompts, steps=100, lr=3e-3, batch=4, on_step=seen.append)
     assert len(losses) == 100 and sum(losses[-10:]) / 10 < 0.3 * sum(losses[:5]) / 5
     # every goal token learns (g, and the goal prefix where there is one)
     assert len(before) == min(goal_tokens, 2)
@@ -505,12 +605,9 @@ def test_reader_pretraining_fits_the_commands_and_classes_are_balanced(tiny, pro
     final = reader_fit_loss(losses)
     assert final == pytest.approx(sum(losses[-FIT_WINDOW:]) / FIT_WINDOW) and final < losses[0]
     assert reader_fit_warning(losses, limit=2 * final) is None
-    assert reader_fit_warning(losses, limit=0) is None
     warning = reader_fit_warning(losses, limit=final / 2)
-    assert "train.reader_warn_loss" in warning and f"{final:.4f}" in warning
+    assert "pretrain.steps" in warning and f"{final:.4f}" in warning
     assert "\n" not in warning
-    with pytest.raises(ConfigError, match="train.reader_schedule='linear'"):
-        pretrain_reader(policy, prompts, steps=1, lr=3e-3, schedule="linear")
 
 
 def test_z_statistics_come_from_the_training_programs_alone(tiny32, prompts):
@@ -559,8 +656,19 @@ def test_feedback_rests_at_a_token_through_both_stages(tiny, prompts):
     env = make_env(config=EnvConfig(n_agents=6, batch_size=1),
                    schedule=make_schedule(command="go east"))
     for stage in ("language", "loop"):
-        policy = build_policy(stage=stage, policy_name="mlp", policy_settings=SMALL, obs_dim=5,
-                              engine=tiny, programs=programs, rows=rows, feedback_rest=".")
+        policy = build_policy(
+            PolicySpec(
+                stage=stage,
+                backbone=backbone_config("mlp", SMALL),
+                model=ModelConfig(
+                    feedback=FeedbackConfig(rest="."), reader=ReaderConfig(anchors=0)
+                ),
+            ),
+            obs_dim=5,
+            engine=tiny,
+            programs=programs,
+            rows=rows,
+        )
         assert torch.equal(policy.feedback.rest, rest)
         policy.feedback.start_silent()
         assert torch.allclose(policy.feedback.adapt(torch.randn(3, 32)), rest.expand(3, -1))

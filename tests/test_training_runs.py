@@ -25,10 +25,9 @@ from recipe_runs import ONE_RUN, ROOT, recipe_args, run
 def test_recipe_smoke_run_per_backbone(tmp_path, name):
     config = BACKBONES[name]  # the full loop, or the furthest stage an ablation trains in
     stage = "loop" if "loop" in config.stages else config.stages[-1]
-    mixed = ["traces.mix_prompts=true"] if name == "mast" else []  # traces sampled mixed
-    proc = run(recipe_args(tmp_path / "run", tmp_path / "traces", f"policy={name}",
-                           f"stage={stage}", f"context={config.contexts[-1]}", "train.epochs=2",
-                           *mixed))
+    proc = run(recipe_args(tmp_path / "run", tmp_path / "traces", f"backbone={name}",
+                           f"stage={stage}", f"model.context={config.contexts[-1]}",
+                           "train.epochs=2"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
     assert summary["stage"] == stage and summary["policy"] == name
@@ -36,8 +35,8 @@ def test_recipe_smoke_run_per_backbone(tmp_path, name):
     assert (tmp_path / "run" / "logs" / "scalars" / "train" / "loss.csv").is_file()
     assert (tmp_path / "run" / "training_curves.png").stat().st_size > 10_000
     hparams = next((tmp_path / "run" / "logs" / "texts").glob("hparams*")).read_text()
-    assert "train.lr: 0.001" in hparams and f"policy.name: {name}" in hparams
-    assert f"traces.mix_prompts: {str(bool(mixed)).lower()}" in hparams.lower()
+    assert "train.lr: 0.001" in hparams and f"backbone.name: {name}" in hparams
+    assert "model.goal.deep: true" in hparams.lower()
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert state["epoch"] == 2 and state["fingerprint"]["policy"]["name"] == name
     # fly.py flies the checkpoint on a command it never saw, thinking on the spot.
@@ -83,10 +82,10 @@ def test_bad_runs_fail_clearly_and_overwrite_nothing(tmp_path):
     again = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle", "train.epochs=1"))
     assert again.returncode != 0 and "resume=true" in again.stderr
     other = run(recipe_args(tmp_path / "run", tmp_path / "traces", "stage=oracle",
-                            "train.epochs=2", "resume=true", "policy=gnn"))
-    assert other.returncode != 0 and "policy.name: 'mast' -> 'gnn'" in other.stderr
+                            "train.epochs=2", "resume=true", "backbone=gnn"))
+    assert other.returncode != 0 and "backbone.name: 'mast' -> 'gnn'" in other.stderr
     assert ckpt.stat().st_mtime_ns == stamp
-    unknown = run(recipe_args(tmp_path / "x", tmp_path / "traces", "policy=transformer"))
+    unknown = run(recipe_args(tmp_path / "x", tmp_path / "traces", "backbone=transformer"))
     assert unknown.returncode != 0 and "mast" in unknown.stderr and "gnn" in unknown.stderr
 
 
@@ -97,7 +96,7 @@ def test_a_frozen_backbone_keeps_the_oracle_and_the_reader_learns(tmp_path):
     assert oracle.returncode == 0, oracle.stderr[-3000:]
     start = f"init_from={tmp_path / 'oracle/checkpoints/last.pt'}"
     frozen = run(recipe_args(tmp_path / "language", tmp_path / "traces", "stage=language",
-                             "context=command", "train.epochs=1", "train.freeze_backbone=true",
+                             "model.context=command", "train.epochs=1", "train.backbone_lr=0",
                              start))
     assert frozen.returncode == 0, frozen.stderr[-3000:]
     before, after = _weights(tmp_path / "oracle/checkpoints/last.pt"), _weights(
@@ -106,14 +105,14 @@ def test_a_frozen_backbone_keeps_the_oracle_and_the_reader_learns(tmp_path):
     assert backbone and all(torch.equal(before[k], after[k]) for k in backbone)
     # the optimiser holds g, the reader and psi, and nothing of the backbone
     groups = load_checkpoint(tmp_path / "language/checkpoints/last.pt")["optimizer"]["param_groups"]
-    learned = [k for k in after if k.split(".")[0] in ("reader", "feedback") or k == "reasoner.goal"]
+    learned = [k for k in after if k.split(".")[0] in ("reader", "feedback") or k in ("reasoner.goal", "reasoner.goal_layers")]
     assert sum(len(g["params"]) for g in groups) == len(learned)
     # nothing to keep: the oracle stage, no init_from, or a backbone init_from cannot fill
     for extra, message in ((("stage=oracle", start), "stage=language or loop"),
                            (("stage=language",), "init_from="),
-                           (("stage=language", "context=latent", start), "does not hold")):
+                           (("stage=language", "model.context=latent", start), "does not hold")):
         bad = run(recipe_args(tmp_path / "bad", tmp_path / "traces", "train.epochs=1",
-                              "train.freeze_backbone=true", *extra))
+                              "train.backbone_lr=0", *extra))
         assert bad.returncode != 0 and message in bad.stderr, bad.stderr[-2000:]
 
 
@@ -218,7 +217,7 @@ def test_paper_config_runs_end_to_end_with_a_bounded_prefix_cache(tmp_path):
     # float32 on every CPU, so the budget means the same slots everywhere: 56 programs of
     # 285 tokens, 18 of them read per reasoning step, 29 slots
     args = [a for a in recipe_args(tmp_path / "run", tmp_path / "traces", "train.epochs=1",
-                                   "engine.dtype=float32", "prefix_cache.budget_gb=0.0085")
+                                   "engine.dtype=float32", "traces.cache_gb=0.0085")
             if a != ONE_RUN]  # the paper config names its own stage
     proc = run([*args[:2], "--config-name", "dagger_bc_paper", *args[2:]])
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -1,5 +1,5 @@
 # Behaviour cloning of the centralised expert with DAgger relabelling and truncated BPTT.
-#   python recipes/dagger_bc.py stage=oracle policy=mast
+#   python recipes/dagger_bc.py stage=oracle backbone=mast
 #   python recipes/dagger_bc.py stage=language engine=smollm2 init_from=<oracle run>/checkpoints/last.pt
 # Every key, with what it does: base/dagger_bc.yaml.
 defaults:

@@ -6,9 +6,10 @@ defaults:
   - override hydra/job_logging: tqdm
   - _self_
 
-train:
-  # the paper's g (the stage presets turn the layer vectors on)
-  deep_goal: false
+model:
+  goal:
+    # the paper's g
+    deep: false
 
 hydra:
   # shared config groups (expert/) shipped with the package

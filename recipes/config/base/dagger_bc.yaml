@@ -4,7 +4,15 @@ defaults:
   # reasoning engine: tiny | smollm2 | gemma3-270m | qwen3-0.6b | qwen3-1.7b | qwen3-4b | hf
   - /engine: gemma3-270m
   # backbone: mast | gnn | mlp | nocomm (ablation: r_c = 0) | language_only (ablation)
-  - /policy: mast
+  - /backbone: mast
+  # the policy around the backbone (goal token g, feedback psi, context path, reader):
+  # compass (the released policy) | paper (the paper's g)
+  - /model: compass
+  # the programs the LM reads: cue (prompt and cue, no thinking) | paper (64 sampled
+  # 160-token thinking traces per prompt)
+  - /traces: cue
+  # the env's physics: dt, a_max, r_c, density, init_speed (compass_rl/conf/env/physics.yaml)
+  - /env: physics
   # expert that labels every state: neighbour (every term observable at r_c) | paper (the
   # paper's centralised oracle)
   - /expert: neighbour
@@ -19,17 +27,14 @@ stage: curriculum
 # the stage presets stage=curriculum runs in order, each started from the one before (the
 # first from init_from); a finished stage is not rerun, a killed one resumes
 curriculum: [oracle, reader, language, loop]
-# how z enters the backbone: latent (the paper: z into its input MLP) | command (the reader
-# variant: z -> the reader's estimate of the commanded velocity -> a backbone of the oracle's
-# shape)
-context: latent
-# checkpoint of another stage to start from (weights only; an empty policy.encoder_hidden
-# takes its input MLP's widths; stage=curriculum: the first stage's start); null: fresh weights
+# checkpoint of another stage to start from (weights only; an empty backbone.encoder_hidden
+# takes its input MLP's widths); a model.context=latent run from a model.context=command run
+# distils the reader and folds it into the input MLP (compass_rl.fold); null: fresh weights
 init_from: null
 # continue this run (out_dir) from its newest readable checkpoint (none yet: start it)
 resume: false
 # run folder: checkpoints, logs, buffer, final metrics
-out_dir: outputs/train/${stage}-${policy.name}-${engine.name}
+out_dir: outputs/train/${stage}-${backbone.name}-${engine.name}
 # seed of weights, prompts, initial conditions and mixing
 seed: 0
 # autocast dtype of the backbone, reader and psi (weights stay float32): auto (bfloat16 on
@@ -45,12 +50,6 @@ data:
   # training prompts drawn per class from the train split (seeded per class, spread evenly
   # over the rose sectors; Hold has 13); null: all
   prompts_per_class: 192
-  # counts for the classes named, in place of prompts_per_class, e.g. {numeric: 960}; null: none
-  prompts_by_class: null
-  # phrasings a training fleet reads: robot i reads phrasing i mod M, the fleet's prompt and
-  # M - 1 other training prompts of the same command (heading and speed), as the diversity
-  # experiment flies them; 1: every robot reads the fleet's prompt
-  phrasings_per_fleet: 1
   # validation prompts per class (fixed; they steer beta)
   val_prompts_per_class: 2
   # test prompts per class for the final evaluation (never trained on; 16: the 102 test
@@ -59,37 +58,6 @@ data:
   # seed of the corpus split and the draws
   corpus_seed: 0
 
-traces:
-  # trace store of this engine (missing traces are generated)
-  dir: outputs/traces/${engine.name}
-  # traces per prompt; robot i reads trace i mod k (paper: 64)
-  k: 1
-  # sampling seed (part of the trace key)
-  seed: 0
-  # multiple-choice wrapper: 8 or 16
-  rose: 8
-  # fixed text the program ends with after the trace, before f and g ("": none)
-  cue: The fleet should fly
-  # sample missing traces of several prompts of one length per generate call (faster at
-  # small k; a regenerated entry then matches the original only up to float rounding)
-  mix_prompts: false
-  sampling:
-    # softmax temperature (paper: 0.6)
-    temperature: 0.6
-    # nucleus mass (paper: 0.95)
-    top_p: 0.95
-    # top-k cut (paper: 20)
-    top_k: 20
-    # thinking length in tokens (paper: 160; 0: no thinking, the default: the embedded LMs'
-    # sampled traces make z read worse, see docs/results.md#thinking-traces)
-    max_new_tokens: 0
-
-prefix_cache:
-  # bound on the stored keys and values of the programs, each with its kept rest token [GB]:
-  # programs are then encoded when first read and the least recently read give their slots
-  # up; null: every program is encoded up front (refused when that exceeds the device's memory)
-  budget_gb: null
-
 env:
   # team sizes trained on, one fleet batch each per epoch (paper: 32 and 64)
   team_sizes: [32, 64]
@@ -97,18 +65,8 @@ env:
   fleets: 4
   # episode length [s] (paper: 10)
   episode_seconds: 10.0
-  # control period [s] (paper: 0.1)
-  dt: 0.1
   # control steps per reasoning step (10: 1 Hz reasoning at 10 Hz control)
   reason_every: 10
-  # acceleration limit [m/s^2]
-  a_max: 5.0
-  # communication radius of the observation [m]
-  r_c: 4.0
-  # initial density [robots per m^2]
-  density: 0.25
-  # initial velocity components uniform in [-init_speed, init_speed] [m/s]
-  init_speed: 5.0
 
 dagger:
   # beta of the first epoch (1: the expert flies)
@@ -116,8 +74,6 @@ dagger:
   # factor applied to beta after a validation the learner passes (a slower decay leaves the
   # learner too few epochs flying alone to learn to answer crowding: docs/training.md)
   decay: 0.5
-  # lowest beta
-  minimum: 0.0
   # median settled heading error [deg] the learner must reach alone to lower beta
   keep_up_heading_deg: 10.0
   # fragments the learner may have (median) to lower beta (the learner must fly its own
@@ -137,89 +93,44 @@ train:
   epochs: 30
   # gradient updates per epoch
   updates_per_epoch: 25
-  # AdamW learning rate, cosine-annealed to 0 (paper: 1e-4; 1e-3 fits the CPU budget)
+  # AdamW learning rate, cosine-annealed to 0 over the run's updates (paper: 1e-4; 1e-3 fits
+  # the CPU budget)
   lr: 1.0e-3
+  # the backbone's rate (cosine-annealed like lr); 0 keeps the backbone of init_from fixed
+  # (g, the reader and psi learn through it); null: lr
+  backbone_lr: null
+  # the rate of g, its learned tokens and layer vectors (cosine-annealed like lr); 0 keeps
+  # them where the reader pretraining (or init_from) left them; null: lr
+  goal_lr: null
+  # the feedback adapter psi's rate (cosine-annealed like lr): the LM is very sensitive to f
+  feedback_lr: 1.0e-5
   # AdamW weight decay (paper: 1e-4)
   weight_decay: 1.0e-4
   # max gradient norm
   grad_clip: 1.0
-  # width of the feedback adapter's hidden layer
-  feedback_hidden: 256
-  # AdamW learning rate of the backbone (cosine-annealed like train.lr); null: train.lr
-  backbone_lr: null
-  # AdamW learning rate of g, its learned tokens and layer vectors in the BC updates
-  # (cosine-annealed like train.lr); null: train.lr; 0 keeps them where the reader
-  # pretraining (or init_from) left them, while the reader and the backbone learn
-  goal_lr: null
-  # keep the backbone of init_from fixed (stage language or loop): g, the reader and psi
-  # learn, the BC loss reaches them through it; false: the backbone learns too (the paper)
-  freeze_backbone: false
-  # policy=language_only: the BC updates read the z each robot flew with, stored by the
-  # collector, instead of encoding every robot's neighbour text again, and g stays at its
-  # start (goal_init); an update then costs no LM pass (needs aux_weight=0). false: g
-  # learns and every update re-encodes the text (the paper's ablation)
-  replay_z: false
-  # AdamW learning rate of the feedback adapter psi (cosine-annealed like train.lr)
-  feedback_lr: 1.0e-5
-  # text whose last token's embedding f rests at: f = rest + psi(pi), and f = rest in the
-  # language stage ("": 0, the paper's psi; f = 0 is a singular point of the LM's RMSNorm)
-  feedback_rest: "."
-  # learned tokens after f in every reasoning step; z is read at the last, g (1: the paper's
-  # single goal token; m > 1 adds m - 1 learned positions and m - 1 tokens to each LM pass)
-  goal_tokens: 1
-  # text whose last token's embedding g starts at ("": a random direction at the scale of the
-  # LM's tokens, drawn from seed)
-  goal_init: ""
-  # g also learns one vector per LM layer after the first, added to its residual stream
-  # before that layer in units of that state's root-mean-square (deep prompt tuning; they
-  # start at 0, the LM stays frozen and the programs' cached keys and values stay valid).
-  # false: the paper's g, at the input only
-  deep_goal: false
-  # width of the command reader's hidden layer (the auxiliary z -> commanded-velocity head)
-  reader_hidden: 256
-  # reader output: 0 (regress the command) | K (softmax mix of K headings 360/K apart and
-  # stop; 16 resolves Clock's 30 deg steps)
-  reader_anchors: 16
-  # weight of the auxiliary loss: reader(z) against the commanded velocity (0: off)
+
+loss:
+  # weight of loss_aux: the command reader on z against the commanded velocity (0: BC alone)
   aux_weight: 10.0
-  # the reader's fit (its pretraining and the auxiliary loss) adds this weight times the KL
-  # divergence from the command's anchor weights (the two anchors around its heading, or
-  # stop) to the anchors' softmax; 0: the squared error of the read command alone
-  reader_kl_weight: 0.0
-  # updates of g and the reader on the auxiliary task alone before the first flight
-  reader_pretrain_steps: 2000
-  # AdamW learning rate of that pretraining
-  reader_lr: 1.0e-3
-  # its schedule over the steps: constant (reader_lr throughout) | cosine (annealed to 0)
-  reader_schedule: constant
-  # warn when that pretraining ends above this loss (mean of its last 50 steps), the level
-  # above which a fit misreads most commands (docs/training.md); 0: never warn
-  reader_warn_loss: 0.1
-  # start a context=latent run from the reader variant (init_from a context=command run): its
-  # anchor reader is distilled into an MLP and folded, with the oracle's input MLP, into this
-  # backbone's input MLP (compass_rl.fold), whose widths are then set to hold it
-  # (policy.encoder_hidden: [reader_hidden + 2 obs, fold_hidden + 2 obs, hidden]; with
-  # fold_gate two more of 6 + 2 obs before hidden)
-  fold_reader: false
-  # second hidden width of the distilled reader
-  fold_hidden: 512
-  # distillation steps (batches of 512 noisy z)
+  # the reader's fit (its pretraining and loss_aux) adds this weight times the KL divergence
+  # from the command's anchor weights (the two anchors around its heading, or stop) to the
+  # anchors' softmax; 0: the squared error of the read command alone
+  reader_kl_weight: 1.0
+  # backbone=language_only: BC reads the z each robot flew with, stored by the collector,
+  # instead of encoding every robot's neighbour text again, and g stays at its start; an
+  # update then costs no LM pass (needs aux_weight=0); false: g learns and every update
+  # re-encodes the text (the paper's ablation)
+  replay_z: false
+
+pretrain:
+  # updates of g and the reader on the auxiliary task alone before the first flight (a
+  # fresh reasoner only; 0: none)
+  steps: 2000
+  # their AdamW learning rate (constant)
+  lr: 1.0e-3
+  # distillation steps of the fold (batches of 512 noisy z; a model.context=latent run from a
+  # model.context=command run), the rate cosine-annealed from 1e-3
   fold_steps: 10000
-  # their learning rate (1e-3): constant | cosine (annealed to 0 over the steps)
-  fold_schedule: cosine
-  # largest std of the noise added to z in distillation (z is standardised)
-  fold_noise: 1.0
-  # share of each distillation batch drawn as a blend of two programs' z (weights uniform
-  # in [0, 1]) before the noise, so the student also follows the reader between programs
-  fold_mix: 1.0
-  # what the distilled reader is fitted to: command (the reader's 3-number output) | weights
-  # (its K + 1 anchor weights, the softmax of its scores; the fitted weights are then mapped
-  # through the anchor table, so the fold is the same MLP either way)
-  fold_target: command
-  # put a stop gate between the distilled reader and the oracle's input MLP, as two more GELU
-  # layers of the input MLP (compass_rl.fold.stop_gate): a command read with a speed share
-  # near 0 reaches the oracle's layers as exactly stop, one at cruise speed unchanged
-  fold_gate: true
 
 eval:
   # validation every this many epochs (also when beta may drop)
@@ -238,11 +149,8 @@ eval:
 
 collector:
   # collector processes per team size (torchrl MultiSyncCollector); 0: collect in this process
+  # (under torchrun every rank collects, over nccl with CUDA, else gloo)
   workers: 0
-
-distributed:
-  # process-group backend under torchrun: auto (nccl with CUDA, else gloo) | gloo | nccl
-  backend: auto
 
 checkpoint:
   # write a checkpoint every this many epochs (and at the end)

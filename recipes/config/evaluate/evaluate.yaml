@@ -23,9 +23,9 @@ checkpoint: compass
 engine: null
 # trained ablations flown beside COMPASS (null: skipped, and the report says so)
 baselines:
-  # policy=nocomm checkpoint
+  # backbone=nocomm checkpoint
   nocomm: null
-  # policy=language_only checkpoint
+  # backbone=language_only checkpoint
   language_only: null
 # fly the centralised LLM controller (the llm settings of recipes/config/flight/fly.yaml)
 llm:

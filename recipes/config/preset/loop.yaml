@@ -3,8 +3,9 @@
 # alone, every weight learning: the flown policy.
 # the feedback loop closed
 stage: loop
-# z straight into the backbone's input MLP, as the paper
-context: latent
+model:
+  # z straight into the backbone's input MLP, as the paper
+  context: latent
 dagger:
   # the expert flies half of the first epoch's actions
   start: 0.5
@@ -22,11 +23,6 @@ train:
   lr: 1.0e-4
   # the backbone at a tenth of it, as in the language stage
   backbone_lr: 1.0e-5
+loss:
   # BC alone, as the paper
   aux_weight: 0.0
-  # g's start, as the reader stage (init_from then sets g itself)
-  goal_init: " toward"
-  # the reader's fit, as the reader stage
-  reader_kl_weight: 1.0
-  # g's vector per LM layer, carried over from the reader stage
-  deep_goal: true

@@ -80,18 +80,19 @@ engines:
   # checkpoint per engine ({engine: path}) flown in place of training one
   checkpoints: {}
   # recipes/dagger_bc.py overrides of the MLP oracle every engine's run starts from
-  oracle: [stage=oracle, policy=mlp, "data.classes=[plain]", "env.team_sizes=[8]", env.fleets=4,
+  oracle: [stage=oracle, backbone=mlp, "data.classes=[plain]", "env.team_sizes=[8]", env.fleets=4,
     train.epochs=12, train.updates_per_epoch=25, data.test_prompts_per_class=8]
   # recipes/dagger_bc.py overrides of every engine's run from the oracle ({oracle}: its
   # checkpoint), the demo's reader stage on the plain class (g from the token " toward", as
   # the Makefile's GOAL_INIT): every engine gets the same recipe and budget
-  train: [stage=language, policy=mlp, context=command, train.freeze_backbone=true,
-    'train.goal_init=" toward"', "init_from={oracle}", "data.classes=[plain]",
+  train: [stage=language, backbone=mlp, model.context=command, train.backbone_lr=0,
+    'model.goal.init=" toward"', model.goal.deep=false, loss.reader_kl_weight=0,
+    "init_from={oracle}", "data.classes=[plain]",
     data.prompts_per_class=192,
     "env.team_sizes=[8]", env.fleets=4, train.epochs=3, train.updates_per_epoch=25,
-    train.reader_pretrain_steps=1000, data.test_prompts_per_class=8]
+    pretrain.steps=1000, data.test_prompts_per_class=8]
 delays:
-  # robots (on the dense neighbour path: below policy.sparse_from)
+  # robots (on the dense neighbour path: below backbone.sparse_from)
   n_agents: 128
   # message delays k [control steps]
   delays: [0, 1, 2, 5, 10]

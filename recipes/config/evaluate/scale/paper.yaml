@@ -50,7 +50,7 @@ engines:
   # concepts), split evenly over the four cardinal headings
   test_prompts: 128
 delays:
-  # robots (on the dense neighbour path: below policy.sparse_from)
+  # robots (on the dense neighbour path: below backbone.sparse_from)
   n_agents: 256
   # fleets per setting
   trials: 4

@@ -77,23 +77,24 @@ engines:
   settle: 1.0
   # recipes/dagger_bc.py overrides of the MLP oracle every engine's run starts from
   # ({folder}: this experiment's runs/)
-  oracle: [stage=oracle, policy=mlp, train.epochs=1, train.updates_per_epoch=3, eval.every=1,
+  oracle: [stage=oracle, backbone=mlp, train.epochs=1, train.updates_per_epoch=3, eval.every=1,
     eval.duration=2, eval.final_duration=2, eval.n_agents=8, env.fleets=2, "env.team_sizes=[8]",
-    env.episode_seconds=3, policy.hidden=32, policy.layers=2, "data.classes=[plain]",
+    env.episode_seconds=3, backbone.hidden=32, backbone.layers=2, "data.classes=[plain]",
     data.prompts_per_class=2, data.val_prompts_per_class=1, data.test_prompts_per_class=1,
     logger.backend=csv]
   # recipes/dagger_bc.py overrides of every engine's run from the oracle ({oracle}: its
   # checkpoint; {folder}: this experiment's runs/)
-  train: [stage=language, policy=mlp, context=command, train.freeze_backbone=true,
-    'train.goal_init=" toward"', "init_from={oracle}", "data.classes=[plain]",
+  train: [stage=language, backbone=mlp, model.context=command, train.backbone_lr=0,
+    'model.goal.init=" toward"', model.goal.deep=false, loss.reader_kl_weight=0,
+    "init_from={oracle}", "data.classes=[plain]",
     train.epochs=1, train.updates_per_epoch=3,
     eval.every=1, eval.duration=2, eval.final_duration=2, eval.n_agents=8, env.fleets=2,
-    "env.team_sizes=[8]", env.episode_seconds=3, policy.hidden=32, policy.layers=2,
+    "env.team_sizes=[8]", env.episode_seconds=3, backbone.hidden=32, backbone.layers=2,
     data.prompts_per_class=2, data.val_prompts_per_class=1, data.test_prompts_per_class=1,
-    traces.k=1, buffer.batch_slices=2, train.reader_pretrain_steps=5, logger.backend=csv,
+    traces.k=1, buffer.batch_slices=2, pretrain.steps=5, logger.backend=csv,
     "traces.dir={folder}/traces"]
 delays:
-  # robots (on the dense neighbour path: below policy.sparse_from)
+  # robots (on the dense neighbour path: below backbone.sparse_from)
   n_agents: 8
   # message delays k [control steps]
   delays: [0, 2]

@@ -1,18 +1,18 @@
-# Message-passing GNN over the same r_c graph, hops and edge features as MAST.
+# No-communication ablation (paper): MAST with r_c = 0, every robot sees only itself.
 defaults:
   # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
-  - /compass_schema/policy@_here_: gnn
+  - /compass_schema/backbone@_here_: nocomm
   - _self_
 
 # backbone name
-name: gnn
+name: nocomm
 # token width d
 hidden: 256
-# communication rounds (layers); every robot sees L hops
+# layers (no messages cross robots: each layer attends to the robot itself)
 layers: 4
-# communication radius [m] (paper: 4); 0: each robot sees only itself (no-communication ablation)
-r_c: ${env.r_c}
-# neighbours a robot listens to, nearest first, itself included (sparse path: O(N k) memory)
+# communication radius [m]: 0 by definition of the ablation
+r_c: 0.0
+# neighbours a robot listens to (only itself with r_c = 0)
 max_neighbors: 32
 # neighbour structure: auto | dense (N x N) | sparse (neighbour lists) | block (dense attention
 # within blocks of nearby robots, the fastest at large N); all compute the same function
@@ -23,3 +23,7 @@ sparse_from: 512
 encoder_hidden: []
 # initialisation seed
 seed: 0
+# attention heads (hidden / heads divisible by 4)
+heads: 8
+# rotary period lambda [m] (paper: 96)
+wavelength: 96.0

@@ -1,18 +1,18 @@
-# No-communication ablation (paper): MAST with r_c = 0, every robot sees only itself.
+# MAST, the paper's backbone: masked attention over r_c neighbours, 2-D rotary at layer 1.
 defaults:
   # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
-  - /compass_schema/policy@_here_: nocomm
+  - /compass_schema/backbone@_here_: mast
   - _self_
 
 # backbone name
-name: nocomm
+name: mast
 # token width d
 hidden: 256
-# layers (no messages cross robots: each layer attends to the robot itself)
+# communication rounds (layers); every robot sees L hops
 layers: 4
-# communication radius [m]: 0 by definition of the ablation
-r_c: 0.0
-# neighbours a robot listens to (only itself with r_c = 0)
+# communication radius [m] (paper: 4); 0: each robot sees only itself (no-communication ablation)
+r_c: ${env.r_c}
+# neighbours a robot listens to, nearest first, itself included (sparse path: O(N k) memory)
 max_neighbors: 32
 # neighbour structure: auto | dense (N x N) | sparse (neighbour lists) | block (dense attention
 # within blocks of nearby robots, the fastest at large N); all compute the same function

@@ -1,11 +1,11 @@
-# Per-robot MLP: no communication (r_c and neighbour keys unused).
+# Message-passing GNN over the same r_c graph, hops and edge features as MAST.
 defaults:
   # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
-  - /compass_schema/policy@_here_: mlp
+  - /compass_schema/backbone@_here_: gnn
   - _self_
 
 # backbone name
-name: mlp
+name: gnn
 # token width d
 hidden: 256
 # communication rounds (layers); every robot sees L hops

@@ -1,11 +1,11 @@
-# MAST, the paper's backbone: masked attention over r_c neighbours, 2-D rotary at layer 1.
+# Per-robot MLP: no communication (r_c and neighbour keys unused).
 defaults:
   # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
-  - /compass_schema/policy@_here_: mast
+  - /compass_schema/backbone@_here_: mlp
   - _self_
 
 # backbone name
-name: mast
+name: mlp
 # token width d
 hidden: 256
 # communication rounds (layers); every robot sees L hops
@@ -23,7 +23,3 @@ sparse_from: 512
 encoder_hidden: []
 # initialisation seed
 seed: 0
-# attention heads (hidden / heads divisible by 4)
-heads: 8
-# rotary period lambda [m] (paper: 96)
-wavelength: 96.0

@@ -1,10 +1,10 @@
 # Language-only communication ablation (paper): neighbours' states written into each robot's
 # prompt at every reasoning step, z read at the learned register g, a per-robot MLP readout.
-# Trains in stage=language with context=latent:
-#   python recipes/dagger_bc.py policy=language_only context=latent
+# Trains in stage=language with model.context=latent:
+#   python recipes/dagger_bc.py backbone=language_only model.context=latent
 defaults:
   # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
-  - /compass_schema/policy@_here_: language_only
+  - /compass_schema/backbone@_here_: language_only
   - _self_
 
 # backbone name
