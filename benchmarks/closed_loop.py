@@ -27,11 +27,11 @@ import time
 import torch
 
 from compass_rl.config import EnvConfig
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
-from compass_rl.flight import fly
+from compass_rl.evaluation.flight import fly
 from compass_rl.modules import unique_programs
 from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, profiled, skipped_dtypes_note)

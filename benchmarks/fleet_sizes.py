@@ -6,7 +6,7 @@ static ones.
 
 A run that flies many fleet sizes (``recipes/evaluate.py experiment=all``, DAgger rounds of
 different sizes) steps the LM at each of them. Its compiled RMSNorms and MLPs
-(``engine.kernels``, :mod:`compass_rl.lm_kernels`) either compile once per step shape
+(``engine.kernels``, :mod:`compass_rl.language.lm_kernels`) either compile once per step shape
 with static sizes (``dynamic=False``), so that after dynamo's recompile limit (8 graphs per
 block) every new shape runs eager, or compile static for the first shape and once more with
 the changed sizes symbolic (``dynamic=None``, the library's setting). Each mode steps a fleet
@@ -29,8 +29,8 @@ import torch._dynamo
 import torch._inductor.config
 from torch._dynamo.utils import counters
 
-from compass_rl.engines import engine_config, make_engine
-from compass_rl import lm_kernels
+from compass_rl.language.engines import engine_config, make_engine
+from compass_rl.language import lm_kernels
 from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.precision import cpu_flags, keep_freed_memory
 

@@ -5,7 +5,7 @@
 
 The language stage starts the paper's wiring (``model.context=latent``) from a reader
 variant (``model.context=command``) checkpoint: its anchor reader R is distilled into an MLP
-student S on blends of the training programs' z with noise (``compass_rl.fold``), and S is
+student S on blends of the training programs' z with noise (``compass_rl.training.fold``), and S is
 folded exactly into the backbone's input MLP. Whatever S reads differently from R, the
 paper's wiring flies differently from the reader variant before its first update. This
 benchmark distils S once per ``--steps`` entry (``pretrain.fold_steps``) from the
@@ -27,10 +27,10 @@ import torch
 from omegaconf import OmegaConf
 
 from compass_rl.checkpoint import load_checkpoint
-from compass_rl.evaluation import MISREAD_DEG, held_out_flights
-from compass_rl.fold import FOLD_MIX, FOLD_NOISE, STUDENT_HIDDEN, distil_reader, programs_z
-from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
-from compass_rl.training import balance_classes, run_prompts
+from compass_rl.evaluation.evaluate import MISREAD_DEG, held_out_flights
+from compass_rl.training.fold import FOLD_MIX, FOLD_NOISE, STUDENT_HIDDEN, distil_reader, programs_z
+from compass_rl.language.headings import CRUISE_SPEED, heading_error, velocity_to_heading
+from compass_rl.training.aids import balance_classes, run_prompts
 from compass_rl.policies import load_trained_policy
 
 

@@ -1,4 +1,4 @@
-"""Seconds to write a flight's GIF: ``compass_rl.plots.flight_animation`` against the
+"""Seconds to write a flight's GIF: ``compass_rl.evaluation.plots.flight_animation`` against the
 matplotlib ``FuncAnimation`` + ``PillowWriter`` writer it replaced (the baseline below).
 
     python benchmarks/gif_writer.py [--n-agents 64] [--duration 30] [--every 2] [--repeats 1]
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from compass_rl.plots import _graph_segments, _heading_text, flight_animation, plt
+from compass_rl.evaluation.plots import _graph_segments, _heading_text, flight_animation, plt
 
 
 def baseline_animation(traj, path, *, r_c: float = 4.0, title: str = "", fps: int = 10,
@@ -87,8 +87,8 @@ def expert_flight(n_agents: int, duration: float):
     from compass_rl.config import EnvConfig
     from compass_rl.envs.builders import make_schedule
     from compass_rl.expert import EXPERTS
-    from compass_rl.flight import FlightSetup, fly_and_score, make_flight_policy
-    from compass_rl.metrics import Trajectory
+    from compass_rl.evaluation.flight import FlightSetup, fly_and_score, make_flight_policy
+    from compass_rl.evaluation.metrics import Trajectory
 
     config = EnvConfig(n_agents=n_agents, batch_size=1, seed=0)
     schedule = make_schedule(command="head northeast", switch_to="stop",

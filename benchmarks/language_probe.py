@@ -33,14 +33,14 @@ import numpy as np
 import torch
 from hydra import compose, initialize_config_dir
 
-from compass_rl.corpus import ROSE8, ROSE8_HEADINGS, build_corpus
-from compass_rl.engine_table import (bearing_head_error, layer_states, number_line_error,
+from compass_rl.language.corpus import ROSE8, ROSE8_HEADINGS, build_corpus
+from compass_rl.evaluation.engine_table import (bearing_head_error, layer_states, number_line_error,
                                      option_scores)
-from compass_rl.engines import engine_config, make_engine
-from compass_rl.evaluation import MISREAD_DEG
-from compass_rl.metrics import heading_error_deg
+from compass_rl.language.engines import engine_config, make_engine
+from compass_rl.evaluation.evaluate import MISREAD_DEG
+from compass_rl.evaluation.metrics import heading_error_deg
 from compass_rl.precision import cpu_flags
-from compass_rl.training import draw_prompts
+from compass_rl.language.draws import draw_prompts
 
 #: The training recipe's config folder.
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "recipes" / "config"

@@ -44,8 +44,8 @@ import time
 
 import torch
 
-from compass_rl.engines import engine_config, make_engine
-from compass_rl import prefix_attention
+from compass_rl.language.engines import engine_config, make_engine
+from compass_rl.language import prefix_attention
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
 from compass_rl.precision import (INT8, LM_BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, linear_shapes, matmul_seconds,

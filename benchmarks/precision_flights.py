@@ -18,10 +18,10 @@ import time
 
 import torch
 
-from compass_rl.dagger import command_for
-from compass_rl.metrics import heading_error_deg
+from compass_rl.config import command_for
+from compass_rl.evaluation.metrics import heading_error_deg
 from compass_rl.precision import EMULATED_BF16_SLOWDOWN, cpu_flags, keep_freed_memory, native_bf16
-from compass_rl.evaluation import evaluate, held_out_flights
+from compass_rl.evaluation.evaluate import evaluate, held_out_flights
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.policies import load_trained_policy
 

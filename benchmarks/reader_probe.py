@@ -49,14 +49,15 @@ import numpy as np
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from compass_rl.corpus import CLASS_SPECS, build_corpus
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.corpus import CLASS_SPECS, build_corpus
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs.dynamics import OBS_DIM
-from compass_rl.evaluation import MISREAD_DEG, seeded_pick
-from compass_rl.headings import CRUISE_SPEED, heading_error, velocity_to_heading
+from compass_rl.evaluation.evaluate import MISREAD_DEG, seeded_pick
+from compass_rl.language.headings import CRUISE_SPEED, heading_error, velocity_to_heading
 from compass_rl.precision import cpu_flags, dtype_name, keep_freed_memory, peak_rss_gb
-from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import calibrate_reasoner, draw_prompts, pretrain_reader, reader_fit_loss
+from compass_rl.language.traces import SamplingConfig, TraceStore
+from compass_rl.training.aids import calibrate_reasoner, pretrain_reader, reader_fit_loss
+from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import PolicySpec, build_policy, cue_texts, load_programs
 from language_probe import recipe_config  # the recipe's settings (a sibling script)
 from compass_rl.config import FeedbackConfig, GoalConfig, ModelConfig, ReaderConfig

@@ -19,8 +19,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 #: recipe -> (a misspelt override, the modules the recipe imports before hydra composes)
 CASES = {
-    "fly": ("n_agent=64", "compass_rl.policies, compass_rl.flight, compass_rl.plots"),
-    "dagger_bc": ("train.epoch=3", "compass_rl.builders, compass_rl.evaluation"),
+    "fly": ("n_agent=64", "compass_rl.policies, compass_rl.evaluation.flight, compass_rl.evaluation.plots"),
+    "dagger_bc": ("train.epoch=3", "compass_rl.training.parts, compass_rl.evaluation.evaluate"),
     "live": ("n_agent=64", "compass_rl.policies, compass_rl.live.server"),
 }
 

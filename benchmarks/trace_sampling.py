@@ -25,10 +25,10 @@ import time
 
 import torch
 
-from compass_rl.corpus import build_corpus
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.corpus import build_corpus
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.precision import cpu_flags
-from compass_rl.traces import (TRAINING_CLASSES, SamplingConfig, TraceStore, RowSampler,
+from compass_rl.language.traces import (TRAINING_CLASSES, SamplingConfig, TraceStore, RowSampler,
                                generate_traces)
 
 

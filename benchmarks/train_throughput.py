@@ -22,20 +22,21 @@ import time
 import torch
 
 from compass_rl.config import EnvConfig, FeedbackConfig, ModelConfig, ReaderConfig
-from compass_rl.corpus import build_corpus
-from compass_rl.dagger import DAggerCollector, make_buffer
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.corpus import build_corpus
+from compass_rl.training.dagger import DAggerCollector, make_buffer
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.expert import EXPERTS
-from compass_rl.flight import make_expert
+from compass_rl.evaluation.flight import make_expert
 from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, profiled, skipped_dtypes_note)
-from compass_rl.tbptt import TBPTTTrainer
-from compass_rl.training import balance_classes, draw_prompts
+from compass_rl.training.tbptt import TBPTTTrainer
+from compass_rl.training.aids import balance_classes
+from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import PolicySpec, build_policy, load_programs
-from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.language.traces import SamplingConfig, TraceStore
 from compass_rl.modules.registry import backbone_config
 
 #: stage -> (slice length in control steps, slices per update): the demo's batches.

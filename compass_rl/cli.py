@@ -32,7 +32,7 @@ _VALUED = {"--config-name", "-cn", "--config-path", "-cp", "--config-dir", "-cd"
 #: Hydra options whose printout is the run's output (the config, hydra's help, completion).
 _PRINTS = {"--cfg", "-c", "--info", "-i", "--hydra-help", "--shell-completion", "-sc",
            "--version", "--resolve"}
-#: The config group the typed schemas are stored under (:mod:`compass_rl.config_store`).
+#: The config group the typed schemas are stored under (:mod:`compass_rl.conf.schemas`).
 SCHEMAS = "compass_schema"
 #: Config groups of hydra and of the schemas: never a user's choice, never listed.
 _INTERNAL_GROUPS = re.compile(rf"^(hydra|{SCHEMAS})(/|$)")
@@ -334,7 +334,7 @@ def _yaml_comments(text: str) -> dict[str, str]:
 def register_stub_schemas(roots) -> None:
     """Store an empty schema under every name the yamls under ``roots`` ask for, so that a
     config composes without importing the modules of the real schemas (hydra's ConfigStore;
-    :func:`compass_rl.config_store.register_configs` replaces them with the typed ones)."""
+    :func:`compass_rl.conf.schemas.register_configs` replaces them with the typed ones)."""
     from hydra.core.config_store import ConfigStore
 
     store = ConfigStore.instance()

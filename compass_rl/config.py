@@ -11,8 +11,8 @@ import math
 from dataclasses import dataclass, field, fields
 from typing import Sequence
 
-from compass_rl.corpus import build_corpus
-from compass_rl.headings import CRUISE_SPEED, check_command_text, lookup_command, wrap_heading
+from compass_rl.language.corpus import Prompt, build_corpus
+from compass_rl.language.headings import CRUISE_SPEED, check_command_text, lookup_command, wrap_heading
 
 
 def _whole(value) -> bool:
@@ -103,7 +103,7 @@ class Command:
 
     Attributes:
         text: the operator's words, e.g. ``"go east"``; at most
-            :data:`compass_rl.headings.MAX_COMMAND_CHARS` characters.
+            :data:`compass_rl.language.headings.MAX_COMMAND_CHARS` characters.
         heading: ground-truth heading in degrees (aeronautical), stored wrapped into
             ``[0, 360)`` (400 is kept as 40); ``None`` only for stop.
         speed: target speed in m/s (5 for directions, 0 for stop).
@@ -133,12 +133,12 @@ class Command:
         """Build a command, reading its ground truth from ``text`` unless ``heading`` is given.
 
         A corpus prompt (exact text) takes its human-decoded heading, speed and corpus
-        index; other text is read by :func:`compass_rl.headings.lookup_command`.
+        index; other text is read by :func:`compass_rl.language.headings.lookup_command`.
 
         Raises:
             ValueError: ``text`` is too long, or ``heading`` is ``None`` and ``text`` is not
                 a corpus prompt and has no heading, or an ambiguous one (see
-                :func:`compass_rl.headings.lookup_command`).
+                :func:`compass_rl.language.headings.lookup_command`).
         """
         prompt = build_corpus().find(text)
         if prompt is not None and prompt_index == -1:
@@ -191,6 +191,15 @@ class CommandSchedule:
             if t + 1e-9 >= start:
                 active = command
         return active
+
+
+def command_for(prompt: Prompt, partners: tuple[Prompt, ...] = ()) -> CommandSchedule:
+    """The env schedule that commands ``prompt`` with its ground truth; with ``partners``
+    (prompts of the same command), robot i reads phrasing i mod (1 + len(partners)), the
+    first being ``prompt``."""
+    index = prompt.index if not partners else tuple(p.index for p in (prompt, *partners))
+    return CommandSchedule.constant(Command(text=prompt.text, heading=prompt.heading,
+                                            speed=prompt.speed, prompt_index=index))
 
 
 @dataclass(frozen=True)

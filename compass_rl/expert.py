@@ -26,7 +26,7 @@ from compass_rl import keys
 from compass_rl.config import ExpertConfig, dataclass_from_mapping
 from compass_rl.envs.dynamics import clip_norm
 from compass_rl.graph import RadiusGraph
-from compass_rl.headings import heading_to_velocity
+from compass_rl.language.headings import heading_to_velocity
 
 
 def expert_acceleration(pos: torch.Tensor, vel: torch.Tensor, target_vel: torch.Tensor, *,

@@ -131,7 +131,7 @@ def check_flight_memory(cfg, *, per_robot: int = 0, stored: bool = True) -> None
 
     Args:
         per_robot: what the policy holds per robot, once it is loaded
-            (:func:`compass_rl.flight.policy_bytes_per_robot`).
+            (:func:`compass_rl.evaluation.flight.policy_bytes_per_robot`).
         stored: the flight keeps its rollout (``live.py`` keeps one step).
     """
     dt = finite(cfg.env.dt, "env.dt", above=0, unit="s")

@@ -17,8 +17,8 @@ from typing import Any
 
 from compass_rl.checkpoint import RUN_KEYS, load_checkpoint
 from compass_rl.config import ModelConfig, dataclass_from_mapping
-from compass_rl.corpus import Prompt, build_corpus
-from compass_rl.engines import EngineConfig, make_engine
+from compass_rl.language.corpus import Prompt, build_corpus
+from compass_rl.language.engines import EngineConfig, make_engine
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.errors import CheckpointError, ConfigError
 from compass_rl.log import get_logger
@@ -28,7 +28,7 @@ from compass_rl.modules.policy import (ORACLE_DIM, STAGES, CommandReader,
                                        CompassPolicy, ProgramTable)
 from compass_rl.modules.registry import backbone_config, backbone_name
 from compass_rl.precision import resolve_dtype
-from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, programs_for
+from compass_rl.language.traces import SamplingConfig, TraceStore, generate_traces, programs_for
 
 log = get_logger(__name__)
 
@@ -64,7 +64,7 @@ def load_programs(engine, store: TraceStore, prompts: list[Prompt], *, k: int, s
     ``k × W`` programs, trace-major: the j-th robot to read a prompt reads row ``j mod kW``
     (:class:`~compass_rl.modules.policy.ProgramTable`), i.e. cue ``j mod W`` after trace
     ``(j // W) mod k``, so that neighbouring robots read the command under different cues.
-    ``mix_prompts``: see :func:`~compass_rl.traces.generate_traces`.
+    ``mix_prompts``: see :func:`~compass_rl.language.traces.generate_traces`.
 
     Returns:
         ``(distinct programs, {corpus index: program rows}, trace-generation counts)``.

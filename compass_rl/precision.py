@@ -105,7 +105,7 @@ def skipped_dtypes_note(dtypes: list[str]) -> str:
 
 
 #: ``engine.kernels`` settings: ``auto`` compiles the LM's elementwise blocks on the CPU
-#: (:mod:`compass_rl.lm_kernels`), ``eager`` never, ``compiled`` everywhere.
+#: (:mod:`compass_rl.language.lm_kernels`), ``eager`` never, ``compiled`` everywhere.
 KERNEL_CHOICES = ("auto", "compiled", "eager")
 
 

@@ -32,7 +32,7 @@ from compass_rl.errors import CheckpointError
 from compass_rl.io import write_json_atomic
 from compass_rl.precision import cpu_bf16_units
 from compass_rl.config import dataclass_from_mapping
-from compass_rl.engines import EngineConfig, gguf_path
+from compass_rl.language.engines import EngineConfig, gguf_path
 
 FORMAT = "compass_rl.release/1"
 WEIGHTS, MANIFEST, METRICS = "policy.pt", "manifest.json", "metrics.json"

@@ -14,7 +14,7 @@ from torchrl.envs import EnvBase
 
 from compass_rl import keys
 from compass_rl.config import CommandSchedule, EnvConfig
-from compass_rl.headings import heading_to_velocity
+from compass_rl.language.headings import heading_to_velocity
 from compass_rl.envs.dynamics import (OBS_DIM, clip_norm, fleet_generator, integrate, local_observation,
                            sample_initial_state, tracking_reward)
 

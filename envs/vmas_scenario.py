@@ -23,7 +23,7 @@ from vmas.simulator.utils import ScenarioUtils
 from compass_rl.config import EnvConfig
 from compass_rl.envs.dynamics import (clip_norm, fleet_generator, local_observation,
                                       sample_initial_state, tracking_reward)
-from compass_rl.headings import CRUISE_SPEED, heading_to_velocity
+from compass_rl.language.headings import CRUISE_SPEED, heading_to_velocity
 
 
 class LanguageFlockingScenario(BaseScenario):

@@ -324,7 +324,7 @@ class Backbone(TensorDictModuleBase, ABC):
         self.in_keys = [context_key, OBSERVATION, POSITION]
         self.out_keys = [PI, ACTION]
         #: How messages travel between robots: None is the perfect channel; e.g.
-        #: :class:`compass_rl.faults.FaultyChannel` delays and drops them.
+        #: :class:`compass_rl.evaluation.faults.FaultyChannel` delays and drops them.
         self.channel = None
         #: dtype of the matmuls (autocast; weights stay float32); outputs are float32.
         self.compute_dtype = torch.float32

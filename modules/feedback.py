@@ -17,7 +17,7 @@ class FeedbackAdapter(TensorDictModuleBase):
     The input is layer-normalised, so the initial feedback does not depend on the
     backbone's scale; the output layer is then scaled at construction so that the feedback
     token's mean norm equals ``token_norm`` (pass the engine's
-    :meth:`~compass_rl.engines.Engine.embedding_norm`): a feedback token starts on the
+    :meth:`~compass_rl.language.engines.Engine.embedding_norm`): a feedback token starts on the
     scale of the LM's own tokens.
 
     Args:

@@ -24,7 +24,7 @@ from torch import nn
 
 from compass_rl import keys
 from compass_rl.config import CONTEXTS
-from compass_rl.headings import CRUISE_SPEED, heading_to_velocity, velocity_to_heading
+from compass_rl.language.headings import CRUISE_SPEED, heading_to_velocity, velocity_to_heading
 from compass_rl.modules.ablations import NeighbourText
 from compass_rl.modules.backbone import Backbone
 from compass_rl.modules.feedback import FeedbackAdapter
@@ -121,7 +121,7 @@ class CommandReader(nn.Module):
     measures the linear read-out).
 
     With ``hidden = 0`` it is one linear map z -> command: a backbone reading it can be
-    folded into a backbone reading z itself (:func:`compass_rl.training.init_weights_from`).
+    folded into a backbone reading z itself (:func:`compass_rl.training.aids.init_weights_from`).
     With ``anchors = K > 0`` the MLP scores K + 1 anchor commands — K headings evenly round
     the rose at cruise speed, and stop — and returns their softmax-weighted mean: a
     confident read-out lands exactly on a compass point, and a mix of two neighbouring
@@ -216,7 +216,7 @@ class CompassPolicy(TensorDictModuleBase):
     CarryState     z, feedback, π                        ``("recurrent", "z" / "feedback" / "pi")``
     ============== ===================================== ====================================
 
-    Rollouts call the policy; the TBPTT loss (:class:`~compass_rl.tbptt.SliceLoss`) runs the
+    Rollouts call the policy; the TBPTT loss (:class:`~compass_rl.training.tbptt.SliceLoss`) runs the
     same pipeline over stored slices. Swapping a part (``policy.backbone = ...``,
     ``policy.feedback = ...``) swaps it in the pipeline.
 
@@ -230,7 +230,7 @@ class CompassPolicy(TensorDictModuleBase):
             continued in the loop stage).
         programs: the :class:`ProgramTable` (``language`` / ``loop``).
         reader: a :class:`CommandReader`, the auxiliary head regressing the commanded
-            velocity from z (trained by :class:`~compass_rl.tbptt.SliceLoss` when its
+            velocity from z (trained by :class:`~compass_rl.training.tbptt.SliceLoss` when its
             ``aux_weight`` > 0).
         context: how z enters the backbone. ``latent`` (the paper): z itself, into the
             backbone's input MLP (``context_dim = d_LM``). ``command``: the reader's

@@ -6,7 +6,7 @@ shared by every robot that reads it). At every reasoning step only the loop toke
 input embeddings: f and g (the paper), or f, ``goal_tokens - 1`` further learned tokens and g
 (a variant with more learned positions between the program and the state that is read);
 their attention reads the stored tensors, which are never modified
-(:mod:`compass_rl.prefix_attention`). Because of causal masking no language token
+(:mod:`compass_rl.language.prefix_attention`). Because of causal masking no language token
 attends to a loop token, so the cached step equals a full forward of the whole program.
 With f held at rest, f's keys and values depend on the program alone; they are kept beside
 it and only the goal tokens run (:meth:`LMReasoner.step_at_rest`).
@@ -22,11 +22,11 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 from transformers import DynamicCache
 
-from compass_rl.engines import Engine
+from compass_rl.language.engines import Engine
 from compass_rl.keys import FEEDBACK, PROGRAM_INDEX, Z
-from compass_rl import lm_kernels
+from compass_rl.language import lm_kernels
 from compass_rl.modules import goal_depth
-from compass_rl.prefix_attention import PrefixGroups
+from compass_rl.language.prefix_attention import PrefixGroups
 from compass_rl.modules.prefix_cache import PrefixCache, ProgramCache
 
 #: f and g: the paper's loop tokens (``goal_tokens=1``).
@@ -71,7 +71,7 @@ class LMReasoner(TensorDictModuleBase):
             0, so at the start z is the paper's). False: the paper's g, at the input only.
 
     Examples:
-        >>> from compass_rl.engines import engine_config, make_engine
+        >>> from compass_rl.language.engines import engine_config, make_engine
         >>> engine = make_engine(engine_config("tiny"))
         >>> reasoner = LMReasoner(engine=engine)
         >>> reasoner.set_programs([engine.prompt_ids("go east")])
@@ -88,7 +88,7 @@ class LMReasoner(TensorDictModuleBase):
         super().__init__()
         if not isinstance(engine, Engine):
             raise TypeError(f"engine must be a compass_rl Engine, got {type(engine).__name__}: "
-                            "build one with compass_rl.engines.make_engine")
+                            "build one with compass_rl.language.engines.make_engine")
         if chunk_size < 1:
             raise ValueError(f"chunk_size={chunk_size} is invalid: it must be >= 1")
         if isinstance(goal_tokens, bool) or not isinstance(goal_tokens, int) or goal_tokens < 1:
@@ -207,7 +207,7 @@ class LMReasoner(TensorDictModuleBase):
 
         Only the loop tokens run through the first ℓ layers; their queries meet the stored
         keys and values of each robot's program in grouped attention
-        (:class:`~compass_rl.prefix_attention.PrefixGroups`): robots that read one
+        (:class:`~compass_rl.language.prefix_attention.PrefixGroups`): robots that read one
         program share its stored row, which is never copied per robot.
 
         Args:

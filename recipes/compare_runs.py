@@ -9,7 +9,7 @@ holds its last stage's; every run of one
 config flies the same test prompts from the same initial conditions), prints a markdown
 table against the project's targets with 95 % intervals of the median heading error and of the
 misread share, then per class and per template (with their intervals), then each run
-against the one before it flight by flight (:func:`compass_rl.confidence.paired_comparison`),
+against the one before it flight by flight (:func:`compass_rl.evaluation.confidence.paired_comparison`),
 and writes the rows as one JSON file.
 """
 
@@ -18,8 +18,8 @@ import json
 import sys
 from pathlib import Path
 
-from compass_rl.confidence import flight_intervals, moving_errors, paired_comparison
-from compass_rl.evaluation import MISREAD_DEG, TEMPLATE_GROUPS
+from compass_rl.evaluation.confidence import flight_intervals, moving_errors, paired_comparison
+from compass_rl.evaluation.evaluate import MISREAD_DEG, TEMPLATE_GROUPS
 from compass_rl.io import write_json_atomic
 
 #: (metric, heading, format, target text, pass test)

@@ -7,7 +7,7 @@
     python recipes/dagger_bc.py ... resume=true          # continue a killed run
 
 ``stage=curriculum`` (the default) runs the stage presets of ``curriculum`` in order, each
-into ``out_dir/<stage>`` (compass_rl.curriculum), and writes the last stage's release into
+into ``out_dir/<stage>`` (compass_rl.training.curriculum), and writes the last stage's release into
 ``out_dir/release`` (compass_rl.release). Stdout is one JSON line, the final test metrics;
 logs and progress go to stderr.
 """
@@ -29,21 +29,21 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import DictConfig, OmegaConf
 from tqdm.auto import tqdm
 
-from compass_rl.builders import (ScalarLog, input_mlp_widths, logger_run_id, make_buffers,
+from compass_rl.training.parts import (ScalarLog, input_mlp_widths, logger_run_id, make_buffers,
                                  make_collectors, make_scalar_log, make_team_envs, make_trainer,
                                  make_training_policy, resume_training, shutdown_collectors,
                                  warm_start)
 from compass_rl.checkpoint import RunCheckpoints, TrainingState
 from compass_rl.cli import emit_result, run_folder
 from compass_rl.config import dataclass_from_mapping
-from compass_rl.curriculum import check_curriculum, run_curriculum, stage_overrides
-from compass_rl.dagger import BetaConfig, BetaSchedule
+from compass_rl.training.curriculum import check_curriculum, run_curriculum, stage_overrides
+from compass_rl.training.dagger import BetaConfig, BetaSchedule
 from compass_rl.distributed import (barrier, init_distributed, rank_seed, report_replicas,
                                     shutdown)
-from compass_rl.engines import resolve_device
+from compass_rl.language.engines import resolve_device
 from compass_rl.errors import one_line_errors
 from compass_rl.expert import expert_config_from
-from compass_rl.flight import make_expert
+from compass_rl.evaluation.flight import make_expert
 from compass_rl.inputs import rounded
 from compass_rl.io import write_json_atomic
 from compass_rl.keys import OBSERVATION
@@ -51,10 +51,10 @@ from compass_rl.log import get_logger
 from compass_rl.modules.policy import STAGES
 from compass_rl.precision import dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.release import export_release
-from compass_rl.run_log import draw_test_flight
-from compass_rl.runs import check_run_config, claim_run_folder, open_run, run_fingerprint
-from compass_rl.evaluation import evaluate, held_out_flights
-from compass_rl.training import balance_classes, run_prompts
+from compass_rl.training.run_log import draw_test_flight
+from compass_rl.training.runs import check_run_config, claim_run_folder, open_run, run_fingerprint
+from compass_rl.evaluation.evaluate import evaluate, held_out_flights
+from compass_rl.training.aids import balance_classes, run_prompts
 
 log = get_logger("compass_rl.dagger_bc")
 

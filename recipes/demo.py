@@ -28,12 +28,12 @@ from compass_rl.cli import emit_result, run_folder
 from compass_rl.config import EnvConfig, dataclass_from_mapping
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
-from compass_rl.flight import fly_and_score, summarise
+from compass_rl.evaluation.flight import fly_and_score, summarise
 from compass_rl.inputs import check_flight_settings
 from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.log import get_logger
-from compass_rl.metrics import Trajectory
-from compass_rl.plots import flight_animation, headline_figure, save_figure
+from compass_rl.evaluation.metrics import Trajectory
+from compass_rl.evaluation.plots import flight_animation, headline_figure, save_figure
 from compass_rl.precision import keep_freed_memory
 from compass_rl.release import MANIFEST, release_folder, resolve_checkpoint
 from compass_rl.policies import load_trained_policy

@@ -32,11 +32,11 @@ from compass_rl.release import resolve_checkpoint
 from compass_rl.expert import expert_config_from
 from compass_rl.errors import one_line_errors
 from compass_rl.log import get_logger
-from compass_rl.evaluation import EvalContext, no_data_message
-from compass_rl.experiments import EXPERIMENTS
+from compass_rl.evaluation.evaluate import EvalContext, no_data_message
+from compass_rl.evaluation.experiments import EXPERIMENTS
 from compass_rl.config import dataclass_from_mapping
 from compass_rl.io import staged_folder, write_text_atomic
-from compass_rl.llm_controller import LLMControllerConfig
+from compass_rl.evaluation.llm_controller import LLMControllerConfig
 from compass_rl.precision import keep_freed_memory
 
 

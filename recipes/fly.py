@@ -31,13 +31,13 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.log import get_logger
-from compass_rl.flight import (FLIGHT_FILES, FlightSetup, earlier_flight, fly, make_flight_policy,
+from compass_rl.evaluation.flight import (FLIGHT_FILES, FlightSetup, earlier_flight, fly, make_flight_policy,
                                policy_bytes_per_robot, read_command, score_rollout, summarise)
 from compass_rl.inputs import check_flight_memory, check_flight_settings
 from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
-from compass_rl.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
-from compass_rl.metrics import Trajectory
-from compass_rl.plots import flight_animation, headline_figure, save_figure
+from compass_rl.evaluation.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
+from compass_rl.evaluation.metrics import Trajectory
+from compass_rl.evaluation.plots import flight_animation, headline_figure, save_figure
 from compass_rl.precision import keep_freed_memory
 from compass_rl.release import resolve_checkpoint
 from compass_rl.policies import load_trained_policy

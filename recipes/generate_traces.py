@@ -1,7 +1,7 @@
 """Sample thinking traces for corpus prompts and store them (resumable).
 
     python recipes/generate_traces.py engine=smollm2 k=8 prompts.per_class=4
-    python -m compass_rl.traces list outputs/traces/smollm2
+    python -m compass_rl.language.traces list outputs/traces/smollm2
 
 The last line of output is one JSON object with the counts (prompts, reused, sampled,
 corrupt) and the store's folder, the only line on stdout.
@@ -17,11 +17,11 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.cli import emit_result
-from compass_rl.engines import EngineConfig, make_engine
+from compass_rl.language.engines import EngineConfig, make_engine
 from compass_rl.errors import one_line_errors
 from compass_rl.config import dataclass_from_mapping
 from compass_rl.precision import keep_freed_memory
-from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, select_prompts
+from compass_rl.language.traces import SamplingConfig, TraceStore, generate_traces, select_prompts
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="generate_traces")

@@ -15,7 +15,7 @@ import torch
 from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
-from compass_rl.flight import make_expert
+from compass_rl.evaluation.flight import make_expert
 
 
 def build_env(n_agents=16, batch_size=2, command="go east", **kwargs):
@@ -48,7 +48,7 @@ def _free_port() -> int:
 def smollm2_server(tmp_path_factory):
     """``transformers serve`` of the embedded SmolLM2 on 127.0.0.1 (a free port); the whole
     process group is stopped afterwards."""
-    from compass_rl.engines import engine_config, engine_folder
+    from compass_rl.language.engines import engine_config, engine_folder
 
     folder = str(engine_folder(engine_config("smollm2")))
     port = _free_port()

@@ -12,11 +12,11 @@ from tensordict import TensorDict
 from recipe_runs import ONE_RUN, SMALL, recipe_args, run
 
 from compass_rl import keys
-from compass_rl.corpus import build_corpus
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.corpus import build_corpus
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.modules import LanguageOnlyConfig, NeighbourText, backbone_config, make_backbone
-from compass_rl.tbptt import SliceLoss
-from compass_rl.training import draw_prompts
+from compass_rl.training.tbptt import SliceLoss
+from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import PolicySpec, build_policy
 from compass_rl.config import FeedbackConfig, ModelConfig, ReaderConfig
 
@@ -135,10 +135,10 @@ def _collected_slices(policy, prompts, tmp_path, *, episodes=4):
     """Expert-flown episodes of the language-only ablation on the tiny engine (8 robots,
     2 s = 2 reasoning steps each) in a buffer, stored with every robot's z."""
     from compass_rl.config import EnvConfig, ExpertConfig
-    from compass_rl.dagger import DAggerCollector, make_buffer
+    from compass_rl.training.dagger import DAggerCollector, make_buffer
     from compass_rl.envs import make_env
     from compass_rl.envs.builders import make_schedule
-    from compass_rl.flight import make_expert
+    from compass_rl.evaluation.flight import make_expert
 
     env = make_env(config=EnvConfig(n_agents=8, batch_size=2, seed=0, density=0.5),
                    schedule=make_schedule(command="go east"))
@@ -176,7 +176,7 @@ def test_language_only_learns_from_replayed_z(tiny, prompts, tmp_path):
     """BC on the stored z: the readout's loss falls by at least 15 % within 150 updates
     (measured on this task: 9.3 -> 6.7, mean of the first 5 against the last 10; the floor
     is the expert's answer to neighbours the tiny engine's z barely carries)."""
-    from compass_rl.tbptt import TBPTTTrainer
+    from compass_rl.training.tbptt import TBPTTTrainer
 
     policy = language_only_policy(tiny, prompts)
     policy.reasoner.requires_grad_(False)

@@ -54,7 +54,7 @@ def test_paper_scale_config_composes():
 def test_run_config_refuses_a_bad_reasoner_setting_in_one_line(override, message):
     from compass_rl.errors import ConfigError
     from compass_rl.modules.policy import STAGES
-    from compass_rl.runs import check_run_config
+    from compass_rl.training.runs import check_run_config
 
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
         cfg = compose(config_name="dagger_bc", overrides=["stage=language", override])
@@ -128,7 +128,7 @@ def test_scale_presets_override_the_cpu_sizes(preset):
 ])
 def test_structured_configs_refuse_a_wrong_type_when_composed(override, key):
     """The engine, policy and expert groups are typed by their dataclasses' schemas
-    (compass_rl.config_store), so a bad value stops at composition."""
+    (compass_rl.conf.schemas), so a bad value stops at composition."""
     from hydra.errors import ConfigCompositionException
 
     with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):
@@ -219,7 +219,7 @@ def test_a_setting_that_moved_or_went_is_refused_by_name(key):
 
 def test_a_run_drawn_another_way_does_not_resume(tmp_path):
     from compass_rl.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-    from compass_rl.runs import run_fingerprint
+    from compass_rl.training.runs import run_fingerprint
 
     fingerprint = run_fingerprint(compose_recipe(), world_size=1)
     older = {k: v for k, v in fingerprint.items() if k != "prompt_draw"}
@@ -246,7 +246,7 @@ def test_a_checkpoints_config_rebuilds_its_goal_tokens():
 
 
 def test_eval_seed_lets_runs_of_other_seeds_fly_one_seeds_test_flights():
-    from compass_rl.evaluation import held_out_flights
+    from compass_rl.evaluation.evaluate import held_out_flights
 
     def flights(*overrides):
         with initialize_config_dir(config_dir=str(CONFIG), version_base="1.3"):

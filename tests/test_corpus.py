@@ -4,8 +4,8 @@ import pytest
 
 from compass_rl.config import Command
 from compass_rl.envs.builders import make_schedule
-from compass_rl.headings import MAX_COMMAND_CHARS
-from compass_rl.corpus import (CLASS_SPECS, ROSE8, ROSE16, WRAPPER_VERSION, build_corpus,
+from compass_rl.language.headings import MAX_COMMAND_CHARS
+from compass_rl.language.corpus import (CLASS_SPECS, ROSE8, ROSE16, WRAPPER_VERSION, build_corpus,
                                wrap_prompt)
 
 # Class -> (prompts, surfaces, templates), from the paper's Table "Training and Evaluation Corpus".

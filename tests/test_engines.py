@@ -8,7 +8,7 @@ import pytest
 import torch
 import yaml
 
-from compass_rl.engines import (ENGINES, EngineConfig, engine_config, looks_like_local_path,
+from compass_rl.language.engines import (ENGINES, EngineConfig, engine_config, looks_like_local_path,
                                 make_engine)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -162,7 +162,7 @@ def test_a_failed_assembly_leaves_no_gguf_behind(tmp_path, monkeypatch):
 def test_option_scores_are_the_log_probability_of_each_reply():
     """The batched, right-aligned scoring equals each reply's log-probability from its own
     unpadded forward pass, and differs between commands."""
-    from compass_rl.engine_table import option_scores
+    from compass_rl.evaluation.engine_table import option_scores
 
     # float32 whatever the CPU: the claim is the alignment, not bf16 rounding
     engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))

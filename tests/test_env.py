@@ -12,7 +12,7 @@ from compass_rl.config import Command, CommandSchedule, EnvConfig
 from compass_rl.envs import LanguageFlockingEnv, make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import clip_norm, local_observation
-from compass_rl.headings import lookup_command
+from compass_rl.language.headings import lookup_command
 from tests.conftest import build_env, expert_for
 
 

@@ -11,12 +11,12 @@ import pytest
 from conftest import manual_text
 from recipe_runs import ROOT, recipe_args, run
 
-from compass_rl import evaluation, experiments
+from compass_rl.evaluation import evaluate as evaluation, experiments
 from compass_rl.config import ExpertConfig
-from compass_rl.evaluation import (PAPER_REFERENCE, Comparison, EvalContext, Section,
+from compass_rl.evaluation.evaluate import (PAPER_REFERENCE, Comparison, EvalContext, Section,
                                    check_memory, no_data_message)
-from compass_rl.experiments import EXPERIMENTS
-from compass_rl.llm_controller import LLMControllerConfig
+from compass_rl.evaluation.experiments import EXPERIMENTS
+from compass_rl.evaluation.llm_controller import LLMControllerConfig
 
 PAPER = ROOT.parent / "shared" / "seed" / "000_9b238de4727905b9.txt"
 
@@ -142,8 +142,8 @@ def test_reference_table_matches_the_paper():
 def test_rose16_and_probe_draws_are_spread_evenly_over_their_headings():
     from collections import Counter
 
-    from compass_rl.corpus import build_corpus
-    from compass_rl.engine_table import probe_sets
+    from compass_rl.language.corpus import build_corpus
+    from compass_rl.evaluation.engine_table import probe_sets
 
     corpus = build_corpus(0)
     trials = {"cardinals": 8, "intercardinals": 8, "secondary intercardinals": 16,
@@ -167,7 +167,7 @@ def test_rose16_and_probe_draws_are_spread_evenly_over_their_headings():
 def test_engine_table_reuses_a_run_only_under_its_recorded_settings(tmp_path):
     from types import SimpleNamespace
 
-    from compass_rl.engine_table import RUN_SETTINGS, train_compass
+    from compass_rl.evaluation.engine_table import RUN_SETTINGS, train_compass
 
     ctx = SimpleNamespace(settings={}, seed=0)
     run_dir = tmp_path / "runs" / "tiny"

@@ -9,8 +9,8 @@ from compass_rl.config import EnvConfig, ExpertConfig
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.expert import EXPERTS, CentralizedExpert, expert_acceleration
-from compass_rl.flight import fly, make_expert
-from compass_rl.metrics import Trajectory, flock_metrics
+from compass_rl.evaluation.flight import fly, make_expert
+from compass_rl.evaluation.metrics import Trajectory, flock_metrics
 from tests.conftest import build_env
 
 

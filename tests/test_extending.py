@@ -13,7 +13,7 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
 import test_backbones
-from compass_rl.config_store import register_configs
+from compass_rl.conf.schemas import register_configs
 from compass_rl.expert import EXPERTS, expert_config_from
 from compass_rl.modules.registry import BACKBONES, backbone_config
 

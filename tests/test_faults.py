@@ -4,7 +4,7 @@ on exactly the messages they should."""
 import pytest
 import torch
 
-from compass_rl.faults import FaultConfig, FaultyChannel
+from compass_rl.evaluation.faults import FaultConfig, FaultyChannel
 from compass_rl.modules import backbone_config, make_backbone
 
 

@@ -12,9 +12,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from compass_rl.policies import PolicySpec
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.modules.reasoner import LMReasoner
-from compass_rl.runs import run_fingerprint
+from compass_rl.training.runs import run_fingerprint
 from tests.test_configs import CONFIG
 from tests.test_reasoner import _feedback, _programs, assert_step_matches
 

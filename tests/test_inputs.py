@@ -181,7 +181,7 @@ def test_a_flight_killed_while_it_writes_leaves_the_one_before_intact(tmp_path):
 
 
 def test_a_resume_over_a_corrupt_log_is_refused_naming_the_file(tmp_path):
-    from compass_rl.runs import check_scalar_logs
+    from compass_rl.training.runs import check_scalar_logs
 
     log = tmp_path / "logs" / "scalars" / "train" / "lr.csv"
     log.parent.mkdir(parents=True)

@@ -90,3 +90,36 @@ def test_the_project_is_imported_at_the_top_of_each_module():
 def test_the_check_sees_a_circle():
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+#: The library's layers, lowest first: a module imports only from its own layer or below.
+LAYERS = (
+    ("infrastructure", ("compass_rl", "compass_rl.errors", "compass_rl.io", "compass_rl.log",
+                        "compass_rl.keys", "compass_rl.graph", "compass_rl.memory",
+                        "compass_rl.inputs", "compass_rl.cli", "compass_rl.precision",
+                        "compass_rl.distributed", "compass_rl.checkpoint")),
+    ("language", ("compass_rl.language",)),
+    ("config", ("compass_rl.config",)),
+    ("env and modules", ("compass_rl.envs", "compass_rl.modules", "compass_rl.expert")),
+    ("policy building", ("compass_rl.policies", "compass_rl.release", "compass_rl.conf")),
+    ("evaluation", ("compass_rl.evaluation",)),
+    ("training", ("compass_rl.training",)),
+    ("live flight", ("compass_rl.live",)),
+)
+
+
+def _layer(module: str) -> int:
+    """The index in :data:`LAYERS` of the longest prefix naming ``module``."""
+    matches = [(len(p), i) for i, (_, prefixes) in enumerate(LAYERS) for p in prefixes
+               if module == p or module.startswith(f"{p}.")]
+    assert matches, f"{module} is in no layer of LAYERS"
+    return max(matches)[1]
+
+
+def test_every_import_runs_down_the_layers():
+    edges, _ = _graph()
+    upward = [f"{a} ({LAYERS[_layer(a)][0]}) -> {b} ({LAYERS[_layer(b)][0]})"
+              for a, targets in sorted(edges.items()) for b in sorted(targets)
+              if _layer(b) > _layer(a)]
+    assert upward == []
+    assert _layer("compass_rl.training.tbptt") > _layer("compass_rl.evaluation.flight")

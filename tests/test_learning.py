@@ -16,16 +16,17 @@ import pytest
 import torch
 
 from compass_rl.config import EnvConfig, ExpertConfig, FeedbackConfig, ModelConfig, ReaderConfig
-from compass_rl.corpus import build_corpus
-from compass_rl.dagger import DAggerCollector, command_for, make_buffer
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.corpus import build_corpus
+from compass_rl.training.dagger import DAggerCollector, make_buffer
+from compass_rl.config import command_for
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
-from compass_rl.flight import make_expert
-from compass_rl.headings import heading_error, velocity_to_heading
-from compass_rl.tbptt import TBPTTTrainer
-from compass_rl.evaluation import evaluate
-from compass_rl.training import calibrate_reasoner
+from compass_rl.evaluation.flight import make_expert
+from compass_rl.language.headings import heading_error, velocity_to_heading
+from compass_rl.training.tbptt import TBPTTTrainer
+from compass_rl.evaluation.evaluate import evaluate
+from compass_rl.training.aids import calibrate_reasoner
 from compass_rl.policies import PolicySpec, build_policy
 from compass_rl.modules.registry import backbone_config
 from dataclasses import replace
@@ -114,7 +115,7 @@ def test_a_linear_reader_folds_into_the_paper_wiring_exactly(task, tmp_path):
     backbone reading z itself (context=latent) that flies exactly the same actions."""
     from compass_rl import keys
     from compass_rl.checkpoint import save_checkpoint
-    from compass_rl.training import init_weights_from
+    from compass_rl.training.aids import init_weights_from
 
     engine, prompts = task
     programs = [engine.prompt_ids(p.text) for p in prompts]
@@ -149,11 +150,11 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
     """The reader variant's E([R(z) ‖ x]) becomes one MLP on [z ‖ x]: exactly E([S(z) ‖ x])
     for the distilled student S, and S fits R."""
     from compass_rl import keys
-    from compass_rl.fold import (distil_reader, fold_into_encoder, fold_reader_from, fold_widths,
+    from compass_rl.training.fold import (distil_reader, fold_into_encoder, fold_reader_from, fold_widths,
                                  stop_gate)
     from compass_rl.modules.backbone import mlp
     from compass_rl.checkpoint import save_checkpoint
-    from compass_rl.training import init_weights_from
+    from compass_rl.training.aids import init_weights_from
 
     engine, prompts = task
     programs = [engine.prompt_ids(p.text) for p in prompts]
@@ -204,7 +205,7 @@ def test_the_anchor_reader_folds_into_the_input_mlp_of_the_paper_wiring(task, tm
 def test_the_stop_gate_passes_cruise_commands_and_folds_exactly():
     """The fold's stop gate: commands at cruise speed pass the gate unchanged, ones read near
     stop leave it as stop, and ``E([stop_gate(S(z)) ‖ x])`` is written exactly as one MLP."""
-    from compass_rl.fold import distil_reader, fold_into_encoder, fold_widths, stop_gate
+    from compass_rl.training.fold import distil_reader, fold_into_encoder, fold_widths, stop_gate
     from compass_rl.modules.backbone import mlp
     from compass_rl.modules.policy import CommandReader, oracle_context
 
@@ -236,7 +237,7 @@ def test_the_stop_gate_passes_cruise_commands_and_folds_exactly():
 def test_distilling_on_blends_follows_the_reader_between_programs():
     """The fold's student, fitted on blends of two programs' z, reads unseen states between
     programs at under a third of its starting distance from the reader."""
-    from compass_rl.fold import distil_batch, distil_reader
+    from compass_rl.training.fold import distil_batch, distil_reader
     from compass_rl.modules.policy import CommandReader
 
     torch.manual_seed(0)
@@ -258,7 +259,7 @@ def test_distilling_on_blends_follows_the_reader_between_programs():
 
 
 def test_feedback_sensitivity_measures_what_the_loop_moves(task):
-    from compass_rl.diagnostics import command_spread, feedback_sensitivity
+    from compass_rl.evaluation.diagnostics import command_spread, feedback_sensitivity
 
     engine, prompts = task
     policy = _policy(engine, prompts, "loop")
@@ -279,7 +280,7 @@ def test_feedback_sensitivity_measures_what_the_loop_moves(task):
 def test_feedback_below_the_lm_dtype_resolution_does_not_reach_z(task, dtype):
     """A ψ(π) a millionth of the token's scale: float32 carries it into z, bfloat16 rounds
     every element of f back to the rest token's, so z and the action do not move."""
-    from compass_rl.diagnostics import feedback_sensitivity
+    from compass_rl.evaluation.diagnostics import feedback_sensitivity
 
     _, prompts = task
     engine = make_engine(dataclasses.replace(engine_config("tiny"), dtype=dtype))

@@ -10,15 +10,15 @@ import torch
 
 from compass_rl import keys
 from compass_rl.config import Command, EnvConfig, ExpertConfig, FeedbackConfig, ModelConfig, ReaderConfig
-from compass_rl.corpus import build_corpus
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.corpus import build_corpus
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line
-from compass_rl.faults import FaultyChannel
-from compass_rl.flight import make_expert
+from compass_rl.evaluation.faults import FaultyChannel
+from compass_rl.evaluation.flight import make_expert
 from compass_rl.live import LiveSession, ProgramBank, TraceSettings, build_frame
-from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.language.traces import SamplingConfig, TraceStore
 from compass_rl.policies import PolicySpec, build_policy, load_programs
 from compass_rl.modules.registry import backbone_config
 

@@ -14,7 +14,7 @@ import torch
 
 from compass_rl import keys
 from compass_rl.envs.builders import make_schedule
-from compass_rl.llm_controller import (CentralizedLLMController, LLMControllerConfig,
+from compass_rl.evaluation.llm_controller import (CentralizedLLMController, LLMControllerConfig,
                                        LLMUnavailable, ReplyError, build_messages,
                                        check_context, parse_accelerations)
 

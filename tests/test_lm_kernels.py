@@ -9,8 +9,8 @@ from transformers import Gemma3TextConfig
 from transformers.models.gemma3.modeling_gemma3 import Gemma3MLP, Gemma3RMSNorm
 
 from compass_rl import precision
-from compass_rl.engines import EngineConfig, engine_config, make_engine
-from compass_rl import lm_kernels
+from compass_rl.language.engines import EngineConfig, engine_config, make_engine
+from compass_rl.language import lm_kernels
 from compass_rl.modules import MastConfig, make_backbone
 from compass_rl.modules.reasoner import LMReasoner
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from compass_rl.headings import (MAX_COMMAND_CHARS, heading_to_velocity, lookup_command,
+from compass_rl.language.headings import (MAX_COMMAND_CHARS, heading_to_velocity, lookup_command,
                                  velocity_to_heading, wrap_heading)
-from compass_rl.metrics import (Trajectory, com_heading_deg, flock_metrics, fragments,
+from compass_rl.evaluation.metrics import (Trajectory, com_heading_deg, flock_metrics, fragments,
                                 heading_error_deg, largest_fragment_share, nn_cv,
                                 velocity_variance)
 
@@ -140,7 +140,7 @@ def test_metrics_on_real_expert_flight_match_settled_state():
     from compass_rl.config import EnvConfig, ExpertConfig
     from compass_rl.envs import make_env
     from compass_rl.envs.builders import make_schedule
-    from compass_rl.flight import fly, make_expert
+    from compass_rl.evaluation.flight import fly, make_expert
 
     cfg = EnvConfig(n_agents=16, batch_size=2)
     env = make_env(config=cfg, schedule=make_schedule(command="go north"))
@@ -154,7 +154,7 @@ def test_metrics_on_real_expert_flight_match_settled_state():
 
 def test_crowding_response_scores_the_answer_to_crowding():
     from compass_rl.config import ExpertConfig
-    from compass_rl.diagnostics import crowding_response
+    from compass_rl.evaluation.diagnostics import crowding_response
     from compass_rl.expert import CentralizedExpert
 
     expert = CentralizedExpert(config=ExpertConfig(), a_max=5.0)
@@ -172,7 +172,7 @@ def test_crowding_response_scores_the_answer_to_crowding():
 
 
 def test_training_curves_read_the_newest_value_of_each_logged_step(tmp_path):
-    from compass_rl.plots import read_scalars, save_figure, training_curves
+    from compass_rl.evaluation.plots import read_scalars, save_figure, training_curves
 
     (tmp_path / "train").mkdir()
     (tmp_path / "train" / "loss.csv").write_text("3,2.0\n6,1.5\n6,1.25\n9,1.")  # resumed; cut
@@ -182,7 +182,7 @@ def test_training_curves_read_the_newest_value_of_each_logged_step(tmp_path):
 
 
 def test_intervals_cover_the_figure_and_narrow_with_more_flights():
-    from compass_rl import confidence
+    from compass_rl.evaluation import confidence
 
     rng = np.random.default_rng(1)
     few, many = rng.exponential(3.0, 24), rng.exponential(3.0, 384)
@@ -200,7 +200,7 @@ def test_intervals_cover_the_figure_and_narrow_with_more_flights():
 
 
 def test_paired_comparison_tells_a_real_difference_from_noise_and_refuses_other_flights():
-    from compass_rl import confidence
+    from compass_rl.evaluation import confidence
 
     def flights(errors, prompts=None):
         return [{"prompt": p, "target_speed": 5.0, "heading_error_deg": float(e)}

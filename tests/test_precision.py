@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from compass_rl import precision
-from compass_rl.engines import EngineConfig, engine_config, make_engine
+from compass_rl.language.engines import EngineConfig, engine_config, make_engine
 from compass_rl.modules import backbone_config, make_backbone
 from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.precision import DTYPE_CHOICES, native_bf16, resolve_dtype

@@ -6,7 +6,7 @@ import dataclasses
 import pytest
 import torch
 
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.modules import prefix_cache
 from compass_rl.modules.reasoner import LMReasoner
 

@@ -6,10 +6,10 @@ import dataclasses
 import pytest
 import torch
 
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
 from compass_rl.precision import native_bf16
-from compass_rl.traces import SamplingConfig, TraceStore, generate_traces, programs_for
+from compass_rl.language.traces import SamplingConfig, TraceStore, generate_traces, programs_for
 
 pytestmark = pytest.mark.slow
 
@@ -88,7 +88,7 @@ def test_bf16_reasoning_state_against_fp32(smollm2):
     raw cosine >= 0.998; after standardisation with the float32 corpus statistics the
     per-robot cosine has median 0.97 (min 0.78) and the worst dimension is off by ~2 std,
     while a reader trained on either reads the test split equally well (0.80° / 0.81°)."""
-    from compass_rl.corpus import build_corpus
+    from compass_rl.language.corpus import build_corpus
 
     corpus = build_corpus(0)
     prompts = [p for k in ("plain", "abbreviation", "opposite", "map", "clock", "numeric", "hold")
@@ -135,7 +135,7 @@ def test_compiled_bf16_step_is_as_close_to_float32_as_the_eager_one(name):
     both in bf16, each against the eager float32 step. Measured at 1024 robots: cosine to
     float32 median 0.99979 (compiled) / 0.99976 (eager) on SmolLM2, 0.99981 / 0.99981 on
     Gemma 3 270M."""
-    from compass_rl import lm_kernels
+    from compass_rl.language import lm_kernels
 
     states = {}
     for dtype, kernels in (("float32", "eager"), ("bfloat16", "eager"),

@@ -14,7 +14,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictSequential
 
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.keys import FEEDBACK, PI, PROGRAM_INDEX, Z
 from compass_rl.modules.feedback import FeedbackAdapter
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
@@ -72,7 +72,7 @@ def test_cached_step_equals_full_forward(pattern, dtype, grad, monkeypatch):
     # with gradients the step forms its scores explicitly; without (flights) the prefix
     # runs in the fused flash kernel (forced here for every layout) and is merged through
     # its log-sum-exp
-    from compass_rl import prefix_attention
+    from compass_rl.language import prefix_attention
 
     monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
     torch.set_grad_enabled(grad)
@@ -103,7 +103,7 @@ def _check_cached_step(pattern, dtype):
 
 
 def test_grouped_and_gathered_layouts_agree(tiny):
-    from compass_rl import prefix_attention
+    from compass_rl.language import prefix_attention
 
     reasoner = LMReasoner(engine=tiny)
     reasoner.set_programs(_programs(tiny, 3))
@@ -128,7 +128,7 @@ def test_sliding_window_engines_match_the_full_program():
     reasoner.set_programs(programs)
     f = _feedback(engine, 3)
     reference = reasoner.full_forward(f, programs)
-    from compass_rl import prefix_attention
+    from compass_rl.language import prefix_attention
 
     limit, prefix_attention.FUSED_KEY_RATIO = prefix_attention.FUSED_KEY_RATIO, math.inf
     try:
@@ -141,7 +141,7 @@ def test_sliding_window_engines_match_the_full_program():
 
 
 def test_fused_and_explicit_attention_agree_on_many_programs(tiny, monkeypatch):
-    from compass_rl import prefix_attention
+    from compass_rl.language import prefix_attention
 
     monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
     reasoner = LMReasoner(engine=tiny)
@@ -223,7 +223,7 @@ def test_gradients_reach_goal_and_feedback_not_the_lm(tiny):
 
 @pytest.mark.parametrize("grad", [True, False], ids=["explicit", "fused"])
 def test_more_goal_tokens_match_the_full_program_and_learn(tiny, grad, monkeypatch):
-    from compass_rl import prefix_attention
+    from compass_rl.language import prefix_attention
 
     monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
     reasoner = LMReasoner(engine=tiny, goal_tokens=3)
@@ -353,7 +353,7 @@ def test_reasoner_bad_input(tiny):
 
 
 def test_fused_kernel_runs_only_where_robots_share_programs(tiny):
-    from compass_rl.prefix_attention import PrefixGroups
+    from compass_rl.language.prefix_attention import PrefixGroups
 
     reasoner = LMReasoner(engine=tiny)
     reasoner.set_programs(_programs(tiny, 4))
@@ -380,7 +380,7 @@ def test_step_at_rest_equals_the_two_token_step_and_the_full_program(goal_tokens
                                                                      monkeypatch):
     # f's keys and values are kept per program and only the goal tokens run: the same z
     # as running f with them, and the same gradient to g
-    from compass_rl import prefix_attention
+    from compass_rl.language import prefix_attention
 
     monkeypatch.setattr(prefix_attention, "FUSED_KEY_RATIO", math.inf)
     engine = _sliding(tiny_engine()) if layout == "sliding" else tiny_engine()

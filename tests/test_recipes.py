@@ -326,7 +326,7 @@ def test_probe_head_reads_a_linear_heading_and_not_noise():
     not from states that carry none."""
     import numpy as np
 
-    from compass_rl.engine_table import bearing_head_error
+    from compass_rl.evaluation.engine_table import bearing_head_error
 
     gen = torch.Generator().manual_seed(0)
     train_h, test_h = [float(h) for h in range(0, 360, 3)], [float(h) for h in range(1, 360, 7)]
@@ -348,7 +348,7 @@ def test_number_line_head_reads_a_bearing_carried_as_a_number_and_not_noise():
     (where a (cos, sin) head cannot, the map being periodic), and not from noise."""
     import numpy as np
 
-    from compass_rl.engine_table import bearing_head_error, number_line_error
+    from compass_rl.evaluation.engine_table import bearing_head_error, number_line_error
 
     gen = torch.Generator().manual_seed(0)
     train_h, test_h = [h / 2 for h in range(0, 720, 5)], [h / 2 for h in range(3, 720, 11)]
@@ -381,7 +381,7 @@ def test_readme_python_blocks_run(tmp_path):
 def test_readme_trace_commands_run(tmp_path):
     readme = manual_text()
     lines = [l for l in readme.splitlines() if l.startswith(("python recipes/generate_traces.py",
-                                                             "python -m compass_rl.traces"))]
+                                                             "python -m compass_rl.language.traces"))]
     assert len(lines) == 3
     # The same commands on the tiny engine, a short trace and a temporary store.
     store = tmp_path / "store"

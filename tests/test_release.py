@@ -14,9 +14,9 @@ from omegaconf import OmegaConf
 from compass_rl.checkpoint import load_checkpoint, upgrade_config
 from compass_rl.config import EnvConfig
 from compass_rl.envs.builders import make_schedule
-from compass_rl.flight import fly_and_score
+from compass_rl.evaluation.flight import fly_and_score
 from compass_rl.release import MANIFEST, METRICS, RELEASES, WEIGHTS, sha256, verify_release
-from compass_rl.runs import resume_changes
+from compass_rl.training.runs import resume_changes
 from compass_rl.policies import load_trained_policy
 from recipe_runs import ROOT
 

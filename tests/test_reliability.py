@@ -18,9 +18,9 @@ from tensordict import TensorDict
 
 from compass_rl.checkpoint import (RunCheckpoints, check_buffer, load_buffer, load_checkpoint,
                                    save_buffer, save_checkpoint)
-from compass_rl.dagger import make_buffer
+from compass_rl.training.dagger import make_buffer
 from compass_rl.errors import CheckpointError
-from compass_rl.runs import plan_resumed_schedule, resume_changes
+from compass_rl.training.runs import plan_resumed_schedule, resume_changes
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -265,7 +265,7 @@ def test_a_sweep_gives_each_job_its_own_run_folder(tmp_path):
 @pytest.mark.parametrize("content", ['{"engine": {"name": "ti', "", "[1, 2]"])
 def test_an_unreadable_trace_manifest_is_named_in_one_line(tmp_path, content):
     from compass_rl.errors import ConfigError
-    from compass_rl.traces import TraceStore
+    from compass_rl.language.traces import TraceStore
 
     (tmp_path / "manifest.json").write_text(content)
     with pytest.raises(ConfigError) as err:

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from compass_rl.metrics import Trajectory
-from compass_rl.plots import flight_animation
+from compass_rl.evaluation.metrics import Trajectory
+from compass_rl.evaluation.plots import flight_animation
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
@@ -91,7 +91,7 @@ def test_the_flight_gif_has_a_frame_per_every_states_at_the_figure_size(tmp_path
 
 
 def _media(folder: Path) -> dict:
-    from compass_rl.plots import save_figure, training_curves
+    from compass_rl.evaluation.plots import save_figure, training_curves
 
     curves = save_figure(training_curves({"train/loss": [(1, 2.0), (2, 1.0)]}),
                          folder / "training_curves.png")
@@ -105,7 +105,7 @@ METRICS = {"stage": "oracle", "heading_error_deg": 12.5, "fragments": 1,
 
 
 def test_the_csv_logger_gets_the_media_and_a_summary_beside_its_scalars(tmp_path):
-    from compass_rl.builders import ScalarLog, make_logger
+    from compass_rl.training.parts import ScalarLog, make_logger
 
     scalars = ScalarLog(make_logger("csv", out_dir=tmp_path, project="p"))
     scalars({"train/loss": 1.0}, 1)
@@ -121,7 +121,7 @@ def test_the_csv_logger_gets_the_media_and_a_summary_beside_its_scalars(tmp_path
 def test_the_wandb_logger_gets_images_video_summary_and_the_checkpoint(tmp_path, monkeypatch):
     import wandb
 
-    from compass_rl.builders import ScalarLog, logger_run_id, make_logger
+    from compass_rl.training.parts import ScalarLog, logger_run_id, make_logger
 
     for name, value in {"WANDB_MODE": "offline", "WANDB_SILENT": "true",
                         "WANDB_DATA_DIR": str(tmp_path / "data"),

@@ -12,12 +12,13 @@ from recipe_runs import ONE_RUN, recipe_args, run
 
 from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig, FeedbackConfig, ModelConfig, ReaderConfig
-from compass_rl.corpus import build_corpus
-from compass_rl.dagger import MultiProcessDAggerCollector, command_for, make_buffer
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.corpus import build_corpus
+from compass_rl.training.dagger import MultiProcessDAggerCollector, make_buffer
+from compass_rl.config import command_for
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs import make_env
-from compass_rl.flight import make_expert
-from compass_rl.training import draw_prompts
+from compass_rl.evaluation.flight import make_expert
+from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import PolicySpec, build_policy
 from compass_rl.modules.registry import backbone_config
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from compass_rl import traces as traces_mod
-from compass_rl.engines import engine_config, make_engine
-from compass_rl.traces import (CorruptTraceError, SamplingConfig, TraceStore, generate_traces,
+from compass_rl.language import traces as traces_mod
+from compass_rl.language.engines import engine_config, make_engine
+from compass_rl.language.traces import (CorruptTraceError, SamplingConfig, TraceStore, generate_traces,
                                programs_for, sample_traces, select_prompts, trace_seed)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,7 +191,7 @@ def test_cli_lists_shows_and_verifies(tiny, store):
     _generate(tiny, store, 2)
 
     def cli(*args):
-        return subprocess.run([sys.executable, "-m", "compass_rl.traces", *args, str(store.root)],
+        return subprocess.run([sys.executable, "-m", "compass_rl.language.traces", *args, str(store.root)],
                               capture_output=True, text=True, cwd=ROOT, timeout=120)
 
     listing = cli("list")

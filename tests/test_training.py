@@ -13,24 +13,23 @@ from torchrl.objectives import LossModule
 
 from compass_rl import keys
 from compass_rl.config import EnvConfig, ExpertConfig, FeedbackConfig, GoalConfig, ModelConfig, ReaderConfig
-from compass_rl.corpus import build_corpus
-from compass_rl.dagger import (BetaConfig, BetaSchedule, DAggerCollector, command_for,
-                               make_buffer)
+from compass_rl.language.corpus import build_corpus
+from compass_rl.training.dagger import BetaConfig, BetaSchedule, DAggerCollector, make_buffer
+from compass_rl.config import command_for
 from compass_rl.distributed import DistInfo, wrap_ddp
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import clip_norm
-from compass_rl.flight import make_expert
+from compass_rl.evaluation.flight import make_expert
 from compass_rl.modules import backbone_config, make_backbone
 from compass_rl.modules.policy import REC_FEEDBACK, CommandReader, CompassPolicy, ProgramTable
-from compass_rl.tbptt import SliceLoss, TBPTTTrainer
+from compass_rl.training.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import save_checkpoint
 from compass_rl.errors import ConfigError
-from compass_rl.traces import SamplingConfig, TraceStore
-from compass_rl.training import (balance_classes, calibrate_reasoner, draw_prompts,
-                                 init_weights_from, FIT_WINDOW, pretrain_reader,
-                                 reader_fit_loss, reader_fit_warning)
+from compass_rl.language.traces import SamplingConfig, TraceStore
+from compass_rl.training.aids import balance_classes, calibrate_reasoner, init_weights_from, FIT_WINDOW, pretrain_reader, reader_fit_loss, reader_fit_warning
+from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import PolicySpec, build_policy, cue_texts, load_programs
 
 from recipe_runs import ROOT, SMALL, small_settings
@@ -323,7 +322,7 @@ def recipe_config(*overrides: str):
 
 @pytest.mark.parametrize(("backbone_lr", "goal_lr"), [(None, None), (1e-5, None), (None, 0.0)])
 def test_the_backbone_and_g_learn_at_their_own_rates_when_set(tiny, prompts, backbone_lr, goal_lr):
-    from compass_rl.builders import make_trainer
+    from compass_rl.training.parts import make_trainer
 
     rates = [f"train.{key}={'null' if v is None else v}"
              for key, v in (("backbone_lr", backbone_lr), ("goal_lr", goal_lr))]
@@ -341,7 +340,7 @@ def test_the_backbone_and_g_learn_at_their_own_rates_when_set(tiny, prompts, bac
 
 
 def test_goal_lr_zero_keeps_g_while_the_rest_learns(tiny, prompts, tmp_path):
-    from compass_rl.builders import make_trainer
+    from compass_rl.training.parts import make_trainer
 
     cfg = recipe_config("stage=loop", "train.goal_lr=0")
     policy = loop_policy(tiny, prompts)

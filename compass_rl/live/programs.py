@@ -17,10 +17,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from compass_rl.config import Command
-from compass_rl.corpus import build_corpus, Corpus, Prompt
+from compass_rl.language.corpus import build_corpus, Corpus, Prompt
 from compass_rl.modules.prefix_cache import ProgramCache
 from compass_rl.modules.policy import ProgramTable
-from compass_rl.traces import SamplingConfig, TraceStore
+from compass_rl.language.traces import SamplingConfig, TraceStore
 from compass_rl.checkpoint import load_checkpoint, RUN_KEYS
 from compass_rl.policies import load_programs
 

@@ -28,11 +28,11 @@ from compass_rl import keys
 from compass_rl.config import Command
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line
-from compass_rl.faults import FaultConfig, FaultyChannel
-from compass_rl.flight import read_command
-from compass_rl.headings import velocity_to_heading
+from compass_rl.evaluation.faults import FaultConfig, FaultyChannel
+from compass_rl.evaluation.flight import read_command
+from compass_rl.language.headings import velocity_to_heading
 from compass_rl.live.messages import validate
-from compass_rl.metrics import fragments, heading_error_deg
+from compass_rl.evaluation.metrics import fragments, heading_error_deg
 from compass_rl.precision import reuse_weight_casts
 from compass_rl.modules.mast import MASTPolicy
 

@@ -2,7 +2,7 @@
 # centroid pull, a longer repulsion range. Every term of its label is observable to a
 # robot at r_c, so a decentralised student can imitate it exactly.
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/expert@_here_: expert
   - _self_
 

@@ -1,7 +1,7 @@
 # The paper's centralised oracle: alignment to the fleet mean velocity, cohesion toward the
 # fleet centroid (neither observable to a robot at r_c), tracking, repulsion.
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/expert@_here_: expert
   - _self_
 

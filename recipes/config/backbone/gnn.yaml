@@ -1,6 +1,6 @@
 # Message-passing GNN over the same r_c graph, hops and edge features as MAST.
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/backbone@_here_: gnn
   - _self_
 

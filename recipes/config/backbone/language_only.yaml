@@ -3,7 +3,7 @@
 # Trains in stage=language with model.context=latent:
 #   python recipes/dagger_bc.py backbone=language_only model.context=latent
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/backbone@_here_: language_only
   - _self_
 

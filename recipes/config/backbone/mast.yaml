@@ -1,6 +1,6 @@
 # MAST, the paper's backbone: masked attention over r_c neighbours, 2-D rotary at layer 1.
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/backbone@_here_: mast
   - _self_
 

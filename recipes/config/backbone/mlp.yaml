@@ -1,6 +1,6 @@
 # Per-robot MLP: no communication (r_c and neighbour keys unused).
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/backbone@_here_: mlp
   - _self_
 

@@ -1,6 +1,6 @@
 # No-communication ablation (paper): MAST with r_c = 0, every robot sees only itself.
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/backbone@_here_: nocomm
   - _self_
 

@@ -29,7 +29,7 @@ stage: curriculum
 curriculum: [oracle, reader, language, loop]
 # checkpoint of another stage to start from (weights only; an empty backbone.encoder_hidden
 # takes its input MLP's widths); a model.context=latent run from a model.context=command run
-# distils the reader and folds it into the input MLP (compass_rl.fold); null: fresh weights
+# distils the reader and folds it into the input MLP (compass_rl.training.fold); null: fresh weights
 init_from: null
 # continue this run (out_dir) from its newest readable checkpoint (none yet: start it)
 resume: false

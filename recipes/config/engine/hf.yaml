@@ -1,6 +1,6 @@
 # Any Hugging Face causal LM: python recipes/generate_traces.py engine=hf engine.source=<hub id or folder>
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/engine@_here_: engine
   - _self_
 

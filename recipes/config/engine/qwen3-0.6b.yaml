@@ -1,6 +1,6 @@
 # Qwen/Qwen3-0.6B from the Hugging Face hub or its local cache (28 layers).
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/engine@_here_: engine
   - _self_
 

@@ -1,6 +1,6 @@
 # A randomly initialised small Qwen3-architecture LM with a byte-level tokenizer (tests, smoke runs).
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/engine@_here_: engine
   - _self_
 

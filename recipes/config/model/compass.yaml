@@ -1,7 +1,7 @@
 # The COMPASS policy around its backbone, as released: z read at g (with g's vector per LM
 # layer), decoded by the backbone, f = rest + psi(pi) fed back.
 defaults:
-  # the typed schema (compass_rl/config_store.py): an unknown key or a wrong type is refused
+  # the typed schema (compass_rl/conf/schemas.py): an unknown key or a wrong type is refused
   - /compass_schema/model@_here_: model
   - _self_
 

@@ -11,21 +11,21 @@ from typing import Callable
 import numpy as np
 
 from compass_rl.config import Command, CommandSchedule
-from compass_rl.corpus import build_corpus
-from compass_rl.dagger import command_for
-from compass_rl.engine_table import cardinal_pick, engines
+from compass_rl.language.corpus import build_corpus
+from compass_rl.config import command_for
+from compass_rl.evaluation.engine_table import cardinal_pick, engines
 from compass_rl.envs.builders import make_schedule
-from compass_rl.evaluation import (Comparison, EvalContext, Section, comparison_table,
+from compass_rl.evaluation.evaluate import (Comparison, EvalContext, Section, comparison_table,
                                    fly_policy, fmt_cell, markdown_table, mean_speed_series,
                                    median, reference_block, seeded_pick, write_csv)
-from compass_rl.fleet_experiments import delays, scalability
-from compass_rl.llm_controller import LLMUnavailable
-from compass_rl.metrics import Trajectory, nn_cv_series
-from compass_rl.plots import plt, save_figure
+from compass_rl.evaluation.fleet_experiments import delays, scalability
+from compass_rl.evaluation.llm_controller import LLMUnavailable
+from compass_rl.evaluation.metrics import Trajectory, nn_cv_series
+from compass_rl.evaluation.plots import plt, save_figure
 from compass_rl.precision import dtype_name
-from compass_rl.training import balanced_pick
+from compass_rl.language.draws import balanced_pick
 from compass_rl.checkpoint import load_checkpoint, RUN_KEYS
-from compass_rl.diagnostics import command_spread, feedback_sensitivity
+from compass_rl.evaluation.diagnostics import command_spread, feedback_sensitivity
 from compass_rl.envs import make_env
 
 DIRECTION_COLOURS = {0.0: "tab:blue", 90.0: "tab:orange", 180.0: "tab:green", 270.0: "tab:red"}

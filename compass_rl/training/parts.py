@@ -16,20 +16,20 @@ from omegaconf import DictConfig, OmegaConf
 
 from compass_rl.checkpoint import TrainingState, flat_config, load_checkpoint
 from compass_rl.config import EnvConfig
-from compass_rl.dagger import DAggerCollector, MultiProcessDAggerCollector, make_buffer
+from compass_rl.training.dagger import DAggerCollector, MultiProcessDAggerCollector, make_buffer
 from compass_rl.distributed import rank_seed, wrap_ddp
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
-from compass_rl.fold import fold_reader_from, fold_widths, folds_reader
+from compass_rl.training.fold import fold_reader_from, fold_widths, folds_reader
 from compass_rl.log import get_logger
-from compass_rl.plots import read_scalars, save_figure, training_curves
+from compass_rl.evaluation.plots import read_scalars, save_figure, training_curves
 from compass_rl.modules.policy import CompassPolicy
-from compass_rl.run_log import close_logger, log_run_end
+from compass_rl.training.run_log import close_logger, log_run_end
 from compass_rl.policies import make_policy
-from compass_rl.runs import plan_resumed_schedule
-from compass_rl.tbptt import TBPTTTrainer
-from compass_rl.training import (calibrate_reasoner, init_weights_from, pretrain_reader,
+from compass_rl.training.runs import plan_resumed_schedule
+from compass_rl.training.tbptt import TBPTTTrainer
+from compass_rl.training.aids import (calibrate_reasoner, init_weights_from, pretrain_reader,
                                  reader_fit_summary, reader_fit_warning)
 
 log = get_logger(__name__)
@@ -42,7 +42,7 @@ def source_config(cfg: DictConfig) -> dict | None:
 
 def input_mlp_widths(cfg: DictConfig) -> list[int]:
     """``backbone.encoder_hidden`` of a run that starts from ``init_from``: the checkpoint's
-    own, or the widths that hold the folded reader (:func:`~compass_rl.fold.folds_reader`)."""
+    own, or the widths that hold the folded reader (:func:`~compass_rl.training.fold.folds_reader`)."""
     source = source_config(cfg)
     if folds_reader(cfg.stage, cfg.model.context, source):
         return list(fold_widths(reader_hidden=cfg.model.reader.hidden, obs_dim=OBS_DIM,
@@ -76,7 +76,7 @@ def frozen_backbone(cfg: DictConfig) -> bool:
 def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
                resumed: bool = False, progress: bool = False) -> None:
     """Start a new run from ``init_from``: take its weights and fold its reader
-    (:func:`~compass_rl.fold.folds_reader`); a fresh reasoner is calibrated and its reader
+    (:func:`~compass_rl.training.fold.folds_reader`); a fresh reasoner is calibrated and its reader
     pretrained (a taken one keeps the statistics its reader was fitted on). A resumed run
     only freezes its backbone (``train.backbone_lr=0``) again: its weights come from its
     checkpoint. ``loss.replay_z`` keeps g (and the other goal tokens) at their start."""
@@ -263,7 +263,7 @@ class ScalarLog:
                   checkpoint: Path | None = None) -> None:
         """Hand the logger the run's figures and GIF (``media``: ``{name: file}``), its test
         ``metrics`` and (wandb) its final ``checkpoint`` as a model artifact
-        (:mod:`compass_rl.run_log`)."""
+        (:mod:`compass_rl.training.run_log`)."""
         log_run_end(self.logger, media=media, metrics=metrics, checkpoint=checkpoint)
 
     def close(self) -> None:

@@ -12,7 +12,7 @@ from compass_rl.config import ModelConfig
 from compass_rl.inputs import check_memory, finite, flight_bytes, seed
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
-from compass_rl.training import PROMPT_DRAW
+from compass_rl.language.draws import PROMPT_DRAW
 
 log = get_logger(__name__)
 

@@ -35,9 +35,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from compass_rl import lm_kernels
-from compass_rl.corpus import wrap_prompt
-from compass_rl.prefix_attention import ATTENTION_NAME  # registers the attention
+from compass_rl.language import lm_kernels
+from compass_rl.language.corpus import wrap_prompt
+from compass_rl.language.prefix_attention import ATTENTION_NAME  # registers the attention
 from compass_rl.precision import (DTYPE_CHOICES, KERNEL_CHOICES, resolve_dtype,
                                   resolve_kernels)
 
@@ -68,7 +68,7 @@ class EngineConfig:
         device: torch device string, or ``auto`` (``cuda`` when available, else ``cpu``).
         kernels: ``auto``, ``compiled`` or ``eager``: whether large latent steps run the LM's
             RMSNorms and gated MLPs through ``torch.compile``
-            (:mod:`compass_rl.lm_kernels`); ``auto`` compiles on the CPU.
+            (:mod:`compass_rl.language.lm_kernels`); ``auto`` compiles on the CPU.
         max_context: the longest program (tokens) the engine accepts; ``None`` uses the
             model's ``max_position_embeddings``.
         local_files_only: never contact the hub (``pretrained`` only).

@@ -37,7 +37,7 @@ from tensordict.nn import TensorDictModuleBase
 
 from compass_rl import keys
 from compass_rl.config import CommandSchedule
-from compass_rl.plots import plt
+from compass_rl.evaluation.plots import plt
 
 #: The paper's three prompt variants.
 PROMPTS = ("baseline", "no_uniform", "image")

@@ -15,7 +15,7 @@ from matplotlib.collections import LineCollection  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from compass_rl.config import COMM_RADIUS  # noqa: E402
-from compass_rl.metrics import Trajectory, nn_cv_series  # noqa: E402
+from compass_rl.evaluation.metrics import Trajectory, nn_cv_series  # noqa: E402
 
 
 def _graph_segments(pos: np.ndarray, r_c: float) -> np.ndarray:

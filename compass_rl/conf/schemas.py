@@ -5,7 +5,7 @@ is refused when the config is composed, before any model is built.
 ======== ============================================== ========================================
 group    its yamls' first defaults entry                built from
 ======== ============================================== ========================================
-engine   ``/compass_schema/engine@_here_: engine``      :class:`~compass_rl.engines.EngineConfig`
+engine   ``/compass_schema/engine@_here_: engine``      :class:`~compass_rl.language.engines.EngineConfig`
 backbone ``/compass_schema/backbone@_here_: <name>``    the backbone's config in ``BACKBONES``
 model    ``/compass_schema/model@_here_: model``        :class:`~compass_rl.config.ModelConfig`
 expert   ``/compass_schema/expert@_here_: expert``      :class:`~compass_rl.config.ExpertConfig`
@@ -30,7 +30,7 @@ from hydra.core.config_store import ConfigStore
 
 from compass_rl.cli import SCHEMAS
 from compass_rl.config import ExpertConfig, ModelConfig
-from compass_rl.engines import EngineConfig
+from compass_rl.language.engines import EngineConfig
 from compass_rl.modules.registry import BACKBONES
 
 #: The primitive types OmegaConf checks.

@@ -18,7 +18,7 @@ import random
 from dataclasses import dataclass
 from functools import lru_cache
 
-from compass_rl.headings import CRUISE_SPEED
+from compass_rl.language.headings import CRUISE_SPEED
 
 ROSE8 = ("North", "Northeast", "East", "Southeast", "South", "Southwest", "West", "Northwest")
 ROSE8_HEADINGS = {name: 45.0 * k for k, name in enumerate(ROSE8)}

@@ -19,7 +19,7 @@ from tensordict.nn import TensorDictModuleBase
 from compass_rl import keys
 from compass_rl.config import COMM_RADIUS
 from compass_rl.envs.dynamics import local_observation
-from compass_rl.headings import heading_to_velocity
+from compass_rl.language.headings import heading_to_velocity
 from compass_rl.modules.policy import REC_PI
 
 

@@ -7,8 +7,8 @@ of its content. Entries are written atomically; an interrupted generation resume
 entries already written (a prompt whose entry is incomplete gets only its missing traces),
 and a corrupt entry is detected and regenerated. People read a store with
 
-    python -m compass_rl.traces list outputs/traces/smollm2
-    python -m compass_rl.traces show outputs/traces/smollm2 --prompt "go east"
+    python -m compass_rl.language.traces list outputs/traces/smollm2
+    python -m compass_rl.language.traces show outputs/traces/smollm2 --prompt "go east"
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from tqdm.auto import tqdm
 from transformers import (LogitsProcessor, LogitsProcessorList, TemperatureLogitsWarper,
                           TopKLogitsWarper, TopPLogitsWarper)
 
-from compass_rl.corpus import CLASS_SPECS, WRAPPER_VERSION, build_corpus
+from compass_rl.language.corpus import CLASS_SPECS, WRAPPER_VERSION, build_corpus
 from compass_rl.errors import ConfigError
 from compass_rl.io import write_json_atomic
 
@@ -84,7 +84,7 @@ class TraceStore:
 
     Args:
         root: the store's folder (created if missing).
-        engine: the engine's identity (:attr:`compass_rl.engines.Engine.identity`).
+        engine: the engine's identity (:attr:`compass_rl.language.engines.Engine.identity`).
         wrapper_version: version of the multiple-choice wrapper.
 
     Raises:
@@ -426,8 +426,8 @@ def _read_manifest(root: Path) -> dict:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """``python -m compass_rl.traces list|show|verify DIR``."""
-    parser = argparse.ArgumentParser(prog="python -m compass_rl.traces",
+    """``python -m compass_rl.language.traces list|show|verify DIR``."""
+    parser = argparse.ArgumentParser(prog="python -m compass_rl.language.traces",
                                      description="List, read or verify a thinking-trace store.")
     parser.add_argument("action", choices=("list", "show", "verify"))
     parser.add_argument("root", type=Path)

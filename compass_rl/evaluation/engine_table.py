@@ -28,15 +28,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from compass_rl.corpus import build_corpus
-from compass_rl.dagger import command_for
-from compass_rl.evaluation import (EvalContext, Section, fly_policy, markdown_table, median,
+from compass_rl.language.corpus import build_corpus
+from compass_rl.config import command_for
+from compass_rl.evaluation.evaluate import (EvalContext, Section, fly_policy, markdown_table, median,
                                    reference_block, seeded_pick, write_csv)
 from compass_rl.io import write_json_atomic
-from compass_rl.plots import plt, save_figure
+from compass_rl.evaluation.plots import plt, save_figure
 from compass_rl.precision import dtype_name
 from compass_rl.modules.reasoner import _left_pad
-from compass_rl.engines import engine_config, make_engine
+from compass_rl.language.engines import engine_config, make_engine
 
 CARDINALS = (0.0, 90.0, 180.0, 270.0)
 #: The training recipe the per-engine runs use (a source checkout's ``recipes/``).

@@ -18,12 +18,12 @@ import shutil
 import tempfile
 from pathlib import Path
 
-from compass_rl.dagger import command_for
-from compass_rl.flight import fly_and_score
+from compass_rl.config import command_for
+from compass_rl.evaluation.flight import fly_and_score
 from compass_rl.io import write_json_atomic
 from compass_rl.log import get_logger
-from compass_rl.metrics import Trajectory
-from compass_rl.plots import flight_animation, headline_figure, save_figure
+from compass_rl.evaluation.metrics import Trajectory
+from compass_rl.evaluation.plots import flight_animation, headline_figure, save_figure
 
 log = get_logger(__name__)
 

@@ -3,7 +3,7 @@
 which policies fly, flying them from the same initial conditions, memory estimates, tables
 and the paper's reference numbers.
 
-An experiment (:mod:`compass_rl.experiments`) is a function of an :class:`EvalContext`
+An experiment (:mod:`compass_rl.evaluation.experiments`) is a function of an :class:`EvalContext`
 that writes CSV and PNG files into its own folder and returns a markdown
 :class:`Section`; ``recipes/evaluate.py`` runs one or all and writes ``report.md``.
 """
@@ -20,15 +20,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from compass_rl.confidence import flight_intervals
+from compass_rl.evaluation.confidence import flight_intervals
 from compass_rl.config import Command, CommandSchedule, EnvConfig, ExpertConfig
-from compass_rl.corpus import build_corpus, Prompt
-from compass_rl.dagger import command_for
-from compass_rl.flight import (POLICY_BUILDERS, FlightSetup, fly_and_score, make_flight_policy,
+from compass_rl.language.corpus import build_corpus, Prompt
+from compass_rl.config import command_for
+from compass_rl.evaluation.flight import (POLICY_BUILDERS, FlightSetup, fly_and_score, make_flight_policy,
                                summarise)
 from compass_rl.io import write_text_atomic
-from compass_rl.llm_controller import LLMControllerConfig
-from compass_rl.training import draw_prompts
+from compass_rl.evaluation.llm_controller import LLMControllerConfig
+from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import load_trained_policy
 
 #: The paper's published numbers, cited per experiment (``report.md`` prints them beside ours).
@@ -378,7 +378,7 @@ def summarise_flights(per_flight: list[dict], prompts: list[Prompt]) -> dict:
     """Medians over the moving flights, and the measures the demo's targets are stated in:
     the share of moving flights misread (more than :data:`MISREAD_DEG` off), the share in
     one fragment, the median and the highest speed of the stop flights, and 95 % intervals
-    of the median heading error and of the misread share (:mod:`compass_rl.confidence`)."""
+    of the median heading error and of the misread share (:mod:`compass_rl.evaluation.confidence`)."""
     numeric = [{k: v for k, v in m.items()
                 if not isinstance(v, (str, bool)) and k not in ("target_heading", "com_heading_deg")}
                for m in per_flight]

@@ -1,19 +1,19 @@
 """The fleet experiments: scalability ("go east" at growing N, against the expert, the
 ablations and the centralised LLM) and communication faults (delayed and lost MAST
-messages). Registered in :data:`compass_rl.experiments.EXPERIMENTS`."""
+messages). Registered in :data:`compass_rl.evaluation.experiments.EXPERIMENTS`."""
 
 from __future__ import annotations
 
 import numpy as np
 
 from compass_rl.envs.builders import make_schedule
-from compass_rl.evaluation import (Comparison, EvalContext, Section, available_baselines,
+from compass_rl.evaluation.evaluate import (Comparison, EvalContext, Section, available_baselines,
                                    comparison_table, fly_policy, fmt_cell, markdown_table,
                                    median, reference_block, skipped_note, write_csv)
-from compass_rl.llm_controller import LLMUnavailable
-from compass_rl.metrics import Trajectory
-from compass_rl.plots import plt, save_figure
-from compass_rl.faults import FaultConfig, FaultyChannel
+from compass_rl.evaluation.llm_controller import LLMUnavailable
+from compass_rl.evaluation.metrics import Trajectory
+from compass_rl.evaluation.plots import plt, save_figure
+from compass_rl.evaluation.faults import FaultConfig, FaultyChannel
 from compass_rl.modules import MASTPolicy
 
 
@@ -113,7 +113,7 @@ def _scalability_figure(flown: list[str], med, last: dict, *, sizes, dt: float):
 # ----------------------------------------------------------------------------- delays
 def delays(ctx: EvalContext) -> Section:
     """Robustness to communication faults (beyond the paper): every message from another
-    robot delayed by k control steps, or lost with probability p (:mod:`compass_rl.faults`)."""
+    robot delayed by k control steps, or lost with probability p (:mod:`compass_rl.evaluation.faults`)."""
     s = ctx.settings
     out = ctx.folder("delays")
     schedule = make_schedule(command="go east")

@@ -18,8 +18,8 @@ from compass_rl.config import CommandSchedule, EnvConfig, ExpertConfig
 from compass_rl.envs import make_env
 from compass_rl.errors import ConfigError
 from compass_rl.expert import CentralizedExpert
-from compass_rl.llm_controller import CentralizedLLMController, LLMControllerConfig
-from compass_rl.metrics import Trajectory, flock_metrics
+from compass_rl.evaluation.llm_controller import CentralizedLLMController, LLMControllerConfig
+from compass_rl.evaluation.metrics import Trajectory, flock_metrics
 from compass_rl.precision import reuse_weight_casts
 
 

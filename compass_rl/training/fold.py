@@ -21,7 +21,7 @@ from torch import nn
 
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.modules.policy import ORACLE_DIM, CommandReader
-from compass_rl.training import balance_classes
+from compass_rl.training.aids import balance_classes
 
 #: the student's second hidden width, its distillation steps (batches of 512), the largest
 #: noise std added to the standardised z, and the share of each batch drawn as a blend of

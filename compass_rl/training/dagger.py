@@ -27,8 +27,8 @@ from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from compass_rl import keys
-from compass_rl.config import Command, CommandSchedule, EnvConfig
-from compass_rl.corpus import Prompt
+from compass_rl.config import CommandSchedule, EnvConfig, command_for
+from compass_rl.language.corpus import Prompt
 from compass_rl.modules.policy import REC_FEEDBACK, REC_Z, CompassPolicy
 from compass_rl.precision import reuse_weight_casts
 from compass_rl.envs import make_env
@@ -94,15 +94,6 @@ def make_buffer(*, capacity: int, slice_steps: int, batch_slices: int, scratch_d
     return TensorDictReplayBuffer(
         storage=LazyMemmapStorage(capacity, scratch_dir=scratch_dir), sampler=sampler,
         batch_size=slice_steps * batch_slices)
-
-
-def command_for(prompt: Prompt, partners: tuple[Prompt, ...] = ()) -> CommandSchedule:
-    """The env schedule that commands ``prompt`` with its ground truth; with ``partners``
-    (prompts of the same command), robot i reads phrasing i mod (1 + len(partners)), the
-    first being ``prompt``."""
-    index = prompt.index if not partners else tuple(p.index for p in (prompt, *partners))
-    return CommandSchedule.constant(Command(text=prompt.text, heading=prompt.heading,
-                                            speed=prompt.speed, prompt_index=index))
 
 
 class DAggerMixture(TensorDictModuleBase):
