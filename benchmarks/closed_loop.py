@@ -26,7 +26,7 @@ import time
 
 import torch
 
-from compass_rl.config import EnvConfig
+from compass_rl.config import EnvConfig, FeedbackConfig, ModelConfig, ReaderConfig
 from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
@@ -35,7 +35,8 @@ from compass_rl.evaluation.flight import fly
 from compass_rl.modules import unique_programs
 from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, profiled, skipped_dtypes_note)
-from compass_rl.policies import build_policy
+from compass_rl.policies import PolicySpec, build_policy
+from compass_rl.modules.registry import backbone_config
 
 
 def timed(fn, totals: dict, name: str):
@@ -65,9 +66,20 @@ def flight(args, dtype: str) -> dict:
     schedule = make_schedule(command="go east")
     rows = {schedule.commands[0].prompt_index: list(range(len(programs)))}
     t0 = time.perf_counter()
-    policy = build_policy(stage="loop", policy_name="mast", policy_settings={}, obs_dim=OBS_DIM,
-                          engine=engine, programs=programs, rows=rows, context="command",
-                          reader_anchors=8, feedback_rest=".", compute_dtype=dtype)
+    policy = build_policy(
+        PolicySpec(
+            stage="loop",
+            backbone=backbone_config("mast"),
+            model=ModelConfig(
+                context="command", feedback=FeedbackConfig(rest="."), reader=ReaderConfig(anchors=8)
+            ),
+            compute_dtype=dtype,
+        ),
+        obs_dim=OBS_DIM,
+        engine=engine,
+        programs=programs,
+        rows=rows,
+    )
     totals["prefix computation"] = time.perf_counter() - t0
     policy.eval()
     env = make_env(config=EnvConfig(n_agents=args.robots, batch_size=1), schedule=schedule)
