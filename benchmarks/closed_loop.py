@@ -11,10 +11,16 @@ wrapped prompt, ``--trace-tokens`` trace tokens, the cue). Rows: prefix computat
 programs through the first ℓ layers, once), latent updates (the two-token steps), the
 backbone (MAST tokens + action head), the env, and the rest of the policy (reader, ψ,
 bookkeeping), the rollout overhead. The same flight runs once per ``--dtypes`` entry
-(``engine.dtype`` and ``compute_dtype`` both set to it), the first being the baseline, in
-one process. Last lines: the real-time factor of each (simulated s / wall s of the flight),
-``closed_loop_N1024_30s_seconds=<s>`` of the last dtype (prefix included) and
-``closed_loop_N1024_30s_bf16_speedup_vs_fp32=<x>``.
+(``engine.dtype`` and ``compute_dtype`` both set to it; for ``int8``, the default's last
+column, the LM's linear layers are int8 and the learned modules float32), the first being the
+baseline, in one process. Beside the latent updates: their achieved fraction of this CPU's
+matmul rate in that dtype at the step's own linear-layer shapes (measured in the same
+process, ``precision.matmul_seconds``; int8: int8 by int8 into int32 without the activations'
+quantisation). Last lines: the real-time factor of each (simulated s / wall s of the
+flight), ``closed_loop_N1024_30s_<dtype>_latent_matmul_fraction=<f>``,
+``closed_loop_N1024_30s_seconds=<s>`` of the last dtype (prefix included) and, per dtype
+after the first, ``closed_loop_N1024_30s_bf16_speedup_vs_fp32=<x>`` and
+``closed_loop_N1024_30s_int8_speedup_vs_fp32=<x>``.
 """
 
 from __future__ import annotations
@@ -33,8 +39,9 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.evaluation.flight import fly
 from compass_rl.modules import unique_programs
-from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
-                                   keep_freed_memory, profiled, skipped_dtypes_note)
+from compass_rl.precision import (INT8, LM_BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
+                                   keep_freed_memory, linear_shapes, matmul_seconds, profiled,
+                                   skipped_dtypes_note)
 from compass_rl.policies import PolicySpec, build_policy
 from compass_rl.modules.registry import backbone_config
 
@@ -52,10 +59,12 @@ def timed(fn, totals: dict, name: str):
 
 
 def flight(args, dtype: str) -> dict:
-    """Seconds per component of one flight with the LM and the learned modules in ``dtype``."""
+    """Seconds per component of one flight with the LM and the learned modules in ``dtype``
+    (int8: the LM's linear layers; the learned modules float32)."""
     totals: dict[str, float] = {}
     engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=dtype,
-                                             ell=args.ell))
+                                             ell=args.ell), gradients=False)
+    compute = "float32" if dtype == INT8 else dtype
     gen = torch.Generator().manual_seed(0)
     vocab = engine.model.get_input_embeddings().weight.shape[0]
     prompt = engine.prompt_ids("go east")
@@ -73,7 +82,7 @@ def flight(args, dtype: str) -> dict:
             model=ModelConfig(
                 context="command", feedback=FeedbackConfig(rest="."), reader=ReaderConfig(anchors=8)
             ),
-            compute_dtype=dtype,
+            compute_dtype=compute,
         ),
         obs_dim=OBS_DIM,
         engine=engine,
@@ -101,6 +110,9 @@ def flight(args, dtype: str) -> dict:
     totals["steps"] = rollout.shape[1]
     totals["programs"] = (len(programs), len(programs[0]))
     totals["ell"] = engine.ell
+    shapes = linear_shapes(engine.decoder().layers[: engine.ell],
+                           args.robots * policy.reasoner.loop_tokens)
+    totals["matmul per reasoning step"] = matmul_seconds(shapes, engine.precision)
     return totals
 
 
@@ -113,8 +125,8 @@ def main(argv=None) -> None:
     parser.add_argument("--traces", type=int, default=1, help="distinct programs in the fleet")
     parser.add_argument("--trace-tokens", type=int, default=0,
                         help="trace tokens per program (the default config has none)")
-    parser.add_argument("--dtypes", default=benchmark_dtypes(),
-                        help=BENCHMARK_DTYPES_HELP)
+    parser.add_argument("--dtypes", default=benchmark_dtypes(int8=True),
+                        help=LM_BENCHMARK_DTYPES_HELP)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--profile", action="store_true",
                         help="print torch.profiler's top 10 ops of the last dtype's flight")
@@ -135,7 +147,9 @@ def main(argv=None) -> None:
     print(f"engine {args.engine} (ell={first['ell']}), N = {args.robots}, {args.duration:g} s: "
           f"{steps} control and {reasoning} reasoning steps, {n_prog} program(s) of {n_tok} "
           f"tokens, {torch.get_num_threads()} threads, CPU {cpu_flags()}; engine load not "
-          f"counted; baseline: {dtypes[0]} in the same process{skipped_dtypes_note(dtypes)}")
+          f"counted; baseline: {dtypes[0]} in the same process{skipped_dtypes_note(dtypes)}"
+          + ("; int8: the LM's linear layers, the learned modules float32" if INT8 in dtypes
+             else ""))
     print("| component | " + " | ".join(f"{d} s (per step)" for d in dtypes) + " |")
     print("|---|" + "---|" * len(dtypes))
     per = {"prefix computation": 1, "latent updates": reasoning}
@@ -148,18 +162,25 @@ def main(argv=None) -> None:
             cells.append(f"{t:.1f}" + ("" if name in ("total", "prefix computation")
                                        else f" ({t / n * 1e3:.1f} ms)"))
         print(f"| {name} | " + " | ".join(cells) + " |")
+    fraction = {d: runs[d]["matmul per reasoning step"] * reasoning / runs[d]["latent updates"]
+                for d in dtypes}
+    print("| latent updates: achieved fraction of this CPU's matmul rate at their shapes | "
+          + " | ".join(f"{fraction[d]:.0%} ({runs[d]['matmul per reasoning step'] * 1e3:.1f} ms "
+                       "of matmuls per step)" for d in dtypes) + " |")
     rtf = {d: args.duration / (runs[d]["total"] - runs[d]["prefix computation"]) for d in dtypes}
     print("| real-time factor (flight s / wall s, prefix excluded) | "
           + " | ".join(f"{rtf[d]:.2f}" for d in dtypes) + " |")
     tag = f"closed_loop_N{args.robots}_{args.duration:g}s"
     for d in dtypes:
         print(f"{tag}_{d}_real_time_factor={rtf[d]:.2f}")
+    for d in dtypes:
+        print(f"{tag}_{d}_latent_matmul_fraction={fraction[d]:.2f}")
     last = dtypes[-1]
     print(f"{tag}_seconds={runs[last]['total']:.1f}")
-    if len(dtypes) > 1:
-        short = {"bfloat16": "bf16", "float32": "fp32", "float16": "fp16"}
-        print(f"{tag}_{short.get(last, last)}_speedup_vs_{short.get(dtypes[0], dtypes[0])}="
-              f"{first['total'] / runs[last]['total']:.2f}")
+    short = {"bfloat16": "bf16", "float32": "fp32", "float16": "fp16"}
+    for d in dtypes[1:]:
+        print(f"{tag}_{short.get(d, d)}_speedup_vs_{short.get(dtypes[0], dtypes[0])}="
+              f"{first['total'] / runs[d]['total']:.2f}")
 
 
 if __name__ == "__main__":

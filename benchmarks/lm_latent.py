@@ -27,8 +27,8 @@ n/a. Beside each dtype's no-grad update: z's cosine and largest error against th
 dtype, and the update's achieved fraction of this CPU's matmul rate in that dtype at the
 step's own linear-layer shapes (measured in the same process, ``precision.matmul_seconds``;
 int8: int8 by int8 into int32 without the activations' quantisation), also printed as
-``latent_update_<dtype>_matmul_fraction=<f>``. ``--goal-tokens m`` (m > 1) also times the update with m learned goal tokens
-(``model.goal.tokens``: m + 1 loop tokens) and ends with
+``latent_update_<dtype>_matmul_fraction=<f>``. ``--goal-tokens m`` (m > 1) also times the
+update with m learned goal tokens (``model.goal.tokens``: m + 1 loop tokens) and ends with
 ``latent_update_goal_tokens_<m>_cost_vs_1=<ratio>`` (its time over the paper's two-token
 update's, no grad, one program per robot, in the last dtype). ``--deep-goal`` times the
 update with g's learned vector per layer (``model.goal.deep``) and ends with
@@ -100,7 +100,8 @@ def measure(args, dtype: str) -> dict:
         finally:
             prefix_attention.MAX_PADDING = limit
         reasoner.set_programs(own)
-    shapes = linear_shapes(engine.decoder().layers[: engine.ell], args.robots * reasoner.loop_tokens)
+    shapes = linear_shapes(engine.decoder().layers[: engine.ell],
+                           args.robots * reasoner.loop_tokens)
     out["matmul"] = matmul_seconds(shapes, engine.precision, repeats=args.repeats)
     f_grad = f.clone().requires_grad_(trains)
     nan = float("nan")

@@ -1,11 +1,14 @@
 """Compute dtypes: what ``auto`` means on this machine, and autocast for the small modules.
 
 Two settings choose precision. ``engine.dtype`` covers the frozen LM: its weights, the prefix
-cache and the latent step (bf16 there is a module dtype: the weights are cast once).
+cache and the latent step (bf16 there is a module dtype: the weights are cast once; ``int8``
+quantises the LM's linear layers and keeps the rest float32, :mod:`compass_rl.language.quantize`).
 ``compute_dtype`` covers the learned modules (backbone, reader, ψ), which keep float32
 master weights for the optimiser and run their matmuls under ``torch.autocast``. Both
 default to ``auto``: bfloat16 where the hardware multiplies it natively (CUDA with bf16,
-a CPU with AMX or AVX512-BF16), float32 elsewhere.
+a CPU with AMX or AVX512-BF16), float32 elsewhere; for the LM of a use that takes no
+gradient through it (flights, evaluation, the live page: :func:`without_lm_gradients`),
+``auto`` is int8 on a CPU without bf16 units (:func:`resolve_engine_dtype`).
 
 Examples:
     >>> resolve_dtype("float32")
@@ -14,11 +17,14 @@ Examples:
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import contextvars
 import ctypes
 import ctypes.util
 import functools
 import resource
+import time
 import warnings
 
 import torch
@@ -30,6 +36,15 @@ import torch
 #: largest entries). float32 agrees to 1e-4.
 BF16_STEP_COSINE, BF16_STEP_REL = 0.998, 0.04
 
+#: Stated tolerance of the int8 LM (``engine.dtype=int8``) against float32: the cosine of
+#: every robot's state after every layer (through the LM's final norm, z at the last) and
+#: the largest absolute error relative to the largest entry, on 42 test prompts under the
+#: demo's cue and rest token. Measured with 8-bit weights (VNNI CPUs): Gemma 3 270M z
+#: 0.9945, per layer at least 0.9921, 13.9 %; SmolLM2 0.9919, 0.9919, 7.8 %. With the 7-bit
+#: weights of AVX2 CPUs (:func:`compass_rl.language.quantize.weight_qmax`): Gemma 0.9907, 0.9882,
+#: 18.0 %. In bfloat16: 0.9994 / 0.9986.
+INT8_STEP_COSINE, INT8_STEP_REL = 0.985, 0.2
+
 #: How much slower a bf16 matmul runs than float32 on a CPU without bf16 units (AVX2 AMD
 #: EPYC, 2 threads, 2048x576 @ 576x1536: 58-78 ms in float32, 3.5 s in bfloat16).
 EMULATED_BF16_SLOWDOWN = 50
@@ -37,6 +52,12 @@ EMULATED_BF16_SLOWDOWN = 50
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 #: Accepted settings; ``auto`` resolves through :func:`resolve_dtype`.
 DTYPE_CHOICES = ("auto", *DTYPES)
+#: The LM's int8 setting: linear layers int8, embeddings, norms and activations float32.
+INT8 = "int8"
+#: Accepted ``engine.dtype`` settings; ``auto`` resolves through :func:`resolve_engine_dtype`.
+ENGINE_DTYPE_CHOICES = (*DTYPE_CHOICES, INT8)
+
+_LM_GRADIENTS = contextvars.ContextVar("compass_lm_gradients", default=True)
 
 
 def native_bf16(device: str | torch.device = "cpu") -> bool:
@@ -75,6 +96,70 @@ def resolve_dtype(name: str, device: str | torch.device = "cpu") -> torch.dtype:
     return DTYPES[name]
 
 
+@contextlib.contextmanager
+def without_lm_gradients():
+    """Engines built inside the block serve steps that take no gradient through the LM
+    (flights, evaluation, the live page, demo flights): ``engine.dtype=int8`` is accepted
+    there, and ``auto`` is int8 on a CPU without bf16 units (:func:`resolve_engine_dtype`).
+    Outside it an engine is built for training, whose gradients pass through the LM."""
+    token = _LM_GRADIENTS.set(False)
+    try:
+        yield
+    finally:
+        _LM_GRADIENTS.reset(token)
+
+
+def lm_gradients() -> bool:
+    """Whether engines built here may need gradients through the LM (False inside
+    :func:`without_lm_gradients`)."""
+    return _LM_GRADIENTS.get()
+
+
+def resolve_engine_dtype(name: str, device: str | torch.device = "cpu", *,
+                         gradients: bool | None = None) -> tuple[str, str]:
+    """The LM's precision for ``engine.dtype=name`` and why, for a use that does or does not
+    take ``gradients`` through the LM (None: :func:`lm_gradients`).
+
+    ``auto`` is bfloat16 where :func:`native_bf16`; elsewhere int8 on the CPU for a use
+    without gradients, float32 for one with them (training). ``int8`` has no backward
+    (:mod:`compass_rl.language.quantize`) and runs on the CPU only.
+
+    Returns:
+        (``float32``, ``bfloat16``, ``float16`` or ``int8``; a short reason for the log).
+
+    Raises:
+        ValueError: an unknown name; ``int8`` where gradients pass through the LM or off the
+            CPU.
+    """
+    gradients = lm_gradients() if gradients is None else gradients
+    device = torch.device(device)
+    if name not in ENGINE_DTYPE_CHOICES:
+        raise ValueError(f"engine.dtype={name!r} is unknown: choose one of "
+                         f"{ENGINE_DTYPE_CHOICES}")
+    use = "training, gradients through the LM" if gradients else "no gradient through the LM"
+    if name == INT8:
+        if gradients:
+            raise ValueError("engine.dtype=int8 runs the frozen LM without gradients, and "
+                             "training backpropagates through it (the goal tokens and ψ "
+                             "learn through the LM): set engine.dtype=auto, float32 or "
+                             "bfloat16 for training; int8 is for flights, evaluation and "
+                             "the live page")
+        if device.type != "cpu":
+            raise ValueError(f"engine.dtype=int8 runs on the CPU, not on {device.type}: set "
+                             "engine.dtype=auto (bfloat16 there) or engine.device=cpu")
+        return INT8, f"as set; {use}"
+    if name != "auto":
+        resolve_dtype(name, device)  # the warning where bfloat16 is emulated
+        return name, f"as set; {use}"
+    if native_bf16(device):
+        where = "CUDA" if device.type == "cuda" else "+".join(cpu_bf16_units())
+        return "bfloat16", f"auto: bf16 units ({where}); {use}"
+    if device.type == "cpu" and not gradients:
+        return INT8, (f"auto: this CPU ({torch.backends.cpu.get_cpu_capability()}) has no bf16 "
+                      f"units; {use}")
+    return "float32", f"auto: no bf16 units on {device.type}; {use}"
+
+
 @functools.cache
 def _warn_emulated_bf16() -> None:
     """One warning per process: bfloat16 asked for on a CPU that emulates it."""
@@ -87,13 +172,19 @@ def _warn_emulated_bf16() -> None:
 #: ``--dtypes`` help of the benchmarks that compare dtypes.
 BENCHMARK_DTYPES_HELP = ("comma-separated, the first is the baseline (default: float32,bfloat16 "
                          "where the CPU has bf16 units, else float32)")
+#: ``--dtypes`` help of the benchmarks of the frozen LM without gradients (int8 too).
+LM_BENCHMARK_DTYPES_HELP = ("comma-separated engine.dtype values, the first is the baseline "
+                            "(default: float32,bfloat16,int8 where the CPU has bf16 units, "
+                            "else float32,int8)")
 
 
-def benchmark_dtypes() -> str:
+def benchmark_dtypes(*, int8: bool = False) -> str:
     """The benchmarks' default ``--dtypes``: float32 and bfloat16 where the CPU multiplies
     bf16 natively, float32 alone elsewhere (where bf16 is emulated, see
-    :data:`EMULATED_BF16_SLOWDOWN`)."""
-    return "float32,bfloat16" if native_bf16("cpu") else "float32"
+    :data:`EMULATED_BF16_SLOWDOWN`); then int8 where ``int8`` (benchmarks of the LM
+    without gradients)."""
+    dtypes = "float32,bfloat16" if native_bf16("cpu") else "float32"
+    return f"{dtypes},{INT8}" if int8 else dtypes
 
 
 def skipped_dtypes_note(dtypes: list[str]) -> str:
@@ -118,6 +209,42 @@ def resolve_kernels(name: str, device: str | torch.device = "cpu") -> bool:
     if name not in KERNEL_CHOICES:
         raise ValueError(f"engine.kernels={name!r} is unknown: choose one of {KERNEL_CHOICES}")
     return name == "compiled" or (name == "auto" and torch.device(device).type == "cpu")
+
+
+def linear_shapes(layers, rows: int) -> list[tuple[int, int, int]]:
+    """``(rows, in, out)`` of every linear layer in ``layers`` (float or int8: anything with
+    ``in_features`` and ``out_features``), for :func:`matmul_seconds`."""
+    return [(rows, m.in_features, m.out_features) for m in layers.modules()
+            if isinstance(getattr(m, "in_features", None), int)
+            and isinstance(getattr(m, "out_features", None), int)]
+
+
+def matmul_seconds(shapes: list[tuple[int, int, int]], dtype: str, *,
+                   repeats: int = 3) -> float:
+    """Seconds this CPU takes, best of ``repeats``, for plain matmuls of ``shapes``
+    (``(rows, in, out)`` each, e.g. every linear layer of one latent step) in ``dtype``
+    (``float32``, ``bfloat16``, ``float16``, or ``int8``: int8 by int8 into int32,
+    ``torch._int_mm``, without the activations' quantisation). A benchmark's achieved
+    fraction of this CPU's matmul rate at its own shapes is this time over its own."""
+    gen = torch.Generator().manual_seed(0)
+    total = 0.0
+    with torch.no_grad():
+        for (rows, k, n), count in collections.Counter(shapes).items():
+            if dtype == INT8:
+                mm, a, b = (torch._int_mm,
+                            torch.randint(-127, 128, (rows, k), dtype=torch.int8, generator=gen),
+                            torch.randint(-127, 128, (k, n), dtype=torch.int8, generator=gen))
+            else:
+                mm, a, b = (torch.mm, torch.randn(rows, k, generator=gen).to(DTYPES[dtype]),
+                            torch.randn(k, n, generator=gen).to(DTYPES[dtype]))
+            mm(a, b)  # warm
+            best = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                mm(a, b)
+                best = min(best, time.perf_counter() - t0)
+            total += best * count
+    return total
 
 
 def dtype_name(dtype: torch.dtype) -> str:

@@ -34,7 +34,7 @@ from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.log import get_logger
 from compass_rl.evaluation.metrics import Trajectory
 from compass_rl.evaluation.plots import flight_animation, headline_figure, save_figure
-from compass_rl.precision import keep_freed_memory
+from compass_rl.precision import keep_freed_memory, without_lm_gradients
 from compass_rl.release import MANIFEST, release_folder, resolve_checkpoint
 from compass_rl.policies import load_trained_policy
 
@@ -73,7 +73,8 @@ def main(cfg: DictConfig) -> None:
     # the policy, once, with every command's program
     checkpoint = resolve_checkpoint(cfg.checkpoint)
     commands = [c for s in schedules.values() for c in s.commands]
-    policy = load_trained_policy(checkpoint, commands=commands, progress=bool(cfg.progress))
+    with without_lm_gradients():  # engine.dtype=auto: int8 on a CPU without bf16 units
+        policy = load_trained_policy(checkpoint, commands=commands, progress=bool(cfg.progress))
     with staged_folder(out_dir, replaces=("report.md", "metrics.json", *flights)) as stage:
         rows = [fly_one(cfg, name, spec, schedules[name], policy, seed=cfg.seed + i,
                         out_dir=stage / name) for i, (name, spec) in enumerate(flights.items())]

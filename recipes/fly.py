@@ -38,7 +38,7 @@ from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.evaluation.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
 from compass_rl.evaluation.metrics import Trajectory
 from compass_rl.evaluation.plots import flight_animation, headline_figure, save_figure
-from compass_rl.precision import keep_freed_memory
+from compass_rl.precision import keep_freed_memory, without_lm_gradients
 from compass_rl.release import resolve_checkpoint
 from compass_rl.policies import load_trained_policy
 
@@ -78,10 +78,12 @@ def main(cfg: DictConfig) -> None:
     env = make_env(config=env_config, schedule=schedule)
     compass = cfg.policy == "compass"
     if compass:
-        policy = load_trained_policy(resolve_checkpoint(cfg.checkpoint),
-                                     commands=list(schedule.commands),
-                                     progress=bool(cfg.progress), engine_dtype=cfg.engine_dtype,
-                                     compute_dtype=cfg.compute_dtype)
+        with without_lm_gradients():  # engine.dtype=auto: int8 on a CPU without bf16 units
+            policy = load_trained_policy(resolve_checkpoint(cfg.checkpoint),
+                                         commands=list(schedule.commands),
+                                         progress=bool(cfg.progress),
+                                         engine_dtype=cfg.engine_dtype,
+                                         compute_dtype=cfg.compute_dtype)
         check_flight_memory(cfg, per_robot=policy_bytes_per_robot(policy))
     else:
         llm_config = (dataclass_from_mapping(LLMControllerConfig, OmegaConf.to_container(cfg.llm))

@@ -40,7 +40,7 @@ from compass_rl.live.session import RATES
 from compass_rl.live.server import (bind, check_host, check_origins, check_port, check_token,
                                      guard_for, serve)
 from compass_rl.policies import load_trained_policy
-from compass_rl.precision import keep_freed_memory
+from compass_rl.precision import keep_freed_memory, without_lm_gradients
 from compass_rl.release import resolve_checkpoint
 
 
@@ -76,10 +76,11 @@ def main(cfg: DictConfig) -> None:
         programs = None
         if cfg.policy == "compass":
             checkpoint = resolve_checkpoint(cfg.checkpoint)
-            policy = load_trained_policy(checkpoint, commands=[command],
-                                         progress=bool(cfg.progress),
-                                         engine_dtype=cfg.engine_dtype,
-                                         compute_dtype=cfg.compute_dtype)
+            with without_lm_gradients():  # engine.dtype=auto: int8 on a CPU without bf16 units
+                policy = load_trained_policy(checkpoint, commands=[command],
+                                             progress=bool(cfg.progress),
+                                             engine_dtype=cfg.engine_dtype,
+                                             compute_dtype=cfg.compute_dtype)
             programs = bank_for_checkpoint(policy, checkpoint, command)
             label = policy.label
         else:

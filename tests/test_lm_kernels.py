@@ -101,8 +101,8 @@ def test_gemma_blocks_compile_to_the_same_arithmetic():
     torch.manual_seed(0)
     norm, mlp = Gemma3RMSNorm(64), Gemma3MLP(config)
     torch.nn.init.normal_(norm.weight, std=0.3)
-    assert lm_kernels.install(torch.nn.ModuleList([norm, mlp])) == {"rms_norm": 1,
-                                                                    "gated_mlp": 1}
+    assert lm_kernels.install(torch.nn.ModuleList([norm, mlp])) == {
+        "rms_norm": 1, "gated_mlp": 1, "int8_linear": 0}
     x = torch.randn(600, 64).bfloat16()
     norm.bfloat16(), mlp.bfloat16()
     with torch.no_grad():

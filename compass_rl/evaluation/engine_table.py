@@ -34,7 +34,6 @@ from compass_rl.evaluation.evaluate import (EvalContext, Section, fly_policy, ma
                                    reference_block, seeded_pick, write_csv)
 from compass_rl.io import write_json_atomic
 from compass_rl.evaluation.plots import plt, save_figure
-from compass_rl.precision import dtype_name
 from compass_rl.modules.reasoner import _left_pad
 from compass_rl.language.engines import engine_config, make_engine
 
@@ -238,7 +237,7 @@ def fly_engine(ctx: EvalContext, checkpoint: Path, prompts: list) -> dict:
             "latency_ms": step_latency(policy) * 1e3,
             "weights_gb": sum(t.numel() * t.element_size() for t in engine.model.parameters()) / 1e9,
             "cache_mb_per_program": plan.slot_bytes / 1e6,
-            "dtype": dtype_name(engine.dtype)}
+            "dtype": engine.precision}
 
 
 def engines(ctx: EvalContext) -> Section:

@@ -30,6 +30,7 @@ from compass_rl.io import write_text_atomic
 from compass_rl.evaluation.llm_controller import LLMControllerConfig
 from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import load_trained_policy
+from compass_rl.precision import without_lm_gradients
 
 #: The paper's published numbers, cited per experiment (``report.md`` prints them beside ours).
 PAPER_REFERENCE: dict[str, list[tuple[str, str]]] = {
@@ -184,9 +185,10 @@ class EvalContext:
         key = (path, tuple(c.text for c in commands), rose, engine_dtype)
         if key not in self._cache:
             self._cache.clear()  # one LM in memory at a time
-            self._cache[key] = load_trained_policy(path, commands=commands, rose=rose,
-                                                   engine_dtype=engine_dtype,
-                                                   progress=self.progress)
+            with without_lm_gradients():  # engine.dtype=auto: int8 on a CPU without bf16 units
+                self._cache[key] = load_trained_policy(path, commands=commands, rose=rose,
+                                                       engine_dtype=engine_dtype,
+                                                       progress=self.progress)
         return self._cache[key]
 
 

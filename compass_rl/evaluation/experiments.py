@@ -22,7 +22,6 @@ from compass_rl.evaluation.fleet_experiments import delays, scalability
 from compass_rl.evaluation.llm_controller import LLMUnavailable
 from compass_rl.evaluation.metrics import Trajectory, nn_cv_series
 from compass_rl.evaluation.plots import plt, save_figure
-from compass_rl.precision import dtype_name
 from compass_rl.language.draws import balanced_pick
 from compass_rl.checkpoint import load_checkpoint, RUN_KEYS
 from compass_rl.evaluation.diagnostics import command_spread, feedback_sensitivity
@@ -394,7 +393,7 @@ def feedback(ctx: EvalContext) -> Section:
           f"({fmt_cell(r['rest_norm'])})", f"{r['f_resolved']:.1%}",
           f"{fmt_cell(r['dz_feedback'])} "
           f"({fmt_cell(r['z_norm'])})", r["dz_dpi"], r["action_change"]] for r in rows])
-    dtype = dtype_name(policy.reasoner.engine.dtype)
+    dtype = policy.reasoner.engine.precision
     body = (f"N = {s['n_agents']}, {s['duration']:g} s per prompt (test split, never trained "
             f"on), the LM in {dtype}, every reasoning step after the first, medians over "
             "robots and steps. f's elements off rest: the share of the feedback token's "

@@ -35,17 +35,19 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from compass_rl.language import lm_kernels
+from compass_rl.language import lm_kernels, quantize
 from compass_rl.language.corpus import wrap_prompt
+from compass_rl.log import get_logger
 from compass_rl.language.prefix_attention import ATTENTION_NAME  # registers the attention
-from compass_rl.precision import (DTYPE_CHOICES, KERNEL_CHOICES, resolve_dtype,
-                                  resolve_kernels)
+from compass_rl.precision import (DTYPES, ENGINE_DTYPE_CHOICES, INT8, KERNEL_CHOICES,
+                                  dtype_name, resolve_engine_dtype, resolve_kernels)
 
 ENGINE_KINDS = ("tiny", "gguf", "pretrained")
 #: A Hugging Face hub id, ``owner/name``.
 HUB_ID = re.compile(r"^[A-Za-z0-9][\w.-]*/[\w.-]+$")
 #: Where dequantised GGUF engines are saved; ``$COMPASS_RL_CACHE`` overrides it.
 DEFAULT_CACHE = Path(os.environ.get("COMPASS_RL_CACHE", Path.home() / ".cache" / "compass_rl"))
+log = get_logger(__name__)
 
 
 @dataclass(frozen=True)
@@ -61,10 +63,13 @@ class EngineConfig:
         assemble: the package ``source`` writes the GGUF from chunk packages through its
             ``assemble(output_path)``; it is written once into the cache (``gguf`` only).
         ell: extraction depth in ``[1, L]``; ``None`` means the last layer ``L``.
-        dtype: ``auto``, ``float32``, ``bfloat16`` or ``float16``; ``auto`` is bfloat16 on
-            CUDA and on CPUs with AMX or AVX512-BF16, float32 elsewhere
-            (:func:`compass_rl.precision.resolve_dtype`). It covers the weights, the
-            prefix cache and the latent step.
+        dtype: ``auto``, ``float32``, ``bfloat16``, ``float16`` or ``int8``; ``auto`` is
+            bfloat16 on CUDA and on CPUs with AMX or AVX512-BF16, elsewhere int8 for a use
+            without gradients through the LM (flights, evaluation, the live page) and
+            float32 for training (:func:`compass_rl.precision.resolve_engine_dtype`). It
+            covers the weights, the prefix cache and the latent step; ``int8`` quantises the
+            decoder layers' linear layers (:mod:`compass_rl.language.quantize`), keeps embeddings,
+            norms and activations float32, and is refused for training.
         device: torch device string, or ``auto`` (``cuda`` when available, else ``cpu``).
         kernels: ``auto``, ``compiled`` or ``eager``: whether large latent steps run the LM's
             RMSNorms and gated MLPs through ``torch.compile``
@@ -98,9 +103,9 @@ class EngineConfig:
     def __post_init__(self):
         if self.kind not in ENGINE_KINDS:
             raise ValueError(f"engine kind {self.kind!r} is unknown: choose one of {ENGINE_KINDS}")
-        if self.dtype not in DTYPE_CHOICES:
+        if self.dtype not in ENGINE_DTYPE_CHOICES:
             raise ValueError(f"engine.dtype={self.dtype!r} is unknown: choose one of "
-                             f"{DTYPE_CHOICES}")
+                             f"{ENGINE_DTYPE_CHOICES}")
         if self.kernels not in KERNEL_CHOICES:
             raise ValueError(f"engine.kernels={self.kernels!r} is unknown: choose one of "
                              f"{KERNEL_CHOICES}")
@@ -156,10 +161,14 @@ class Engine:
         ell: the extraction depth.
         hidden_size: ``d_LM``.
         max_context: the longest program accepted, in tokens.
+        precision: the LM's precision: ``int8`` (its linear layers,
+            :mod:`compass_rl.language.quantize`) or its weights' dtype name (``float32``, ...).
     """
 
     def __init__(self, *, config: EngineConfig, model: nn.Module, tokenizer):
         self.config = config
+        self.precision = (INT8 if any(isinstance(m, quantize.Int8Linear) for m in model.modules())
+                          else dtype_name(model.get_input_embeddings().weight.dtype))
         model.eval().requires_grad_(False)
         # SDPA everywhere, plus the grouped loop-token attention of the cached reasoning step
         model.set_attn_implementation(ATTENTION_NAME)
@@ -186,6 +195,7 @@ class Engine:
 
     @property
     def dtype(self) -> torch.dtype:
+        """The dtype of the LM's activations and embeddings (float32 for an int8 engine)."""
         return self.model.get_input_embeddings().weight.dtype
 
     @property
@@ -235,14 +245,9 @@ class Engine:
         """
         if not text or not text.strip():
             raise ValueError("the prompt is empty: give a command such as 'go east'")
-        wrapped = wrap_prompt(text.strip(), rose=rose)
-        chat = bool(getattr(self.tokenizer, "chat_template", None))
-        if chat:  # the template writes the special tokens
-            wrapped = self.tokenizer.apply_chat_template(
-                [{"role": "user", "content": wrapped}], add_generation_prompt=True, tokenize=False)
-        ids = self.tokenizer(wrapped, add_special_tokens=not chat)["input_ids"]
+        ids = wrapped_prompt_ids(self.tokenizer, text.strip(), rose=rose)
         self.check_length(len(ids), what=f"prompt {text[:40]!r}")
-        return list(ids)
+        return ids
 
     def check_length(self, n_tokens: int, *, what: str) -> None:
         """Reject a program longer than the context (the two loop tokens included)."""
@@ -275,6 +280,17 @@ class Engine:
         return self._decoder
 
 
+def wrapped_prompt_ids(tokenizer, text: str, *, rose: int = 8) -> list[int]:
+    """Token ids of ``text`` in the multiple-choice wrapper, as :meth:`Engine.prompt_ids`
+    writes them (through the chat template where the tokenizer has one)."""
+    wrapped = wrap_prompt(text, rose=rose)
+    chat = bool(getattr(tokenizer, "chat_template", None))
+    if chat:  # the template writes the special tokens
+        wrapped = tokenizer.apply_chat_template(
+            [{"role": "user", "content": wrapped}], add_generation_prompt=True, tokenize=False)
+    return list(tokenizer(wrapped, add_special_tokens=not chat)["input_ids"])
+
+
 def resolve_device(device: str) -> str:
     """``auto`` -> ``cuda`` when available, else ``cpu``; any other device as given."""
     if device == "auto":
@@ -282,25 +298,38 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def make_engine(config: EngineConfig) -> Engine:
-    """Build the engine ``config`` describes, frozen, on its device and dtype.
+def make_engine(config: EngineConfig, *, gradients: bool | None = None) -> Engine:
+    """Build the engine ``config`` describes, frozen, on its device and dtype; one log line
+    states the precision chosen and why.
+
+    ``gradients`` says whether a step may backpropagate through the LM (None: True, except
+    inside :func:`compass_rl.precision.without_lm_gradients`): it decides what ``auto``
+    means and whether ``int8`` is accepted (:func:`~compass_rl.precision.resolve_engine_dtype`).
 
     Raises:
+        ValueError: ``engine.dtype=int8`` for a use with gradients through the LM, or off
+            the CPU.
         OSError: a hub engine is neither cached locally nor downloadable (the message says
             how to point ``engine.source`` at a local folder), or ``engine.source`` is a
             path with no folder there (``FileNotFoundError``).
     """
     config = dataclasses.replace(config, device=resolve_device(config.device))
-    dtype = resolve_dtype(config.dtype, config.device)
+    precision, why = resolve_engine_dtype(config.dtype, config.device, gradients=gradients)
+    dtype = torch.float32 if precision == INT8 else DTYPES[precision]
     if config.kind == "tiny":
         model, tokenizer = _build_tiny(config)
     elif config.kind == "gguf":
         folder = _dequantised_folder(config)
-        model, tokenizer = _load_pretrained(str(folder), config, local_files_only=True)
+        model, tokenizer = _load_pretrained(str(folder), config, dtype=dtype,
+                                            local_files_only=True)
     else:
-        model, tokenizer = _load_pretrained(config.source, config,
+        model, tokenizer = _load_pretrained(config.source, config, dtype=dtype,
                                             local_files_only=config.local_files_only)
     model = model.to(device=config.device, dtype=dtype)
+    if precision == INT8:  # the outlier channels calibrated on the wrapped prompts
+        quantize.quantise_linears(model.get_decoder(), [
+            wrapped_prompt_ids(tokenizer, text) for text in quantize.CALIBRATION_TEXTS])
+    log.info(f"engine {config.name}: engine.dtype={config.dtype} -> {precision} ({why})")
     return Engine(config=config, model=model, tokenizer=tokenizer)
 
 
@@ -441,7 +470,8 @@ def looks_like_local_path(source: str) -> bool:
     return ("/" in source or os.sep in source) and not HUB_ID.match(source)
 
 
-def _load_pretrained(source: str, config: EngineConfig, *, local_files_only: bool):
+def _load_pretrained(source: str, config: EngineConfig, *, dtype: torch.dtype,
+                     local_files_only: bool):
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
     if looks_like_local_path(source):
@@ -457,7 +487,7 @@ def _load_pretrained(source: str, config: EngineConfig, *, local_files_only: boo
         # weights load straight onto the engine's device, in its dtype (no float32 copy on
         # the CPU first: a 4B model on a GPU never needs 16 GB of host memory)
         model = AutoModelForCausalLM.from_pretrained(
-            source, dtype=resolve_dtype(config.dtype, config.device), device_map=config.device,
+            source, dtype=dtype, device_map=config.device,
             local_files_only=local_files_only)
     except OSError as err:
         if Path(source).is_dir():

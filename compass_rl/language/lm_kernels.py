@@ -8,8 +8,10 @@ forward rounds to bf16 between ops. Compiled and eager agree to bf16 rounding, a
 compiled step lies closer to the float32 step (``benchmarks/closed_loop.py``).
 
 :func:`install` wraps the LM's known RMSNorms and gated MLPs (matched by class name, so
-an LM whose blocks differ keeps transformers' forwards). A wrapped module runs its
-compiled form only inside :func:`active` (what :meth:`LMReasoner.step
+an LM whose blocks differ keeps transformers' forwards), and the int8 linear layers of an
+``engine.dtype=int8`` LM (:mod:`compass_rl.language.quantize`; inside a gated MLP they
+compile with it, their activations' quantisation fused with the MLP's elementwise passes).
+A wrapped module runs its compiled form only inside :func:`active` (what :meth:`LMReasoner.step
 <compass_rl.modules.LMReasoner.step>` opens for steps of at least :data:`MIN_ROWS`
 token rows), without gradients; everywhere else (prefix encoding, full forwards,
 generation, training through the LM) it runs transformers' own forward. Each block compiles
@@ -31,6 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from compass_rl.language import quantize
+
 #: Latent steps with fewer token rows run eager: there compilation does not pay.
 MIN_ROWS = 512
 #: RMSNorms computing ``weight * norm(x.float()).to(dtype)``.
@@ -40,6 +44,7 @@ ONE_PLUS_WEIGHT = {"GemmaRMSNorm", "Gemma2RMSNorm", "Gemma3RMSNorm"}
 #: MLPs computing ``down(act(gate(x)) * up(x))``.
 GATED_MLPS = {"LlamaMLP", "Qwen2MLP", "Qwen3MLP", "MistralMLP", "GemmaMLP", "Gemma2MLP",
               "Gemma3MLP"}
+_MLP_PROJECTIONS = ("gate_proj", "up_proj", "down_proj")
 #: The activations of those MLPs (``hidden_act`` / ``hidden_activation``).
 ACTIVATIONS = {"silu": F.silu,
                "gelu_pytorch_tanh": functools.partial(F.gelu, approximate="tanh")}
@@ -73,8 +78,29 @@ def _norm_one_plus_weight(x, weight, eps: float):
     return (_rms(x, eps) * (1.0 + weight.float())).type_as(x)
 
 
+def _project(x, projection):
+    """``x`` through a projection: a float weight, or an int8 layer's (weight, scale, bias,
+    outlier channels)."""
+    if isinstance(projection, tuple):
+        return quantize.int8_linear(x, *projection)
+    return F.linear(x, projection)
+
+
 def _gated_mlp(x, gate, up, down, act: str):
-    return F.linear(ACTIVATIONS[act](F.linear(x, gate)) * F.linear(x, up), down)
+    return _project(ACTIVATIONS[act](_project(x, gate)) * _project(x, up), down)
+
+
+def _int8(module: quantize.Int8Linear) -> tuple:
+    return module.weight_int8, module.weight_scale, module.bias, module.channels
+
+
+def _projection(module: nn.Module):
+    """What :func:`_project` takes for ``module`` (None: neither kind of layer)."""
+    if isinstance(module, quantize.Int8Linear):
+        return _int8(module)
+    if isinstance(module, nn.Linear) and module.bias is None:
+        return module.weight
+    return None
 
 
 @functools.cache
@@ -105,8 +131,10 @@ def _wrap(module: nn.Module, fn, inputs) -> None:
 
 
 def install(model: nn.Module) -> dict[str, int]:
-    """Wrap ``model``'s known RMSNorms and gated MLPs; returns how many of each."""
-    counts = {"rms_norm": 0, "gated_mlp": 0}
+    """Wrap ``model``'s known RMSNorms, gated MLPs and int8 linear layers outside them
+    (:mod:`compass_rl.language.quantize`); returns how many of each."""
+    counts = {"rms_norm": 0, "gated_mlp": 0, "int8_linear": 0}
+    in_mlps: set[int] = set()
     for module in model.modules():
         name, act = type(module).__name__, _activation(module)
         if name in WEIGHT_AFTER_CAST and hasattr(module, "variance_epsilon"):
@@ -116,10 +144,15 @@ def install(model: nn.Module) -> dict[str, int]:
             _wrap(module, _norm_one_plus_weight, lambda m: (m.weight, m.eps))
             counts["rms_norm"] += 1
         elif name in GATED_MLPS and act in ACTIVATIONS and all(
-                getattr(module, p).bias is None for p in ("gate_proj", "up_proj", "down_proj")):
-            _wrap(module, _gated_mlp, lambda m, act=act: (m.gate_proj.weight, m.up_proj.weight,
-                                                          m.down_proj.weight, act))
+                _projection(getattr(module, p)) is not None for p in _MLP_PROJECTIONS):
+            _wrap(module, _gated_mlp, lambda m, act=act: (
+                *(_projection(getattr(m, p)) for p in _MLP_PROJECTIONS), act))
+            in_mlps.update(id(getattr(module, p)) for p in _MLP_PROJECTIONS)
             counts["gated_mlp"] += 1
+    for module in model.modules():
+        if isinstance(module, quantize.Int8Linear) and id(module) not in in_mlps:
+            _wrap(module, quantize.int8_linear, _int8)
+            counts["int8_linear"] += 1
     return counts
 
 
