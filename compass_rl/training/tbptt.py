@@ -108,7 +108,8 @@ class SliceLoss(LossModule):
         if replay_z and (policy.stage != "language" or self.aux_weight > 0):
             raise ValueError("replay_z reads stored z in the language stage with aux_weight=0: "
                              f"got stage={policy.stage!r}, aux_weight={aux_weight}")
-        if reader_kl_weight and (policy.reader is None or not policy.reader.anchors):
+        if reader_kl_weight and self.aux_weight > 0 and (policy.reader is None
+                                                         or not policy.reader.anchors):
             raise ValueError(f"reader_kl_weight={reader_kl_weight} fits an anchor reader's scores: "
                              "set model.reader.anchors > 0 or loss.reader_kl_weight=0")
         self.replay_z, self.reader_kl_weight = replay_z, float(reader_kl_weight)
