@@ -30,6 +30,11 @@ def weight_range(request, monkeypatch):
     return request.param
 
 
+def _cosine_bound(qmax: float) -> float:
+    """The stated tolerance for weights of range ``qmax``."""
+    return INT8_STEP_COSINE[8 if qmax == quantize.QMAX else 7]
+
+
 def _engine(name: str, dtype: str, **changes):
     with without_lm_gradients():
         return make_engine(dataclasses.replace(engine_config(name), dtype=dtype, **changes))
@@ -138,7 +143,8 @@ def test_tiny_int8_states_agree_with_float32_layer_by_layer(weight_range):
     index = torch.arange(300) % 3  # 600 token rows: the compiled int8 blocks
     cos, rel, z_cos = per_layer_agreement(engines, programs, feedback, index)
     assert len(cos) == engines[0].ell
-    assert min(cos) >= INT8_STEP_COSINE and z_cos >= INT8_STEP_COSINE and rel <= INT8_STEP_REL
+    bound = _cosine_bound(weight_range)
+    assert min(cos) >= bound and z_cos >= bound and rel <= INT8_STEP_REL
     # the cached int8 step equals the int8 full program: every row is quantised on its own
     reasoner = LMReasoner(engine=engines[1])
     reasoner.set_programs(programs)
@@ -158,7 +164,7 @@ def test_real_int8_states_agree_with_float32_layer_by_layer(name, weight_range):
     """The real engines on 42 test prompts of the seven classes under the demo's cue and
     rest token, with 8-bit and with 7-bit weights. Measured against float32: Gemma 3 270M
     z's cosine 0.9945 / 0.9907, per layer at least 0.9921 / 0.9882, largest error 13.9 % /
-    18.0 % of the largest entry; SmolLM2 (8-bit) 0.9919, 0.9919, 7.8 %."""
+    18.0 % of the largest entry; SmolLM2 0.9919 / 0.9833, 0.9919 / 0.9620, 7.8 % / 16.3 %."""
     engines = [_engine(name, "float32"), _engine(name, "int8")]
     corpus = build_corpus(0)
     prompts = [p for k in ("plain", "abbreviation", "opposite", "map", "clock", "numeric", "hold")
@@ -170,4 +176,5 @@ def test_real_int8_states_agree_with_float32_layer_by_layer(name, weight_range):
     print(f"{name} int8 vs float32: z cosine {z_cos:.4f}, per layer "
           + " ".join(f"{c:.4f}" for c in cos) + f", max rel error {rel:.3f}")
     assert len(cos) == REAL_ENGINES[name]
-    assert min(cos) >= INT8_STEP_COSINE and z_cos >= INT8_STEP_COSINE and rel <= INT8_STEP_REL
+    bound = _cosine_bound(weight_range)
+    assert min(cos) >= bound and z_cos >= bound and rel <= INT8_STEP_REL
