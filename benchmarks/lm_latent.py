@@ -22,8 +22,8 @@ With f held at rest (the language stage, the reader's pretraining) the step keep
 and values beside each program and runs g alone (``LMReasoner.step_at_rest``); its rows
 time that against the two-token step on the same f, and the very last line is
 ``latent_update_at_rest_train_speedup_vs_two_token=<ratio>`` (forward + backward to g, in
-the last dtype). ``int8`` (the default's last column) has no backward: its training rows read
-n/a. Beside each dtype's no-grad update: z's cosine and largest error against the baseline
+the last dtype with a backward). ``int8`` (the default's last column) has none: its training
+rows read n/a. Beside each dtype's no-grad update: z's cosine and largest error against the baseline
 dtype, and the update's achieved fraction of this CPU's matmul rate in that dtype at the
 step's own linear-layer shapes (measured in the same process, ``precision.matmul_seconds``;
 int8: int8 by int8 into int32 without the activations' quantisation), also printed as
@@ -243,14 +243,15 @@ def main(argv=None) -> None:
         print(f"latent_update_{d}_matmul_fraction={fraction[d]:.2f}")
     if m > 1:
         print(f"latent_update_goal_tokens_{m}_cost_vs_1={last['goal_step'] / last['step']:.2f}")
+    trained = [runs[d] for d in dtypes if d != INT8]  # the dtypes with a backward
     if args.deep_goal:
         print(f"latent_update_deep_goal_cost_vs_paper={last['deep_step'] / last['step']:.2f}")
-        print(f"latent_update_deep_goal_train_cost_vs_paper="
-              f"{last['deep_train'] / last['train']:.2f}")
-    trained = [d for d in dtypes if runs[d]["rest_train"] == runs[d]["rest_train"]]
-    if trained:  # the last dtype with a backward
+        if trained:
+            print(f"latent_update_deep_goal_train_cost_vs_paper="
+                  f"{trained[-1]['deep_train'] / trained[-1]['train']:.2f}")
+    if trained:
         print(f"latent_update_at_rest_train_speedup_vs_two_token="
-              f"{runs[trained[-1]]['rest_train_pair'] / runs[trained[-1]]['rest_train']:.2f}")
+              f"{trained[-1]['rest_train_pair'] / trained[-1]['rest_train']:.2f}")
 
 
 if __name__ == "__main__":

@@ -136,15 +136,19 @@ def test_env_step_benchmark_runs():
 def test_closed_loop_benchmark_runs():
     proc = _run(["benchmarks/closed_loop.py", "--engine", "tiny", "--robots", "16",
                  "--duration", "2", "--traces", "2", "--trace-tokens", "4",
-                 "--dtypes", "float32,bfloat16"])
+                 "--dtypes", "float32,bfloat16,int8"])
     assert proc.returncode == 0, proc.stderr
     lines = proc.stdout.strip().splitlines()
-    for row in ("prefix computation", "latent updates", "backbone", "env", "real-time factor"):
+    for row in ("prefix computation", "latent updates", "backbone", "env", "real-time factor",
+                "latent updates: achieved fraction of this CPU's matmul rate"):
         assert any(line.startswith(f"| {row}") for line in lines), row
-    for dtype in ("float32", "bfloat16"):
+    for dtype in ("float32", "bfloat16", "int8"):
         assert f"closed_loop_N16_2s_{dtype}_real_time_factor=" in proc.stdout
-    assert re.fullmatch(r"closed_loop_N16_2s_seconds=\d+(\.\d+)?", lines[-2])
-    assert re.fullmatch(r"closed_loop_N16_2s_bf16_speedup_vs_fp32=\d+(\.\d+)?", lines[-1])
+        assert re.search(rf"^closed_loop_N16_2s_{dtype}_latent_matmul_fraction=\d+\.\d+$",
+                         proc.stdout, re.M)
+    assert re.fullmatch(r"closed_loop_N16_2s_seconds=\d+(\.\d+)?", lines[-3])
+    assert re.fullmatch(r"closed_loop_N16_2s_bf16_speedup_vs_fp32=\d+(\.\d+)?", lines[-2])
+    assert re.fullmatch(r"closed_loop_N16_2s_int8_speedup_vs_fp32=\d+(\.\d+)?", lines[-1])
 
 
 def test_wheel_maps_envs_and_modules_into_the_package(wheel_names):
@@ -198,17 +202,21 @@ def test_normal_install_imports_from_site_packages(tmp_path):
 
 def test_lm_latent_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/lm_latent.py", "--engine", "tiny", "--robots", "8", "--prefix",
-                 "240", "--shared", "2", "--repeats", "1", "--dtypes", "float32,bfloat16",
+                 "240", "--shared", "2", "--repeats", "1", "--dtypes", "float32,bfloat16,int8",
                  "--goal-tokens", "3", "--deep-goal"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
-    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-6])
-    assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-5])
+    assert re.fullmatch(r"latent_update_speedup_vs_full_forward=\d+\.\d", lines[-10])
+    assert re.fullmatch(r"latent_update_bfloat16_speedup_vs_float32=\d+\.\d+", lines[-9])
+    assert re.fullmatch(r"latent_update_int8_speedup_vs_float32=\d+\.\d+", lines[-8])
+    for line, dtype in zip(lines[-7:-4], ("float32", "bfloat16", "int8")):
+        assert re.fullmatch(rf"latent_update_{dtype}_matmul_fraction=\d+\.\d+", line)
     assert re.fullmatch(r"latent_update_goal_tokens_3_cost_vs_1=\d+\.\d+", lines[-4])
     assert re.fullmatch(r"latent_update_deep_goal_cost_vs_paper=\d+\.\d+", lines[-3])
     assert re.fullmatch(r"latent_update_deep_goal_train_cost_vs_paper=\d+\.\d+", lines[-2])
     assert re.fullmatch(r"latent_update_at_rest_train_speedup_vs_two_token=\d+\.\d+", lines[-1])
     assert "cached 4-token update (3 goal tokens), fwd + bwd" in proc.stdout
+    assert "| cached 2-token update, fwd + bwd |" in proc.stdout and "| n/a |" in proc.stdout
     assert "4.0× smaller" in proc.stdout  # 8 robots on 2 programs, deduplicated
 
 
