@@ -50,7 +50,7 @@ log = get_logger("compass_rl.fly")
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     keep_freed_memory()
-    # config (interpolations such as policy.r_c = ${env.r_c} resolved once, here)
+    # config (interpolations such as backbone.r_c = ${env.r_c} resolved once, here)
     OmegaConf.resolve(cfg)
     if cfg.llm.api_key_env and looks_like_a_key(str(cfg.llm.api_key_env)):  # before recording it
         raise SystemExit("llm.api_key_env looks like an API key, not the name of an environment "

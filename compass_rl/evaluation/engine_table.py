@@ -39,7 +39,7 @@ from compass_rl.language.engines import engine_config, make_engine
 
 CARDINALS = (0.0, 90.0, 180.0, 270.0)
 #: The training recipe the per-engine runs use (a source checkout's ``recipes/``).
-RECIPE = Path(__file__).resolve().parents[1] / "recipes" / "dagger_bc.py"
+RECIPE = Path(__file__).resolve().parents[2] / "recipes" / "dagger_bc.py"
 
 
 def cardinal_pick(prompts, per_direction: int, seed: int) -> list:
