@@ -165,8 +165,6 @@ def test_real_int8_states_agree_with_float32_layer_by_layer(name, weight_range):
     rest token, with 8-bit and with 7-bit weights. Measured against float32: Gemma 3 270M
     z's cosine 0.9945 / 0.9907, per layer at least 0.9921 / 0.9882, largest error 13.9 % /
     18.0 % of the largest entry; SmolLM2 0.9919 / 0.9833, 0.9919 / 0.9620, 7.8 % / 16.3 %."""
-    if name == "smollm2" and weight_range == quantize.QMAX_SATURATING:
-        pytest.skip("SmolLM2 with 7-bit weights falls short of the int8 tolerance in CI runs")
     engines = [_engine(name, "float32"), _engine(name, "int8")]
     corpus = build_corpus(0)
     prompts = [p for k in ("plain", "abbreviation", "opposite", "map", "clock", "numeric", "hold")
