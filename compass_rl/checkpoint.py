@@ -151,6 +151,9 @@ def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,
                               f"{missing}): pass a checkpoint written by recipes/dagger_bc.py")
     if isinstance(state.get("config"), dict):
         state["config"] = upgrade_config(state["config"])
+    if isinstance(state.get("fingerprint"), dict) and "policy" in state["fingerprint"]:
+        state["fingerprint"] = {"backbone" if k == "policy" else k: v
+                                for k, v in state["fingerprint"].items()}
     if fingerprint is not None and state.get("fingerprint") != fingerprint:
         raise CheckpointError(f"checkpoint {path} was written with different settings: "
                               f"{fingerprint_changes(state.get('fingerprint', {}), fingerprint)}"

@@ -40,12 +40,9 @@ class DistInfo:
         return self.rank == 0
 
 
-def init_distributed(backend: str = "auto") -> DistInfo:
-    """Join the process group ``torchrun`` describes through its environment variables.
-
-    Args:
-        backend: ``gloo`` (CPU), ``nccl`` (GPU) or ``auto`` (``nccl`` when CUDA is
-            available, else ``gloo``).
+def init_distributed() -> DistInfo:
+    """Join the process group ``torchrun`` describes through its environment variables,
+    over ``nccl`` when CUDA is available, else ``gloo``.
 
     Returns:
         The rank and world size; ``DistInfo()`` when not started by ``torchrun``.
@@ -53,12 +50,8 @@ def init_distributed(backend: str = "auto") -> DistInfo:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return DistInfo()
-    if backend not in ("auto", "gloo", "nccl"):
-        raise ValueError(f"distributed.backend={backend!r} is unknown: choose auto, gloo or nccl")
-    if backend == "auto":
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
     if not dist.is_initialized():
-        dist.init_process_group(backend=backend)
+        dist.init_process_group(backend="nccl" if torch.cuda.is_available() else "gloo")
     return DistInfo(rank=dist.get_rank(), world_size=dist.get_world_size())
 
 

@@ -220,7 +220,7 @@ def final_evaluation(cfg: DictConfig, policy, test_prompts: list, eval_config, *
     final = evaluate(policy, test_prompts, env_config=eval_config,
                      duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
                      progress=progress)
-    summary = {"stage": cfg.stage, "policy": cfg.backbone.name,
+    summary = {"stage": cfg.stage, "backbone": cfg.backbone.name,
                "engine": None if cfg.stage == "oracle" else cfg.engine.name,
                **final["summary"], "wall_s": time.time() - t_start, "peak_rss_gb": peak_rss_gb(),
                "engine_dtype": policy.reasoner and dtype_name(policy.reasoner.engine.dtype),

@@ -233,11 +233,11 @@ def test_readme_ablation_commands_train_and_fly(tmp_path):
         proc = run([sys.executable, *line[1:], *small, "train.epochs=1"])
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
         summary = json.loads(proc.stdout.strip().splitlines()[-1])
-        assert summary["policy"] == line[2].split("=")[1] and summary["stage"] == "language"
+        assert summary["backbone"] == line[2].split("=")[1] and summary["stage"] == "language"
         out = next(a.split("=", 1)[1] for a in line if a.startswith("out_dir="))
         fly = run([sys.executable, "recipes/fly.py", f"checkpoint={out}/checkpoints/last.pt",
                    "command=go east", "n_agents=8", "duration=2", "progress=false",
-                   f"out_dir={tmp_path / ('fly-' + summary['policy'])}"])
+                   f"out_dir={tmp_path / ('fly-' + summary['backbone'])}"])
         assert fly.returncode == 0, fly.stderr[-3000:]
         assert json.loads(fly.stdout.strip().splitlines()[-1])["policy"] == \
-            f"language-{summary['policy']}"
+            f"language-{summary['backbone']}"

@@ -107,8 +107,6 @@ def test_readme_scale_out_commands_run(tmp_path):
         line = [a.replace("outputs/", f"{tmp_path}/") for a in line]
         cmd = [sys.executable if line[0] == "python" else torchrun, *line[1:], *small,
                "train.epochs=1"]
-        if line[0] == "torchrun":
-            cmd.append("distributed.backend=gloo")
         proc = run(cmd)
         assert proc.returncode == 0, f"{line}\n{proc.stderr[-3000:]}"
         assert json.loads(proc.stdout.strip().splitlines()[-1])["stage"] == "oracle"
@@ -121,7 +119,7 @@ def test_readme_scale_out_commands_run(tmp_path):
 def test_recipe_under_torchrun_ddp_with_two_gloo_processes(tmp_path):
     torchrun = Path(sys.executable).with_name("torchrun")
     args = recipe_args(tmp_path / "run", tmp_path / "traces", "stage=loop", "backbone=mlp",
-                       "train.epochs=2", "distributed.backend=gloo")
+                       "train.epochs=2")
     proc = run([str(torchrun), "--standalone", "--nproc_per_node=2", *args[1:]])
     assert proc.returncode == 0, proc.stderr[-4000:]
     sums = dict(re.findall(r"rank (\d)/2: parameter sum (\S+)", proc.stderr))
@@ -134,6 +132,6 @@ def test_recipe_under_torchrun_ddp_with_two_gloo_processes(tmp_path):
     # resume under torchrun picks every rank's own buffers and RNG state back up
     more = run([str(torchrun), "--standalone", "--nproc_per_node=2", *recipe_args(
         tmp_path / "run", tmp_path / "traces", "stage=loop", "backbone=mlp", "train.epochs=3",
-        "distributed.backend=gloo", "resume=true")[1:]])
+        "resume=true")[1:]])
     assert more.returncode == 0, more.stderr[-4000:]
     assert "resumed" in more.stderr

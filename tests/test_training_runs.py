@@ -30,7 +30,7 @@ def test_recipe_smoke_run_per_backbone(tmp_path, name):
                            "train.epochs=2"))
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["stage"] == stage and summary["policy"] == name
+    assert summary["stage"] == stage and summary["backbone"] == name
     assert (tmp_path / "run" / "checkpoints" / "last.pt").is_file()
     assert (tmp_path / "run" / "logs" / "scalars" / "train" / "loss.csv").is_file()
     assert (tmp_path / "run" / "training_curves.png").stat().st_size > 10_000
@@ -38,7 +38,7 @@ def test_recipe_smoke_run_per_backbone(tmp_path, name):
     assert "train.lr: 0.001" in hparams and f"backbone.name: {name}" in hparams
     assert "model.goal.deep: true" in hparams.lower()
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
-    assert state["epoch"] == 2 and state["fingerprint"]["policy"]["name"] == name
+    assert state["epoch"] == 2 and state["fingerprint"]["backbone"]["name"] == name
     # fly.py flies the checkpoint on a command it never saw, thinking on the spot.
     fly = run([sys.executable, "recipes/fly.py", f"checkpoint={tmp_path / 'run/checkpoints/last.pt'}",
                "command=go the opposite of South", "n_agents=8", "duration=2", "progress=false",
@@ -222,11 +222,11 @@ def test_paper_config_runs_end_to_end_with_a_bounded_prefix_cache(tmp_path):
     proc = run([*args[:2], "--config-name", "dagger_bc_paper", *args[2:]])
     assert proc.returncode == 0, proc.stderr[-3000:]
     summary = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert summary["stage"] == "loop" and summary["policy"] == "mast"
+    assert summary["stage"] == "loop" and summary["backbone"] == "mast"
     plan = next(line for line in proc.stderr.splitlines() if line.startswith("prefix cache:"))
     programs, slots = (int(re.search(rf"(\d+) {w}", plan).group(1)) for w in ("programs", "slots"))
     assert 0 < slots < programs, plan
     saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     cfg = saved["config"]
-    assert cfg["context"] == "latent" and cfg["train"]["aux_weight"] == 0.0
+    assert cfg["model"]["context"] == "latent" and cfg["loss"]["aux_weight"] == 0.0
     assert len(cfg["data"]["classes"]) == 7 and cfg["traces"]["k"] == 2

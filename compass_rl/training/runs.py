@@ -110,7 +110,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     lm = cfg.stage != "oracle"
     part = OmegaConf.to_container
     traces = {k: v for k, v in part(cfg.traces).items() if k != "cache_gb"}
-    return {"stage": cfg.stage, "policy": part(cfg.backbone), "expert": part(cfg.expert),
+    return {"stage": cfg.stage, "backbone": part(cfg.backbone), "expert": part(cfg.expert),
             "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
             "engine": part(cfg.engine) if lm else None, "traces": traces if lm else None,
