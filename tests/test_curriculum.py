@@ -143,7 +143,9 @@ def test_a_bad_curriculum_is_refused_in_one_line(tmp_path):
                            (["curriculum=[]"], "curriculum=[] is invalid"),
                            (["preset=loop", "stage=curriculum"], "names one stage"),
                            # a setting only a later stage reads, refused before any stage trains
-                           (["loss.reader_kl_weight=-1"], "loss.reader_kl_weight=-1 must be")):
+                           (["loss.reader_kl_weight=-1"], "loss.reader_kl_weight=-1 must be"),
+                           # the int8 LM has no backward: refused before the oracle trains
+                           (["engine.dtype=int8"], "engine.dtype=int8 runs the frozen LM")):
         proc = run(curriculum_args(tmp_path / "run", tmp_path / "traces", *extra))
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr[-2000:]
         assert not any((tmp_path / "run").rglob("*")), "a refused run wrote into its folder"
