@@ -51,6 +51,7 @@ from compass_rl.log import get_logger
 from compass_rl.modules.policy import STAGES
 from compass_rl.precision import dtype_name, keep_freed_memory, peak_rss_gb
 from compass_rl.release import export_release
+from compass_rl.training.profile import PhaseClock
 from compass_rl.training.run_log import draw_test_flight
 from compass_rl.training.runs import check_run_config, claim_run_folder, open_run, run_fingerprint
 from compass_rl.evaluation.evaluate import evaluate, held_out_flights
@@ -67,7 +68,7 @@ def main(cfg: DictConfig) -> None:
     OmegaConf.resolve(cfg)
     if cfg.stage == "curriculum":
         return train_curriculum(cfg)
-    t_start = time.time()
+    clock = PhaseClock()  # where the run's time goes: phases_s in its summary
     check_run_config(cfg, stages=STAGES)
     dist = init_distributed()  # rank 0 of 1 without torchrun
     if not dist.is_main:  # one rank speaks
@@ -95,8 +96,10 @@ def main(cfg: DictConfig) -> None:
     # modules
     policy = make_training_policy(cfg, obs_dim=obs_dim, progress=progress,
                                   prompts=train_prompts + val_prompts + test_prompts)
-    warm_start(policy, cfg, train_prompts=train_prompts, resumed=resumed is not None,
-               progress=progress)
+    clock.lap("setup")  # config checks, folder, envs, the policy with its engine and cache
+    with clock("warm start"):
+        warm_start(policy, cfg, train_prompts=train_prompts, resumed=resumed is not None,
+                   progress=progress)
     expert = make_expert(config=expert_config_from(OmegaConf.to_container(cfg.expert)),
                          env_config=envs[cfg.env.team_sizes[0]].config, relabel=True)
 
@@ -123,21 +126,22 @@ def main(cfg: DictConfig) -> None:
     record = dict(fingerprint=fingerprint, config=OmegaConf.to_container(cfg, resolve=True),
                   wandb_run_id=logger_run_id(scalars.logger))
     train_epochs(cfg, state, scalars=scalars, start_epoch=start_epoch, record=record,
-                 validation=(val_prompts, eval_config), progress=progress)
+                 validation=(val_prompts, eval_config), clock=clock, progress=progress)
 
     # evaluation on test prompts of the trained classes (rank 0; the weights are the same)
     shutdown_collectors(collectors)
     if dist.is_main:
+        with clock("figures"):
+            media = {"training_curves": scalars.save_curves(
+                out_dir, title=f"{out_dir.name}: {cfg.stage}, {cfg.backbone.name}")}
+            if cfg.logger.test_flight and test_prompts:  # the first test prompt, flown alone
+                media |= draw_test_flight(
+                    policy, test_prompts[0], eval_config, duration=cfg.eval.final_duration,
+                    settle_window=cfg.eval.settle_window, out_dir=out_dir, progress=progress,
+                    title=f"{cfg.stage}, {cfg.backbone.name}: \"{test_prompts[0].text}\", "
+                          f"N = {eval_config.n_agents}")
         summary = final_evaluation(cfg, policy, test_prompts, eval_config, out_dir=out_dir,
-                                   t_start=t_start, progress=progress)
-        media = {"training_curves": scalars.save_curves(
-            out_dir, title=f"{out_dir.name}: {cfg.stage}, {cfg.backbone.name}")}
-        if cfg.logger.test_flight and test_prompts:  # the first test prompt, flown again alone
-            media |= draw_test_flight(
-                policy, test_prompts[0], eval_config, duration=cfg.eval.final_duration,
-                settle_window=cfg.eval.settle_window, out_dir=out_dir, progress=progress,
-                title=f"{cfg.stage}, {cfg.backbone.name}: \"{test_prompts[0].text}\", "
-                      f"N = {eval_config.n_agents}")
+                                   clock=clock, progress=progress)
         scalars.log_final(media=media, metrics=summary,
                           checkpoint=checkpoints.last if cfg.logger.checkpoint_artifact else None)
 
@@ -180,30 +184,35 @@ def train_curriculum(cfg: DictConfig) -> None:
 
 
 def train_epochs(cfg: DictConfig, state: TrainingState, *, scalars: ScalarLog,
-                 start_epoch: int, record: dict, validation: tuple, progress: bool) -> None:
+                 start_epoch: int, record: dict, validation: tuple, clock: PhaseClock,
+                 progress: bool) -> None:
     """Epochs ``start_epoch`` .. ``train.epochs``: collect with the DAgger mixture, update,
-    log, validate (lowering beta), checkpoint."""
+    log, validate (lowering beta), checkpoint; each phase timed on ``clock``."""
     policy, trainer, beta, gen = state.policy, state.trainer, state.beta, state.generator
     buffers, collectors = state.buffers, state.collectors
     val_prompts, eval_config = validation
     bar = tqdm(range(start_epoch, cfg.train.epochs), desc=f"train ({cfg.stage})", unit="epoch",
                disable=not progress, initial=start_epoch, total=cfg.train.epochs)
     for epoch in bar:
-        t0 = time.time()
-        collected = [c.collect(beta=beta.beta, generator=gen, progress=progress)
-                     for c in collectors.values()]
-        t_collect = time.time() - t0
+        t0 = time.perf_counter()
+        with clock("collect"):
+            collected = [c.collect(beta=beta.beta, generator=gen, progress=progress)
+                         for c in collectors.values()]
+        t_collect = time.perf_counter() - t0
         sizes = list(buffers)
-        losses = [trainer.step(buffers[sizes[u % len(sizes)]].sample())
-                  for u in range(cfg.train.updates_per_epoch)]
+        with clock("update"):
+            losses = [trainer.step(buffers[sizes[u % len(sizes)]].sample())
+                      for u in range(cfg.train.updates_per_epoch)]
         step = (epoch + 1) * cfg.train.updates_per_epoch
         scalars(epoch_scalars(losses, collected, beta=beta.beta, t_collect=t_collect,
-                              t_update=time.time() - t0 - t_collect), step)
+                              t_update=time.perf_counter() - t0 - t_collect), step)
         loss = scalars.history["train/loss"][-1][1]
         bar.set_postfix(loss=f"{loss:.3f}", beta=f"{beta.beta:.2f}")
         if (epoch + 1) % cfg.eval.every == 0:
-            val = evaluate(policy, val_prompts, env_config=eval_config, duration=cfg.eval.duration,
-                           settle_window=cfg.eval.settle_window, progress=progress)["summary"]
+            with clock("validate"):
+                val = evaluate(policy, val_prompts, env_config=eval_config,
+                               duration=cfg.eval.duration, settle_window=cfg.eval.settle_window,
+                               progress=progress)["summary"]
             lowered = beta.update(val)  # every rank flies the same validation: beta in step
             scalars({f"eval/{k}": v for k, v in val.items() if isinstance(v, (int, float))}
                     | {"eval/beta_lowered": float(lowered)}, step)
@@ -215,14 +224,16 @@ def train_epochs(cfg: DictConfig, state: TrainingState, *, scalars: ScalarLog,
 
 
 def final_evaluation(cfg: DictConfig, policy, test_prompts: list, eval_config, *, out_dir: Path,
-                     t_start: float, progress: bool) -> dict:
-    """Fly the test prompts; write ``metrics.json`` (summary and per flight); the summary."""
-    final = evaluate(policy, test_prompts, env_config=eval_config,
-                     duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
-                     progress=progress)
+                     clock: PhaseClock, progress: bool) -> dict:
+    """Fly the test prompts; write ``metrics.json`` (summary, with the run's wall time and
+    its phases, and per flight); the summary."""
+    with clock("test flights"):
+        final = evaluate(policy, test_prompts, env_config=eval_config,
+                         duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
+                         progress=progress)
     summary = {"stage": cfg.stage, "backbone": cfg.backbone.name,
                "engine": None if cfg.stage == "oracle" else cfg.engine.name,
-               **final["summary"], "wall_s": time.time() - t_start, "peak_rss_gb": peak_rss_gb(),
+               **final["summary"], "wall_s": clock.elapsed(), "phases_s": clock.phases(), "peak_rss_gb": peak_rss_gb(),
                "engine_dtype": policy.reasoner and dtype_name(policy.reasoner.engine.dtype),
                "compute_dtype": dtype_name(policy.backbone.compute_dtype)}
     write_json_atomic(out_dir / "metrics.json", {"summary": summary,

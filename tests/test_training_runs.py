@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from compass_rl.checkpoint import load_checkpoint
+from compass_rl.training.profile import PHASES
 from compass_rl.modules import BACKBONES
 
 from recipe_runs import ONE_RUN, ROOT, recipe_args, run
@@ -39,6 +40,14 @@ def test_recipe_smoke_run_per_backbone(tmp_path, name):
     assert "model.goal.deep: true" in hparams.lower()
     state = load_checkpoint(tmp_path / "run" / "checkpoints" / "last.pt")
     assert state["epoch"] == 2 and state["fingerprint"]["backbone"]["name"] == name
+    # the run's wall time, split into its phases (benchmarks/train_profile.py reads them)
+    phases = summary["phases_s"]
+    assert list(phases) == list(PHASES) and all(s >= 0 for s in phases.values())
+    assert phases["update"] > 0 and phases["test flights"] > 0
+    assert sum(phases.values()) == pytest.approx(summary["wall_s"], abs=0.1)
+    if name == "mast":
+        table = run([sys.executable, "benchmarks/train_profile.py", str(tmp_path / "run")])
+        assert table.returncode == 0 and "| run | update |" in table.stdout, table.stderr
     # fly.py flies the checkpoint on a command it never saw, thinking on the spot.
     fly = run([sys.executable, "recipes/fly.py", f"checkpoint={tmp_path / 'run/checkpoints/last.pt'}",
                "command=go the opposite of South", "n_agents=8", "duration=2", "progress=false",
