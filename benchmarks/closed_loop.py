@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import functools
 import time
 
 import torch
@@ -41,21 +40,9 @@ from compass_rl.evaluation.flight import fly
 from compass_rl.modules import unique_programs
 from compass_rl.precision import (INT8, LM_BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
                                    keep_freed_memory, linear_shapes, matmul_seconds, profiled,
-                                   skipped_dtypes_note)
+                                   skipped_dtypes_note, timed)
 from compass_rl.policies import PolicySpec, build_policy
 from compass_rl.modules.registry import backbone_config
-
-
-def timed(fn, totals: dict, name: str):
-    """``fn`` that adds its wall time to ``totals[name]``."""
-    @functools.wraps(fn)
-    def wrapper(*args, **kwargs):
-        t0 = time.perf_counter()
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            totals[name] = totals.get(name, 0.0) + time.perf_counter() - t0
-    return wrapper
 
 
 def flight(args, dtype: str) -> dict:

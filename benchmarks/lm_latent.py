@@ -47,8 +47,8 @@ import torch
 from compass_rl.language.engines import engine_config, make_engine
 from compass_rl.language import prefix_attention
 from compass_rl.modules.reasoner import LMReasoner, unique_programs
-from compass_rl.precision import (INT8, LM_BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
-                                   keep_freed_memory, linear_shapes, matmul_seconds,
+from compass_rl.precision import (INT8, LM_BENCHMARK_DTYPES_HELP, agreement, benchmark_dtypes,
+                                   cpu_flags, keep_freed_memory, linear_shapes, matmul_seconds,
                                    skipped_dtypes_note)
 
 
@@ -196,10 +196,8 @@ def main(argv=None) -> None:
                        for d in dtypes) + " | - |")
     ref_z = base["z"]
     print(f"| the same: z's cosine to {dtypes[0]} (min over robots) / largest error "
-          "(of the largest entry) | " + " | ".join(
-              f"{torch.nn.functional.cosine_similarity(runs[d]['z'], ref_z, dim=-1).min():.4f}"
-              f" / {(runs[d]['z'] - ref_z).abs().max() / ref_z.abs().max():.1%}"
-              for d in dtypes) + " | - |")
+          "(of the largest entry) | " + " | ".join(agreement(runs[d]["z"], ref_z)
+                                                   for d in dtypes) + " | - |")
     row(f"cached 2-token update, no grad, {args.shared} programs shared, grouped", "shared_step",
         ms, " ms")
     row("the same, each robot gathering its program's keys (no grouping)", "gathered_step", ms,

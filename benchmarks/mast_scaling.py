@@ -11,7 +11,12 @@ nearby robots, what ``auto`` runs from ``sparse_from``). Baselines: the dense pa
 same N; the sparse path for the block path; each path in float32 for its bfloat16
 autocast (``compute_dtype``) column. Peak memory is the peak of live tensor storage during
 the forward (compass_rl.memory.PeakTensorMemory; weights and inputs excluded). One
-process; the last lines are ``mast_block_N4096_peak_mib=<MiB>``,
+process. Beside each path and dtype: the forward's achieved fraction of this CPU's matmul
+rate at the forward's own matmuls (every matmul it runs, linear layers and attention,
+recorded in the peak-memory pass and timed alone in the same process,
+``precision.MatmulRecorder``), also printed for the last N as
+``mast_<path>_N<n>_<dtype>_matmul_fraction=<f>``; the last lines are
+``mast_block_N4096_peak_mib=<MiB>``,
 ``mast_block_N4096_speedup_vs_sparse=<x>`` and the bf16 speed-up of each path at N = 4096
 (bf16 runs by default where the CPU multiplies it natively, see ``--dtypes``).
 """
@@ -27,8 +32,9 @@ from tensordict import TensorDict
 
 from compass_rl.memory import PeakTensorMemory
 from compass_rl.modules import MastConfig, make_backbone
-from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
-                                   keep_freed_memory, skipped_dtypes_note)
+from compass_rl.precision import (BENCHMARK_DTYPES_HELP, MatmulRecorder, benchmark_dtypes,
+                                   cpu_flags, keep_freed_memory, matmuls_seconds,
+                                   skipped_dtypes_note)
 
 
 def fleet(n: int, context_dim: int, seed: int = 0) -> TensorDict:
@@ -42,15 +48,48 @@ def fleet(n: int, context_dim: int, seed: int = 0) -> TensorDict:
 
 
 @torch.no_grad()
-def measure(policy, td, repeats: int) -> tuple[float, float, torch.Tensor]:
-    with PeakTensorMemory() as mem:
+def measure(policy, td, repeats: int) -> tuple[float, float, torch.Tensor, float]:
+    """Best forward time, peak MiB, the actions, and the achieved fraction of this CPU's
+    matmul rate at the forward's own matmuls (recorded in the peak-memory pass)."""
+    with PeakTensorMemory() as mem, MatmulRecorder() as rec:
         out = policy(td.clone())["agents", "action"]
     best = float("inf")
     for _ in range(repeats):
         t0 = time.perf_counter()
         policy(td.clone())
         best = min(best, time.perf_counter() - t0)
-    return best, mem.peak_mib, out
+    return best, mem.peak_mib, out, matmuls_seconds(rec.shapes, repeats=repeats) / best
+
+
+def fleet_row(paths: dict, n: int, args, low: bool) -> tuple[str, dict]:
+    """One table row at ``n`` robots and its figures: ``{(path, dtype): measure(...)}``."""
+    td = fleet(n, args.context_dim)
+    row = {}
+    for mode in ("sparse", "block"):
+        row[mode, "float32"] = measure(paths[mode], td, args.repeats)
+        if low:
+            paths[mode].compute_dtype = torch.bfloat16
+            row[mode, "bfloat16"] = measure(paths[mode], td, args.repeats)
+            paths[mode].compute_dtype = torch.float32
+    (t_s, m_s, out_s, f_s), (t_k, m_k, out_k, f_k) = (row["sparse", "float32"],
+                                                      row["block", "float32"])
+    diff = float((out_k - out_s).abs().max())
+    if n <= args.dense_up_to:
+        row["dense", "float32"] = t_d, m_d, out_d, f_d = measure(paths["dense"], td,
+                                                                 max(1, args.repeats - 1))
+        diff = max(diff, float((out_d - out_s).abs().max()))
+        dense = f"{t_d * 1e3:.1f}", f"{m_d:.1f}", f"{m_d / m_k:.1f}×", f"{f_d:.0%}"
+    else:
+        dense = "-", "-", "-", "-"
+    bf16 = "- | - | - | - | -"
+    if low:
+        (t_sb, _, _, f_sb), (t_kb, _, out_kb, f_kb) = (row["sparse", "bfloat16"],
+                                                       row["block", "bfloat16"])
+        bf16 = (f"{t_sb * 1e3:.1f} | {t_kb * 1e3:.1f} | {t_k / t_kb:.2f}× | "
+                f"{float((out_kb - out_k).abs().max()):.1e} | {f_sb:.0%} / {f_kb:.0%}")
+    return (f"| {n} | {dense[0]} | {t_s * 1e3:.1f} | {t_k * 1e3:.1f} | {t_s / t_k:.2f}× | "
+            f"{dense[1]} | {m_s:.1f} | {m_k:.1f} | {dense[2]} | {diff:.1e} | "
+            f"{dense[3]} / {f_s:.0%} / {f_k:.0%} | {bf16} |"), row
 
 
 def main(argv=None) -> None:
@@ -73,45 +112,24 @@ def main(argv=None) -> None:
     print(f"MAST {base.layers} layers, hidden {base.hidden}, {base.heads} heads, r_c {base.r_c} m, "
           f"k <= {base.max_neighbors}; {torch.get_num_threads()} threads, CPU {cpu_flags()}; "
           "baselines: the dense path (float32), the sparse path (block column), float32 "
-          f"(bf16 columns){skipped_dtypes_note(args.dtypes.split(','))}")
+          f"(bf16 columns); matmul fraction: of this CPU's rate at the forward's own matmuls"
+          f"{skipped_dtypes_note(args.dtypes.split(','))}")
     print("| N | dense ms | sparse ms | block ms | block vs sparse | dense peak MiB | "
           "sparse peak MiB | block peak MiB | memory ratio dense/block | max abs diff | "
-          "sparse bf16 ms | block bf16 ms | block bf16 speed-up | bf16 max abs diff |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    last = None
+          "dense / sparse / block matmul fraction | sparse bf16 ms | block bf16 ms | "
+          "block bf16 speed-up | bf16 max abs diff | bf16 sparse / block matmul fraction |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in args.sizes:
-        td = fleet(n, args.context_dim)
-        row = {}
-        for mode in ("sparse", "block"):
-            row[mode] = measure(paths[mode], td, args.repeats)
-            if low:
-                paths[mode].compute_dtype = torch.bfloat16
-                row[mode, "bf16"] = measure(paths[mode], td, args.repeats)
-                paths[mode].compute_dtype = torch.float32
-        (t_s, m_s, out_s), (t_k, m_k, out_k) = row["sparse"], row["block"]
-        diff = float((out_k - out_s).abs().max())
-        if n <= args.dense_up_to:
-            t_d, m_d, out_d = measure(paths["dense"], td, max(1, args.repeats - 1))
-            diff = max(diff, float((out_d - out_s).abs().max()))
-            dense = f"{t_d * 1e3:.1f}", f"{m_d:.1f}", f"{m_d / m_k:.1f}×"
-        else:
-            dense = "-", "-", "-"
-        if low:
-            t_sb, t_kb, out_kb = row["sparse", "bf16"][0], *row["block", "bf16"][::2]
-            bf16 = (f"{t_sb * 1e3:.1f} | {t_kb * 1e3:.1f} | {t_k / t_kb:.2f}× | "
-                    f"{float((out_kb - out_k).abs().max()):.1e}")
-            last_bf16 = (t_s / t_sb, t_k / t_kb)
-        else:
-            bf16 = "- | - | - | -"
-        print(f"| {n} | {dense[0]} | {t_s * 1e3:.1f} | {t_k * 1e3:.1f} | {t_s / t_k:.2f}× | "
-              f"{dense[1]} | {m_s:.1f} | {m_k:.1f} | {dense[2]} | {diff:.1e} | {bf16} |")
-        last = (n, m_k, t_s / t_k)
-    n, peak, vs_sparse = last
-    print(f"mast_block_N{n}_peak_mib={peak:.1f}")
-    print(f"mast_block_N{n}_speedup_vs_sparse={vs_sparse:.2f}")
+        line, row = fleet_row(paths, n, args, low)
+        print(line)
+    for (mode, dtype), (*_, fraction) in sorted(row.items()):
+        print(f"mast_{mode}_N{n}_{dtype}_matmul_fraction={fraction:.3g}")
+    print(f"mast_block_N{n}_peak_mib={row['block', 'float32'][1]:.1f}")
+    t_s, t_k = row["sparse", "float32"][0], row["block", "float32"][0]
+    print(f"mast_block_N{n}_speedup_vs_sparse={t_s / t_k:.2f}")
     if low:
-        print(f"mast_sparse_N{n}_bf16_speedup_vs_fp32={last_bf16[0]:.2f}")
-        print(f"mast_block_N{n}_bf16_speedup_vs_fp32={last_bf16[1]:.2f}")
+        for mode, t in (("sparse", t_s), ("block", t_k)):
+            print(f"mast_{mode}_N{n}_bf16_speedup_vs_fp32={t / row[mode, 'bfloat16'][0]:.2f}")
 
 
 if __name__ == "__main__":

@@ -1,12 +1,20 @@
-"""A trained checkpoint flown in float32 and in bfloat16 on its own test flights.
+"""A trained checkpoint flown in float32, bfloat16 and int8 on its own test flights.
 
     python benchmarks/precision_flights.py outputs/demo/language/checkpoints/last.pt
+    python benchmarks/precision_flights.py <checkpoint> --dtypes float32,int8
 
-The checkpoint's final-evaluation flights (its test prompts, N, duration, seeds) fly twice in
-one process: with the LM and the learned modules in float32 (the baseline) and in bfloat16
-(``engine.dtype`` and ``compute_dtype``). Per flight: the settled heading in each, their
-difference, and the fragments. The table ends with the worst heading difference, the
-number of flights whose fragments differ, and the wall time of each. The last lines are
+The checkpoint's final-evaluation flights (its test prompts, N, duration, seeds) fly once per
+``--dtypes`` entry in one process: float32 (the baseline), bfloat16 (``engine.dtype`` and
+``compute_dtype``) and int8 (``engine.dtype=int8``: the LM's linear layers int8, the learned
+modules float32). Per flight: the settled heading in each, their difference from the
+baseline's, and the fragments. The table ends with the worst heading difference, the number
+of flights whose fragments differ, the wall time of each, and the latent updates' achieved
+fraction of this CPU's matmul rate in that dtype at their own linear-layer shapes (each
+step's rows as it ran, ``precision.matmul_seconds`` in the same process; int8: int8 by int8
+into int32 without the activations' quantisation). Last lines:
+``precision_<dtype>_latent_matmul_fraction=<f>``, then per dtype after the first
+``precision_<dtype>_max_heading_diff_deg=<d>``, ``precision_<dtype>_fragments_differ=<n>``
+and ``precision_<dtype>_speedup_vs_fp32=<x>``, bfloat16's last and named as before:
 ``precision_max_heading_diff_deg=<d>``, ``precision_fragments_differ=<n>`` and
 ``precision_bf16_speedup_vs_fp32=<x>``.
 """
@@ -20,65 +28,118 @@ import torch
 
 from compass_rl.config import command_for
 from compass_rl.evaluation.metrics import heading_error_deg
-from compass_rl.precision import EMULATED_BF16_SLOWDOWN, cpu_flags, keep_freed_memory, native_bf16
+from compass_rl.precision import (EMULATED_BF16_SLOWDOWN, INT8, cpu_flags, keep_freed_memory,
+                                   linear_shapes, matmul_seconds, native_bf16, timed,
+                                   without_lm_gradients)
 from compass_rl.evaluation.evaluate import evaluate, held_out_flights
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.policies import load_trained_policy
 
+#: The names of the dtypes' last lines.
+SHORT = {"bfloat16": "bf16", "float32": "fp32"}
 
-def fly_in(path: str, dtype: str, *, limit: int | None) -> tuple[list[dict], float]:
-    """The checkpoint's test flights with everything in ``dtype``; per-flight metrics and
-    the wall time of the flights."""
+
+def latent_shapes(reasoner, calls: dict) -> list[tuple[int, int, int]]:
+    """The linear-layer shapes of every latent step ``calls`` recorded (argument shapes of
+    ``step`` and ``step_at_rest``; the robots' index is the second argument)."""
+    layers = reasoner.engine.decoder().layers[: reasoner.engine.ell]
+    tokens = {"step": reasoner.loop_tokens, "step_at_rest": reasoner.loop_tokens - 1}
+    return [shape for name, shapes in calls.items() for args in shapes
+            for shape in linear_shapes(layers, args[1].numel() * tokens[name])]
+
+
+def fly_in(path: str, dtype: str, *, limit: int | None) -> tuple[list[dict], float, float]:
+    """The checkpoint's test flights with the LM in ``dtype`` (the learned modules too, but
+    float32 for int8); per-flight metrics, the wall time of the flights, and the latent
+    updates' achieved fraction of this CPU's matmul rate (NaN without an LM)."""
     cfg = load_checkpoint(path)["config"]
     prompts, env_config = held_out_flights(cfg)
     prompts = prompts[:limit] if limit else prompts
-    policy = load_trained_policy(path, commands=[command_for(p).commands[0] for p in prompts],
-                                 engine_dtype=dtype, compute_dtype=dtype)
+    with without_lm_gradients():
+        policy = load_trained_policy(path, commands=[command_for(p).commands[0] for p in prompts],
+                                     engine_dtype=dtype,
+                                     compute_dtype="float32" if dtype == INT8 else dtype)
+    reasoner, totals = getattr(policy, "reasoner", None), {}
+    calls: dict[str, list] = {"step": [], "step_at_rest": []}
+    if reasoner is not None:
+        for name, shapes in calls.items():
+            setattr(reasoner, name, timed(getattr(reasoner, name), totals, "latent",
+                                          shapes=shapes))
     t0 = time.perf_counter()
     result = evaluate(policy, prompts, env_config=env_config,
                       duration=cfg["eval"]["final_duration"],
                       settle_window=cfg["eval"]["settle_window"])
-    return result["per_flight"], time.perf_counter() - t0
+    seconds = time.perf_counter() - t0
+    fraction = (matmul_seconds(latent_shapes(reasoner, calls), reasoner.engine.precision)
+                / totals["latent"] if totals.get("latent") else float("nan"))
+    return result["per_flight"], seconds, fraction
+
+
+def heading_diff(a: dict, b: dict) -> float:
+    """The settled heading's difference between two flights of one prompt (0 for a stop)."""
+    if a["target_speed"] <= 0:
+        return 0.0
+    return float(heading_error_deg(b["com_heading_deg"], a["com_heading_deg"]))
 
 
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
+    parser.add_argument("--dtypes", default="float32,bfloat16,int8",
+                        help="comma-separated engine.dtype values, the first is the baseline")
     parser.add_argument("--limit", type=int, default=None, help="fly only the first flights")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--emulated", action="store_true",
                         help="fly bfloat16 even where this CPU emulates it")
     args = parser.parse_args(argv)
-    if not (native_bf16("cpu") or args.emulated):
+    dtypes = args.dtypes.split(",")
+    if "bfloat16" in dtypes and not (native_bf16("cpu") or args.emulated):
         raise SystemExit(f"this CPU ({cpu_flags()}) emulates bfloat16, about "
                          f"{EMULATED_BF16_SLOWDOWN}x slower than float32: run the benchmark on a "
-                         "CPU with AMX or AVX512-BF16, or pass --emulated to fly anyway")
+                         "CPU with AMX or AVX512-BF16, pass --dtypes float32,int8, or pass "
+                         "--emulated to fly anyway")
     keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
-    base, t_base = fly_in(args.checkpoint, "float32", limit=args.limit)
-    low, t_low = fly_in(args.checkpoint, "bfloat16", limit=args.limit)
+    runs = {d: fly_in(args.checkpoint, d, limit=args.limit) for d in dtypes}
+    base, others = runs[dtypes[0]][0], dtypes[1:]
     print(f"{args.checkpoint}: {len(base)} test flights, {torch.get_num_threads()} threads, "
-          f"CPU {cpu_flags()}; baseline: the same flights in float32")
-    print("| flight | heading fp32 | heading bf16 | difference | fragments fp32 / bf16 |")
-    print("|---|---|---|---|---|")
-    worst, differ = 0.0, 0
-    for a, b in zip(base, low):
+          f"CPU {cpu_flags()}; baseline: the same flights in {dtypes[0]}")
+
+    def row(label: str, headings: list[str], differences: list[str], fragments: str) -> None:
+        print("| " + " | ".join([label, *headings, *differences, fragments]) + " |")
+
+    row("flight", [f"heading {d}" for d in dtypes], [f"{d} difference" for d in others],
+        "fragments " + " / ".join(dtypes))
+    print("|---|" + "---|" * (2 * len(dtypes)))
+    worst, differ = dict.fromkeys(others, 0.0), dict.fromkeys(others, 0)
+    for i, a in enumerate(base):
+        flights = [runs[d][0][i] for d in dtypes]
+        diffs = {d: heading_diff(a, runs[d][0][i]) for d in others}
+        for d in others:
+            worst[d] = max(worst[d], diffs[d])
+            differ[d] += int(a["fragments"] != runs[d][0][i]["fragments"])
         moving = a["target_speed"] > 0
-        diff = (float(heading_error_deg(b["com_heading_deg"], a["com_heading_deg"])) if moving
-                else 0.0)
-        worst = max(worst, diff)
-        differ += int(a["fragments"] != b["fragments"])
-        shown = (f"{a['com_heading_deg']:.2f}° | {b['com_heading_deg']:.2f}° | {diff:.2f}°"
-                 if moving
-                 else f"stop {a['mean_speed']:.3f} m/s | stop {b['mean_speed']:.3f} m/s | -")
-        print(f"| {a['prompt'][:40]} | {shown} | {a['fragments']} / {b['fragments']} |")
-    print(f"| worst heading difference | | | {worst:.2f}° | {differ} of {len(base)} differ |")
-    print(f"| wall time of the flights | {t_base:.1f} s | {t_low:.1f} s | "
-          f"{t_base / t_low:.2f}× faster | |")
-    print(f"precision_max_heading_diff_deg={worst:.2f}")
-    print(f"precision_fragments_differ={differ}")
-    print(f"precision_bf16_speedup_vs_fp32={t_base / t_low:.2f}")
+        row(a["prompt"][:40],
+            [f"{b['com_heading_deg']:.2f}°" if moving else f"stop {b['mean_speed']:.3f} m/s"
+             for b in flights],
+            [f"{diffs[d]:.2f}°" if moving else "-" for d in others],
+            " / ".join(str(b["fragments"]) for b in flights))
+    row("worst heading difference; flights whose fragments differ", [""] * len(dtypes),
+        [f"{worst[d]:.2f}°; {differ[d]} of {len(base)}" for d in others], "")
+    t_base = runs[dtypes[0]][1]
+    row("wall time of the flights", [f"{runs[d][1]:.1f} s ({t_base / runs[d][1]:.2f}×)"
+                                     for d in dtypes], [""] * len(others), "")
+    row("latent updates: achieved fraction of this CPU's matmul rate at their shapes",
+        [f"{runs[d][2]:.0%}" for d in dtypes], [""] * len(others), "")
+    for d in dtypes:
+        print(f"precision_{d}_latent_matmul_fraction={runs[d][2]:.3g}")
+    for d in sorted(others, key=lambda d: d == "bfloat16"):  # bfloat16's lines last
+        tag = "precision_" if d == "bfloat16" else f"precision_{d}_"
+        print(f"{tag}max_heading_diff_deg={worst[d]:.2f}")
+        print(f"{tag}fragments_differ={differ[d]}")
+        print(f"precision_{SHORT.get(d, d)}_speedup_vs_{SHORT.get(dtypes[0], dtypes[0])}="
+              f"{t_base / runs[d][1]:.2f}")
 
 
 if __name__ == "__main__":

@@ -9,7 +9,11 @@ steps run (after one warm-up) with the demo's batches: ``oracle`` 80 independent
 fleet-steps, ``language`` 4 slices of 2 reasoning steps, ``loop`` (TBPTT through
 z -> MAST -> ψ -> f -> z) 2 slices. The LM (``engine.dtype``) and the learned modules
 (``compute_dtype``) run in each of ``--dtypes``, the first being the baseline, in one
-process. The last line is ``train_updates_bf16_speedup_vs_fp32=<x>`` (the loop stage).
+process. Below each stage: its achieved fraction of this CPU's matmul rate in that dtype at
+the update's own matmuls (every matmul of one update, forward and backward, recorded in the
+warm-up update and timed alone in the same process, ``precision.MatmulRecorder``), also
+printed as ``train_updates_<stage>_<dtype>_matmul_fraction=<f>``. The last line is
+``train_updates_bf16_speedup_vs_fp32=<x>`` (the loop stage).
 """
 
 from __future__ import annotations
@@ -30,8 +34,9 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import OBS_DIM
 from compass_rl.expert import EXPERTS
 from compass_rl.evaluation.flight import make_expert
-from compass_rl.precision import (BENCHMARK_DTYPES_HELP, benchmark_dtypes, cpu_flags,
-                                   keep_freed_memory, profiled, skipped_dtypes_note)
+from compass_rl.precision import (BENCHMARK_DTYPES_HELP, MatmulRecorder, benchmark_dtypes,
+                                   cpu_flags, keep_freed_memory, matmuls_seconds, profiled,
+                                   skipped_dtypes_note)
 from compass_rl.training.tbptt import TBPTTTrainer
 from compass_rl.training.aids import balance_classes
 from compass_rl.language.draws import draw_prompts
@@ -43,7 +48,9 @@ from compass_rl.modules.registry import backbone_config
 BATCHES = {"oracle": (1, 80), "language": (20, 4), "loop": (20, 2)}
 
 
-def updates_per_second(stage: str, dtype: str, args, prompts, scratch) -> float:
+def updates_per_second(stage: str, dtype: str, args, prompts, scratch) -> tuple[float, float]:
+    """Updates per second of ``stage`` in ``dtype``, and the seconds this CPU takes for one
+    update's own matmuls (recorded in the warm-up update)."""
     engine = programs = rows = None
     if stage != "oracle":
         engine = make_engine(dataclasses.replace(engine_config(args.engine), dtype=dtype))
@@ -81,14 +88,17 @@ def updates_per_second(stage: str, dtype: str, args, prompts, scratch) -> float:
     trainer = TBPTTTrainer(policy=policy, optimizer=optimizer, scheduler=None,
                            slice_steps=slice_steps, a_max=env.config.a_max,
                            aux_weight=0.0 if stage == "oracle" else 10.0)
-    trainer.step(buffer.sample())  # warm-up
+    batch = buffer.sample()  # outside the recorder: the buffer's memory-mapped tensors
+    with MatmulRecorder() as matmuls:
+        trainer.step(batch)  # warm-up
     t0 = time.perf_counter()
     with profiled(args.profile == stage and dtype == args.dtypes.split(",")[-1],
                   f"{args.updates} {stage} updates, {dtype}"):
         for _ in range(args.updates):
             trainer.step(buffer.sample())
+    rate = args.updates / (time.perf_counter() - t0)
     env.close()
-    return args.updates / (time.perf_counter() - t0)
+    return rate, matmuls_seconds(matmuls.shapes)
 
 
 def main(argv=None) -> None:
@@ -113,8 +123,10 @@ def main(argv=None) -> None:
                            split="train", per_class=4, seed=0)
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as scratch:
-        rates = {(s, d): updates_per_second(s, d, args, prompts, scratch)
-                 for s in BATCHES for d in dtypes}
+        runs = {(s, d): updates_per_second(s, d, args, prompts, scratch)
+                for s in BATCHES for d in dtypes}
+    rates = {key: rate for key, (rate, _) in runs.items()}
+    fraction = {key: rate * matmul for key, (rate, matmul) in runs.items()}
     print(f"engine {args.engine}, N = {args.robots}, 4 fleets, MAST 4 x 256, {args.updates} "
           f"updates each, {torch.get_num_threads()} threads, CPU {cpu_flags()}; baseline: "
           f"{dtypes[0]} in the same process{skipped_dtypes_note(dtypes)}")
@@ -125,6 +137,11 @@ def main(argv=None) -> None:
         cells = [f"{rates[stage, d]:.2f}" for d in dtypes]
         ratio = rates[stage, dtypes[-1]] / rates[stage, dtypes[0]]
         print(f"| {stage} ({batch}) | " + " | ".join(cells) + f" | {ratio:.2f}× |")
+        print("| the same: achieved fraction of this CPU's matmul rate at its matmuls | "
+              + " | ".join(f"{fraction[stage, d]:.0%} ({runs[stage, d][1] * 1e3:.0f} ms of "
+                           "matmuls per update)" for d in dtypes) + " | - |")
+    for (stage, d), f in fraction.items():
+        print(f"train_updates_{stage}_{d}_matmul_fraction={f:.3g}")
     short = {"bfloat16": "bf16", "float32": "fp32"}
     if len(dtypes) > 1:
         print(f"train_updates_{short.get(dtypes[-1], dtypes[-1])}_speedup_vs_"

@@ -28,6 +28,7 @@ import time
 import warnings
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 #: Stated tolerance of the cached bfloat16 reasoning step against the full program in
 #: bfloat16: the cosine of every robot's z, and the largest absolute error relative to the
@@ -212,32 +213,103 @@ def resolve_kernels(name: str, device: str | torch.device = "cpu") -> bool:
     return name == "compiled" or (name == "auto" and torch.device(device).type == "cpu")
 
 
-def linear_shapes(layers, rows: int) -> list[tuple[int, int, int]]:
-    """``(rows, in, out)`` of every linear layer in ``layers`` (float or int8: anything with
-    ``in_features`` and ``out_features``), for :func:`matmul_seconds`."""
-    return [(rows, m.in_features, m.out_features) for m in layers.modules()
+def _linear_layers(layers) -> list:
+    """The linear layers of ``layers``: anything with integer ``in_features`` and
+    ``out_features`` (float or int8)."""
+    return [m for m in layers.modules()
             if isinstance(getattr(m, "in_features", None), int)
             and isinstance(getattr(m, "out_features", None), int)]
 
 
-def matmul_seconds(shapes: list[tuple[int, int, int]], dtype: str, *,
-                   repeats: int = 3) -> float:
+def linear_shapes(layers, rows: int) -> list[tuple[int, int, int]]:
+    """``(rows, in, out)`` of every linear layer in ``layers`` (float or int8: anything with
+    ``in_features`` and ``out_features``), for :func:`matmul_seconds`."""
+    return [(rows, m.in_features, m.out_features) for m in _linear_layers(layers)]
+
+
+@contextlib.contextmanager
+def linear_calls(layers):
+    """Record every call of a linear layer of ``layers`` inside the block: yields
+    ``{dtype: [(rows, in, out), ...]}`` (for :func:`matmuls_seconds`), the dtype being
+    ``int8`` for int8 layers, autocast's inside autocast and the weight's elsewhere.
+
+    One forward pre-hook per layer, cheap enough to leave in a timed run (unlike
+    :class:`MatmulRecorder`); it sees the forward's linear layers only, and none that run
+    inside compiled code (``engine.kernels``' MLPs)."""
+    calls: dict[str, list] = collections.defaultdict(list)
+
+    def record(module, args):
+        if hasattr(module, "weight_int8"):
+            dtype = INT8
+        elif torch.is_autocast_enabled("cpu"):
+            dtype = dtype_name(torch.get_autocast_dtype("cpu"))
+        else:
+            dtype = dtype_name(module.weight.dtype)
+        calls[dtype].append((args[0].numel() // module.in_features, module.in_features,
+                             module.out_features))
+
+    hooks = [m.register_forward_pre_hook(record) for m in _linear_layers(layers)]
+    try:
+        yield calls
+    finally:
+        for hook in hooks:
+            hook.remove()
+
+
+#: The aten matmuls :class:`MatmulRecorder` counts: op -> index of its first operand.
+_MATMUL_OPS = {torch.ops.aten.mm: 0, torch.ops.aten.addmm: 1, torch.ops.aten.bmm: 0,
+               torch.ops.aten.baddbmm: 1, torch.ops.aten._int_mm: 0}
+
+
+class MatmulRecorder(TorchDispatchMode):
+    """Record every matmul the block runs, forward and backward, linear layers and
+    attention alike (aten ``mm``, ``addmm``, ``bmm``, ``baddbmm``, ``_int_mm``):
+    ``shapes`` is ``{dtype: [(rows, in, out) or (batch, rows, in, out), ...]}`` for
+    :func:`matmuls_seconds`.
+
+    A dispatch mode sees every op, which slows small ops: record a run that is not timed
+    (a warm-up, the peak-memory pass). Compiled code is not seen.
+
+    Examples:
+        >>> with MatmulRecorder() as rec:
+        ...     _ = torch.nn.Linear(8, 4)(torch.randn(3, 8))
+        >>> dict(rec.shapes)
+        {'float32': [(3, 8, 4)]}
+    """
+
+    def __init__(self):
+        super().__init__()
+        self.shapes: dict[str, list] = collections.defaultdict(list)
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        first = _MATMUL_OPS.get(func.overloadpacket)
+        if first is not None:
+            a, b = args[first], args[first + 1]
+            dtype = INT8 if a.dtype == torch.int8 else dtype_name(a.dtype)
+            self.shapes[dtype].append((*a.shape, b.shape[-1]))
+        return func(*args, **(kwargs or {}))
+
+
+def matmul_seconds(shapes: list[tuple[int, ...]], dtype: str, *, repeats: int = 3) -> float:
     """Seconds this CPU takes, best of ``repeats``, for plain matmuls of ``shapes``
-    (``(rows, in, out)`` each, e.g. every linear layer of one latent step) in ``dtype``
-    (``float32``, ``bfloat16``, ``float16``, or ``int8``: int8 by int8 into int32,
-    ``torch._int_mm``, without the activations' quantisation). A benchmark's achieved
-    fraction of this CPU's matmul rate at its own shapes is this time over its own."""
+    (``(rows, in, out)`` each, e.g. every linear layer of one latent step, or
+    ``(batch, rows, in, out)``, a batched matmul) in ``dtype`` (``float32``, ``bfloat16``,
+    ``float16``, or ``int8``: int8 by int8 into int32, ``torch._int_mm``, without the
+    activations' quantisation). A benchmark's achieved fraction of this CPU's matmul rate at
+    its own shapes is this time over its own."""
     gen = torch.Generator().manual_seed(0)
     total = 0.0
     with torch.no_grad():
-        for (rows, k, n), count in collections.Counter(shapes).items():
+        for shape, count in collections.Counter(shapes).items():
+            *batch, rows, k, n = shape
             if dtype == INT8:
                 mm, a, b = (torch._int_mm,
                             torch.randint(-127, 128, (rows, k), dtype=torch.int8, generator=gen),
                             torch.randint(-127, 128, (k, n), dtype=torch.int8, generator=gen))
             else:
-                mm, a, b = (torch.mm, torch.randn(rows, k, generator=gen).to(DTYPES[dtype]),
-                            torch.randn(k, n, generator=gen).to(DTYPES[dtype]))
+                mm = torch.bmm if batch else torch.mm
+                a, b = (torch.randn(*batch, rows, k, generator=gen).to(DTYPES[dtype]),
+                        torch.randn(*batch, k, n, generator=gen).to(DTYPES[dtype]))
             mm(a, b)  # warm
             best = float("inf")
             for _ in range(repeats):
@@ -246,6 +318,37 @@ def matmul_seconds(shapes: list[tuple[int, int, int]], dtype: str, *,
                 best = min(best, time.perf_counter() - t0)
             total += best * count
     return total
+
+
+def matmuls_seconds(shapes: dict[str, list[tuple[int, ...]]], *, repeats: int = 3) -> float:
+    """:func:`matmul_seconds` summed over ``{dtype: shapes}`` (what :func:`linear_calls` and
+    :class:`MatmulRecorder` record)."""
+    return sum(matmul_seconds(s, dtype, repeats=repeats) for dtype, s in shapes.items())
+
+
+def agreement(z: torch.Tensor, ref: torch.Tensor) -> str:
+    """``"<cosine> / <error>"``: the lowest cosine of a row of ``z`` to the same row of
+    ``ref`` and the largest absolute error as a share of ``ref``'s largest entry (how the
+    benchmarks set a dtype's z against float32's)."""
+    z, ref = z.float(), ref.float()
+    cosine = torch.nn.functional.cosine_similarity(z, ref, dim=-1).min()
+    return f"{cosine:.4f} / {(z - ref).abs().max() / ref.abs().max():.1%}"
+
+
+def timed(fn, totals: dict, name: str, *, shapes: list | None = None):
+    """``fn`` that adds its wall time to ``totals[name]``; given ``shapes``, it also appends
+    each call's argument shapes there (``None`` for an argument that is not a tensor): how
+    a benchmark learns the rows a timed step ran at."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        if shapes is not None:
+            shapes.append(tuple(getattr(a, "shape", None) for a in args))
+        t0 = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            totals[name] = totals.get(name, 0.0) + time.perf_counter() - t0
+    return wrapper
 
 
 def dtype_name(dtype: torch.dtype) -> str:

@@ -1,6 +1,7 @@
 """Entry points run as a user runs them: fly.py, the benchmark, the README's commands."""
 
 import json
+import math
 import re
 import shlex
 import subprocess
@@ -17,6 +18,16 @@ ROOT = Path(__file__).resolve().parents[1]
 def _run(args, **kwargs):
     return subprocess.run([sys.executable, *args], cwd=ROOT, capture_output=True, text=True,
                           timeout=600, **kwargs)
+
+
+def assert_fraction(stdout: str, name: str) -> float:
+    """The benchmark's ``<name>=<f>`` line: an achieved fraction of the matmul rate, a
+    finite number above 0."""
+    found = re.search(rf"^{name}=(\S+)$", stdout, re.M)
+    assert found, f"no {name}= line"
+    fraction = float(found.group(1))
+    assert math.isfinite(fraction) and fraction > 0, found.group(0)
+    return fraction
 
 
 def test_fly_writes_metrics_and_figure(tmp_path):
@@ -222,26 +233,50 @@ def test_lm_latent_benchmark_runs_on_tiny():
 
 def test_fleet_sizes_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/fleet_sizes.py", "--engine", "tiny", "--sizes", "256", "320",
-                 "--repeats", "1", "--threads", "1"])
+                 "--repeats", "1", "--threads", "1", "--dtypes", "float32,int8"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"fleet_sizes_dynamic_speedup_vs_eager=\d+\.\d+", lines[-2])
     assert re.fullmatch(r"fleet_sizes_dynamic_speedup_vs_static=\d+\.\d+", lines[-1])
-    assert lines[-4].startswith("static: ") and "| 320 |" in proc.stdout
+    assert re.fullmatch(r"fleet_sizes_int8_speedup_vs_float32=\d+\.\d+", lines[-3])
+    for dtype in ("float32", "int8"):
+        assert_fraction(proc.stdout, f"fleet_sizes_{dtype}_matmul_fraction")
+        assert any(line.startswith(f"{dtype} static: ") for line in lines)
+    int8_row = next(line for line in lines if line.startswith("| int8 | 320 |"))
+    cosine = float(int8_row.strip("|").split("|")[-1].split("/")[0])
+    assert 0.9 < cosine <= 1.0  # the int8 z against float32's
     bad = _run(["benchmarks/fleet_sizes.py", "--engine", "tiny", "--sizes", "64"])
     assert bad.returncode != 0 and "--sizes must be >= 256 robots" in bad.stderr
 
 
 def test_trace_sampling_benchmark_runs_on_tiny():
     proc = _run(["benchmarks/trace_sampling.py", "--engine", "tiny", "--prompts", "8", "--alone",
-                 "2", "--batch", "4", "--tokens", "4"])
+                 "2", "--batch", "4", "--tokens", "4", "--dtypes", "float32,int8"])
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     assert re.fullmatch(r"trace_sampling_mixed_speedup_vs_one_prompt=\d+\.\d+", lines[-1])
+    assert re.fullmatch(r"trace_sampling_int8_mixed_speedup_vs_float32=\d+\.\d+", lines[-2])
+    for dtype in ("float32", "int8"):
+        for run in ("one_prompt", "mixed"):
+            assert_fraction(proc.stdout, f"trace_sampling_{dtype}_{run}_matmul_fraction")
+    assert re.search(r"^\| traces equal to float32's .* \| 8 of 8 / 100% \| \d of 8 / \d+% \|$",
+                     proc.stdout, re.M)
     assert "| sampling step, 4 rows: on the top-k candidates |" in proc.stdout
     bad = _run(["benchmarks/trace_sampling.py", "--engine", "tiny", "--prompts", "2", "--alone",
                 "2"])
     assert bad.returncode != 0 and "--alone < --prompts" in bad.stderr
+
+
+def test_train_throughput_benchmark_runs_on_tiny():
+    proc = _run(["benchmarks/train_throughput.py", "--engine", "tiny", "--robots", "4",
+                 "--updates", "1", "--dtypes", "float32,bfloat16"])
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"train_updates_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
+    for stage in ("oracle", "language", "loop"):
+        for dtype in ("float32", "bfloat16"):
+            assert_fraction(proc.stdout, f"train_updates_{stage}_{dtype}_matmul_fraction")
+    assert sum("achieved fraction of this CPU's matmul rate" in line for line in lines) == 3
 
 
 def test_language_probe_benchmark_runs_on_tiny():
@@ -412,6 +447,9 @@ def test_mast_scaling_benchmark_runs_small(dtypes):
     assert proc.returncode == 0, proc.stderr[-2000:]
     lines = proc.stdout.strip().splitlines()
     low = "bfloat16" in dtypes
+    for path in ("dense", "sparse", "block"):
+        for dtype in dtypes.split(",") if path != "dense" else ["float32"]:
+            assert_fraction(proc.stdout, f"mast_{path}_N300_{dtype}_matmul_fraction")
     assert re.fullmatch(r"mast_block_N300_peak_mib=\d+\.\d", lines[-4 if low else -2])
     assert re.fullmatch(r"mast_block_N300_speedup_vs_sparse=\d+\.\d+", lines[-3 if low else -1])
     if low:
@@ -421,7 +459,8 @@ def test_mast_scaling_benchmark_runs_small(dtypes):
     row = next(line for line in lines if line.startswith("| 300 |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert float(cells[9]) < 1e-4
-    assert (cells[10] == "-") is not low  # the bf16 columns
+    assert all(float(f.strip(" %")) > 0 for f in cells[10].split("/"))  # matmul fractions
+    assert (cells[11] == "-") is not low  # the bf16 columns
 
 
 def test_readme_is_a_short_manual_and_links_every_docs_page():

@@ -3,6 +3,7 @@ kill and resume, refused runs, frozen backbones, the README's commands, compare_
 paper config."""
 
 import json
+import math
 import os
 import re
 import shlex
@@ -215,6 +216,12 @@ def test_precision_flights_compare_a_trained_checkpoint_in_both_dtypes(tmp_path)
     assert re.fullmatch(r"precision_max_heading_diff_deg=\d+\.\d+", lines[-3])
     assert re.fullmatch(r"precision_fragments_differ=\d+", lines[-2])
     assert re.fullmatch(r"precision_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
+    assert re.fullmatch(r"precision_int8_max_heading_diff_deg=\d+\.\d+", lines[-6])
+    assert re.fullmatch(r"precision_int8_speedup_vs_fp32=\d+\.\d+", lines[-4])
+    for line, dtype in zip(lines[-9:-6], ("float32", "bfloat16", "int8")):
+        name, value = line.split("=")
+        assert name == f"precision_{dtype}_latent_matmul_fraction"
+        assert math.isfinite(float(value)) and float(value) > 0
     assert sum(line.startswith("| ") for line in lines) >= 2 + 3  # header, rule, 3 test flights
 
 
