@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
+import functools
 
 import torch
 from torch import nn
@@ -30,24 +31,22 @@ _OFFSETS: contextvars.ContextVar[torch.Tensor | None] = contextvars.ContextVar(
 _MARK = "_compass_goal_depth_hooks"
 
 
-def _hook(layer: int):
+def _pre_hook(layer: int, module: nn.Module, args: tuple, kwargs: dict):
     """Pre-hook of decoder layer ``layer``: adds the active offset of that layer, times the
-    root-mean-square of g's hidden state there, to the hidden state of the last token (g)."""
-
-    def pre_hook(module: nn.Module, args: tuple, kwargs: dict):
-        offsets = _OFFSETS.get()
-        if offsets is None or layer > offsets.shape[0]:
-            return None
-        hidden = kwargs["hidden_states"] if "hidden_states" in kwargs else args[0]
-        goal = hidden[:, -1:]
-        scale = goal.detach().float().square().mean(dim=-1, keepdim=True).sqrt()
-        goal = goal + (offsets[layer - 1] * scale).to(hidden.dtype)
-        hidden = torch.cat([hidden[:, :-1], goal], dim=1)
-        if "hidden_states" in kwargs:
-            return args, {**kwargs, "hidden_states": hidden}
-        return (hidden, *args[1:]), kwargs
-
-    return pre_hook
+    root-mean-square of g's hidden state there, to the hidden state of the last token (g).
+    Bound to its layer with ``functools.partial``, so a hooked LM pickles (a collector
+    worker's copy of the policy)."""
+    offsets = _OFFSETS.get()
+    if offsets is None or layer > offsets.shape[0]:
+        return None
+    hidden = kwargs["hidden_states"] if "hidden_states" in kwargs else args[0]
+    goal = hidden[:, -1:]
+    scale = goal.detach().float().square().mean(dim=-1, keepdim=True).sqrt()
+    goal = goal + (offsets[layer - 1] * scale).to(hidden.dtype)
+    hidden = torch.cat([hidden[:, :-1], goal], dim=1)
+    if "hidden_states" in kwargs:
+        return args, {**kwargs, "hidden_states": hidden}
+    return (hidden, *args[1:]), kwargs
 
 
 def install(layers: nn.ModuleList) -> None:
@@ -57,7 +56,7 @@ def install(layers: nn.ModuleList) -> None:
         return
     for index, layer in enumerate(layers):
         if index:  # g's input embedding is what layer 0 reads
-            layer.register_forward_pre_hook(_hook(index), with_kwargs=True)
+            layer.register_forward_pre_hook(functools.partial(_pre_hook, index), with_kwargs=True)
     setattr(layers, _MARK, True)
 
 

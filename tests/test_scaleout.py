@@ -1,6 +1,8 @@
 """Scale-out: torchrl multi-process DAgger collection and the recipe under torchrun DDP."""
 
+import dataclasses
 import json
+import pickle
 import re
 import sys
 from pathlib import Path
@@ -20,6 +22,7 @@ from compass_rl.envs import make_env
 from compass_rl.evaluation.flight import make_expert
 from compass_rl.language.draws import draw_prompts
 from compass_rl.policies import PolicySpec, build_policy
+from compass_rl.modules.reasoner import LMReasoner
 from compass_rl.modules.registry import backbone_config
 
 
@@ -91,6 +94,33 @@ def test_two_worker_collector_fills_whole_relabelled_episodes(prompts, tmp_path)
     f = data[keys.FEEDBACK].reshape(-1, steps, 8, data[keys.FEEDBACK].shape[-1]).abs().sum((-1, -2))
     assert (f[:, :10] == 0).all() and (f[:, 10:] > 0).all()
     assert set(data[keys.PROMPT_INDEX].unique().tolist()) <= {p.index for p in prompts}
+
+
+def test_a_deep_goal_reasoner_pickles_for_collector_workers(prompts):
+    """Collector workers get the policy by pickling: the deep goal's layer hooks must travel
+    (the released model config's g, ``model.goal.deep=true``)."""
+    tiny = make_engine(dataclasses.replace(engine_config("tiny"), dtype="float32"))
+    reasoner = LMReasoner(engine=tiny, deep_goal=True)
+    reasoner.set_programs([tiny.prompt_ids(p.text) for p in prompts])
+    with torch.no_grad():
+        reasoner.goal_layers.normal_(generator=torch.Generator().manual_seed(5))
+    copy = pickle.loads(pickle.dumps(reasoner))
+    rest, index = torch.zeros(tiny.hidden_size), torch.tensor([3, 0, 1, 1])
+    assert torch.equal(copy.step_at_rest(rest, index), reasoner.step_at_rest(rest, index))
+
+
+def test_collection_workers_benchmark_prints_a_rate_per_worker_count():
+    proc = run([sys.executable, "benchmarks/collection_workers.py", "--workers", "0", "1",
+                "--robots", "8", "--fleets", "1", "--episode-seconds", "1", "--rounds", "1",
+                "--prompts-per-class", "1", "--threads", "1"], timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    out = proc.stdout
+    assert "| stage | workers W | fleet-steps per round |" in out
+    assert "| oracle | 0 (in process) | 10 |" in out and "| oracle | 1 (1 process) | 10 |" in out
+    for w in (0, 1):
+        rate = re.search(rf"^collection_workers_{w}_fleet_steps_per_s=(\S+)$", out, re.M)
+        assert rate and float(rate.group(1)) > 0, out
+    assert re.search(r"^collection_workers_1_speedup_vs_0=\d", out, re.M)
 
 
 @pytest.mark.slow
