@@ -8,15 +8,19 @@ The checkpoint's final-evaluation flights (its test prompts, N, duration, seeds)
 ``compute_dtype``) and int8 (``engine.dtype=int8``: the LM's linear layers int8, the learned
 modules float32). Per flight: the settled heading in each, their difference from the
 baseline's, and the fragments. The table ends with the worst heading difference, the number
-of flights whose fragments differ, the wall time of each, and the latent updates' achieved
+of flights whose fragments differ, the median heading error and the misread flights (more
+than ``MISREAD_DEG`` off) of each with how many flights are misread in only one of a dtype
+and the baseline, the wall time of each, and the latent updates' achieved
 fraction of this CPU's matmul rate in that dtype at their own linear-layer shapes (each
 step's rows as it ran, ``precision.matmul_seconds`` in the same process; int8: int8 by int8
 into int32 without the activations' quantisation). Last lines:
 ``precision_<dtype>_latent_matmul_fraction=<f>``, then per dtype after the first
-``precision_<dtype>_max_heading_diff_deg=<d>``, ``precision_<dtype>_fragments_differ=<n>``
-and ``precision_<dtype>_speedup_vs_fp32=<x>``, bfloat16's last and named as before:
-``precision_max_heading_diff_deg=<d>``, ``precision_fragments_differ=<n>`` and
-``precision_bf16_speedup_vs_fp32=<x>``.
+``precision_<dtype>_max_heading_diff_deg=<d>``, ``precision_<dtype>_fragments_differ=<n>``,
+``precision_<dtype>_median_heading_error_diff_deg=<d>``,
+``precision_<dtype>_misread_set_differs=<n>`` and ``precision_<dtype>_speedup_vs_fp32=<x>``,
+bfloat16's last and named without the dtype: ``precision_max_heading_diff_deg=<d>``,
+``precision_fragments_differ=<n>``, ``precision_median_heading_error_diff_deg=<d>``,
+``precision_misread_set_differs=<n>`` and ``precision_bf16_speedup_vs_fp32=<x>``.
 """
 
 from __future__ import annotations
@@ -31,7 +35,7 @@ from compass_rl.evaluation.metrics import heading_error_deg
 from compass_rl.precision import (EMULATED_BF16_SLOWDOWN, INT8, cpu_flags, keep_freed_memory,
                                    linear_shapes, matmul_seconds, native_bf16, timed,
                                    without_lm_gradients)
-from compass_rl.evaluation.evaluate import evaluate, held_out_flights
+from compass_rl.evaluation.evaluate import MISREAD_DEG, evaluate, held_out_flights
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.policies import load_trained_policy
 
@@ -82,6 +86,18 @@ def heading_diff(a: dict, b: dict) -> float:
     return float(heading_error_deg(b["com_heading_deg"], a["com_heading_deg"]))
 
 
+def misread(flights: list[dict]) -> set[str]:
+    """The prompts of the moving flights settled more than ``MISREAD_DEG`` off their command."""
+    return {f["prompt"] for f in flights
+            if f["target_speed"] > 0 and f["heading_error_deg"] > MISREAD_DEG}
+
+
+def median_error(flights: list[dict]) -> float:
+    """The median settled heading error of the moving flights [deg]."""
+    return float(torch.tensor([f["heading_error_deg"] for f in flights
+                               if f["target_speed"] > 0]).median())
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
@@ -127,6 +143,12 @@ def main(argv=None) -> None:
             " / ".join(str(b["fragments"]) for b in flights))
     row("worst heading difference; flights whose fragments differ", [""] * len(dtypes),
         [f"{worst[d]:.2f}°; {differ[d]} of {len(base)}" for d in others], "")
+    median = {d: median_error(runs[d][0]) for d in dtypes}
+    misreads = {d: misread(runs[d][0]) for d in dtypes}
+    row(f"median heading error; misread flights (> {MISREAD_DEG:.0f}°)",
+        [f"{median[d]:.3f}°; {len(misreads[d])}" for d in dtypes],
+        [f"{median[d] - median[dtypes[0]]:+.3f}°; {len(misreads[d] ^ misreads[dtypes[0]])} "
+         "flights in one set only" for d in others], "")
     t_base = runs[dtypes[0]][1]
     row("wall time of the flights", [f"{runs[d][1]:.1f} s ({t_base / runs[d][1]:.2f}×)"
                                      for d in dtypes], [""] * len(others), "")
@@ -138,6 +160,8 @@ def main(argv=None) -> None:
         tag = "precision_" if d == "bfloat16" else f"precision_{d}_"
         print(f"{tag}max_heading_diff_deg={worst[d]:.2f}")
         print(f"{tag}fragments_differ={differ[d]}")
+        print(f"{tag}median_heading_error_diff_deg={median[d] - median[dtypes[0]]:+.3f}")
+        print(f"{tag}misread_set_differs={len(misreads[d] ^ misreads[dtypes[0]])}")
         print(f"precision_{SHORT.get(d, d)}_speedup_vs_{SHORT.get(dtypes[0], dtypes[0])}="
               f"{t_base / runs[d][1]:.2f}")
 

@@ -213,15 +213,17 @@ def test_precision_flights_compare_a_trained_checkpoint_in_both_dtypes(tmp_path)
                 str(tmp_path / "language/checkpoints/last.pt"), "--emulated"])
     assert proc.returncode == 0, proc.stderr[-3000:]
     lines = proc.stdout.strip().splitlines()
-    assert re.fullmatch(r"precision_max_heading_diff_deg=\d+\.\d+", lines[-3])
-    assert re.fullmatch(r"precision_fragments_differ=\d+", lines[-2])
-    assert re.fullmatch(r"precision_bf16_speedup_vs_fp32=\d+\.\d+", lines[-1])
-    assert re.fullmatch(r"precision_int8_max_heading_diff_deg=\d+\.\d+", lines[-6])
-    assert re.fullmatch(r"precision_int8_speedup_vs_fp32=\d+\.\d+", lines[-4])
-    for line, dtype in zip(lines[-9:-6], ("float32", "bfloat16", "int8")):
-        name, value = line.split("=")
-        assert name == f"precision_{dtype}_latent_matmul_fraction"
-        assert math.isfinite(float(value)) and float(value) > 0
+    assert lines[-1].startswith("precision_bf16_speedup_vs_fp32=")  # bfloat16's lines last
+    values = dict(line.split("=") for line in lines if line.startswith("precision_"))
+    for tag in ("precision_", "precision_int8_"):  # bfloat16's names carry no dtype
+        assert re.fullmatch(r"\d+\.\d+", values[f"{tag}max_heading_diff_deg"])
+        assert re.fullmatch(r"\d+", values[f"{tag}fragments_differ"])
+        assert re.fullmatch(r"[+-]\d+\.\d+", values[f"{tag}median_heading_error_diff_deg"])
+        assert re.fullmatch(r"\d+", values[f"{tag}misread_set_differs"])
+    assert re.fullmatch(r"\d+\.\d+", values["precision_int8_speedup_vs_fp32"])
+    for dtype in ("float32", "bfloat16", "int8"):
+        fraction = float(values[f"precision_{dtype}_latent_matmul_fraction"])
+        assert math.isfinite(fraction) and fraction > 0
     assert sum(line.startswith("| ") for line in lines) >= 2 + 3  # header, rule, 3 test flights
 
 
