@@ -260,6 +260,7 @@ class MultiProcessDAggerCollector:
                  store_z: bool = False, seed: int = 0,
                  commands: list[CommandSchedule] | None = None):
         from torchrl.collectors import MultiSyncCollector
+        from torchrl.weight_update import SharedMemWeightSyncScheme
 
         if workers < 1:
             raise ValueError(f"workers={workers} is invalid: use >= 1 (0 is the in-process "
@@ -275,7 +276,10 @@ class MultiProcessDAggerCollector:
             [functools.partial(make_pool_env, config=config,
                                commands=_check_commands(prompts, commands))] * workers,
             policy=self.mixture, frames_per_batch=workers * config.batch_size * episode_steps,
-            total_frames=-1, cat_results="stack", auto_register_policy_transforms=False)
+            total_frames=-1, cat_results="stack", auto_register_policy_transforms=False,
+            # workers hold their own copy of the weights and β, refreshed by
+            # update_policy_weights_() before every round: no optimiser step reaches a round
+            weight_sync_schemes={"policy": SharedMemWeightSyncScheme(atomic=True)})
         self.collector.set_seed(seed)
         self._batches = iter(self.collector)
         self.next_traj = 0
