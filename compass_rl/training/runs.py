@@ -12,7 +12,7 @@ from compass_rl.config import ModelConfig
 from compass_rl.inputs import check_memory, finite, flight_bytes, seed
 from compass_rl.io import write_text_atomic
 from compass_rl.log import get_logger
-from compass_rl.precision import resolve_engine_dtype
+from compass_rl.precision import INT8, resolve_engine_dtype
 from compass_rl.language.draws import PROMPT_DRAW
 
 log = get_logger(__name__)
@@ -77,8 +77,8 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
                           "in this process) or the number of collector processes")
     try:
         model = ModelConfig.from_mapping(cfg.model)
-        if cfg.stage != "oracle":  # every stage with the LM learns through it
-            resolve_engine_dtype(cfg.engine.dtype, cfg.engine.device, gradients=True)
+        if cfg.stage != "oracle" and cfg.engine.dtype == INT8:  # every LM stage learns through it
+            resolve_engine_dtype(INT8, gradients=True)  # refused: the int8 LM has no backward
     except ValueError as err:
         raise ConfigError(str(err)) from None
     eval_seed = cfg.eval.get("seed")
