@@ -125,14 +125,17 @@ class PolicySpec:
 
 def build_policy(spec: PolicySpec, *, obs_dim: int, engine=None, programs=None, rows=None,
                  prompt_texts: dict[int, str] | None = None,
-                 prefix_cache_gb: float | None = None, progress: bool = False) -> CompassPolicy:
+                 prefix_cache_gb: float | None = None, prefix_dir: str | None = None,
+                 progress: bool = False) -> CompassPolicy:
     """The CompassPolicy ``spec`` describes (sizes from the specs): past the oracle stage
     with ``engine`` and its ``programs`` (``rows``: {corpus index: program rows}).
 
     ``backbone=language_only`` (the ablation) also needs ``prompt_texts`` ({corpus index:
     command text}): its programs are written at every reasoning step from the robots'
     states. ``prefix_cache_gb`` bounds the stored programs' keys and values (None: every
-    program is encoded up front; see :class:`~compass_rl.modules.prefix_cache.ProgramCache`).
+    program is encoded up front; see :class:`~compass_rl.modules.prefix_cache.ProgramCache`),
+    and ``prefix_dir`` is where an unbounded cache is kept for the next policy of the same
+    engine and programs (None: encoded here).
     """
     stage, config, model = spec.stage, spec.backbone, spec.model
     name = backbone_name(config)
@@ -166,7 +169,8 @@ def build_policy(spec: PolicySpec, *, obs_dim: int, engine=None, programs=None, 
         raise ValueError(f"traces.cache_gb={prefix_cache_gb} is invalid: give a positive "
                          "size in GB, or null to store every program")
     reasoner.set_programs(programs, budget_bytes=None if prefix_cache_gb is None
-                          else int(prefix_cache_gb * 1e9), progress=progress)
+                          else int(prefix_cache_gb * 1e9), progress=progress,
+                          store_dir=prefix_dir)
     psi = FeedbackAdapter(in_features=config.hidden, embedding_dim=engine.hidden_size,
                           token_norm=engine.embedding_norm(), hidden=feedback.hidden,
                           seed=spec.seed,
@@ -191,7 +195,8 @@ def build_policy(spec: PolicySpec, *, obs_dim: int, engine=None, programs=None, 
 
 def make_policy(cfg: Mapping, *, obs_dim: int, prompts: list[Prompt],
                 engine_dtype: str | None = None, compute_dtype: str | None = None,
-                rose: int | None = None, progress: bool = False) -> CompassPolicy:
+                rose: int | None = None, prefix_dir: str | None = None,
+                progress: bool = False) -> CompassPolicy:
     """The COMPASS policy of run config ``cfg`` (a plain mapping: a resolved run config or a
     checkpoint's), past the oracle stage with its engine and the programs of ``prompts``.
 
@@ -201,6 +206,9 @@ def make_policy(cfg: Mapping, *, obs_dim: int, prompts: list[Prompt],
         engine_dtype: the LM's precision instead of the config's (None: the config's).
         compute_dtype: the backbone's, reader's and ψ's autocast dtype instead of the config's.
         rose: the multiple-choice wrapper instead of the config's (16: the 16-point rose).
+        prefix_dir: where the encoded programs are kept and read back (a training run's
+            ``traces.prefix_dir``; never taken from ``cfg``, which may name another
+            machine's folder); None: encoded here.
     """
     spec = PolicySpec.from_config(cfg)
     if compute_dtype:
@@ -219,7 +227,8 @@ def make_policy(cfg: Mapping, *, obs_dim: int, prompts: list[Prompt],
     policy = build_policy(replace(spec, rose=traces["rose"]), obs_dim=obs_dim, engine=engine,
                           programs=programs, rows=rows,
                           prompt_texts={p.index: p.text for p in prompts},
-                          prefix_cache_gb=traces.get("cache_gb"), progress=progress)
+                          prefix_cache_gb=traces.get("cache_gb"), prefix_dir=prefix_dir,
+                          progress=progress)
     log.info(policy.reasoner.cache.plan.describe())
     return policy
 

@@ -13,10 +13,15 @@ from __future__ import annotations
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import torch
 from tqdm.auto import tqdm
+
+from compass_rl.log import get_logger
+
+log = get_logger(__name__)
 
 
 @dataclass
@@ -133,10 +138,15 @@ class ProgramCache:
             every program encoded now.
         chunk: programs encoded per call of ``encode``.
         progress: a progress bar while the programs are encoded up front.
+        store: without a budget, a file that keeps the encoded pool: read back when it holds
+            this layout (its name must say which engine, precision and programs wrote it:
+            :meth:`LMReasoner.set_programs`), else written once encoded (atomically). None:
+            encoded here every time.
     """
 
     def __init__(self, programs: list[list[int]], encode: Callable[[list[list[int]]], PrefixCache],
-                 *, budget_bytes: int | None = None, chunk: int = 16, progress: bool = False):
+                 *, budget_bytes: int | None = None, chunk: int = 16, progress: bool = False,
+                 store: Path | None = None):
         if not programs:
             raise ValueError("no programs given: pass one token-id list per distinct program")
         if budget_bytes is not None and budget_bytes <= 0:
@@ -180,10 +190,47 @@ class ProgramCache:
         self.rest_values: list[torch.Tensor] | None = None
         self.rest_ready = torch.zeros(slots, dtype=torch.bool, device=probe.mask.device)
         if budget_bytes is None:  # program p in slot p (free slots are taken from 0 up)
-            self._load(torch.arange(len(programs), device=probe.mask.device), progress=progress)
+            if store is None or not self._read(Path(store)):
+                self._load(torch.arange(len(programs), device=probe.mask.device),
+                           progress=progress)
+                if store is not None:
+                    self._write(Path(store))
 
     def __len__(self) -> int:
         return len(self.programs)
+
+    def _read(self, path: Path) -> bool:
+        """Take every program's slot from ``path`` when it holds this pool's layout (True);
+        a missing, unreadable or other file is left to be encoded and written again."""
+        if not path.is_file():
+            return False
+        try:
+            saved = torch.load(path, map_location=self.pool.mask.device, weights_only=True,
+                               mmap=True)
+            pool = PrefixCache(keys=list(saved["keys"]), values=list(saved["values"]),
+                               mask=saved["mask"], lengths=saved["lengths"])
+        except Exception as err:  # noqa: BLE001 - any unreadable file is encoded again
+            log.warning(f"prefix cache {path} is unreadable ({type(err).__name__}): encoding "
+                        "the programs again")
+            return False
+        layout = lambda c: [(t.shape, t.dtype) for t in (*c.keys, *c.values, c.mask, c.lengths)]  # noqa: E731
+        if layout(pool) != layout(self.pool):
+            log.warning(f"prefix cache {path} holds another layout: encoding the programs again")
+            return False
+        self.pool = pool
+        for p in range(len(self.programs)):
+            self._slot_of[p] = self._free.pop()
+        self._slot_table.copy_(torch.arange(len(self.programs)))
+        log.info(f"prefix cache: {len(self.programs)} programs read from {path}")
+        return True
+
+    def _write(self, path: Path) -> None:
+        """Keep the encoded pool in ``path`` (written to a temporary file, then renamed)."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        p = self.pool
+        torch.save({"keys": p.keys, "values": p.values, "mask": p.mask, "lengths": p.lengths}, tmp)
+        os.replace(tmp, path)
 
     @property
     def resident(self) -> int:

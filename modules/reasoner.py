@@ -15,7 +15,11 @@ it and only the goal tokens run (:meth:`LMReasoner.step_at_rest`).
 from __future__ import annotations
 
 import contextlib
+import hashlib
+import json
 import os
+from pathlib import Path
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -182,13 +186,26 @@ class LMReasoner(TensorDictModuleBase):
                            lengths=mask.sum(-1))
 
     def set_programs(self, programs: list[list[int]], *, budget_bytes: int | None = None,
-                     progress: bool = False) -> None:
+                     progress: bool = False, store_dir: str | Path | None = None) -> None:
         """Load ``programs`` (distinct P ‖ T token lists; a step's ``index`` points into
-        them). Without ``budget_bytes`` every program is encoded now; with it, programs are
-        encoded when first read and the least recently read are evicted to stay within the
-        budget (:class:`~compass_rl.modules.prefix_cache.ProgramCache`)."""
+        them). Without ``budget_bytes`` every program is encoded now, or read from
+        ``store_dir`` where a run with the same engine, precision, ℓ and programs kept them
+        (:meth:`store_name`); with it, programs are encoded when first read and the least
+        recently read are evicted to stay within the budget
+        (:class:`~compass_rl.modules.prefix_cache.ProgramCache`)."""
+        store = None
+        if store_dir is not None and budget_bytes is None:
+            store = Path(store_dir) / self.store_name(programs)
         self.cache = ProgramCache(programs, self.encode, budget_bytes=budget_bytes,
-                                  chunk=self.chunk_size, progress=progress)
+                                  chunk=self.chunk_size, progress=progress, store=store)
+
+    def store_name(self, programs: list[list[int]]) -> str:
+        """The file name of ``programs``' encoded keys and values: a hash of everything they
+        depend on (the engine, its precision and device, ℓ, the encoding chunk, the tokens)."""
+        e = self.engine
+        what = json.dumps([e.identity, e.precision, str(e.dtype), e.device.type, e.ell,
+                           self.chunk_size, programs], sort_keys=True)
+        return f"{e.config.name}-{hashlib.sha256(what.encode()).hexdigest()[:20]}.pt"
 
     @property
     def prefix(self) -> PrefixCache | None:

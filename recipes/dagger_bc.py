@@ -36,7 +36,8 @@ from compass_rl.training.parts import (ScalarLog, input_mlp_widths, logger_run_i
 from compass_rl.checkpoint import RunCheckpoints, TrainingState
 from compass_rl.cli import emit_result, run_folder
 from compass_rl.config import dataclass_from_mapping
-from compass_rl.training.curriculum import check_curriculum, run_curriculum, stage_overrides
+from compass_rl.training.curriculum import (check_curriculum, run_curriculum, stage_args,
+                                            stage_overrides)
 from compass_rl.training.dagger import BetaConfig, BetaSchedule
 from compass_rl.distributed import (barrier, init_distributed, rank_seed, report_replicas,
                                     shutdown)
@@ -168,8 +169,9 @@ def train_curriculum(cfg: DictConfig) -> None:
     for k, name in enumerate(stages):  # refuse a bad setting before the first stage trains
         start = cfg.init_from if k == 0 else str(out_dir / stages[k - 1] / "checkpoints/last.pt")
         stage_cfg = compose(config_name=hydra_cfg.job.config_name,
-                            overrides=[f"preset={name}", *overrides, f"out_dir={out_dir / name}",
-                                       *([f"init_from={start}"] if start else [])])
+                            overrides=stage_args(name, overrides=overrides,
+                                                 folder=out_dir / name, init_from=start,
+                                                 prefix_dir=out_dir / "prefix"))
         OmegaConf.resolve(stage_cfg)
         check_run_config(stage_cfg, stages=STAGES)
     summaries = run_curriculum(script=str(script), out_dir=out_dir, stages=stages,

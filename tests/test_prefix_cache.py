@@ -97,3 +97,30 @@ def test_an_extended_cache_encodes_only_the_new_programs_and_gives_the_same_z(ti
     index = torch.arange(8)
     f = torch.randn(8, tiny.hidden_size, generator=torch.Generator().manual_seed(1)) * 0.2
     torch.testing.assert_close(old.step(f, index), full.step(f, index), atol=1e-5, rtol=1e-5)
+
+
+def test_a_kept_cache_is_read_back_by_the_next_reasoner_and_gives_the_same_z(tiny, tmp_path):
+    """set_programs(store_dir=): the first reasoner encodes and keeps its programs, the next
+    one of the same engine and programs reads them (encoding only the slot probe); other
+    programs get another file; an unreadable file is encoded and written again."""
+    programs = _programs(tiny, 9)
+    first = LMReasoner(engine=tiny, chunk_size=3)
+    first.set_programs(programs, store_dir=tmp_path)
+    (kept,) = tmp_path.glob("*.pt")
+    assert kept.name == first.store_name(programs) and first.cache.encoded == 9
+    second = LMReasoner(engine=tiny, chunk_size=3)
+    seen = []
+    encode = second.encode
+    second.encode = lambda batch: seen.append(len(batch)) or encode(batch)
+    second.set_programs(programs, store_dir=tmp_path)
+    assert seen == [1] and second.cache.encoded == 0  # the probe alone ran through the LM
+    index = torch.tensor([0, 4, 8, 4])
+    f = torch.randn(4, tiny.hidden_size, generator=torch.Generator().manual_seed(2)) * 0.2
+    assert torch.equal(second.step(f, index), first.step(f, index))
+    assert first.store_name(programs[:8]) != kept.name
+    assert LMReasoner(engine=tiny, chunk_size=4).store_name(programs) != kept.name
+    kept.write_bytes(b"not a cache")
+    third = LMReasoner(engine=tiny, chunk_size=3)
+    third.set_programs(programs, store_dir=tmp_path)
+    assert third.cache.encoded == 9 and torch.equal(third.step(f, index), first.step(f, index))
+    assert torch.load(kept, weights_only=True)["lengths"].tolist() == [len(p) for p in programs]

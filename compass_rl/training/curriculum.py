@@ -8,6 +8,8 @@
         oracle/ reader/ language/ loop/   one run folder per stage (recipes/dagger_bc.py)
         stages.json                       every stage's test-flight summary and wall time
         release/                          the last stage's weights and manifest (release.py)
+        prefix/                           the programs' encoded keys and values, shared by
+                                          the LM stages (removed when the last one ends)
 
 Each stage is its own process (``recipes/dagger_bc.py preset=<stage> ...`` with the
 curriculum's own overrides), so the memory of one stage is returned before the next. A
@@ -19,6 +21,7 @@ is refused, never overwritten.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -34,6 +37,19 @@ log = get_logger(__name__)
 
 #: Keys the curriculum sets per stage itself; a user's value of them is the curriculum's.
 OWN_KEYS = ("stage", "out_dir", "init_from", "resume", "curriculum")
+#: The key of the folder where the LM stages keep the programs' encoded keys and values (the
+#: curriculum's ``out_dir/prefix`` unless the user names one).
+PREFIX_KEY = "traces.prefix_dir"
+
+
+def stage_args(name: str, *, overrides: list[str], folder: Path, init_from: str | None,
+               prefix_dir: Path) -> list[str]:
+    """The recipe's overrides of stage ``name``: its preset, the user's ``overrides``, its
+    run folder, the checkpoint it starts from and the shared prefix folder."""
+    shared = [] if any(o.lstrip("+~").startswith(f"{PREFIX_KEY}=") for o in overrides) else [
+        f"{PREFIX_KEY}={prefix_dir}"]
+    return [f"preset={name}", *overrides, f"out_dir={folder}", *shared,
+            *([f"init_from={init_from}"] if init_from else [])]
 
 
 def stage_overrides(task_overrides: list[str]) -> list[str]:
@@ -81,8 +97,8 @@ def run_curriculum(*, script: str, out_dir: Path, stages: list[str], overrides: 
     previous, summaries = init_from, {}
     for name in stages:
         folder = out_dir / name
-        args = [f"preset={name}", *overrides, f"out_dir={folder}"]
-        args += [f"init_from={previous}"] if previous else []
+        args = stage_args(name, overrides=overrides, folder=folder, init_from=previous,
+                          prefix_dir=out_dir / "prefix")
         if (folder / "metrics.json").is_file():
             check_finished(folder, args)
             log.info(f"stage {name}: finished in {folder}, not rerun")
@@ -101,6 +117,7 @@ def run_curriculum(*, script: str, out_dir: Path, stages: list[str], overrides: 
         summaries[name] = read_summary(folder)
         previous = str(folder / "checkpoints" / "last.pt")
     write_json_atomic(out_dir / "stages.json", summaries)
+    shutil.rmtree(out_dir / "prefix", ignore_errors=True)  # every stage has read it
     return summaries
 
 
@@ -108,9 +125,12 @@ def check_finished(folder: Path, args: list[str]) -> None:
     """Refuse a finished stage whose recorded overrides are not ``args``."""
     recorded = folder / ".hydra" / "overrides.yaml"
     before = yaml.safe_load(recorded.read_text()) if recorded.is_file() else None
-    before = [a for a in (before or []) if a != "resume=true"]
+    # where the encoded programs were kept steers no weight
+    steer = lambda items: [a for a in items or [] if a != "resume=true"  # noqa: E731
+                           and not a.startswith(f"{PREFIX_KEY}=")]
+    before, args = steer(before), steer(args)
     if before != args:
-        changed = sorted(set(before or []) ^ set(args))
+        changed = sorted(set(before) ^ set(args))
         raise ConfigError(f"{folder} holds a finished stage trained with other overrides "
                           f"({changed}): give another out_dir, or remove that stage folder to "
                           "train it again (nothing was overwritten)")

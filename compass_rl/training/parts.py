@@ -65,7 +65,7 @@ def make_training_policy(cfg: DictConfig, *, obs_dim: int, prompts: list,
     """The run's policy (:func:`~compass_rl.policies.make_policy`); past the oracle stage with
     its engine and the programs of every prompt it trains, validates or tests on."""
     return make_policy(OmegaConf.to_container(cfg), obs_dim=obs_dim, prompts=prompts,
-                       progress=progress)
+                       prefix_dir=cfg.traces.get("prefix_dir"), progress=progress)
 
 
 def frozen_backbone(cfg: DictConfig) -> bool:
@@ -108,7 +108,8 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
     if cfg.stage != "oracle" and (not cfg.init_from or "reasoner.z_mean" in skipped):
         calibrate_reasoner(policy, train_prompts, progress=progress)
         losses = pretrain_reader(policy, train_prompts, steps=cfg.pretrain.steps,
-                                 lr=cfg.pretrain.lr, weight_decay=cfg.train.weight_decay,
+                                 batch=cfg.pretrain.batch, lr=cfg.pretrain.lr,
+                                 weight_decay=cfg.train.weight_decay,
                                  seed=cfg.seed, kl_weight=cfg.loss.reader_kl_weight,
                                  progress=progress)
         if losses:

@@ -22,12 +22,12 @@ log = get_logger(__name__)
 #: re-plans the schedule
 #: (:func:`plan_resumed_schedule`).
 RESUME_MAY_CHANGE = ("resume", "progress", "out_dir", "train.epochs", "logger.",
-                     "traces.cache_gb")
+                     "traces.cache_gb", "traces.prefix_dir")
 
 #: Counts of a training run that must be at least 1.
 COUNTS = ("train.epochs", "train.updates_per_epoch", "checkpoint.every", "eval.every",
           "env.fleets", "env.reason_every", "buffer.capacity", "buffer.batch_slices",
-          "buffer.slice_reasoning_steps", "eval.n_agents", "traces.k")
+          "buffer.slice_reasoning_steps", "eval.n_agents", "traces.k", "pretrain.batch")
 
 
 def check_counts(cfg: DictConfig) -> None:
@@ -112,7 +112,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     shape the data, the policy and its weights."""
     lm = cfg.stage != "oracle"
     part = OmegaConf.to_container
-    traces = {k: v for k, v in part(cfg.traces).items() if k != "cache_gb"}
+    traces = {k: v for k, v in part(cfg.traces).items() if k not in ("cache_gb", "prefix_dir")}
     return {"stage": cfg.stage, "backbone": part(cfg.backbone), "expert": part(cfg.expert),
             "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,

@@ -4,7 +4,7 @@
 # the true command (heading and speed) is the backbone's context
 stage: oracle
 train:
-  # long enough for the flock to hold one fragment under every command
-  epochs: 40
+  # sixteen rounds: the flock holds one fragment under every command, the rate annealed to 0
+  epochs: 16
   # two updates per collected fleet-step batch of the 8 fleets
   updates_per_epoch: 50

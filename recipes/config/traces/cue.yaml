@@ -16,6 +16,10 @@ cue: The fleet should fly
 # programs are then encoded when first read and the least recently read give their slots
 # up; null: every program is encoded up front (refused when that exceeds the device's memory)
 cache_gb: null
+# folder where the programs' encoded keys and values (without a cache_gb bound) are kept
+# and read back by the next run of the same engine, precision and programs (the
+# curriculum's stages share out_dir/prefix); null: each run encodes them
+prefix_dir: null
 sampling:
   # softmax temperature (paper: 0.6)
   temperature: 0.6
