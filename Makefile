@@ -28,7 +28,7 @@ DEMO_ARGS ?=
 demo: $(STAMP)
 	$(PY) recipes/demo.py out_dir=$(DEMO) overwrite=true $(DEMO_ARGS)
 
-# The training that produced the released weights (recipes/dagger_bc.py with no argument:
+# The training recipe of the released configuration (recipes/dagger_bc.py with no argument:
 # every stage preset of the curriculum, resumable), then its test flights against the
 # released weights' on the same 102 flights.
 TRAIN ?= outputs/train/compass

@@ -57,6 +57,9 @@ def test_a_killed_curriculum_resumes_at_its_stage(killed_and_resumed):
     assert "stage oracle: finished" in again.stderr and "not rerun" in again.stderr
     assert "stage reader: resuming" in again.stderr and "stage language: training" in again.stderr
     assert (tmp / "run" / "oracle" / "checkpoints" / "last.pt").read_bytes() == oracle
+    # the LM stages read the programs' keys and values the first one encoded; then removed
+    assert len(re.findall(r"prefix cache: \d+ programs read from .*/run/prefix/", again.stderr)) == 3
+    assert not (tmp / "run" / "prefix").exists()
     for stage in STAGES:
         assert load_checkpoint(tmp / "run" / stage / "checkpoints" / "last.pt")["epoch"] == 3
     stages = json.loads((tmp / "run" / "stages.json").read_text())

@@ -11,9 +11,6 @@ model:
 dagger:
   # the expert flies a quarter of the first epoch's actions
   start: 0.25
-pretrain:
-  # distillation steps of the fold (batches of 512 noisy z)
-  fold_steps: 5000
 train:
   # four DAgger rounds after the fold
   epochs: 4

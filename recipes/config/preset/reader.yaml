@@ -12,12 +12,9 @@ model:
 dagger:
   # the expert flies half of the first epoch's actions
   start: 0.5
-pretrain:
-  # updates of g and the reader on the command alone before the first flight
-  steps: 1000
 train:
-  # six DAgger rounds after the reader's pretraining
-  epochs: 6
+  # ten DAgger rounds after the reader's pretraining
+  epochs: 10
   # the reader and g learn at 3e-4 after their pretraining
   lr: 3.0e-4
   # the oracle's flocking stays as it was learnt; only g, the reader and psi learn
