@@ -96,18 +96,14 @@ _MOVED = {("train", "feedback_hidden"): "model.feedback.hidden",
 
 _ABSENT = object()
 
-#: Settings a run config may lack, with the value every run without them used.
-_ADDED = {("pretrain", "batch"): 64}
-
 
 def upgrade_config(config: dict) -> dict:
     """A checkpoint's run config in today's layout: a config with a ``policy`` section (the
     backbone) and the model's settings under ``train`` gets ``backbone``, ``model``,
     ``loss`` and ``pretrain`` (:data:`_MOVED`; ``train.freeze_backbone=true`` becomes
-    ``train.backbone_lr=0``); a setting of :data:`_ADDED` it lacks gets the value it ran
-    with; today's configs are returned as they are."""
+    ``train.backbone_lr=0``); today's configs are returned as they are."""
     if "backbone" in config or "policy" not in config:
-        return _with_added(config)
+        return config
     old = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
     new = {k: v for k, v in old.items() if k not in ("policy", "context", "prefix_cache",
                                                       "distributed")}
@@ -127,18 +123,7 @@ def upgrade_config(config: dict) -> dict:
         for name in parents:
             node = node.setdefault(name, {})
         node[leaf] = value
-    return _with_added(new)
-
-
-def _with_added(config: dict) -> dict:
-    """``config`` with each setting of :data:`_ADDED` that its section lacks."""
-    missing = [(s, k) for s, k in _ADDED if isinstance(config.get(s), dict) and k not in config[s]]
-    if not missing:
-        return config
-    out = {**config}
-    for section, key in missing:
-        out[section] = {**out[section], key: _ADDED[section, key]}
-    return out
+    return new
 
 
 def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,

@@ -44,7 +44,6 @@ def test_paper_scale_config_composes():
     ("model.context=sideways", "model.context='sideways' is invalid"),
     ("model.reader.anchors=-1", "model.reader.anchors=-1 is invalid"),
     ("pretrain.lr=-1", "pretrain.lr=-1 must be a learning rate of at least 0"),
-    ("pretrain.batch=0", "pretrain.batch=0 must be a whole number of at least 1"),
     ("eval.seed=-1", "eval.seed=-1 must be a whole number of at least 0, or null"),
     ("loss.reader_kl_weight=-1", "loss.reader_kl_weight=-1 must be a number >= 0"),
     ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
@@ -261,14 +260,3 @@ def test_eval_seed_lets_runs_of_other_seeds_fly_one_seeds_test_flights():
     other_prompts, other_env = flights("seed=1")
     assert other_prompts != seed0[0] and other_env != seed0[1]
 
-
-def test_a_run_config_without_a_later_setting_gets_the_value_it_ran_with():
-    """upgrade_config: a run config written before pretrain.batch existed drew 64 programs
-    per pretraining step; a config that names it keeps its own."""
-    from compass_rl.checkpoint import upgrade_config
-
-    old = {"backbone": {"name": "mast"}, "pretrain": {"steps": 5, "lr": 1e-3}}
-    assert upgrade_config(old)["pretrain"] == {"steps": 5, "lr": 1e-3, "batch": 64}
-    assert old["pretrain"] == {"steps": 5, "lr": 1e-3}  # the stored config is not changed
-    own = {"backbone": {"name": "mast"}, "pretrain": {"steps": 5, "batch": 128}}
-    assert upgrade_config(own) is own

@@ -108,8 +108,7 @@ def warm_start(policy: CompassPolicy, cfg: DictConfig, *, train_prompts: list,
     if cfg.stage != "oracle" and (not cfg.init_from or "reasoner.z_mean" in skipped):
         calibrate_reasoner(policy, train_prompts, progress=progress)
         losses = pretrain_reader(policy, train_prompts, steps=cfg.pretrain.steps,
-                                 batch=cfg.pretrain.batch, lr=cfg.pretrain.lr,
-                                 weight_decay=cfg.train.weight_decay,
+                                 lr=cfg.pretrain.lr, weight_decay=cfg.train.weight_decay,
                                  seed=cfg.seed, kl_weight=cfg.loss.reader_kl_weight,
                                  progress=progress)
         if losses:

@@ -27,7 +27,7 @@ RESUME_MAY_CHANGE = ("resume", "progress", "out_dir", "train.epochs", "logger.",
 #: Counts of a training run that must be at least 1.
 COUNTS = ("train.epochs", "train.updates_per_epoch", "checkpoint.every", "eval.every",
           "env.fleets", "env.reason_every", "buffer.capacity", "buffer.batch_slices",
-          "buffer.slice_reasoning_steps", "eval.n_agents", "traces.k", "pretrain.batch")
+          "buffer.slice_reasoning_steps", "eval.n_agents", "traces.k")
 
 
 def check_counts(cfg: DictConfig) -> None:

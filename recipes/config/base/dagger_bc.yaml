@@ -126,8 +126,6 @@ pretrain:
   # updates of g and the reader on the auxiliary task alone before the first flight (a
   # fresh reasoner only; 0: none)
   steps: 2000
-  # programs per pretraining step (drawn with their classes balanced)
-  batch: 64
   # their AdamW learning rate (constant)
   lr: 1.0e-3
   # distillation steps of the fold (batches of 512 noisy z; a model.context=latent run from a
