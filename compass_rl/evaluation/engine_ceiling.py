@@ -29,7 +29,6 @@ import torch
 
 from compass_rl.language.corpus import ROSE8, ROSE8_HEADINGS, ROSE16, Corpus
 from compass_rl.language.headings import heading_error
-from compass_rl.modules.reasoner import _left_pad
 
 ROSE16_HEADINGS = {name: 22.5 * k for k, name in enumerate(ROSE16)}
 #: The zero-shot question (the command is put between the quotes).
@@ -90,19 +89,28 @@ def shot_examples(corpus: Corpus, shots: int, *, rose: int, seed: int) -> str:
 
 def rose_scores(engine, contexts: list[list[int]], options: list[str]) -> torch.Tensor:
     """``[P, K]`` log-probability of each option (its tokens summed, after a space) as the
-    continuation of each context's token ids."""
+    continuation of each context's token ids: the context runs once, its keys and values
+    are repeated for the options, which then run together."""
     replies = [engine.tokenizer(" " + o, add_special_tokens=False)["input_ids"] for o in options]
     width = max(map(len, replies))
+    pad = engine.tokenizer.pad_token_id
+    after = torch.tensor([r + [pad] * (width - len(r)) for r in replies], device=engine.device)
     out = torch.empty(len(contexts), len(options))
     for i, base in enumerate(contexts):
-        tokens, mask = _left_pad([base + r for r in replies], len(base) + width,
-                                 pad=engine.tokenizer.pad_token_id, device=engine.device)
+        n = len(base)
         with torch.no_grad():
-            logp = engine.model(input_ids=tokens, attention_mask=mask,
-                                logits_to_keep=width + 1).logits.float().log_softmax(-1)
+            head = engine.model(input_ids=torch.tensor([base], device=engine.device),
+                                use_cache=True, logits_to_keep=1)
+            first = head.logits[0, -1].float().log_softmax(-1)  # predicts each reply's first token
+            cache = head.past_key_values
+            cache.batch_repeat_interleave(len(options))
+            positions = torch.arange(n, n + width, device=engine.device).expand(len(options), -1)
+            rest = engine.model(input_ids=after, past_key_values=cache, position_ids=positions,
+                                attention_mask=torch.ones(len(options), n + width, dtype=torch.long,
+                                                          device=engine.device)
+                                ).logits.float().log_softmax(-1)
         for k, r in enumerate(replies):
-            steps = logp[k, width - len(r):width]  # the positions that predict r's tokens
-            out[i, k] = steps.gather(1, torch.tensor(r, device=steps.device)[:, None]).sum()
+            out[i, k] = first[r[0]] + sum(rest[k, j - 1, r[j]] for j in range(1, len(r)))
     return out
 
 
