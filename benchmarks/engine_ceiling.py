@@ -39,6 +39,10 @@ def main(argv=None) -> None:
     if args.shots < 1 or args.numeric < 1:
         raise SystemExit("--shots and --numeric must be >= 1")
     corpus = build_corpus(0)
+    print(f"{args.dtype}, {torch.get_num_threads()} threads, CPU {cpu_flags()}; seed "
+          f"{args.seed}", flush=True)
+    print("| engine | test set | asked | prompts | exact | median error | cardinal concepts exact |")
+    print("|---|---|---|---|---|---|---|", flush=True)
     results, skipped = {}, []
     for name in args.engines:
         config = dataclasses.replace(engine_config(name), dtype=args.dtype)
@@ -50,20 +54,17 @@ def main(argv=None) -> None:
             skipped.append(f"{name} ({str(err).splitlines()[0][:100]})")
             continue
         t0 = time.perf_counter()
-        results[name] = (engine_ceiling(engine, corpus, shots=args.shots, numeric=args.numeric,
-                                        seed=args.seed), time.perf_counter() - t0)
+        results[name] = rows = engine_ceiling(engine, corpus, shots=args.shots,
+                                              numeric=args.numeric, seed=args.seed)
         del engine
-    print(f"{args.dtype}, {torch.get_num_threads()} threads, CPU {cpu_flags()}; seed "
-          f"{args.seed}" + (f"; not run: {'; '.join(skipped)}" if skipped else ""))
-    print("| engine | test set | asked | prompts | exact | median error | cardinal concepts exact |")
-    print("|---|---|---|---|---|---|---|")
-    for name, (rows, seconds) in results.items():
         for r in rows:
             cardinal = f"{r['cardinal_exact']:.0%}" if "cardinal_exact" in r else "-"
             print(f"| {name} | {r['set']} | {r['mode']} | {r['prompts']} | {r['exact']:.0%} | "
                   f"{r['median_error_deg']:.1f}° | {cardinal} |")
-        print(f"| {name}: {seconds:.0f} s | | | | | | |")
-    for name, (rows, _) in results.items():
+        print(f"| {name}: {time.perf_counter() - t0:.0f} s | | | | | | |", flush=True)
+    if skipped:
+        print(f"not run: {'; '.join(skipped)}")
+    for name, rows in results.items():
         for r in rows:
             mode = r["mode"].replace(", ", "_").replace(" ", "_").replace("-", "")
             print(f"engine_ceiling_{name}_{r['set']}_{mode}_median_deg={r['median_error_deg']:.3g}")

@@ -59,3 +59,19 @@ def test_the_ceiling_reports_every_set_and_way_of_asking(tiny):
 def test_an_answer_within_half_a_sector_is_exact():
     answers = ec.Answers(truth=np.array([0.0, 90.0, 350.0]), answered=np.array([10.0, 135.0, 0.0]))
     assert answers.summary(45.0) == {"prompts": 3, "median_error_deg": 10.0, "exact": 2 / 3}
+
+
+def test_the_benchmark_prints_a_row_per_set_and_way_of_asking():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, str(root / "benchmarks" / "engine_ceiling.py"),
+                           "--engines", "tiny", "--shots", "2", "--numeric", "3"],
+                          capture_output=True, text=True, cwd=root, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| tiny | ")]
+    assert len(rows) == 7 and "| concept | zero-shot | 48 |" in rows[0]
+    assert proc.stdout.strip().splitlines()[-1].startswith(
+        "engine_ceiling_tiny_numeric_2shot_bearing_written_median_deg=")

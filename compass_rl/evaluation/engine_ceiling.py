@@ -105,7 +105,7 @@ def rose_scores(engine, contexts: list[list[int]], options: list[str]) -> torch.
             cache = head.past_key_values
             cache.batch_repeat_interleave(len(options))
             positions = torch.arange(n, n + width, device=engine.device).expand(len(options), -1)
-            rest = engine.model(input_ids=after, past_key_values=cache, position_ids=positions,
+            rest = engine.model(input_ids=after, cache=cache, position_ids=positions,
                                 attention_mask=torch.ones(len(options), n + width, dtype=torch.long,
                                                           device=engine.device)
                                 ).logits.float().log_softmax(-1)
