@@ -10,7 +10,7 @@ trained on) the rose word the engine scores most likely, zero-shot and ``--shots
 and for Numeric the bearing it writes after ``--shots`` examples. Cells: prompts answered
 within half a rose sector ("exact") and the median heading error; the concept row also
 gives the cardinal concepts alone. The released policy's flown figures on the same classes
-are in docs/results.md beside this table. The last lines are
+are docs/results.md's ``experiment=generalization`` and ``experiment=rose16``. The last lines are
 ``engine_ceiling_<engine>_<set>_<mode>_median_deg=<deg>``.
 """
 
