@@ -123,6 +123,8 @@ def check_flight_settings(cfg, *, served: bool = False) -> None:
         finite(get("heading"), "heading", unit="deg", none_ok=True)
     if get("switch_at") is not None:
         finite(get("switch_at"), "switch_at", above=0, at_most=duration, unit="s")
+    if "min_confidence" in cfg:
+        finite(get("min_confidence"), "min_confidence", at_least=0, at_most=1, none_ok=True)
 
 
 def check_flight_memory(cfg, *, per_robot: int = 0, stored: bool = True) -> None:

@@ -36,5 +36,10 @@ Z = (AGENTS, "z")
 CONTEXT = (AGENTS, "context")
 #: The backbone's output token ``π_i`` ``[B, N, d_backbone]`` (read by action head and ψ).
 PI = (AGENTS, "pi")
+#: How sure each robot's reading of its command is ``[B, N, 1]`` in [0, 1]
+#: (:mod:`compass_rl.modules.gate`).
+CONFIDENCE = (AGENTS, "confidence")
+#: Whether each robot holds position because its command was not understood ``[B, N, 1]``.
+HELD = (AGENTS, "held")
 #: Root group of a policy's recurrent state (z, f, π), carried between control steps.
 RECURRENT = "recurrent"

@@ -24,8 +24,8 @@ from compass_rl.errors import CheckpointError, ConfigError
 from compass_rl.log import get_logger
 from compass_rl.modules import (FeedbackAdapter, LanguageOnlyConfig, LMReasoner, NeighbourText,
                                 make_backbone, unique_programs)
-from compass_rl.modules.policy import (ORACLE_DIM, STAGES, CommandReader,
-                                       CompassPolicy, ProgramTable)
+from compass_rl.modules.policy import STAGES, CompassPolicy, ProgramTable
+from compass_rl.modules.reader import ORACLE_DIM, CommandReader
 from compass_rl.modules.registry import backbone_config, backbone_name
 from compass_rl.precision import resolve_dtype
 from compass_rl.language.traces import SamplingConfig, TraceStore, generate_traces, programs_for

@@ -21,7 +21,8 @@ from compass_rl.modules.mlp import MlpConfig, MLPPolicy
 from compass_rl.modules.mast import MastConfig, MASTPolicy
 from compass_rl.modules.reasoner import LOOP_TOKENS, LMReasoner, PrefixCache, unique_programs
 from compass_rl.modules.registry import BACKBONES, backbone_config
-from compass_rl.modules.policy import CommandReader, CompassPolicy, ProgramTable
+from compass_rl.modules.policy import CompassPolicy, ProgramTable
+from compass_rl.modules.reader import CommandReader
 
 __all__ = ["BACKBONES", "Backbone", "BackboneConfig", "CommandReader", "CompassPolicy",
            "DecentralizedExecutor", "FeedbackAdapter", "ProgramTable",

@@ -24,12 +24,13 @@ from torch import nn
 
 from compass_rl import keys
 from compass_rl.config import CONTEXTS
-from compass_rl.language.headings import CRUISE_SPEED, heading_to_velocity, velocity_to_heading
 from compass_rl.modules.ablations import NeighbourText
 from compass_rl.modules.backbone import Backbone
 from compass_rl.modules.feedback import FeedbackAdapter
+from compass_rl.modules.gate import (REC_GATE_PENDING, REC_GATE_PROMPT, REC_HELD, ConfidenceStep,
+                                     GateStep, check_min_confidence)
+from compass_rl.modules.reader import ORACLE_DIM, CommandReader, oracle_context
 from compass_rl.modules.reasoner import LMReasoner
-from compass_rl.precision import autocast
 
 STAGES = ("oracle", "language", "loop")
 #: Recurrent state carried between control steps.
@@ -41,18 +42,9 @@ REC_START = (keys.RECURRENT, "start_feedback")
 #: ``[B]`` whether each fleet reasons at this control step (written by :class:`FeedbackStep`).
 REASONING = "reasoning_step"
 #: The parts of a CompassPolicy its pipeline is built from.
-PARTS = ("backbone", "reasoner", "feedback", "programs", "reader", "describer")
-#: Width of the oracle context (east, north, speed), normalised by the cruise speed.
-ORACLE_DIM = 3
-
-
-def oracle_context(heading: torch.Tensor, speed: torch.Tensor) -> torch.Tensor:
-    """``[*, N, 1]`` heading (deg) and speed (m/s) -> ``[*, N, 3]`` command features."""
-    speed = speed.squeeze(-1)
-    vel = heading_to_velocity(heading.squeeze(-1), speed)
-    return torch.cat([vel, speed[..., None]], dim=-1) / CRUISE_SPEED
-
-
+PARTS = ("backbone", "reasoner", "feedback", "programs", "reader", "describer", "min_confidence")
+#: The gate's recurrent state (:class:`~compass_rl.modules.gate.GateStep`).
+GATE_STATE = (REC_GATE_PROMPT, REC_GATE_PENDING, REC_HELD)
 class ProgramTable(nn.Module):
     """Which prefix-cache row each robot reads: the j-th robot of a fleet (in robot order)
     to read corpus prompt p reads row ``j mod K_p`` of p, one of its traces (each robot its
@@ -115,92 +107,6 @@ def _rank_within_prompt(prompt: torch.Tensor) -> torch.Tensor:
     return rank.reshape(prompt.shape)
 
 
-class CommandReader(nn.Module):
-    """z ``[*, d_LM]`` -> the commanded velocity ``[*, 3]`` in the oracle's features
-    ``[v̂ / 5, ŝ / 5]``: the auxiliary head of the language stage, an MLP (docs/ablations.md
-    measures the linear read-out).
-
-    With ``hidden = 0`` it is one linear map z -> command: a backbone reading it can be
-    folded into a backbone reading z itself (:func:`compass_rl.training.aids.init_weights_from`).
-    With ``anchors = K > 0`` the MLP scores K + 1 anchor commands — K headings evenly round
-    the rose at cruise speed, and stop — and returns their softmax-weighted mean: a
-    confident read-out lands exactly on a compass point, and a mix of two neighbouring
-    anchors still gives any heading in between (at a slightly lower speed).
-
-    Args:
-        embedding_dim: d_LM.
-        hidden: width of the hidden layer (0: linear).
-        anchors: 0 (plain regression) or the number of anchor headings (8 or 16 usual).
-        seed: seeds the initial weights.
-    """
-
-    def __init__(self, *, embedding_dim: int, hidden: int = 256, anchors: int = 0, seed: int = 0):
-        super().__init__()
-        if embedding_dim < 1 or hidden < 0 or anchors < 0:
-            raise ValueError(f"CommandReader needs embedding_dim >= 1, hidden >= 0 and "
-                             f"anchors >= 0, got {embedding_dim}, {hidden} and {anchors}")
-        if hidden == 0 and anchors:
-            raise ValueError("a linear reader (hidden=0) regresses the command: set anchors=0")
-        out = anchors + 1 if anchors else ORACLE_DIM
-        with torch.random.fork_rng():
-            torch.manual_seed(seed)
-            self.net = (nn.Sequential(nn.Linear(embedding_dim, out)) if hidden == 0 else
-                        nn.Sequential(nn.Linear(embedding_dim, hidden), nn.GELU(),
-                                      nn.Linear(hidden, out)))
-        self.anchors = anchors
-        #: dtype of the matmuls (autocast; weights stay float32).
-        self.compute_dtype = torch.float32
-        if anchors:
-            heading = torch.arange(anchors, dtype=torch.float32) * (360.0 / anchors)
-            table = oracle_context(heading[:, None], torch.full((anchors, 1), CRUISE_SPEED))
-            self.register_buffer("table", torch.cat([table, torch.zeros(1, ORACLE_DIM)]),
-                                 persistent=False)
-
-    def scores(self, z: torch.Tensor) -> torch.Tensor:
-        """The MLP's output in float32: the command itself, or the anchors' scores."""
-        with autocast(self.compute_dtype, z.device):
-            return self.net(z).float()
-
-    def forward(self, z: torch.Tensor) -> torch.Tensor:
-        out = self.scores(z)
-        if not self.anchors:
-            return out
-        return out.softmax(-1) @ self.table
-
-    def anchor_weights(self, command: torch.Tensor) -> torch.Tensor:
-        """Commands ``[*, 3]`` -> the anchor weights ``[*, K + 1]`` that read their headings
-        exactly: its speed share split between the two anchors around its heading (in the
-        ratio that points their mean at it), the rest on stop."""
-        k = self.anchors
-        share = (command[..., 2] / self.table[0, 2]).clamp(0, 1)
-        u = velocity_to_heading(command[..., :2]) / (360.0 / k)
-        gap = 2 * torch.pi / k  # radians between two anchors
-        up, down = torch.sin((u - u.floor()) * gap), torch.sin((1 - u + u.floor()) * gap)
-        t = up / (up + down)
-        lo = u.floor().long() % k
-        weights = torch.zeros(*command.shape[:-1], k + 1, device=command.device)
-        weights.scatter_(-1, lo[..., None], ((1 - t) * share)[..., None])
-        weights.scatter_add_(-1, ((lo + 1) % k)[..., None], (t * share)[..., None])
-        weights[..., k] = 1 - share
-        return weights
-
-    def error(self, z: torch.Tensor, command: torch.Tensor, kl_weight: float = 0.0
-              ) -> torch.Tensor:
-        """The fit's loss: the mean squared error of the read command against ``command``
-        ``[*, 3]``, plus, with ``kl_weight`` > 0, that weight times the KL divergence from
-        :meth:`anchor_weights` to the anchors' softmax (zero when read exactly; its gradient
-        does not vanish as a read-out nears an anchor, the squared error's does)."""
-        if not kl_weight:
-            return (self(z) - command).square().sum(-1).mean()
-        if not self.anchors:
-            raise ValueError("kl_weight > 0 fits an anchor reader's scores: set reader_anchors > 0")
-        logits = self.scores(z)
-        squared = (logits.softmax(-1) @ self.table - command).square().sum(-1).mean()
-        kl = nn.functional.kl_div(logits.log_softmax(-1), self.anchor_weights(command),
-                                  reduction="none").sum(-1).mean()
-        return squared + kl_weight * kl
-
-
 class CompassPolicy(TensorDictModuleBase):
     """Context (oracle command or reasoning state) -> backbone -> acceleration.
 
@@ -243,12 +149,16 @@ class CompassPolicy(TensorDictModuleBase):
             :class:`~compass_rl.modules.NeighbourText`: at every reasoning step each
             robot's program is its neighbourhood as text + its command, encoded afresh
             (``language`` stage, ``latent`` context; the program table is not read).
+        min_confidence: hold the robots whose command is read with a confidence below it
+            (:class:`~compass_rl.modules.gate.GateStep`; 0: never). Flights set it; training
+            leaves it at 0.
     """
 
     def __init__(self, *, backbone: Backbone, stage: str, reasoner: LMReasoner | None = None,
                  feedback: FeedbackAdapter | None = None, programs: ProgramTable | None = None,
                  reader: CommandReader | None = None, context: str = "latent",
-                 reason_every: int = 10, dt: float = 0.1, describer: NeighbourText | None = None):
+                 reason_every: int = 10, dt: float = 0.1, describer: NeighbourText | None = None,
+                 min_confidence: float = 0.0):
         super().__init__()
         if stage not in STAGES:
             raise ValueError(f"stage={stage!r} is unknown: choose one of {STAGES}")
@@ -277,9 +187,11 @@ class CompassPolicy(TensorDictModuleBase):
         self.backbone, self.reasoner, self.feedback, self.programs = (backbone, reasoner,
                                                                       feedback, programs)
         self.reader, self.context_mode, self.describer = reader, context, describer
+        self.min_confidence = check_min_confidence(min_confidence)
         self.in_keys = [keys.OBSERVATION, keys.POSITION, keys.TARGET_HEADING, keys.TARGET_SPEED,
                         keys.PROMPT_INDEX, keys.TIME]
-        self.out_keys = [keys.ACTION, REC_Z, REC_FEEDBACK, REC_PI]
+        self.out_keys = [keys.ACTION, REC_Z, REC_FEEDBACK, REC_PI, keys.CONFIDENCE, keys.HELD,
+                         *GATE_STATE]
 
     def set_compute_dtype(self, dtype: torch.dtype) -> "CompassPolicy":
         """Run the backbone, the reader and ψ under autocast to ``dtype`` (their weights
@@ -353,15 +265,30 @@ class CompassPolicy(TensorDictModuleBase):
     @property
     def pipeline(self) -> TensorDictSequential:
         """The control step as a ``TensorDictSequential`` (built from the current parts):
-        :class:`FeedbackStep` -> :class:`ReasonStep` -> :class:`ContextStep` -> the backbone
-        -> :class:`CarryState` (the oracle: context, backbone, carry). It writes every
-        intermediate key (f, z, the context, π); :meth:`forward` keeps only ``out_keys``."""
+        :class:`FeedbackStep` -> :class:`ReasonStep` -> :class:`ConfidenceStep` (an anchor
+        reader's confidence in each reading) -> :class:`ContextStep` -> the backbone ->
+        :class:`GateStep` (with ``min_confidence`` > 0) -> :class:`CarryState` (the oracle:
+        context, backbone, carry). It writes every intermediate key (f, z, the context, π);
+        :meth:`forward` keeps only ``out_keys``."""
         if self.__dict__.get("_pipeline") is None:
             steps = ([] if self.stage == "oracle" else [FeedbackStep(self), ReasonStep(self)])
-            steps += [ContextStep(self, out_key=self.backbone.in_keys[0]), self.backbone,
-                      CarryState(self)]
+            if self.reads_confidence:
+                steps.append(ConfidenceStep(self.reader))
+            elif self.min_confidence and self.stage != "oracle":
+                raise ValueError("min_confidence > 0 needs the reading's confidence, which an "
+                                 "anchor reader gives (model.reader.anchors > 0): set "
+                                 "min_confidence=0")
+            steps += [ContextStep(self, out_key=self.backbone.in_keys[0]), self.backbone]
+            if self.min_confidence and self.reads_confidence:
+                steps.append(GateStep(self.min_confidence, dt=self.dt, reasoning_key=REASONING))
+            steps.append(CarryState(self))
             self.__dict__["_pipeline"] = TensorDictSequential(*steps)
         return self.__dict__["_pipeline"]
+
+    @property
+    def reads_confidence(self) -> bool:
+        """Whether each control step writes the reading's confidence (an anchor reader on z)."""
+        return self.stage != "oracle" and bool(getattr(self.reader, "anchors", 0))
 
     def __setattr__(self, name, value):
         super().__setattr__(name, value)

@@ -31,8 +31,10 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.log import get_logger
+from compass_rl.modules.gate import NOT_UNDERSTOOD
 from compass_rl.evaluation.flight import (FLIGHT_FILES, FlightSetup, earlier_flight, fly, make_flight_policy,
-                               policy_bytes_per_robot, read_command, score_rollout, summarise)
+                               policy_bytes_per_robot, read_command, score_rollout, set_gate,
+                               summarise)
 from compass_rl.inputs import check_flight_memory, check_flight_settings
 from compass_rl.io import staged_folder, write_json_atomic, write_text_atomic
 from compass_rl.evaluation.llm_controller import LLMControllerConfig, LLMUnavailable, looks_like_a_key
@@ -85,6 +87,7 @@ def main(cfg: DictConfig) -> None:
                                          engine_dtype=cfg.engine_dtype,
                                          compute_dtype=cfg.compute_dtype)
         check_flight_memory(cfg, per_robot=policy_bytes_per_robot(policy))
+        flown["min_confidence"] = set_gate(policy, cfg.min_confidence)
     else:
         llm_config = (dataclass_from_mapping(LLMControllerConfig, OmegaConf.to_container(cfg.llm))
                       if cfg.policy == "centralized_llm" else None)
@@ -120,6 +123,9 @@ def write_flight(cfg: DictConfig, rollout, policy, folder: Path, *, env_config: 
     per_fleet = score_rollout(rollout, env_config=env_config,
                               settle_window=float(cfg.settle_window))
     summary = {"policy": name, "command": command.text, **summarise(per_fleet)}
+    if summary.get("held_share"):
+        log.warning(f"{NOT_UNDERSTOOD} (confidence {summary['confidence']:.2f} < "
+                    f"min_confidence {flown['min_confidence']:g}): the fleet held position")
     extra = {}
     if hasattr(policy, "report"):  # the LLM controller: retries, failures, latency, tokens
         extra["llm"] = policy.report()

@@ -32,7 +32,7 @@ from compass_rl.envs import make_env
 from compass_rl.envs.builders import make_schedule
 from compass_rl.errors import one_line_errors
 from compass_rl.expert import expert_config_from
-from compass_rl.evaluation.flight import FlightSetup, make_flight_policy, read_command
+from compass_rl.evaluation.flight import FlightSetup, make_flight_policy, read_command, set_gate
 from compass_rl.inputs import check_flight_memory, check_flight_settings
 from compass_rl.live import LiveSession
 from compass_rl.live.programs import bank_for_checkpoint
@@ -81,6 +81,7 @@ def main(cfg: DictConfig) -> None:
                                              progress=bool(cfg.progress),
                                              engine_dtype=cfg.engine_dtype,
                                              compute_dtype=cfg.compute_dtype)
+            set_gate(policy, cfg.min_confidence)
             programs = bank_for_checkpoint(policy, checkpoint, command)
             label = policy.label
         else:

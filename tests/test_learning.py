@@ -207,7 +207,7 @@ def test_the_stop_gate_passes_cruise_commands_and_folds_exactly():
     stop leave it as stop, and ``E([stop_gate(S(z)) ‖ x])`` is written exactly as one MLP."""
     from compass_rl.training.fold import distil_reader, fold_into_encoder, fold_widths, stop_gate
     from compass_rl.modules.backbone import mlp
-    from compass_rl.modules.policy import CommandReader, oracle_context
+    from compass_rl.modules.reader import CommandReader, oracle_context
 
     heading = torch.linspace(0, 359, 50)[:, None]
     cruise = oracle_context(heading, torch.full_like(heading, 5.0))
@@ -238,7 +238,7 @@ def test_distilling_on_blends_follows_the_reader_between_programs():
     """The fold's student, fitted on blends of two programs' z, reads unseen states between
     programs at under a third of its starting distance from the reader."""
     from compass_rl.training.fold import distil_batch, distil_reader
-    from compass_rl.modules.policy import CommandReader
+    from compass_rl.modules.reader import CommandReader
 
     torch.manual_seed(0)
     reader = CommandReader(embedding_dim=16, hidden=16, anchors=8, seed=0)
@@ -302,7 +302,7 @@ def test_feedback_below_the_lm_dtype_resolution_does_not_reach_z(task, dtype):
 def test_the_anchor_weights_read_back_the_command():
     """A command's anchor weights, read through the anchors, give its heading exactly and its
     speed within the chord between two anchors; a stop puts all its weight on stop."""
-    from compass_rl.modules.policy import CommandReader, oracle_context
+    from compass_rl.modules.reader import CommandReader, oracle_context
 
     reader = CommandReader(embedding_dim=4, hidden=4, anchors=16)
     heading = torch.tensor([0.0, 11.25, 100.0, 350.0, 0.0])
@@ -320,7 +320,7 @@ def test_the_anchor_term_fits_stops_sharper_than_the_squared_error():
     """Fitted on the same states and steps, a reader whose loss adds the anchor term
     (``train.reader_kl_weight``) reads its stop states at under half the speed the squared
     error alone leaves, and reads the moving ones as well."""
-    from compass_rl.modules.policy import CommandReader, oracle_context
+    from compass_rl.modules.reader import CommandReader, oracle_context
 
     gen = torch.Generator().manual_seed(0)
     z = torch.randn(96, 16, generator=gen)

@@ -14,7 +14,8 @@ from omegaconf import OmegaConf
 from compass_rl.checkpoint import load_checkpoint, upgrade_config
 from compass_rl.config import EnvConfig
 from compass_rl.envs.builders import make_schedule
-from compass_rl.evaluation.flight import fly_and_score
+from compass_rl.evaluation.flight import fly_and_score, set_gate
+from compass_rl.modules.gate import MIN_CONFIDENCE
 from compass_rl.release import MANIFEST, METRICS, RELEASES, WEIGHTS, sha256, verify_release
 from compass_rl.training.runs import resume_changes
 from compass_rl.policies import load_trained_policy
@@ -22,6 +23,8 @@ from recipe_runs import ROOT
 
 RELEASE = RELEASES / "compass"
 CLASSES = ["plain", "abbreviation", "opposite", "map", "clock", "numeric", "hold"]
+#: a concept (zero-shot class) the release reads with a confidence of about 0.2
+DOUBTFUL = "move toward the Arctic"
 #: settings of a run that steer no training step
 BOOKKEEPING = ("out_dir", "init_from", "resume", "progress")
 
@@ -71,17 +74,25 @@ def _median_flight(per_flight, klass):
 @pytest.mark.slow
 def test_the_released_weights_fly_every_training_class():
     """One test prompt per training class (its median flight in the release's own test
-    flights), flown at N = 16 for 12 s: within 10° of the command, or a stop."""
+    flights), flown at N = 16 for 12 s with the confidence gate at its default: within 10°
+    of the command, or a stop, and none held; a concept the release cannot read is held."""
     verify_release(RELEASE)
     per_flight = json.loads((RELEASE / METRICS).read_text())["per_flight"]
     picks = {k: _median_flight(per_flight, k) for k in CLASSES}
     schedules = {k: make_schedule(command=f["prompt"]) for k, f in picks.items()}
+    schedules["doubtful"] = make_schedule(command=DOUBTFUL)
     policy = load_trained_policy(RELEASE / WEIGHTS,
                                  commands=[s.commands[0] for s in schedules.values()])
+    assert set_gate(policy, None) == MIN_CONFIDENCE
     for i, (klass, schedule) in enumerate(schedules.items()):
         config = EnvConfig(n_agents=16, batch_size=1, seed=100 + i)
         _, (metrics,) = fly_and_score(policy, env_config=config, schedule=schedule,
                                       duration=12.0, settle_window=4.0)
+        if klass == "doubtful":
+            assert metrics["confidence"] < MIN_CONFIDENCE and metrics["held_share"] == 1.0
+            assert metrics["final_mean_speed"] < 0.05, metrics
+            continue
+        assert metrics["held_share"] == 0.0, (picks[klass]["prompt"], metrics["confidence"])
         if klass == "hold":
             assert metrics["mean_speed"] < 0.3, (picks[klass]["prompt"], metrics["mean_speed"])
         else:

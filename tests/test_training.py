@@ -23,7 +23,8 @@ from compass_rl.envs.builders import make_schedule
 from compass_rl.envs.dynamics import clip_norm
 from compass_rl.evaluation.flight import make_expert
 from compass_rl.modules import backbone_config, make_backbone
-from compass_rl.modules.policy import REC_FEEDBACK, CommandReader, CompassPolicy, ProgramTable
+from compass_rl.modules.policy import REC_FEEDBACK, CompassPolicy, ProgramTable
+from compass_rl.modules.reader import CommandReader
 from compass_rl.training.tbptt import SliceLoss, TBPTTTrainer
 from compass_rl.checkpoint import save_checkpoint
 from compass_rl.errors import ConfigError

@@ -19,6 +19,7 @@ from compass_rl.evaluation.evaluate import (Comparison, EvalContext, Section, co
                                    fly_policy, fmt_cell, markdown_table, mean_speed_series,
                                    median, reference_block, seeded_pick, write_csv)
 from compass_rl.evaluation.fleet_experiments import delays, scalability
+from compass_rl.evaluation.gate_experiment import confidence
 from compass_rl.evaluation.llm_controller import LLMUnavailable
 from compass_rl.evaluation.metrics import Trajectory, nn_cv_series
 from compass_rl.evaluation.plots import plt, save_figure
@@ -432,4 +433,5 @@ EXPERIMENTS: dict[str, Callable[[EvalContext], Section]] = {
     "engines": engines,
     "delays": delays,
     "feedback": feedback,
+    "confidence": confidence,
 }

@@ -20,6 +20,7 @@ from compass_rl.errors import ConfigError
 from compass_rl.expert import CentralizedExpert
 from compass_rl.evaluation.llm_controller import CentralizedLLMController, LLMControllerConfig
 from compass_rl.evaluation.metrics import Trajectory, flock_metrics
+from compass_rl.modules.gate import MIN_CONFIDENCE, check_min_confidence
 from compass_rl.precision import reuse_weight_casts
 
 
@@ -139,10 +140,45 @@ def fly_and_score(policy, *, env_config: EnvConfig, schedule, duration: float,
 
 
 def score_rollout(rollout, *, env_config: EnvConfig, settle_window: float) -> list[dict]:
-    """:func:`flock_metrics` of every fleet of a rollout."""
+    """:func:`flock_metrics` of every fleet of a rollout, with :func:`reading_metrics`."""
     return [flock_metrics(Trajectory.from_rollout(rollout, dt=env_config.dt, fleet=b),
                           r_c=env_config.r_c, settle_window=settle_window)
+            | reading_metrics(rollout, b)
             for b in range(rollout.shape[0])]
+
+
+def set_gate(policy, min_confidence: float | None) -> float:
+    """Arm the confidence gate of a trained ``policy`` (:mod:`compass_rl.modules.gate`) at
+    ``min_confidence``; ``None``: :data:`~compass_rl.modules.gate.MIN_CONFIDENCE` where the
+    policy reads its confidence, else off. Returns the threshold armed (0: off)."""
+    reads = getattr(policy, "reads_confidence", False)
+    if min_confidence is None:
+        min_confidence = MIN_CONFIDENCE if reads else 0.0
+    min_confidence = check_min_confidence(min_confidence)
+    if min_confidence and not reads:
+        raise ConfigError(f"min_confidence={min_confidence:g} needs a policy that reads its "
+                          "confidence (a language or loop checkpoint with an anchor reader): "
+                          "set min_confidence=0")
+    if hasattr(policy, "min_confidence"):
+        policy.min_confidence = min_confidence
+    return min_confidence
+
+
+def reading_metrics(rollout, fleet: int) -> dict:
+    """How sure fleet ``fleet``'s robots were of their command (a policy that reads it with
+    an anchor reader; else nothing): ``confidence``, the robots' mean at the first control
+    step (the reading of the command itself, what the gate decides on), its lowest robot
+    ``confidence_min``, the robots' mean over the flight ``confidence_mean``, and, with the
+    gate on, ``held_share``, the share of robots holding at the end."""
+    names = rollout.keys(include_nested=True)
+    if keys.CONFIDENCE not in names:
+        return {}
+    c = rollout.get(keys.CONFIDENCE)[fleet, ..., 0].float()  # [T, N]
+    out = {"confidence": float(c[0].mean()), "confidence_min": float(c[0].min()),
+           "confidence_mean": float(c.mean())}
+    if keys.HELD in names:
+        out["held_share"] = float(rollout.get(keys.HELD)[fleet, -1, :, 0].float().mean())
+    return out
 
 
 def summarise(per_fleet: list[dict]) -> dict:

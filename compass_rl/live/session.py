@@ -33,6 +33,7 @@ from compass_rl.evaluation.flight import read_command
 from compass_rl.language.headings import velocity_to_heading
 from compass_rl.live.messages import validate
 from compass_rl.evaluation.metrics import fragments, heading_error_deg
+from compass_rl.modules.gate import NOT_UNDERSTOOD
 from compass_rl.precision import reuse_weight_casts
 from compass_rl.modules.mast import MASTPolicy
 
@@ -46,7 +47,8 @@ RATE_WINDOW_S = 2.0
 
 
 def build_frame(pos: np.ndarray, vel: np.ndarray, *, robot_command: np.ndarray,
-                commands: list[Command], r_c: float) -> dict:
+                commands: list[Command], r_c: float, confidence: np.ndarray | None = None,
+                held: np.ndarray | None = None) -> dict:
     """The fleet's state and readouts as the page draws them.
 
     Args:
@@ -54,6 +56,8 @@ def build_frame(pos: np.ndarray, vel: np.ndarray, *, robot_command: np.ndarray,
         robot_command: ``[N]`` which of ``commands`` each robot flies.
         commands: the commands in flight.
         r_c: communication radius [m] (the fragments are the components of its graph).
+        confidence, held: ``[N]`` each robot's confidence in its reading and whether it
+            holds position (:mod:`compass_rl.modules.gate`), where the policy reads them.
 
     Returns:
         ``pos`` and ``speed`` per robot (rounded to cm and cm/s); the centre of mass
@@ -61,7 +65,9 @@ def build_frame(pos: np.ndarray, vel: np.ndarray, *, robot_command: np.ndarray,
         ``heading_error`` [deg] of the COM velocity against the commanded heading when every
         robot is commanded to move on one heading (else ``None``); ``fragments``;
         ``mean_speed``; and per command in flight (``groups``) its robots, its decoded
-        heading and the error of its robots' mean velocity.
+        heading, the error of its robots' mean velocity, their mean ``confidence`` and
+        whether they are ``held`` (``None`` where the policy reads no confidence); the
+        fleet's mean ``confidence``.
     """
     speed = np.linalg.norm(vel, axis=-1)
     com_vel = vel.mean(0)
@@ -79,7 +85,9 @@ def build_frame(pos: np.ndarray, vel: np.ndarray, *, robot_command: np.ndarray,
             error = round(float(heading_error_deg(h, command.heading)), 2)
         targets.add(command.heading if command.speed > 0 else None)
         groups.append({"command": command.text, "robots": int(members.sum()),
-                       "heading": command.heading, "speed": command.speed, "error": error})
+                       "heading": command.heading, "speed": command.speed, "error": error,
+                       "confidence": _mean(confidence, members),
+                       "held": None if held is None else bool(held[members].all())})
     one = next(iter(targets)) if len(targets) == 1 else None
     error = (round(float(heading_error_deg(com_heading, one)), 2)
              if one is not None and com_heading is not None else None)
@@ -94,7 +102,12 @@ def build_frame(pos: np.ndarray, vel: np.ndarray, *, robot_command: np.ndarray,
         "fragments": fragments(pos, r_c),
         "mean_speed": round(float(speed.mean()), 3),
         "groups": groups,
+        "confidence": _mean(confidence, slice(None)),
     }
+
+
+def _mean(values: np.ndarray | None, members) -> float | None:
+    return None if values is None else round(float(values[members].mean()), 3)
 
 
 def fault_support(policy, n_agents: int) -> str | None:
@@ -158,6 +171,7 @@ class LiveSession:
         self._clock: deque = deque()  # (wall s, simulated s) of recent steps
         self._prompts = np.full(self.n, self._prompt_index(command), dtype=np.int64)
         self._td = None
+        self._held: set[str] = set()  # the commands whose robots the gate holds
         self._apply()
         self.reset()
 
@@ -269,16 +283,30 @@ class LiveSession:
 
     def _publish(self) -> None:
         agents = self._td[keys.AGENTS]
+        reading = {name: (agents[key[-1]][0, :, 0].float().cpu().numpy()
+                          if key[-1] in agents.keys() else None)
+                   for name, key in (("confidence", keys.CONFIDENCE), ("held", keys.HELD))}
         frame = build_frame(agents["position"][0].cpu().numpy(),
                             agents["velocity"][0].cpu().numpy(),
                             robot_command=self.robot_command, commands=self.commands,
-                            r_c=self.r_c)
+                            r_c=self.r_c, **reading)
+        self._say_held(frame["groups"])
         frame.update(type="frame", seq=self.frame_seq + 1, episode=self.episode,
                      t=round(float(self._td[keys.TIME].reshape(-1)[0]), 2), paused=self.paused,
                      policy=self.label, r_c=self.r_c, dt=self.dt, status=dict(self.status),
                      faults={**self.faults, "available": self.fault_reason is None,
                              "reason": self.fault_reason}, **self.rates())
         self.frame, self.frame_seq = json.dumps(frame, separators=(",", ":")), frame["seq"]
+
+    def _say_held(self, groups: list[dict]) -> None:
+        """Tell the page once when a command's robots start to hold (the gate)."""
+        held = {g["command"]: g["confidence"] for g in groups if g["held"]}
+        for text in held.keys() - self._held:
+            self.status = {"id": self.status["id"] + 1, "level": "error",
+                           "text": f"{text!r}: {NOT_UNDERSTOOD} (confidence {held[text]:.2f} "
+                                   f"< min_confidence {self.policy.min_confidence:g}); its "
+                                   "robots hold position"}
+        self._held = set(held)
 
     # ------------------------------------------------------------------ messages
     def set_status(self, level: str, text: str) -> dict:

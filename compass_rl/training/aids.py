@@ -12,7 +12,8 @@ from tqdm.auto import tqdm
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.language.corpus import Prompt, build_corpus
 from compass_rl.language.draws import draw_prompts
-from compass_rl.modules.policy import ORACLE_DIM, CompassPolicy, oracle_context
+from compass_rl.modules.policy import CompassPolicy
+from compass_rl.modules.reader import ORACLE_DIM, oracle_context
 
 
 @torch.no_grad()

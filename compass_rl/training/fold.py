@@ -20,7 +20,7 @@ import torch
 from torch import nn
 
 from compass_rl.checkpoint import load_checkpoint
-from compass_rl.modules.policy import ORACLE_DIM, CommandReader
+from compass_rl.modules.reader import ORACLE_DIM, CommandReader
 from compass_rl.training.aids import balance_classes
 
 #: the student's second hidden width, its distillation steps (batches of 512), the largest

@@ -22,7 +22,8 @@ from torchrl.objectives import LossModule
 
 from compass_rl import keys
 from compass_rl.envs.dynamics import clip_norm
-from compass_rl.modules.policy import REASONING, REC_START, CompassPolicy, oracle_context
+from compass_rl.modules.policy import REASONING, REC_START, CompassPolicy
+from compass_rl.modules.reader import oracle_context
 
 #: The keys the pipeline's steps after reasoning start from (context -> backbone).
 _ACTING_INPUTS = [keys.Z, keys.OBSERVATION, keys.POSITION, keys.TARGET_HEADING,

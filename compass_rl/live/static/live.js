@@ -100,6 +100,7 @@ function readouts(f) {
   $("r-com-heading").textContent = fmt(f.com_heading, 1, "°");
   $("r-fragments").textContent = String(f.fragments);
   $("r-mean-speed").textContent = fmt(f.mean_speed, 2, " m/s");
+  $("r-confidence").textContent = fmt(f.confidence, 2, "");
   $("r-step").textContent = f.step_ms === null ? "—" :
     `${f.step_ms.toFixed(1)} ms (max ${f.step_ms_max.toFixed(0)})`;
   const rate = $("r-rate");
@@ -116,7 +117,10 @@ function readouts(f) {
     const heading = g.speed > 0 ? `${g.heading.toFixed(0)}°` : "stop";
     row.innerHTML = "<span></span><span></span>";
     row.children[0].textContent = `“${g.command}” · ${g.robots} robots`;
-    row.children[1].textContent = `${heading}` + (g.error === null ? "" : `, off ${g.error.toFixed(1)}°`);
+    row.children[1].textContent = `${heading}` + (g.error === null ? "" : `, off ${g.error.toFixed(1)}°`)
+      + (g.confidence === null ? "" : `, confidence ${g.confidence.toFixed(2)}`)
+      + (g.held ? " · holding: not understood" : "");
+    row.classList.toggle("held", g.held === true);
     return row;
   }));
   const faults = f.faults;

@@ -36,6 +36,10 @@ command_file: null
 heading: null
 # target speed [m/s]; null: 5 for directions, 0 for stop
 speed: null
+# hold the fleet in place, and say "command not understood", when its robots read the command
+# with a mean confidence below this (policy=compass with an anchor reader; docs/language.md):
+# a number in [0, 1], 0: never hold; null: the default threshold
+min_confidence: null
 # optional second command, e.g. stop; null: none
 switch_to: null
 # time [s] at which switch_to takes over

@@ -29,6 +29,10 @@ compute_dtype: null
 command: go east
 # ground-truth heading [deg, North 0, East 90, clockwise] of a free-text command; null: look it up
 heading: null
+# hold a command's robots in place, and say "command not understood", when they read it with
+# a mean confidence below this (policy=compass with an anchor reader; docs/language.md): a
+# number in [0, 1], 0: never hold; null: the default threshold
+min_confidence: null
 # robots in the fleet
 n_agents: 256
 # seed of the initial conditions (each reset draws the next ones) and of message losses

@@ -115,3 +115,18 @@ feedback:
   eps: 0.01
   # the LM's dtype in these flights (auto | float32 | bfloat16 | float16; null: the checkpoint's)
   engine_dtype: null
+confidence:
+  # robots
+  n_agents: 64
+  # flight length [s]
+  duration: 30.0
+  # settled window [s]
+  settle: 10.0
+  # fleets flown at once (the rollout of each batch is kept in memory)
+  fleets: 34
+  # the run's test flights flown (null: all of them)
+  test_flights: null
+  # concept prompts per cardinal heading
+  per_direction: 4
+  # secondary intercardinals (16-point wrapper), spread over their sectors
+  secondary: 16

@@ -117,3 +117,18 @@ feedback:
   eps: 0.01
   # the LM's dtype in these flights (auto | float32 | bfloat16 | float16; null: the checkpoint's)
   engine_dtype: null
+confidence:
+  # robots
+  n_agents: 8
+  # flight length [s]
+  duration: 2.0
+  # settled window [s]
+  settle: 1.0
+  # fleets flown at once (the rollout of each batch is kept in memory)
+  fleets: 34
+  # the run's test flights flown (null: all of them)
+  test_flights: 4
+  # concept prompts per cardinal heading
+  per_direction: 1
+  # secondary intercardinals (16-point wrapper), spread over their sectors
+  secondary: 4
