@@ -1,6 +1,7 @@
 """The reading's confidence and the gate that holds a fleet whose command was not understood."""
 
 import dataclasses
+import json
 import math
 
 import pytest
@@ -137,3 +138,22 @@ def test_the_gate_needs_an_anchor_reader(tiny_loop):
             set_gate(tiny_loop, 0.5)
     finally:
         tiny_loop.reader = reader
+
+
+def test_the_live_page_shows_the_confidence_and_says_when_a_command_is_held(tiny_loop):
+    from compass_rl.live.session import LiveSession
+
+    schedule = make_schedule(command="go east")
+    env = make_env(config=EnvConfig(n_agents=8, batch_size=1), schedule=schedule)
+    set_gate(tiny_loop, 1.0)
+    try:
+        session = LiveSession(env=env, policy=tiny_loop, command=schedule.commands[0])
+        session.step()
+        frame = json.loads(session.frame)
+        assert frame["groups"][0]["held"] is True and 0 <= frame["confidence"] < 1
+        assert session.status["level"] == "error"
+        assert session.status["text"].startswith("'go east': command not understood")
+        session.stop()
+    finally:
+        set_gate(tiny_loop, 0.0)
+        env.close()
