@@ -61,6 +61,8 @@ def confidence(ctx: EvalContext) -> Section:
     out = ctx.folder("confidence")
     rows = []
     for category, (prompts, rose) in flight_sets(ctx).items():
+        if not prompts:  # test_flights: 0
+            continue
         commands = [command_for(p).commands[0] for p in prompts]  # one policy per category
         metrics = []
         for i in range(0, len(prompts), s["fleets"]):

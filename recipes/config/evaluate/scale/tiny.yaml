@@ -126,7 +126,7 @@ confidence:
   settle: 1.0
   # fleets flown at once (the rollout of each batch is kept in memory)
   fleets: 34
-  # the run's test flights flown (null: all of them)
+  # the run's test flights flown (null: all of them; 0: none)
   test_flights: 4
   # concept prompts per cardinal heading
   per_direction: 1
