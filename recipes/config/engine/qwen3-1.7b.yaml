@@ -21,6 +21,3 @@ dtype: auto
 device: cpu
 # longest program accepted [tokens]; null: the model's max_position_embeddings
 max_context: null
-# few-shot examples written before every command's wrapper in P: training prompts of the
-# training classes with their rose word, one per heading (at most 8); 0: the paper's wrapper
-shots: 0
