@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from compass_rl.evaluation import engine_ceiling as ec
-from compass_rl.language.corpus import SHOT_CLASSES, build_corpus
+from compass_rl.language.corpus import build_corpus
 from compass_rl.language.engines import engine_config, make_engine
 
 
@@ -25,7 +25,7 @@ def test_the_test_sets_are_the_zero_shot_classes_and_the_examples_training_promp
     assert len(sets["numeric"]) == 10 and all(p.split == "test" for s in sets.values() for p in s)
     shots = ec.shot_examples(corpus, 5, rose=8, seed=0)
     texts = [line.removeprefix("Command: ") for line in shots.splitlines()[::2]]
-    train = {p.text: p for k in SHOT_CLASSES for p in corpus.select(split="train", klass=k)}
+    train = {p.text: p for k in ec.SHOT_CLASSES for p in corpus.select(split="train", klass=k)}
     assert len(texts) == 5 and all(t in train for t in texts)
     assert len({train[t].heading for t in texts}) == 5  # five different headings
 

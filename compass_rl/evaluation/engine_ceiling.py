@@ -27,13 +27,14 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from compass_rl.language.corpus import ROSE8_HEADINGS, ROSE16, Corpus
-from compass_rl.language.corpus import shot_examples as training_examples
+from compass_rl.language.corpus import ROSE8, ROSE8_HEADINGS, ROSE16, Corpus
 from compass_rl.language.headings import heading_error
 
 ROSE16_HEADINGS = {name: 22.5 * k for k, name in enumerate(ROSE16)}
 #: The zero-shot question (the command is put between the quotes).
 ZERO_SHOT = 'A fleet of robots is told: "{command}". The compass direction the fleet should fly is'
+#: The training classes few-shot examples are drawn from (moving ones with a rose word).
+SHOT_CLASSES = ("plain", "abbreviation", "opposite", "map", "clock")
 SETS = {"concept": ("vague", 8), "secondary": ("secondary", 16), "numeric": ("numeric", 8)}
 
 
@@ -73,8 +74,17 @@ def test_sets(corpus: Corpus, *, numeric: int, seed: int) -> dict[str, list]:
 def shot_examples(corpus: Corpus, shots: int, *, rose: int, seed: int) -> str:
     """``shots`` ``Command: … / Direction: …`` examples from training prompts of the
     training classes, each with a different heading (seeded)."""
-    return "".join(f"Command: {c}\nDirection: {w}\n"
-                   for c, w in training_examples(corpus, shots, seed=seed))
+    pool = [p for k in SHOT_CLASSES for p in corpus.select(split="train", klass=k)]
+    random.Random(seed).shuffle(pool)
+    names = dict(zip(ROSE8_HEADINGS.values(), ROSE8_HEADINGS))
+    picked, seen = [], set()
+    for p in pool:
+        if p.heading not in seen:
+            seen.add(p.heading)
+            picked.append(f"Command: {p.text}\nDirection: {names[p.heading]}\n")
+        if len(picked) == shots:
+            break
+    return "".join(picked)
 
 
 def rose_scores(engine, contexts: list[list[int]], options: list[str]) -> torch.Tensor:

@@ -264,7 +264,7 @@ def build_corpus(seed: int = 0) -> Corpus:
 WRAPPER_VERSION = "mc-v1"
 
 
-def wrap_prompt(text: str, *, rose: int = 8, examples: tuple[tuple[str, str], ...] = ()) -> str:
+def wrap_prompt(text: str, *, rose: int = 8) -> str:
     """The fixed multiple-choice wrapper the LM reasons under.
 
     Lists the 8-point rose and Stop (or the 16-point rose and Stop for the zero-shot
@@ -274,33 +274,10 @@ def wrap_prompt(text: str, *, rose: int = 8, examples: tuple[tuple[str, str], ..
     Args:
         text: the operator's command.
         rose: 8 or 16 options besides Stop.
-        examples: ``(command, rose word)`` pairs written before it, one line each
-            (:func:`shot_examples`; none: the paper's wrapper).
     """
     if rose not in (8, 16):
         raise ValueError(f"rose={rose!r} is invalid: rose must be 8 or 16")
     options = ", ".join((*(ROSE8 if rose == 8 else ROSE16), "Stop"))
-    lead = "".join(f'The operator says: "{c}". The fleet flies {w}.\n' for c, w in examples)
-    return (f'{lead}You are a robot in a fleet. The operator says: "{text}". '
+    return (f'You are a robot in a fleet. The operator says: "{text}". '
             f"Which way should the fleet fly? Options: {options}. "
             "Think it through briefly, then answer with one option.")
-
-
-#: The training classes few-shot examples are drawn from (moving ones with a rose word).
-SHOT_CLASSES = ("plain", "abbreviation", "opposite", "map", "clock")
-
-
-def shot_examples(corpus: Corpus, shots: int, *, seed: int = 0) -> tuple[tuple[str, str], ...]:
-    """``shots`` ``(command, rose word)`` pairs of training prompts of :data:`SHOT_CLASSES`,
-    each with another heading (seeded; never a concept or secondary prompt)."""
-    pool = [p for k in SHOT_CLASSES for p in corpus.select(split="train", klass=k)]
-    random.Random(seed).shuffle(pool)
-    names = dict(zip(ROSE8_HEADINGS.values(), ROSE8_HEADINGS))
-    picked, seen = [], set()
-    for p in pool:
-        if p.heading not in seen:
-            seen.add(p.heading)
-            picked.append((p.text, names[p.heading]))
-        if len(picked) == shots:
-            break
-    return tuple(picked)

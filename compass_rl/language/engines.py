@@ -36,7 +36,7 @@ import torch
 from torch import nn
 
 from compass_rl.language import lm_kernels, quantize
-from compass_rl.language.corpus import build_corpus, shot_examples, wrap_prompt
+from compass_rl.language.corpus import wrap_prompt
 from compass_rl.log import get_logger
 from compass_rl.language.prefix_attention import ATTENTION_NAME  # registers the attention
 from compass_rl.precision import (DTYPES, ENGINE_DTYPE_CHOICES, INT8, KERNEL_CHOICES,
@@ -79,10 +79,6 @@ class EngineConfig:
         local_files_only: never contact the hub (``pretrained`` only).
         cache_dir: folder for dequantised GGUF engines; ``None`` uses ``$COMPASS_RL_CACHE``
             or ``~/.cache/compass_rl``.
-        shots: few-shot examples written before the wrapper of every command's prompt P, a
-            line each: the command and the rose word of a training prompt, each with another
-            heading (:func:`~compass_rl.language.corpus.shot_examples`, from the seed-0
-            corpus); 0: the wrapper alone (the paper's program).
         num_layers: layers of the ``tiny`` model.
         hidden_size: width of the ``tiny`` model.
         seed: initialisation seed of the ``tiny`` model.
@@ -100,7 +96,6 @@ class EngineConfig:
     max_context: int | None = None
     local_files_only: bool = False
     cache_dir: str | None = None
-    shots: int = 0
     num_layers: int = 4
     hidden_size: int = 64
     seed: int = 0
@@ -122,9 +117,6 @@ class EngineConfig:
         if self.assemble and self.kind != "gguf":
             raise ValueError(f"engine {self.name!r}: engine.assemble=true needs kind=gguf (a "
                              "package that writes a GGUF from chunks)")
-        if isinstance(self.shots, bool) or not isinstance(self.shots, int) or not 0 <= self.shots <= 8:
-            raise ValueError(f"engine.shots={self.shots!r} is invalid: give a whole number of "
-                             "few-shot examples from 0 to 8 (one per rose point)")
         if self.ell is not None and self.ell < 1:
             raise ValueError(f"engine.ell={self.ell} is invalid: the extraction depth must be >= 1")
         if self.kind == "tiny" and (self.num_layers < 1 or self.hidden_size % 16):
@@ -196,8 +188,6 @@ class Engine:
         if tokenizer.pad_token_id is None:
             tokenizer.pad_token = tokenizer.eos_token
         self._decoder = None
-        #: the few-shot examples written before every command's wrapper (``config.shots``)
-        self.examples = shot_examples(build_corpus(0), config.shots) if config.shots else ()
 
     @property
     def device(self) -> torch.device:
@@ -219,8 +209,6 @@ class Engine:
             ident.update(num_layers=c.num_layers, hidden_size=c.hidden_size, seed=c.seed)
         if c.kind == "gguf":
             ident["gguf_file"] = c.gguf_file
-        if c.shots:  # another prompt P: its traces are other traces
-            ident["shots"] = c.shots
         return ident
 
     def embed(self, token_ids: torch.Tensor) -> torch.Tensor:
@@ -257,7 +245,7 @@ class Engine:
         """
         if not text or not text.strip():
             raise ValueError("the prompt is empty: give a command such as 'go east'")
-        ids = wrapped_prompt_ids(self.tokenizer, text.strip(), rose=rose, examples=self.examples)
+        ids = wrapped_prompt_ids(self.tokenizer, text.strip(), rose=rose)
         self.check_length(len(ids), what=f"prompt {text[:40]!r}")
         return ids
 
@@ -292,11 +280,10 @@ class Engine:
         return self._decoder
 
 
-def wrapped_prompt_ids(tokenizer, text: str, *, rose: int = 8, examples=()) -> list[int]:
-    """Token ids of ``text`` in the multiple-choice wrapper (after ``examples``), as
-    :meth:`Engine.prompt_ids` writes them (through the chat template where the tokenizer
-    has one)."""
-    wrapped = wrap_prompt(text, rose=rose, examples=examples)
+def wrapped_prompt_ids(tokenizer, text: str, *, rose: int = 8) -> list[int]:
+    """Token ids of ``text`` in the multiple-choice wrapper, as :meth:`Engine.prompt_ids`
+    writes them (through the chat template where the tokenizer has one)."""
+    wrapped = wrap_prompt(text, rose=rose)
     chat = bool(getattr(tokenizer, "chat_template", None))
     if chat:  # the template writes the special tokens
         wrapped = tokenizer.apply_chat_template(
