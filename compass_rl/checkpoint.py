@@ -94,10 +94,6 @@ _MOVED = {("train", "feedback_hidden"): "model.feedback.hidden",
           ("prefix_cache", "budget_gb"): "traces.cache_gb"}
 
 
-#: Settings a run config written before them lacks, with the value that config trained
-#: with: ``(section, key) -> value``.
-_ADDED = {("engine", "shots"): 0}
-
 _ABSENT = object()
 
 
@@ -105,9 +101,7 @@ def upgrade_config(config: dict) -> dict:
     """A checkpoint's run config in today's layout: a config with a ``policy`` section (the
     backbone) and the model's settings under ``train`` gets ``backbone``, ``model``,
     ``loss`` and ``pretrain`` (:data:`_MOVED`; ``train.freeze_backbone=true`` becomes
-    ``train.backbone_lr=0``); settings added since (:data:`_ADDED`) get the value it trained
-    with; today's configs are returned as they are."""
-    config = _with_added(config)
+    ``train.backbone_lr=0``); today's configs are returned as they are."""
     if "backbone" in config or "policy" not in config:
         return config
     old = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
@@ -130,18 +124,6 @@ def upgrade_config(config: dict) -> dict:
             node = node.setdefault(name, {})
         node[leaf] = value
     return new
-
-
-def _with_added(config: dict) -> dict:
-    """``config`` with every setting of :data:`_ADDED` its sections lack."""
-    missing = [(sec, key) for sec, key in _ADDED
-               if isinstance(config.get(sec), dict) and key not in config[sec]]
-    if not missing:
-        return config
-    out = {k: dict(v) if isinstance(v, dict) else v for k, v in config.items()}
-    for sec, key in missing:
-        out[sec][key] = _ADDED[sec, key]
-    return out
 
 
 def load_checkpoint(path: str | Path, *, fingerprint: dict | None = None,

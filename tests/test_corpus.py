@@ -5,8 +5,8 @@ import pytest
 from compass_rl.config import Command
 from compass_rl.envs.builders import make_schedule
 from compass_rl.language.headings import MAX_COMMAND_CHARS
-from compass_rl.language.corpus import (CLASS_SPECS, ROSE8, ROSE16, SHOT_CLASSES, WRAPPER_VERSION,
-                               build_corpus, shot_examples, wrap_prompt)
+from compass_rl.language.corpus import (CLASS_SPECS, ROSE8, ROSE16, WRAPPER_VERSION, build_corpus,
+                               wrap_prompt)
 
 # Class -> (prompts, surfaces, templates), from the paper's Table "Training and Evaluation Corpus".
 PAPER_TABLE = {
@@ -113,21 +113,6 @@ def test_wrapper_lists_options_without_the_bearing_convention():
     assert WRAPPER_VERSION
     with pytest.raises(ValueError, match="rose=12 is invalid"):
         wrap_prompt("go", rose=12)
-
-
-def test_few_shot_examples_are_training_prompts_of_training_classes_one_per_heading(corpus):
-    examples = shot_examples(corpus, 8)
-    by_text = {p.text: p for p in corpus.prompts}
-    picked = [by_text[c] for c, _ in examples]
-    # never a zero-shot class (concepts, secondary intercardinals), never a test prompt
-    assert all(p.split == "train" and p.klass in SHOT_CLASSES for p in picked)
-    assert sorted(p.heading for p in picked) == [45.0 * k for k in range(8)]
-    assert all(ROSE8[int(p.heading // 45)] == w for p, (_, w) in zip(picked, examples))
-    text = wrap_prompt("go east", examples=examples[:2])
-    first, second, rest = text.split("\n")
-    assert first == f'The operator says: "{examples[0][0]}". The fleet flies {examples[0][1]}.'
-    assert rest == wrap_prompt("go east")
-    assert shot_examples(corpus, 8) == examples  # seeded
 
 
 def test_unknown_class_and_split(corpus):

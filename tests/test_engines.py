@@ -135,18 +135,6 @@ def test_assemble_needs_a_gguf_engine():
         EngineConfig(name="x", kind="pretrained", source="a/b", assemble=True)
 
 
-def test_few_shot_examples_lead_every_prompt_and_name_the_trace_store():
-    plain = make_engine(engine_config("tiny"))
-    shots = make_engine(dataclasses.replace(engine_config("tiny"), shots=3))
-    assert len(shots.examples) == 3 and plain.examples == ()
-    text = shots.tokenizer.decode(shots.prompt_ids("go east"))
-    assert text.count("The fleet flies") == 3 and text.endswith(
-        plain.tokenizer.decode(plain.prompt_ids("go east"))[-60:])
-    assert shots.identity == {**plain.identity, "shots": 3}
-    with pytest.raises(ValueError, match="engine.shots=9 is invalid"):
-        dataclasses.replace(engine_config("tiny"), shots=9)
-
-
 def test_missing_gguf_package_says_how_to_install_it(tmp_path):
     config = dataclasses.replace(engine_config("gemma3-270m"), source="no_such_gguf_package",
                                  cache_dir=str(tmp_path))

@@ -113,12 +113,10 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     lm = cfg.stage != "oracle"
     part = OmegaConf.to_container
     traces = {k: v for k, v in part(cfg.traces).items() if k not in ("cache_gb", "prefix_dir")}
-    # few-shot examples change every program; without them the fingerprint is as before
-    engine = {k: v for k, v in part(cfg.engine).items() if k != "shots" or v}
     return {"stage": cfg.stage, "backbone": part(cfg.backbone), "expert": part(cfg.expert),
             "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
-            "engine": engine if lm else None, "traces": traces if lm else None,
+            "engine": part(cfg.engine) if lm else None, "traces": traces if lm else None,
             "context": cfg.model.context if lm else None,
             "feedback_rest": cfg.model.feedback.rest if lm else None,
             "freeze_backbone": cfg.train.backbone_lr == 0,
