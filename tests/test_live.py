@@ -78,7 +78,8 @@ def test_frame_readouts():
     assert frame["mean_speed"] == pytest.approx(5.0, abs=1e-3)
     assert frame["pos"][1] == [3.0, 0.0] and frame["speed"][3] == 6.0
     assert frame["groups"] == [{"command": "go east", "robots": 4, "heading": 90.0, "speed": 5.0,
-                                "error": 0.0}]
+                                "error": 0.0, "confidence": None, "held": None}]
+    assert frame["confidence"] is None  # the expert reads no confidence
     # two headings: no single heading to score the COM against; each group has its own error
     mixed = build_frame(pos, vel, robot_command=np.array([0, 0, 1, 1]), commands=[east, north],
                         r_c=4.0)
