@@ -51,10 +51,9 @@ def group_mean(values: torch.Tensor, groups: torch.Tensor) -> torch.Tensor:
     pairs = torch.stack([fleet.reshape(-1), groups.reshape(-1)], dim=-1)
     _, ids = torch.unique(pairs, dim=0, return_inverse=True)
     flat = values.reshape(-1)
-    sums = torch.zeros(int(ids.max()) + 1, dtype=flat.dtype, device=flat.device)
-    sums.index_add_(0, ids, flat)
-    counts = torch.zeros_like(sums).index_add_(0, ids, torch.ones_like(flat))
-    return (sums / counts)[ids].reshape(b, n)
+    means = torch.zeros(int(ids.max()) + 1, dtype=flat.dtype, device=flat.device)
+    means.scatter_reduce_(0, ids, flat, reduce="mean", include_self=False)
+    return means[ids].reshape(b, n)
 
 
 class ConfidenceStep(TensorDictModuleBase):
