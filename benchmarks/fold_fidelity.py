@@ -15,6 +15,14 @@ between S's and R's estimates over the moving test prompts, how many S reads mor
 from R, the test prompts S misreads (> 10° from the commanded heading) against R's, and
 Hold's fastest estimated stop speed (R, then S). Baseline: the first entry. The last line
 is ``fold_gap_median_<last>_vs_<first>=<ratio>``.
+
+``--zero-shot`` also reads the two zero-shot test classes, which no stage trains or validates
+on: every concept test prompt (8-point wrapper) and every secondary-intercardinal test prompt
+(16-point wrapper), or ``--zero-shot-prompts`` of each spread over its rose, with R and with
+each S. Cells: the median heading error, the share in
+sector (within half a rose sector: 22.5° and 11.25°) and the median gap S − R; whatever R
+reads of these classes and S does not, the paper's wiring loses at the fold. Its last line
+is ``fold_zero_shot_concept_median_<last>_vs_reader=<ratio>``.
 """
 
 from __future__ import annotations
@@ -27,6 +35,9 @@ import torch
 from omegaconf import OmegaConf
 
 from compass_rl.checkpoint import load_checkpoint
+from compass_rl.language.corpus import build_corpus
+from compass_rl.language.draws import balanced_pick
+from compass_rl.evaluation.engine_ceiling import SETS
 from compass_rl.evaluation.evaluate import MISREAD_DEG, held_out_flights
 from compass_rl.training.fold import FOLD_MIX, FOLD_NOISE, STUDENT_HIDDEN, distil_reader, programs_z
 from compass_rl.language.headings import CRUISE_SPEED, heading_error, velocity_to_heading
@@ -56,12 +67,54 @@ def row(name: str, test, reader_read, student_read, seconds: float) -> tuple[str
     return cell, float(np.median(gap))
 
 
+#: the zero-shot classes ``--zero-shot`` reads: {name: (corpus class, wrapper)}, as the
+#: engine's ceiling names them
+ZERO_SHOT = {name: SETS[name] for name in ("concept", "secondary")}
+
+
+def zero_shot_states(checkpoint: str, corpus_seed: int, count: int | None) -> dict[str, tuple]:
+    """``{name: (z, owner, headings)}`` of the test prompts of each :data:`ZERO_SHOT` class
+    (every one, or ``count`` spread over its rose), read under its wrapper at f = rest."""
+    corpus = build_corpus(corpus_seed)
+    out = {}
+    for name, (klass, rose) in ZERO_SHOT.items():
+        prompts = corpus.select(split="test", klass=klass)
+        if count is not None:
+            prompts = balanced_pick(prompts, count, corpus_seed, sectors=rose)
+        policy = load_trained_policy(checkpoint, commands=prompts, rose=rose)
+        z, owner = programs_z(policy, prompts)
+        out[name] = (z.float().cpu(), owner, np.array([p.heading for p in prompts]))
+    return out
+
+
+def zero_shot_row(name: str, states: dict, reader, student) -> tuple[str, float]:
+    """One row over the zero-shot classes: R's and S's error, share in sector, gap S − R;
+    returns the row and S's concept median."""
+    cells, concept = [], 0.0
+    for cls, (z, owner, truth) in states.items():
+        with torch.no_grad():
+            h_r = per_prompt(reader(z), owner, len(truth))[0]
+            h_s = per_prompt(student(z), owner, len(truth))[0]
+        e_r, e_s = heading_error(h_r, truth), heading_error(h_s, truth)
+        half = 180.0 / ZERO_SHOT[cls][1]
+        cells += [f"{np.median(e_r):.0f}° / {np.mean(e_r <= half):.0%}",
+                  f"{np.median(e_s):.0f}° / {np.mean(e_s <= half):.0%}",
+                  f"{np.median(heading_error(h_s, h_r)):.1f}°"]
+        concept = float(np.median(e_s)) if cls == "concept" else concept
+    return f"| {name} | " + " | ".join(cells) + " |", concept
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", help="a model.context=command (reader variant) checkpoint")
     parser.add_argument("--steps", nargs="+", type=int, default=[3000, 10000],
                         help="distillation steps per student (the first is the baseline)")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--zero-shot", action="store_true",
+                        help="also read the concept and secondary-intercardinal test prompts")
+    parser.add_argument("--zero-shot-prompts", type=int, default=None, metavar="N",
+                        help="N test prompts of each zero-shot class, spread over its rose "
+                             "(default: all)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
 
@@ -84,7 +137,7 @@ def main(argv=None) -> None:
     print("| fold steps | median gap S-R | largest | > 2° from R | "
           "S misreads | Hold, fastest: R / S | distillation |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
-    gaps = []
+    gaps, students = [], []
     for steps in args.steps:
         t0 = time.perf_counter()
         student, losses = distil_reader(reader, z_train.float().cpu(), steps=steps, seed=cfg.seed)
@@ -95,5 +148,32 @@ def main(argv=None) -> None:
                         seconds)
         print(cell, flush=True)
         gaps.append(gap)
+        students.append((steps, student))
     print(f"fold_gap_median_{args.steps[-1]}_vs_{args.steps[0]}="
           f"{gaps[-1] / max(gaps[0], 1e-9):.3f}")
+    if args.zero_shot:
+        states = zero_shot_states(args.checkpoint, cfg.data.corpus_seed, args.zero_shot_prompts)
+        zero_shot(states, reader, students)
+
+
+def zero_shot(states: dict, reader, students) -> None:
+    """The zero-shot classes' table: R and each student S on the test prompts of each."""
+    counts = ", ".join(f"{len(v[2])} {k}" for k, v in states.items())
+    print(f"zero-shot test prompts ({counts}): median error / in sector of R and S, gap S-R")
+    print("| fold steps | concept: R | concept: S | concept gap | secondary: R | "
+          "secondary: S | secondary gap |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    medians = []
+    for steps, student in students:
+        line, concept = zero_shot_row(str(steps), states, reader, student)
+        print(line, flush=True)
+        medians.append(concept)
+    z, owner, truth = states["concept"]
+    with torch.no_grad():
+        h_r = per_prompt(reader(z), owner, len(truth))[0]
+    print(f"fold_zero_shot_concept_median_{students[-1][0]}_vs_reader="
+          f"{medians[-1] / max(float(np.median(heading_error(h_r, truth))), 1e-9):.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -116,6 +116,29 @@ def _edit(folder: Path, **changes) -> None:
     path.write_text(json.dumps({**json.loads(path.read_text()), **changes}))
 
 
+@pytest.mark.slow
+def test_fold_fidelity_reads_the_reader_stage_and_the_zero_shot_classes(killed_and_resumed):
+    """benchmarks/fold_fidelity.py on the tiny curriculum's reader stage: the fold's gap on
+    the test prompts, then R and S on every concept and secondary-intercardinal test prompt."""
+    tmp, _, _, _ = killed_and_resumed
+    reader = tmp / "run" / "reader" / "checkpoints" / "last.pt"
+    proc = run([sys.executable, "benchmarks/fold_fidelity.py", str(reader), "--steps", "5",
+                "20", "--zero-shot", "--zero-shot-prompts", "16"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = proc.stdout.strip().splitlines()
+    assert re.fullmatch(r"fold_zero_shot_concept_median_20_vs_reader=\d+\.\d{3}", lines[-1])
+    assert lines[-6].startswith("zero-shot test prompts (16 concept, 16 secondary)")
+    cell = r"\d+° / \d+%"
+    for steps, line in zip(("5", "20"), lines[-3:-1]):
+        assert re.fullmatch(rf"\| {steps} \| {cell} \| {cell} \| [\d.]+° \| {cell} \| {cell} "
+                            rf"\| [\d.]+° \|", line), line
+    assert any(re.match(r"fold_gap_median_20_vs_5=", line) for line in lines)
+    # the loop stage reads z itself: refused in one line
+    loop = run([sys.executable, "benchmarks/fold_fidelity.py",
+                str(tmp / "run" / "loop" / "checkpoints" / "last.pt")])
+    assert loop.returncode != 0 and "model.context=command" in loop.stderr.strip().splitlines()[-1]
+
+
 def test_no_argument_is_the_curriculum_of_the_released_configuration():
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         cfg = compose(config_name="dagger_bc")
