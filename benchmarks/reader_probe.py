@@ -44,6 +44,7 @@ import argparse
 import dataclasses
 import tempfile
 import time
+from collections.abc import Mapping
 
 import numpy as np
 import torch
@@ -370,8 +371,9 @@ def main(argv=None) -> None:
     args = parser.parse_args(argv)
     keep_freed_memory()
     recipe = with_overrides(recipe_config(), args.set)
-    base = recipe.data.prompts_per_class
-    sizes = args.per_class or [base, 5 * base]
+    base = recipe.data.prompts_per_class  # one count, or one per class
+    varied = base[args.vary] if isinstance(base, Mapping) and args.vary in base else base
+    sizes = args.per_class or [varied, 5 * varied]
     args.steps = recipe.pretrain.steps if args.steps is None else args.steps
     if args.steps < 1 or min(sizes) < 1 or args.test_per_class < 1 or args.curve < 0:
         raise SystemExit("--steps, --per-class and --test-per-class must be >= 1, --curve >= 0")

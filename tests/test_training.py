@@ -77,6 +77,20 @@ def test_draws_spread_over_the_rose_and_templates_and_differ_by_class():
     assert few != draw_prompts(corpus, classes=["plain"], split="train", per_class=12, seed=4)
 
 
+def test_a_per_class_mapping_gives_each_class_its_own_count():
+    """``data.prompts_per_class`` as {class: count}: each class draws its own, the same
+    prompts as a draw of that count alone; a class left out is refused in one line."""
+    corpus = build_corpus(0)
+    counts = {"plain": 8, "numeric": 40, "hold": None}
+    drawn = draw_prompts(corpus, classes=list(counts), split="train", per_class=counts, seed=0)
+    assert Counter(p.klass for p in drawn) == {"plain": 8, "numeric": 40, "hold": 13}
+    assert [p for p in drawn if p.klass == "numeric"] == draw_prompts(
+        corpus, classes=["numeric"], split="train", per_class=40, seed=0)
+    with pytest.raises(ConfigError, match="name no count for clock: give every class"):
+        draw_prompts(corpus, classes=["plain", "clock"], split="train", per_class={"plain": 8},
+                     seed=0)
+
+
 def loop_policy(tiny, prompts, name="mast"):
     programs = [tiny.prompt_ids(p.text) + [65 + k] for p in prompts for k in range(2)]
     rows = {p.index: [2 * i, 2 * i + 1] for i, p in enumerate(prompts)}

@@ -4,6 +4,7 @@ over the rose and seeded per class."""
 from __future__ import annotations
 
 import zlib
+from collections.abc import Mapping
 
 import torch
 
@@ -54,17 +55,24 @@ def _round_robin(queues: list[list[int]]) -> list[int]:
     return [q[k] for k in range(longest) for q in queues if k < len(q)]
 
 
-def draw_prompts(corpus, *, classes: list[str], split: str, per_class: int | None,
-                 seed: int) -> list[Prompt]:
-    """A seeded draw of ``per_class`` prompts of each class from ``split`` (None: all),
-    balanced over the rose (:func:`balanced_pick`) and seeded per class (:func:`class_seed`)."""
+def draw_prompts(corpus, *, classes: list[str], split: str,
+                 per_class: int | None | Mapping[str, int | None], seed: int) -> list[Prompt]:
+    """A seeded draw of ``per_class`` prompts of each class from ``split`` (None: all; a
+    mapping: each class its own count, every class of ``classes`` named), balanced over the
+    rose (:func:`balanced_pick`) and seeded per class (:func:`class_seed`)."""
+    if isinstance(per_class, Mapping):
+        missing = [k for k in classes if k not in per_class]
+        if missing:
+            raise ConfigError(f"the per-class counts {dict(per_class)} name no count for "
+                              f"{', '.join(missing)}: give every class of data.classes a count, "
+                              "or one count for all")
     out = []
     for klass in classes:
         pool = corpus.select(split=split, klass=klass)
         if not pool:
             raise ValueError(f"class {klass!r} has no {split} prompts: vague and secondary are "
                              "test-only; train on the seven training classes")
-        n = per_class
+        n = per_class[klass] if isinstance(per_class, Mapping) else per_class
         if n is not None and (not isinstance(n, int) or n < 1):
             raise ConfigError(f"{klass} would draw {n!r} prompts: a per-class count is a whole "
                               "number of at least 1, or null for all of them")

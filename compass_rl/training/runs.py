@@ -107,6 +107,11 @@ def check_run_config(cfg: DictConfig, *, stages: tuple[str, ...]) -> None:
                           "stage=language or loop and init_from=<an earlier stage's checkpoint>")
 
 
+def _plain(value):
+    """A config value as plain Python (a mapping as a dict), as a checkpoint stores it."""
+    return OmegaConf.to_container(value) if isinstance(value, DictConfig) else value
+
+
 def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     """What a run's checkpoints must agree on to be resumed or continued: the settings that
     shape the data, the policy and its weights."""
@@ -114,7 +119,7 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     part = OmegaConf.to_container
     traces = {k: v for k, v in part(cfg.traces).items() if k not in ("cache_gb", "prefix_dir")}
     return {"stage": cfg.stage, "backbone": part(cfg.backbone), "expert": part(cfg.expert),
-            "classes": list(cfg.data.classes), "prompts_per_class": cfg.data.prompts_per_class,
+            "classes": list(cfg.data.classes), "prompts_per_class": _plain(cfg.data.prompts_per_class),
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
             "engine": part(cfg.engine) if lm else None, "traces": traces if lm else None,
             "context": cfg.model.context if lm else None,

@@ -48,7 +48,8 @@ data:
   # corpus classes to train on (the paper's seven training classes)
   classes: [plain, abbreviation, opposite, map, clock, numeric, hold]
   # training prompts drawn per class from the train split (seeded per class, spread evenly
-  # over the rose sectors; Hold has 13); null: all
+  # over the rose sectors; Hold has 13); null: all; a mapping {class: count} naming every
+  # class gives each its own
   prompts_per_class: 192
   # validation prompts per class (fixed; they steer beta)
   val_prompts_per_class: 2
