@@ -87,14 +87,14 @@ def zero_shot_states(checkpoint: str, corpus_seed: int, count: int | None) -> di
     return out
 
 
-def zero_shot_row(name: str, states: dict, reader, student) -> tuple[str, float]:
-    """One row over the zero-shot classes: R's and S's error, share in sector, gap S − R;
-    returns the row and S's concept median."""
+def zero_shot_row(name: str, states: dict, reads: dict, student) -> tuple[str, float]:
+    """One row over the zero-shot classes: R's and S's error, share in sector, gap S − R
+    (``reads``: R's heading of each class's prompts); returns the row and S's concept median."""
     cells, concept = [], 0.0
     for cls, (z, owner, truth) in states.items():
         with torch.no_grad():
-            h_r = per_prompt(reader(z), owner, len(truth))[0]
             h_s = per_prompt(student(z), owner, len(truth))[0]
+        h_r = reads[cls]
         e_r, e_s = heading_error(h_r, truth), heading_error(h_s, truth)
         half = 180.0 / ZERO_SHOT[cls][1]
         cells += [f"{np.median(e_r):.0f}° / {np.mean(e_r <= half):.0%}",
@@ -163,16 +163,17 @@ def zero_shot(states: dict, reader, students) -> None:
     print("| fold steps | concept: R | concept: S | concept gap | secondary: R | "
           "secondary: S | secondary gap |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
+    with torch.no_grad():  # R once; each row reads one student
+        reads = {cls: per_prompt(reader(z), owner, len(truth))[0]
+                 for cls, (z, owner, truth) in states.items()}
     medians = []
     for steps, student in students:
-        line, concept = zero_shot_row(str(steps), states, reader, student)
+        line, concept = zero_shot_row(str(steps), states, reads, student)
         print(line, flush=True)
         medians.append(concept)
-    z, owner, truth = states["concept"]
-    with torch.no_grad():
-        h_r = per_prompt(reader(z), owner, len(truth))[0]
+    reader_median = float(np.median(heading_error(reads["concept"], states["concept"][2])))
     print(f"fold_zero_shot_concept_median_{students[-1][0]}_vs_reader="
-          f"{medians[-1] / max(float(np.median(heading_error(h_r, truth))), 1e-9):.3f}")
+          f"{medians[-1] / max(reader_median, 1e-9):.3f}")
 
 
 if __name__ == "__main__":

@@ -372,7 +372,7 @@ def main(argv=None) -> None:
     keep_freed_memory()
     recipe = with_overrides(recipe_config(), args.set)
     base = recipe.data.prompts_per_class  # one count, or one per class
-    varied = base[args.vary] if isinstance(base, Mapping) and args.vary in base else base
+    varied = base[args.vary] if isinstance(base, Mapping) else base
     sizes = args.per_class or [varied, 5 * varied]
     args.steps = recipe.pretrain.steps if args.steps is None else args.steps
     if args.steps < 1 or min(sizes) < 1 or args.test_per_class < 1 or args.curve < 0:

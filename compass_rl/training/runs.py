@@ -119,7 +119,8 @@ def run_fingerprint(cfg: DictConfig, *, world_size: int) -> dict:
     part = OmegaConf.to_container
     traces = {k: v for k, v in part(cfg.traces).items() if k not in ("cache_gb", "prefix_dir")}
     return {"stage": cfg.stage, "backbone": part(cfg.backbone), "expert": part(cfg.expert),
-            "classes": list(cfg.data.classes), "prompts_per_class": _plain(cfg.data.prompts_per_class),
+            "classes": list(cfg.data.classes),
+            "prompts_per_class": _plain(cfg.data.prompts_per_class),
             "team_sizes": list(cfg.env.team_sizes), "reason_every": cfg.env.reason_every,
             "engine": part(cfg.engine) if lm else None, "traces": traces if lm else None,
             "context": cfg.model.context if lm else None,
