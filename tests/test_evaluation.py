@@ -5,6 +5,7 @@ import csv
 import json
 import re
 import socket
+import statistics
 import sys
 
 import pytest
@@ -68,6 +69,15 @@ def test_every_experiment_writes_csv_figures_and_its_report_section(tiny_runs, t
     assert engine_row["engine"] == "tiny" and int(engine_row["flights"]) == 4
     assert float(engine_row["median_error_deg"]) >= 0 and float(engine_row["latency_ms"]) > 0
     assert (out / "engines" / "runs" / "tiny" / "metrics.json").is_file()
+    # the engine asked directly, beside the policy flown on the same classes in this run
+    concept = [float(r["heading_error_deg"]) for r in
+               csv.DictReader((out / "generalization" / "generalization.csv").open())
+               if r["category"] == "concept"]
+    ceiling = (out / "ceiling" / "ceiling.md").read_text()
+    assert f"| {statistics.median(concept):.1f}°, " in ceiling, ceiling
+    assert f"({len(concept)} flights)" in ceiling and "not flown in this run" not in ceiling
+    assert [r["set"] for r in csv.DictReader((out / "ceiling" / "ceiling.csv").open())] == (
+        ["concept"] * 2 + ["secondary"] * 2 + ["numeric"] * 3)
     # ours against the paper's, cell by cell, with a verdict
     assert report.count("Ours against the paper:") == 4
     assert re.search(r"\| COMPASS median heading error, N = 8 \| [\d.]+° \| 2.79° \| ", report)

@@ -13,6 +13,7 @@ import numpy as np
 from compass_rl.config import Command, CommandSchedule
 from compass_rl.language.corpus import build_corpus
 from compass_rl.config import command_for
+from compass_rl.evaluation.ceiling_experiment import ceiling
 from compass_rl.evaluation.engine_table import cardinal_pick, engines
 from compass_rl.envs.builders import make_schedule
 from compass_rl.evaluation.evaluate import (Comparison, EvalContext, Section, comparison_table,
@@ -430,6 +431,7 @@ EXPERIMENTS: dict[str, Callable[[EvalContext], Section]] = {
     "generalization": generalization,
     "stop_switch": stop_switch,
     "rose16": rose16,
+    "ceiling": ceiling,
     "engines": engines,
     "delays": delays,
     "feedback": feedback,

@@ -12,8 +12,8 @@ defaults:
   - override hydra/job_logging: tqdm
   - _self_
 
-# scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | engines |
-#   delays | feedback | confidence | all
+# scalability | centralized_llm | diversity | generalization | stop_switch | rose16 | ceiling |
+#   engines | delays | feedback | confidence | all
 experiment: all
 # the COMPASS policy: a release's name (compass: the released weights, compass_rl/weights/;
 # paper_g: the paper's g alone) or folder, or a training checkpoint (recipes/dagger_bc.py

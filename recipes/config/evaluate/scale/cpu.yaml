@@ -60,6 +60,12 @@ rose16:
   settle: 10.0
   # flights per direction family, spread evenly over its headings (paper: 20, 20, 24, 16)
   trials: {cardinals: 8, intercardinals: 8, secondary intercardinals: 16, numeric bearings: 8}
+ceiling:
+  # few-shot examples before each command (from training prompts of the training classes)
+  shots: 5
+  # Numeric test bearings asked (seeded); concepts and secondary intercardinals: one
+  # test prompt per phrasing
+  numeric: 64
 engines:
   # engines compared, the reference first (hub engines are skipped when not cached locally)
   engines: [smollm2, gemma3-270m, tiny, qwen3-0.6b, qwen3-1.7b, qwen3-4b]

@@ -38,6 +38,12 @@ rose16:
   settle: 15.0
   # flights per direction family, spread evenly over its headings
   trials: {cardinals: 20, intercardinals: 20, secondary intercardinals: 24, numeric bearings: 16}
+ceiling:
+  # few-shot examples before each command (from training prompts of the training classes)
+  shots: 5
+  # Numeric test bearings asked (seeded); concepts and secondary intercardinals: one
+  # test prompt per phrasing
+  numeric: 128
 engines:
   # engines compared, the reference first (hub engines are skipped when not cached locally)
   engines: [qwen3-0.6b, qwen3-1.7b, qwen3-4b, smollm2, gemma3-270m, tiny]

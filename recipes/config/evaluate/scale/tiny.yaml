@@ -58,6 +58,12 @@ rose16:
   settle: 1.0
   # flights per direction family, spread evenly over its headings
   trials: {cardinals: 2, intercardinals: 2, secondary intercardinals: 4, numeric bearings: 2}
+ceiling:
+  # few-shot examples before each command (from training prompts of the training classes)
+  shots: 2
+  # Numeric test bearings asked (seeded); concepts and secondary intercardinals: one
+  # test prompt per phrasing
+  numeric: 3
 engines:
   # engines compared, the reference first (hub engines are skipped when not cached locally)
   engines: [tiny]
