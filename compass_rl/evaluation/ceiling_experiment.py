@@ -74,13 +74,14 @@ def ceiling(ctx: EvalContext) -> Section:
         engine = make_engine(config)
         rows = engine_ceiling(engine, build_corpus(0), shots=s["shots"], numeric=s["numeric"],
                               seed=ctx.seed)
-    dtype = str(next(engine.model.parameters()).dtype).replace("torch.", "")
+    precision = engine.precision
     del engine
     results = {name: flown(ctx.out_dir, name) for name in SETS}
     write_csv(out / "ceiling.csv", rows)
-    table = []
+    table, seen = [], set()
     for r in rows:
-        first = r is next(x for x in rows if x["set"] == r["set"])
+        first = r["set"] not in seen
+        seen.add(r["set"])
         paper = PAPER_FLOWN[r["set"]]
         exact = f"{r['exact']:.0%}" + (f" (cardinal concepts {r['cardinal_exact']:.0%})"
                                        if "cardinal_exact" in r else "")
@@ -89,7 +90,7 @@ def ceiling(ctx: EvalContext) -> Section:
                       (f"{paper[0]:.1f}°" + (f", {paper[1]:.0%} in sector" if paper[1] else ""))
                       if first else ""])
     _figure(rows, results, out / "ceiling.png")
-    body = (f"{config.name} ({dtype}), asked with no training for the direction of the "
+    body = (f"{config.name} ({precision}), asked with no training for the direction of the "
             f"zero-shot test commands: one test prompt per concept phrasing (8-point rose), "
             f"one per secondary-intercardinal phrasing (16-point rose), {s['numeric']} Numeric "
             f"test bearings; zero-shot and {s['shots']}-shot (examples from training prompts "
