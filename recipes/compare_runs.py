@@ -1,8 +1,12 @@
 """Side-by-side table of training runs evaluated on the same test flights.
 
+    python recipes/compare_runs.py compass_rl/weights/compass outputs/train/compass/release
     python recipes/compare_runs.py outputs/train/compass/oracle outputs/train/compass/reader \
         outputs/train/compass/language outputs/train/compass/loop --out outputs/train/stages.json
-    python recipes/compare_runs.py compass_rl/weights/compass outputs/train/compass/release
+
+(the stages side by side need a curriculum whose every stage flew its test flights:
+``python recipes/dagger_bc.py eval.final_duration=30``; a run that flew none has a row with
+0 flights and no figures.)
 
 Reads each run's ``metrics.json`` (written by ``recipes/dagger_bc.py``; a release folder
 holds its last stage's; every run of one

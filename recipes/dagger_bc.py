@@ -135,7 +135,8 @@ def main(cfg: DictConfig) -> None:
         with clock("figures"):
             media = {"training_curves": scalars.save_curves(
                 out_dir, title=f"{out_dir.name}: {cfg.stage}, {cfg.backbone.name}")}
-            if cfg.logger.test_flight and test_prompts:  # the first test prompt, flown alone
+            if cfg.logger.test_flight and test_prompts and cfg.eval.final_duration > 0:
+                # the first test prompt, flown alone
                 media |= draw_test_flight(
                     policy, test_prompts[0], eval_config, duration=cfg.eval.final_duration,
                     settle_window=cfg.eval.settle_window, out_dir=out_dir, progress=progress,
@@ -171,7 +172,8 @@ def train_curriculum(cfg: DictConfig) -> None:
         stage_cfg = compose(config_name=hydra_cfg.job.config_name,
                             overrides=stage_args(name, overrides=overrides,
                                                  folder=out_dir / name, init_from=start,
-                                                 prefix_dir=out_dir / "prefix"))
+                                                 prefix_dir=out_dir / "prefix",
+                                                 last=k == len(stages) - 1))
         OmegaConf.resolve(stage_cfg)
         check_run_config(stage_cfg, stages=STAGES)
     summaries = run_curriculum(script=str(script), out_dir=out_dir, stages=stages,
@@ -228,11 +230,14 @@ def train_epochs(cfg: DictConfig, state: TrainingState, *, scalars: ScalarLog,
 def final_evaluation(cfg: DictConfig, policy, test_prompts: list, eval_config, *, out_dir: Path,
                      clock: PhaseClock, progress: bool) -> dict:
     """Fly the test prompts; write ``metrics.json`` (summary, with the run's wall time and
-    its phases, and per flight); the summary."""
-    with clock("test flights"):
-        final = evaluate(policy, test_prompts, env_config=eval_config,
-                         duration=cfg.eval.final_duration, settle_window=cfg.eval.settle_window,
-                         progress=progress)
+    its phases, and per flight); the summary. ``eval.final_duration=0`` flies none: the
+    summary then holds the run's wall time and phases with ``flights`` 0."""
+    final = {"summary": {"flights": 0}, "per_flight": []}
+    if cfg.eval.final_duration > 0:
+        with clock("test flights"):
+            final = evaluate(policy, test_prompts, env_config=eval_config,
+                             duration=cfg.eval.final_duration,
+                             settle_window=cfg.eval.settle_window, progress=progress)
     summary = {"stage": cfg.stage, "backbone": cfg.backbone.name,
                "engine": None if cfg.stage == "oracle" else cfg.engine.name,
                **final["summary"], "wall_s": clock.elapsed(), "phases_s": clock.phases(), "peak_rss_gb": peak_rss_gb(),

@@ -45,6 +45,7 @@ def test_paper_scale_config_composes():
     ("model.reader.anchors=-1", "model.reader.anchors=-1 is invalid"),
     ("pretrain.lr=-1", "pretrain.lr=-1 must be a learning rate of at least 0"),
     ("eval.seed=-1", "eval.seed=-1 must be a whole number of at least 0, or null"),
+    ("eval.final_duration=-1", "eval.final_duration=-1 is invalid: give a finite number >= 0 [s]"),
     ("loss.reader_kl_weight=-1", "loss.reader_kl_weight=-1 must be a number >= 0"),
     ("train.backbone_lr=-1e-4", "train.backbone_lr=-0.0001 must be a learning rate of at least 0"),
     ("train.goal_lr=-1e-4", "train.goal_lr=-0.0001 must be a learning rate of at least 0"),

@@ -19,6 +19,7 @@ from hydra import compose, initialize_config_dir
 from compass_rl.checkpoint import load_checkpoint
 from compass_rl.errors import CheckpointError
 from compass_rl.release import MANIFEST, WEIGHTS, verify_release
+from compass_rl.training.curriculum import TEST_FLIGHTS_KEY, check_finished, stage_args
 from recipe_runs import ONE_RUN, ROOT, recipe_args, run
 
 PRESETS = ROOT / "recipes" / "config" / "preset"
@@ -26,9 +27,10 @@ STAGES = ["oracle", "reader", "language", "loop"]
 
 
 def curriculum_args(out_dir, traces, *extra):
-    """The tiny-engine settings of recipe_args, as a curriculum (no stage named)."""
+    """The tiny-engine settings of recipe_args, as a curriculum (no stage named) with its own
+    test flights (the last stage's alone, 30 s)."""
     return [a for a in recipe_args(out_dir, traces, "checkpoint.every=1", *extra)
-            if a != ONE_RUN]
+            if a != ONE_RUN and not a.startswith(f"{TEST_FLIGHTS_KEY}=")]
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +67,11 @@ def test_a_killed_curriculum_resumes_at_its_stage(killed_and_resumed):
     stages = json.loads((tmp / "run" / "stages.json").read_text())
     assert {name: s["stage"] for name, s in stages.items()} == {
         "oracle": "oracle", "reader": "language", "language": "language", "loop": "loop"}
+    # the stages before the last fly no test flights and draw none; the last flies all 7
+    assert {name: s["flights"] for name, s in stages.items()} == {
+        "oracle": 0, "reader": 0, "language": 0, "loop": 7}
+    assert all(s["phases_s"]["test flights"] == 0 for name, s in stages.items() if name != "loop")
+    assert [p.parent.name for p in (tmp / "run").glob("*/test_flight.png")] == ["loop"]
     # the last line is the release's test-flight summary; the release verifies
     assert json.loads(again.stdout.strip().splitlines()[-1])["stage"] == "loop"
     assert verify_release(tmp / "run" / "release") == tmp / "run" / "release" / WEIGHTS
@@ -137,6 +144,25 @@ def test_fold_fidelity_reads_the_reader_stage_and_the_zero_shot_classes(killed_a
     loop = run([sys.executable, "benchmarks/fold_fidelity.py",
                 str(tmp / "run" / "loop" / "checkpoints" / "last.pt")])
     assert loop.returncode != 0 and "model.context=command" in loop.stderr.strip().splitlines()[-1]
+
+
+def test_the_stages_before_the_last_fly_no_test_flights_unless_their_length_is_given(tmp_path):
+    """Their weights are the same either way: a finished stage run with test flights is kept
+    by a curriculum that flies none (and the other way round)."""
+    common = dict(folder=tmp_path / "reader", init_from="o.pt", prefix_dir=tmp_path / "prefix")
+    before = stage_args("reader", overrides=["seed=1"], last=False, **common)
+    assert f"{TEST_FLIGHTS_KEY}=0" in before
+    assert not any(a.startswith(TEST_FLIGHTS_KEY) for a in
+                   stage_args("loop", overrides=["seed=1"], last=True, **common))
+    given = stage_args("reader", overrides=[f"{TEST_FLIGHTS_KEY}=10"], last=False, **common)
+    assert [a for a in given if a.startswith(TEST_FLIGHTS_KEY)] == [f"{TEST_FLIGHTS_KEY}=10"]
+    (tmp_path / "reader" / ".hydra").mkdir(parents=True)
+    flown = stage_args("reader", overrides=["seed=1"], last=True, **common)
+    (tmp_path / "reader" / ".hydra" / "overrides.yaml").write_text(yaml.safe_dump(flown))
+    check_finished(tmp_path / "reader", before)  # kept: the test flights steer no weight
+    with pytest.raises(Exception, match="trained with other overrides"):
+        check_finished(tmp_path / "reader", stage_args("reader", overrides=["seed=2"],
+                                                       last=False, **common))
 
 
 def test_no_argument_is_the_curriculum_of_the_released_configuration():

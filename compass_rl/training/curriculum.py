@@ -6,7 +6,8 @@
 
     out_dir/
         oracle/ reader/ language/ loop/   one run folder per stage (recipes/dagger_bc.py)
-        stages.json                       every stage's test-flight summary and wall time
+        stages.json                       every stage's wall time and phases, and the last
+                                          stage's test-flight summary
         release/                          the last stage's weights and manifest (release.py)
         prefix/                           the programs' encoded keys and values, shared by
                                           the LM stages (removed when the last one ends)
@@ -15,7 +16,9 @@ Each stage is its own process (``recipes/dagger_bc.py preset=<stage> ...`` with 
 curriculum's own overrides), so the memory of one stage is returned before the next. A
 stage whose ``metrics.json`` exists is finished and not rerun; one that was killed resumes
 from its newest checkpoint (``resume=true``); a finished stage trained with other overrides
-is refused, never overwritten.
+is refused, never overwritten. The stages before the last fly no test flights
+(``eval.final_duration=0``: their weights are the same either way); giving
+``eval.final_duration`` flies every stage's, for ``recipes/compare_runs.py`` stage by stage.
 """
 
 from __future__ import annotations
@@ -40,15 +43,25 @@ OWN_KEYS = ("stage", "out_dir", "init_from", "resume", "curriculum")
 #: The key of the folder where the LM stages keep the programs' encoded keys and values (the
 #: curriculum's ``out_dir/prefix`` unless the user names one).
 PREFIX_KEY = "traces.prefix_dir"
+#: The key of the test flights' length: the stages before the last fly none (0) unless the
+#: user gives it; the last stage's are the release's.
+TEST_FLIGHTS_KEY = "eval.final_duration"
+#: Keys whose value steers no weight: a finished stage run with another value is kept.
+UNSTEERING = (PREFIX_KEY, TEST_FLIGHTS_KEY)
+
+
+def _given(key: str, overrides: list[str]) -> bool:
+    return any(o.lstrip("+~").startswith(f"{key}=") for o in overrides)
 
 
 def stage_args(name: str, *, overrides: list[str], folder: Path, init_from: str | None,
-               prefix_dir: Path) -> list[str]:
+               prefix_dir: Path, last: bool = True) -> list[str]:
     """The recipe's overrides of stage ``name``: its preset, the user's ``overrides``, its
-    run folder, the checkpoint it starts from and the shared prefix folder."""
-    shared = [] if any(o.lstrip("+~").startswith(f"{PREFIX_KEY}=") for o in overrides) else [
-        f"{PREFIX_KEY}={prefix_dir}"]
-    return [f"preset={name}", *overrides, f"out_dir={folder}", *shared,
+    run folder, the checkpoint it starts from, the shared prefix folder and, for a stage
+    before the ``last`` one, no test flights (unless the user's overrides set their length)."""
+    shared = [] if _given(PREFIX_KEY, overrides) else [f"{PREFIX_KEY}={prefix_dir}"]
+    unflown = [] if last or _given(TEST_FLIGHTS_KEY, overrides) else [f"{TEST_FLIGHTS_KEY}=0"]
+    return [f"preset={name}", *overrides, f"out_dir={folder}", *shared, *unflown,
             *([f"init_from={init_from}"] if init_from else [])]
 
 
@@ -98,7 +111,7 @@ def run_curriculum(*, script: str, out_dir: Path, stages: list[str], overrides: 
     for name in stages:
         folder = out_dir / name
         args = stage_args(name, overrides=overrides, folder=folder, init_from=previous,
-                          prefix_dir=out_dir / "prefix")
+                          prefix_dir=out_dir / "prefix", last=name == stages[-1])
         if (folder / "metrics.json").is_file():
             check_finished(folder, args)
             log.info(f"stage {name}: finished in {folder}, not rerun")
@@ -125,9 +138,9 @@ def check_finished(folder: Path, args: list[str]) -> None:
     """Refuse a finished stage whose recorded overrides are not ``args``."""
     recorded = folder / ".hydra" / "overrides.yaml"
     before = yaml.safe_load(recorded.read_text()) if recorded.is_file() else None
-    # where the encoded programs were kept steers no weight
+    # where the encoded programs were kept and how long the test flights flew steer no weight
     steer = lambda items: [a for a in items or [] if a != "resume=true"  # noqa: E731
-                           and not a.startswith(f"{PREFIX_KEY}=")]
+                           and not any(_given(key, [a]) for key in UNSTEERING)]
     before, args = steer(before), steer(args)
     if before != args:
         changed = sorted(set(before) ^ set(args))
@@ -137,5 +150,6 @@ def check_finished(folder: Path, args: list[str]) -> None:
 
 
 def read_summary(folder: Path) -> dict:
-    """A finished stage's test-flight summary."""
+    """A finished stage's summary: its test flights (none for a stage before the last,
+    ``flights`` 0), wall time and phases."""
     return json.loads((folder / "metrics.json").read_text())["summary"]

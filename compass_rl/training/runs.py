@@ -57,8 +57,8 @@ def check_training_memory(cfg: DictConfig) -> None:
     per_robot = TRAIN_BYTES_PER_ROBOT if cfg.stage != "oracle" else 0
     need = sum(flight_bytes(n, cfg.env.fleets, steps, per_robot=per_robot)
                for n in cfg.env.team_sizes)
-    need += flight_bytes(cfg.eval.n_agents, 1, round(cfg.eval.final_duration / cfg.env.dt),
-                         per_robot=per_robot)
+    final = finite(cfg.eval.final_duration, "eval.final_duration", at_least=0, unit="s")
+    need += flight_bytes(cfg.eval.n_agents, 1, round(final / cfg.env.dt), per_robot=per_robot)
     check_memory(need, f"training fleets of {list(cfg.env.team_sizes)} robots x "
                        f"{cfg.env.fleets} and evaluation flights of {cfg.eval.n_agents}",
                  fix="give smaller env.team_sizes, env.fleets or eval.n_agents")

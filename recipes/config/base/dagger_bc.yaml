@@ -140,7 +140,8 @@ eval:
   n_agents: 64
   # validation flight length [s]
   duration: 20.0
-  # final test flight length [s]
+  # final test flight length [s]; 0: no test flights (the curriculum's stages before the
+  # last fly none unless eval.final_duration is given)
   final_duration: 30.0
   # metrics over the last settle_window seconds
   settle_window: 10.0
