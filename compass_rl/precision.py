@@ -30,6 +30,8 @@ import warnings
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
+from compass_rl.language import quantize
+
 #: Stated tolerance of the cached bfloat16 reasoning step against the full program in
 #: bfloat16: the cosine of every robot's z, and the largest absolute error relative to the
 #: largest entry (measured: SmolLM2 cosine 0.9988-0.9995 and 1.2-1.3 %; Gemma 3 270M,
@@ -123,7 +125,8 @@ def resolve_engine_dtype(name: str, device: str | torch.device = "cpu", *,
     take ``gradients`` through the LM (None: :func:`lm_gradients`).
 
     ``auto`` is bfloat16 where :func:`native_bf16`; elsewhere int8 on the CPU for a use
-    without gradients, float32 for one with them (training). ``int8`` has no backward
+    without gradients where it has a fast int8 matmul
+    (:func:`compass_rl.language.quantize.int8_kernel`), float32 for one with them (training). ``int8`` has no backward
     (:mod:`compass_rl.language.quantize`) and runs on the CPU only.
 
     Returns:
@@ -156,9 +159,9 @@ def resolve_engine_dtype(name: str, device: str | torch.device = "cpu", *,
     if native_bf16(device):
         where = "CUDA" if device.type == "cuda" else "+".join(cpu_bf16_units())
         return "bfloat16", f"auto: bf16 units ({where}); {use}"
-    if device.type == "cpu" and not gradients:
+    if device.type == "cpu" and not gradients and quantize.int8_kernel():
         return INT8, (f"auto: this CPU ({torch.backends.cpu.get_cpu_capability()}) has no bf16 "
-                      f"units; {use}")
+                      f"units, int8 on {quantize.int8_kernel()}; {use}")
     return "float32", f"auto: no bf16 units on {device.type}; {use}"
 
 
@@ -294,18 +297,20 @@ def matmul_seconds(shapes: list[tuple[int, ...]], dtype: str, *, repeats: int = 
     """Seconds this CPU takes, best of ``repeats``, for plain matmuls of ``shapes``
     (``(rows, in, out)`` each, e.g. every linear layer of one latent step, or
     ``(batch, rows, in, out)``, a batched matmul) in ``dtype`` (``float32``, ``bfloat16``,
-    ``float16``, or ``int8``: int8 by int8 into int32, ``torch._int_mm``, without the
-    activations' quantisation). A benchmark's achieved fraction of this CPU's matmul rate at
-    its own shapes is this time over its own."""
+    ``float16``, or ``int8``: int8 by int8 into int32 on
+    :func:`compass_rl.language.quantize.int8_kernel`, without the activations'
+    quantisation). A benchmark's achieved fraction of this CPU's matmul rate at its own
+    shapes is this time over its own."""
     gen = torch.Generator().manual_seed(0)
     total = 0.0
     with torch.no_grad():
         for shape, count in collections.Counter(shapes).items():
             *batch, rows, k, n = shape
-            if dtype == INT8:
-                mm, a, b = (torch._int_mm,
-                            torch.randint(-127, 128, (rows, k), dtype=torch.int8, generator=gen),
-                            torch.randint(-127, 128, (k, n), dtype=torch.int8, generator=gen))
+            if dtype == INT8:  # the weights prepacked where the kernel is oneDNN's
+                a = torch.randint(-127, 128, (rows, k), dtype=torch.int8, generator=gen)
+                b = torch.randint(-63, 64, (k, n), dtype=torch.int8, generator=gen)
+                mm = (lambda a, _b, packed=quantize.pack(b): quantize.onednn_matmul(a, packed)
+                      ) if quantize.int8_kernel() == quantize.ONEDNN else torch._int_mm
             else:
                 mm = torch.bmm if batch else torch.mm
                 a, b = (torch.randn(*batch, rows, k, generator=gen).to(DTYPES[dtype]),

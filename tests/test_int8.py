@@ -2,6 +2,7 @@
 through it; refused where a gradient must pass; ``auto`` per CPU and per use; accuracy
 against float32 (the tiny engine here, the real Gemma 3 270M under the slow marker)."""
 
+import copy
 import dataclasses
 import logging
 
@@ -25,7 +26,9 @@ def _bf16_units(monkeypatch, present: bool):
 @pytest.fixture(params=[quantize.QMAX, quantize.QMAX_SATURATING], ids=["8-bit", "7-bit"])
 def weight_range(request, monkeypatch):
     """Either weight range :func:`quantize.weight_qmax` picks (7-bit: AVX2 without VNNI),
-    whatever this CPU's."""
+    whatever this CPU's; 8-bit only where this CPU's int8 matmul is exact over it."""
+    if request.param > quantize.weight_qmax():
+        pytest.skip("8-bit weights saturate this CPU's int8 matmul (AVX2 without VNNI)")
     monkeypatch.setattr(quantize, "weight_qmax", lambda: request.param)
     return request.param
 
@@ -93,9 +96,29 @@ def test_auto_chooses_per_cpu_and_per_use(monkeypatch, caplog):
     line, = [r.getMessage() for r in caplog.records if "engine.dtype" in r.getMessage()]
     assert "engine.dtype=auto -> int8" in line and "no bf16 units" in line
     assert make_engine(engine_config("tiny")).precision == "float32"
+    monkeypatch.setattr(quantize, "int8_kernel", lambda: None)  # no fast int8 matmul
+    assert resolve_engine_dtype("auto", gradients=False)[0] == "float32"
     _bf16_units(monkeypatch, present=True)
     for gradients in (True, False):
         assert resolve_engine_dtype("auto", gradients=gradients)[0] == "bfloat16"
+
+
+@pytest.mark.skipif(not hasattr(torch.ops.onednn, "qlinear_pointwise"), reason="no oneDNN")
+def test_the_onednn_kernel_computes_what_int_mm_does(monkeypatch):
+    """AVX2 without VNNI runs oneDNN's u8×s8 matmul on prepacked weights (torch._int_mm is a
+    reference loop there): the same layer outputs, also after a copy of the layer."""
+    monkeypatch.setattr(quantize, "weight_qmax", lambda: quantize.QMAX_SATURATING)
+    gen = torch.Generator().manual_seed(0)
+    linear, x = nn.Linear(64, 24), torch.randn(9, 64, generator=gen)
+    outputs = {}
+    for kernel in (quantize.INT_MM, quantize.ONEDNN):
+        monkeypatch.setattr(quantize, "int8_kernel", lambda kernel=kernel: kernel)
+        layer = quantize.Int8Linear.from_linear(linear, torch.tensor([3, 40]))
+        with torch.no_grad():
+            outputs[kernel] = layer(x)
+            assert torch.equal(copy.deepcopy(layer)(x), outputs[kernel])
+        assert (layer.packed is not None) == (kernel == quantize.ONEDNN)
+    torch.testing.assert_close(outputs[quantize.ONEDNN], outputs[quantize.INT_MM])
 
 
 def test_int8_linear_layers_keep_embeddings_and_norms_float32():
@@ -130,7 +153,7 @@ def test_the_weight_range_is_the_one_this_cpu_multiplies_exactly():
     bound = int(quantize.weight_qmax())
     a = torch.full((17, 64), 127, dtype=torch.int8)
     b = torch.full((64, 8), bound, dtype=torch.int8)
-    assert (torch._int_mm(a, b) == 127 * bound * 64).all()
+    assert (quantize.int_matmul(a, b) == 127 * bound * 64).all()
     layer = quantize.Int8Linear.from_linear(nn.Linear(32, 8), torch.tensor([], dtype=torch.long))
     assert layer.weight_int8.abs().max() == bound
 

@@ -94,10 +94,17 @@ def _int8(module: quantize.Int8Linear) -> tuple:
     return module.weight_int8, module.weight_scale, module.bias, module.channels
 
 
+def _compiles(module: nn.Module) -> bool:
+    """Whether an int8 layer goes through the compiler: not on oneDNN's kernel, whose
+    prepacked weights are opaque to it (the layer runs eager, :meth:`Int8Linear.forward`)."""
+    return quantize.int8_kernel() != quantize.ONEDNN
+
+
 def _projection(module: nn.Module):
-    """What :func:`_project` takes for ``module`` (None: neither kind of layer)."""
+    """What :func:`_project` takes for ``module`` (None: neither kind of layer, or an int8
+    layer that runs eager)."""
     if isinstance(module, quantize.Int8Linear):
-        return _int8(module)
+        return _int8(module) if _compiles(module) else None
     if isinstance(module, nn.Linear) and module.bias is None:
         return module.weight
     return None
@@ -150,7 +157,8 @@ def install(model: nn.Module) -> dict[str, int]:
             in_mlps.update(id(getattr(module, p)) for p in _MLP_PROJECTIONS)
             counts["gated_mlp"] += 1
     for module in model.modules():
-        if isinstance(module, quantize.Int8Linear) and id(module) not in in_mlps:
+        if (isinstance(module, quantize.Int8Linear) and id(module) not in in_mlps
+                and _compiles(module)):
             _wrap(module, quantize.int8_linear, _int8)
             counts["int8_linear"] += 1
     return counts

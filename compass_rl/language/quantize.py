@@ -4,7 +4,9 @@
 projections and MLPs) by an :class:`Int8Linear`; the embeddings, the norms, the attention
 itself and the language head (tied to the embeddings) stay float32, and so do the
 activations between layers. A layer multiplies int8 by int8 into int32
-(``torch._int_mm``: the CPU's VNNI or AVX2 integer dot products):
+(:func:`int8_kernel`: ``torch._int_mm`` where the CPU has VNNI or AMX, oneDNN's u8×s8 matmul
+on an AVX2 CPU without them, where ``torch._int_mm`` runs a reference loop about 50 times
+slower than float32):
 
 * weights: symmetric int8 per output channel, quantised once (7-bit, ±63, on a CPU whose
   int8 matmul saturates beyond that: AVX2 without VNNI, :func:`weight_qmax`);
@@ -59,15 +61,63 @@ QMAX_SATURATING = 63.0
 _TINY = 1e-12
 
 
+#: :func:`int8_kernel`'s names: ``torch._int_mm``, and oneDNN's u8×s8 matmul on prepacked
+#: weights (``torch.ops.onednn.qlinear_pointwise``).
+INT_MM, ONEDNN = "torch._int_mm", "onednn"
+
+
+@functools.cache
+def int8_kernel() -> str | None:
+    """The int8 matmul of this CPU: :data:`INT_MM` where torch dispatches ``torch._int_mm``
+    to VNNI or AMX kernels, :data:`ONEDNN` on another x86 CPU with AVX2 (``torch._int_mm``
+    there is a reference loop, measured 1.3 GOPS against float32's 65-82 on a Zen 3; oneDNN's
+    AVX2 kernels 200-237), None elsewhere (no fast int8 matmul: ``auto`` stays float32)."""
+    if torch.cpu._is_vnni_supported() or torch.cpu._is_amx_tile_supported():
+        return INT_MM
+    if (torch.cpu._is_avx2_supported() and torch.backends.mkldnn.is_available()
+            and hasattr(torch.ops.onednn, "qlinear_pointwise")):
+        return ONEDNN
+    return None
+
+
+def pack(weight_t: torch.Tensor, scale: torch.Tensor | None = None) -> tuple:
+    """``weight_t`` (int8 ``[K, N]``) prepacked for oneDNN's matmul (about 1.4 ms per
+    640×2048 weight), with the per-output-channel ``scale`` its kernel applies (None: 1) and
+    the zero points its call takes."""
+    n = weight_t.shape[1]
+    return (torch.ops.onednn.qlinear_prepack(weight_t.t().contiguous(), None),
+            torch.ones(n) if scale is None else scale.float().contiguous(),
+            torch.zeros(n, dtype=torch.long))
+
+
+def onednn_matmul(q: torch.Tensor, packed: tuple) -> torch.Tensor:
+    """int8 ``q`` ``[M, K]`` by a :func:`pack`-ed weight: float32 ``[M, N]``, the integer sums
+    times the packed scale."""
+    weights, scale, zeros = packed
+    # int8 v as uint8 v + 128 (its bits with the top one flipped), zero point 128
+    unsigned = q.view(torch.uint8).bitwise_xor(128)
+    return torch.ops.onednn.qlinear_pointwise(unsigned, 1.0, 128, weights, scale, zeros, None,
+                                              1.0, 0, torch.float32, "none", [], "")
+
+
+def int_matmul(q: torch.Tensor, weight_t: torch.Tensor) -> torch.Tensor:
+    """``q @ weight_t`` (int8 ``[M, K]`` by int8 ``[K, N]``) on :func:`int8_kernel`: the
+    integer sums exactly (int32 from ``torch._int_mm``; float32 from oneDNN, the weight
+    packed on the fly)."""
+    if int8_kernel() == ONEDNN:
+        return onednn_matmul(q, pack(weight_t))
+    return torch._int_mm(q, weight_t)
+
+
 @functools.cache
 def weight_qmax() -> float:
-    """:data:`QMAX` where ``torch._int_mm`` on this CPU is exact over the whole int8 range
+    """:data:`QMAX` where :func:`int_matmul` on this CPU is exact over the whole int8 range
     (VNNI, AVX512-VNNI, AMX), else :data:`QMAX_SATURATING` (AVX2 alone: its int16 pair sums
-    saturate, e.g. 22 % of the largest entry off on random full-range operands). Probed once,
-    on the worst case."""
+    saturate, e.g. 11-22 % of the largest entry off on random full-range operands). Probed
+    once, on the worst case."""
     a = torch.full((17, 64), 127, dtype=torch.int8)
     b = torch.full((64, 8), 127, dtype=torch.int8)
-    exact = bool((torch._int_mm(a, b) == 127 * 127 * 64).all())
+    exact = bool((int_matmul(a, b) == 127 * 127 * 64).all())
     return QMAX if exact else QMAX_SATURATING
 
 
@@ -78,10 +128,12 @@ def _quantise_rows(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def int8_linear(x: torch.Tensor, weight: torch.Tensor, scale: torch.Tensor,
-                bias: torch.Tensor | None, channels: torch.Tensor) -> torch.Tensor:
+                bias: torch.Tensor | None, channels: torch.Tensor,
+                packed: tuple | None = None) -> torch.Tensor:
     """``x @ W.T + b`` with W = ``weight.T * scale`` (int8 ``[K, N]``, float ``[N]``), the
     activations quantised per token row, input ``channels`` (``[k]``, may be empty) as a
-    group of their own.
+    group of their own; ``packed``: oneDNN's packing of ``weight`` and of its ``channels``
+    rows, each with ``scale`` (:func:`pack`; None: :func:`int_matmul`).
 
     Returns float32 ``[*, N]``.
     """
@@ -92,11 +144,17 @@ def int8_linear(x: torch.Tensor, weight: torch.Tensor, scale: torch.Tensor,
         outliers = flat.index_select(1, channels)
         flat = flat.index_fill(1, channels, 0.0)
     q, row_scale = _quantise_rows(flat)
-    out = torch._int_mm(q, weight) * row_scale
     if apart:
         q_out, out_scale = _quantise_rows(outliers)
-        out = out + torch._int_mm(q_out, weight.index_select(0, channels)) * out_scale
-    out = out * scale
+    if packed is None:  # torch._int_mm's int32 sums, scaled after
+        out = int_matmul(q, weight) * row_scale
+        if apart:
+            out = out + int_matmul(q_out, weight.index_select(0, channels)) * out_scale
+        out = out * scale
+    else:  # oneDNN applies the weight scale in its kernel; the row scales in place
+        out = onednn_matmul(q, packed[0]).mul_(row_scale)
+        if apart:
+            out.addcmul_(onednn_matmul(q_out, packed[1]), out_scale)
     if bias is not None:
         out = out + bias
     return out.reshape(*lead, -1)
@@ -110,6 +168,9 @@ class Int8Linear(nn.Module):
         weight_scale: ``[out_features]`` float32, per output channel.
         bias: ``[out_features]`` float32, or None.
         channels: ``[k]`` the outlier input channels, quantised apart.
+        packed: where :func:`int8_kernel` is oneDNN, the weights prepacked for it (opaque
+            tensors, neither buffers nor copied: :meth:`__getstate__` leaves them out and
+            the next call packs them again), else None.
     """
 
     def __init__(self, weight_int8: torch.Tensor, weight_scale: torch.Tensor,
@@ -121,6 +182,17 @@ class Int8Linear(nn.Module):
         self.register_buffer("bias", bias)
         self.register_buffer("channels", channels.to(device=weight_int8.device,
                                                      dtype=torch.long))
+        self.packed = None
+
+    def _packed(self) -> tuple | None:
+        if int8_kernel() == ONEDNN and self.packed is None:
+            apart = self.weight_int8.index_select(0, self.channels)
+            self.packed = (pack(self.weight_int8, self.weight_scale),
+                           pack(apart, self.weight_scale) if self.channels.numel() else None)
+        return self.packed
+
+    def __getstate__(self):
+        return {**super().__getstate__(), "packed": None}
 
     @classmethod
     def from_linear(cls, linear: nn.Linear, channels: torch.Tensor) -> "Int8Linear":
@@ -137,7 +209,8 @@ class Int8Linear(nn.Module):
             raise RuntimeError("engine.dtype=int8 runs the frozen LM without gradients, and "
                                "this step backpropagates through it: set engine.dtype=auto, "
                                "float32 or bfloat16")
-        return int8_linear(x, self.weight_int8, self.weight_scale, self.bias, self.channels)
+        return int8_linear(x, self.weight_int8, self.weight_scale, self.bias, self.channels,
+                           self._packed())
 
     def extra_repr(self) -> str:
         return (f"in_features={self.in_features}, out_features={self.out_features}, "
