@@ -30,8 +30,6 @@ import warnings
 import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
-from compass_rl.language import quantize
-
 #: Stated tolerance of the cached bfloat16 reasoning step against the full program in
 #: bfloat16: the cosine of every robot's z, and the largest absolute error relative to the
 #: largest entry (measured: SmolLM2 cosine 0.9988-0.9995 and 1.2-1.3 %; Gemma 3 270M,
@@ -84,6 +82,55 @@ def cpu_bf16_units() -> list[str]:
             if getattr(torch.cpu, probe, lambda: False)()]
 
 
+#: :func:`int8_kernel`'s names: ``torch._int_mm``, and oneDNN's u8×s8 matmul on prepacked
+#: weights (``torch.ops.onednn.qlinear_pointwise``).
+INT_MM, ONEDNN = "torch._int_mm", "onednn"
+
+
+@functools.cache
+def int8_kernel() -> str | None:
+    """The int8 matmul of this CPU: :data:`INT_MM` where torch dispatches ``torch._int_mm``
+    to VNNI or AMX kernels, :data:`ONEDNN` on another x86 CPU with AVX2 (``torch._int_mm``
+    there is a reference loop, measured 1.3 GOPS against float32's 65-82 on a Zen 3; oneDNN's
+    AVX2 kernels 200-237), None elsewhere (no fast int8 matmul: ``auto`` stays float32)."""
+    probe = lambda name: getattr(torch.cpu, name, lambda: False)()  # noqa: E731
+    if probe("_is_vnni_supported") or probe("_is_amx_tile_supported"):
+        return INT_MM
+    if (probe("_is_avx2_supported") and torch.backends.mkldnn.is_available()
+            and hasattr(torch.ops.onednn, "qlinear_pointwise")):
+        return ONEDNN
+    return None
+
+
+def pack(weight_t: torch.Tensor, scale: torch.Tensor | None = None) -> tuple:
+    """``weight_t`` (int8 ``[K, N]``) prepacked for oneDNN's matmul (about 1.4 ms per
+    640×2048 weight), with the per-output-channel ``scale`` its kernel applies (None: 1) and
+    the zero points its call takes."""
+    n = weight_t.shape[1]
+    return (torch.ops.onednn.qlinear_prepack(weight_t.t().contiguous(), None),
+            torch.ones(n) if scale is None else scale.float().contiguous(),
+            torch.zeros(n, dtype=torch.long))
+
+
+def onednn_matmul(q: torch.Tensor, packed: tuple) -> torch.Tensor:
+    """int8 ``q`` ``[M, K]`` by a :func:`pack`-ed weight: float32 ``[M, N]``, the integer sums
+    times the packed scale."""
+    weights, scale, zeros = packed
+    # int8 v as uint8 v + 128 (its bits with the top one flipped), zero point 128
+    unsigned = q.view(torch.uint8).bitwise_xor(128)
+    return torch.ops.onednn.qlinear_pointwise(unsigned, 1.0, 128, weights, scale, zeros, None,
+                                              1.0, 0, torch.float32, "none", [], "")
+
+
+def int_matmul(q: torch.Tensor, weight_t: torch.Tensor) -> torch.Tensor:
+    """``q @ weight_t`` (int8 ``[M, K]`` by int8 ``[K, N]``) on :func:`int8_kernel`: the
+    integer sums exactly (int32 from ``torch._int_mm``; float32 from oneDNN, the weight
+    packed on the fly)."""
+    if int8_kernel() == ONEDNN:
+        return onednn_matmul(q, pack(weight_t))
+    return torch._int_mm(q, weight_t)
+
+
 def resolve_dtype(name: str, device: str | torch.device = "cpu") -> torch.dtype:
     """The torch dtype of a setting: ``auto`` is bfloat16 where :func:`native_bf16`, float32
     elsewhere.
@@ -126,7 +173,7 @@ def resolve_engine_dtype(name: str, device: str | torch.device = "cpu", *,
 
     ``auto`` is bfloat16 where :func:`native_bf16`; elsewhere int8 on the CPU for a use
     without gradients where it has a fast int8 matmul
-    (:func:`compass_rl.language.quantize.int8_kernel`), float32 for one with them (training). ``int8`` has no backward
+    (:func:`int8_kernel`), float32 for one with them (training). ``int8`` has no backward
     (:mod:`compass_rl.language.quantize`) and runs on the CPU only.
 
     Returns:
@@ -159,9 +206,9 @@ def resolve_engine_dtype(name: str, device: str | torch.device = "cpu", *,
     if native_bf16(device):
         where = "CUDA" if device.type == "cuda" else "+".join(cpu_bf16_units())
         return "bfloat16", f"auto: bf16 units ({where}); {use}"
-    if device.type == "cpu" and not gradients and quantize.int8_kernel():
+    if device.type == "cpu" and not gradients and int8_kernel():
         return INT8, (f"auto: this CPU ({torch.backends.cpu.get_cpu_capability()}) has no bf16 "
-                      f"units, int8 on {quantize.int8_kernel()}; {use}")
+                      f"units, int8 on {int8_kernel()}; {use}")
     return "float32", f"auto: no bf16 units on {device.type}; {use}"
 
 
@@ -298,7 +345,7 @@ def matmul_seconds(shapes: list[tuple[int, ...]], dtype: str, *, repeats: int = 
     (``(rows, in, out)`` each, e.g. every linear layer of one latent step, or
     ``(batch, rows, in, out)``, a batched matmul) in ``dtype`` (``float32``, ``bfloat16``,
     ``float16``, or ``int8``: int8 by int8 into int32 on
-    :func:`compass_rl.language.quantize.int8_kernel`, without the activations'
+    :func:`int8_kernel`, without the activations'
     quantisation). A benchmark's achieved fraction of this CPU's matmul rate at its own
     shapes is this time over its own."""
     gen = torch.Generator().manual_seed(0)
@@ -309,8 +356,8 @@ def matmul_seconds(shapes: list[tuple[int, ...]], dtype: str, *, repeats: int = 
             if dtype == INT8:  # the weights prepacked where the kernel is oneDNN's
                 a = torch.randint(-127, 128, (rows, k), dtype=torch.int8, generator=gen)
                 b = torch.randint(-63, 64, (k, n), dtype=torch.int8, generator=gen)
-                mm = (lambda a, _b, packed=quantize.pack(b): quantize.onednn_matmul(a, packed)
-                      ) if quantize.int8_kernel() == quantize.ONEDNN else torch._int_mm
+                mm = (lambda a, _b, packed=pack(b): onednn_matmul(a, packed)
+                      ) if int8_kernel() == ONEDNN else torch._int_mm
             else:
                 mm = torch.bmm if batch else torch.mm
                 a, b = (torch.randn(*batch, rows, k, generator=gen).to(DTYPES[dtype]),

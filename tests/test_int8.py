@@ -10,6 +10,7 @@ import pytest
 import torch
 from torch import nn
 
+from compass_rl import precision
 from compass_rl.language import quantize
 from compass_rl.language.corpus import build_corpus
 from compass_rl.language.engines import EngineConfig, engine_config, make_engine
@@ -96,7 +97,7 @@ def test_auto_chooses_per_cpu_and_per_use(monkeypatch, caplog):
     line, = [r.getMessage() for r in caplog.records if "engine.dtype" in r.getMessage()]
     assert "engine.dtype=auto -> int8" in line and "no bf16 units" in line
     assert make_engine(engine_config("tiny")).precision == "float32"
-    monkeypatch.setattr(quantize, "int8_kernel", lambda: None)  # no fast int8 matmul
+    monkeypatch.setattr(precision, "int8_kernel", lambda: None)  # no fast int8 matmul
     assert resolve_engine_dtype("auto", gradients=False)[0] == "float32"
     _bf16_units(monkeypatch, present=True)
     for gradients in (True, False):
@@ -111,14 +112,14 @@ def test_the_onednn_kernel_computes_what_int_mm_does(monkeypatch):
     gen = torch.Generator().manual_seed(0)
     linear, x = nn.Linear(64, 24), torch.randn(9, 64, generator=gen)
     outputs = {}
-    for kernel in (quantize.INT_MM, quantize.ONEDNN):
-        monkeypatch.setattr(quantize, "int8_kernel", lambda kernel=kernel: kernel)
+    for kernel in (precision.INT_MM, precision.ONEDNN):
+        monkeypatch.setattr(precision, "int8_kernel", lambda kernel=kernel: kernel)
         layer = quantize.Int8Linear.from_linear(linear, torch.tensor([3, 40]))
         with torch.no_grad():
             outputs[kernel] = layer(x)
             assert torch.equal(copy.deepcopy(layer)(x), outputs[kernel])
-        assert (layer.packed is not None) == (kernel == quantize.ONEDNN)
-    torch.testing.assert_close(outputs[quantize.ONEDNN], outputs[quantize.INT_MM])
+        assert (layer.packed is not None) == (kernel == precision.ONEDNN)
+    torch.testing.assert_close(outputs[precision.ONEDNN], outputs[precision.INT_MM])
 
 
 def test_int8_linear_layers_keep_embeddings_and_norms_float32():

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from compass_rl import precision
 from compass_rl.language import quantize
 
 #: Latent steps with fewer token rows run eager: there compilation does not pay.
@@ -97,7 +98,7 @@ def _int8(module: quantize.Int8Linear) -> tuple:
 def _compiles(module: nn.Module) -> bool:
     """Whether an int8 layer goes through the compiler: not on oneDNN's kernel, whose
     prepacked weights are opaque to it (the layer runs eager, :meth:`Int8Linear.forward`)."""
-    return quantize.int8_kernel() != quantize.ONEDNN
+    return precision.int8_kernel() != precision.ONEDNN
 
 
 def _projection(module: nn.Module):

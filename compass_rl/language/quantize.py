@@ -4,9 +4,9 @@
 projections and MLPs) by an :class:`Int8Linear`; the embeddings, the norms, the attention
 itself and the language head (tied to the embeddings) stay float32, and so do the
 activations between layers. A layer multiplies int8 by int8 into int32
-(:func:`int8_kernel`: ``torch._int_mm`` where the CPU has VNNI or AMX, oneDNN's u8×s8 matmul
-on an AVX2 CPU without them, where ``torch._int_mm`` runs a reference loop about 50 times
-slower than float32):
+(:func:`compass_rl.precision.int8_kernel`: ``torch._int_mm`` where the CPU has VNNI or AMX,
+oneDNN's u8×s8 matmul on an AVX2 CPU without them, where ``torch._int_mm`` runs a reference
+loop about 50 times slower than float32):
 
 * weights: symmetric int8 per output channel, quantised once (7-bit, ±63, on a CPU whose
   int8 matmul saturates beyond that: AVX2 without VNNI, :func:`weight_qmax`);
@@ -45,6 +45,9 @@ import functools
 import torch
 from torch import nn
 
+from compass_rl import precision
+from compass_rl.precision import ONEDNN, int_matmul, onednn_matmul, pack
+
 #: Input channels per layer quantised apart from the rest (their own per-row scale).
 OUTLIER_CHANNELS = 16
 #: Commands whose wrapped prompts calibrate the outlier channels.
@@ -59,54 +62,6 @@ QMAX = 127.0
 QMAX_SATURATING = 63.0
 #: Smallest scale (an all-zero row or channel).
 _TINY = 1e-12
-
-
-#: :func:`int8_kernel`'s names: ``torch._int_mm``, and oneDNN's u8×s8 matmul on prepacked
-#: weights (``torch.ops.onednn.qlinear_pointwise``).
-INT_MM, ONEDNN = "torch._int_mm", "onednn"
-
-
-@functools.cache
-def int8_kernel() -> str | None:
-    """The int8 matmul of this CPU: :data:`INT_MM` where torch dispatches ``torch._int_mm``
-    to VNNI or AMX kernels, :data:`ONEDNN` on another x86 CPU with AVX2 (``torch._int_mm``
-    there is a reference loop, measured 1.3 GOPS against float32's 65-82 on a Zen 3; oneDNN's
-    AVX2 kernels 200-237), None elsewhere (no fast int8 matmul: ``auto`` stays float32)."""
-    if torch.cpu._is_vnni_supported() or torch.cpu._is_amx_tile_supported():
-        return INT_MM
-    if (torch.cpu._is_avx2_supported() and torch.backends.mkldnn.is_available()
-            and hasattr(torch.ops.onednn, "qlinear_pointwise")):
-        return ONEDNN
-    return None
-
-
-def pack(weight_t: torch.Tensor, scale: torch.Tensor | None = None) -> tuple:
-    """``weight_t`` (int8 ``[K, N]``) prepacked for oneDNN's matmul (about 1.4 ms per
-    640×2048 weight), with the per-output-channel ``scale`` its kernel applies (None: 1) and
-    the zero points its call takes."""
-    n = weight_t.shape[1]
-    return (torch.ops.onednn.qlinear_prepack(weight_t.t().contiguous(), None),
-            torch.ones(n) if scale is None else scale.float().contiguous(),
-            torch.zeros(n, dtype=torch.long))
-
-
-def onednn_matmul(q: torch.Tensor, packed: tuple) -> torch.Tensor:
-    """int8 ``q`` ``[M, K]`` by a :func:`pack`-ed weight: float32 ``[M, N]``, the integer sums
-    times the packed scale."""
-    weights, scale, zeros = packed
-    # int8 v as uint8 v + 128 (its bits with the top one flipped), zero point 128
-    unsigned = q.view(torch.uint8).bitwise_xor(128)
-    return torch.ops.onednn.qlinear_pointwise(unsigned, 1.0, 128, weights, scale, zeros, None,
-                                              1.0, 0, torch.float32, "none", [], "")
-
-
-def int_matmul(q: torch.Tensor, weight_t: torch.Tensor) -> torch.Tensor:
-    """``q @ weight_t`` (int8 ``[M, K]`` by int8 ``[K, N]``) on :func:`int8_kernel`: the
-    integer sums exactly (int32 from ``torch._int_mm``; float32 from oneDNN, the weight
-    packed on the fly)."""
-    if int8_kernel() == ONEDNN:
-        return onednn_matmul(q, pack(weight_t))
-    return torch._int_mm(q, weight_t)
 
 
 @functools.cache
@@ -168,7 +123,7 @@ class Int8Linear(nn.Module):
         weight_scale: ``[out_features]`` float32, per output channel.
         bias: ``[out_features]`` float32, or None.
         channels: ``[k]`` the outlier input channels, quantised apart.
-        packed: where :func:`int8_kernel` is oneDNN, the weights prepacked for it (opaque
+        packed: where :func:`~compass_rl.precision.int8_kernel` is oneDNN, the weights prepacked for it (opaque
             tensors, neither buffers nor copied: :meth:`__getstate__` leaves them out and
             the next call packs them again), else None.
     """
@@ -185,7 +140,7 @@ class Int8Linear(nn.Module):
         self.packed = None
 
     def _packed(self) -> tuple | None:
-        if int8_kernel() == ONEDNN and self.packed is None:
+        if precision.int8_kernel() == ONEDNN and self.packed is None:
             apart = self.weight_int8.index_select(0, self.channels)
             self.packed = (pack(self.weight_int8, self.weight_scale),
                            pack(apart, self.weight_scale) if self.channels.numel() else None)
