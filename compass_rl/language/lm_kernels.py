@@ -95,9 +95,9 @@ def _int8(module: quantize.Int8Linear) -> tuple:
     return module.weight_int8, module.weight_scale, module.bias, module.channels
 
 
-def _compiles(module: nn.Module) -> bool:
-    """Whether an int8 layer goes through the compiler: not on oneDNN's kernel, whose
-    prepacked weights are opaque to it (the layer runs eager, :meth:`Int8Linear.forward`)."""
+def _int8_compiles() -> bool:
+    """Whether int8 layers go through the compiler: not on oneDNN's kernel, whose prepacked
+    weights are opaque to it (the layers run eager, :meth:`Int8Linear.forward`)."""
     return precision.int8_kernel() != precision.ONEDNN
 
 
@@ -105,7 +105,7 @@ def _projection(module: nn.Module):
     """What :func:`_project` takes for ``module`` (None: neither kind of layer, or an int8
     layer that runs eager)."""
     if isinstance(module, quantize.Int8Linear):
-        return _int8(module) if _compiles(module) else None
+        return _int8(module) if _int8_compiles() else None
     if isinstance(module, nn.Linear) and module.bias is None:
         return module.weight
     return None
@@ -159,7 +159,7 @@ def install(model: nn.Module) -> dict[str, int]:
             counts["gated_mlp"] += 1
     for module in model.modules():
         if (isinstance(module, quantize.Int8Linear) and id(module) not in in_mlps
-                and _compiles(module)):
+                and _int8_compiles()):
             _wrap(module, quantize.int8_linear, _int8)
             counts["int8_linear"] += 1
     return counts

@@ -123,9 +123,10 @@ class Int8Linear(nn.Module):
         weight_scale: ``[out_features]`` float32, per output channel.
         bias: ``[out_features]`` float32, or None.
         channels: ``[k]`` the outlier input channels, quantised apart.
-        packed: where :func:`~compass_rl.precision.int8_kernel` is oneDNN, the weights prepacked for it (opaque
-            tensors, neither buffers nor copied: :meth:`__getstate__` leaves them out and
-            the next call packs them again), else None.
+        packed: where :func:`~compass_rl.precision.int8_kernel` is oneDNN, the weights
+            prepacked for it (opaque tensors, neither buffers nor copied:
+            :meth:`__getstate__` leaves them out and the next call packs them again), else
+            None.
     """
 
     def __init__(self, weight_int8: torch.Tensor, weight_scale: torch.Tensor,
@@ -141,9 +142,9 @@ class Int8Linear(nn.Module):
 
     def _packed(self) -> tuple | None:
         if precision.int8_kernel() == ONEDNN and self.packed is None:
-            apart = self.weight_int8.index_select(0, self.channels)
-            self.packed = (pack(self.weight_int8, self.weight_scale),
-                           pack(apart, self.weight_scale) if self.channels.numel() else None)
+            apart = (pack(self.weight_int8.index_select(0, self.channels), self.weight_scale)
+                     if self.channels.numel() else None)
+            self.packed = (pack(self.weight_int8, self.weight_scale), apart)
         return self.packed
 
     def __getstate__(self):
